@@ -1,0 +1,37 @@
+# make demo: environment + synthetic scenes + the whole pipeline; make test: the test suite.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+DEMO   ?= out/demo
+SCENES ?= 4
+SEED   ?= 0
+
+.PHONY: setup demo test test-slow bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
+	bash scripts/install-system-deps.sh
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+demo: setup
+	$(BIN)/instrack synth $(DEMO)/scannetpp --scenes $(SCENES) --seed $(SEED)
+	$(BIN)/instrack run --scannetpp $(DEMO)/scannetpp --out $(DEMO)/instrack --seed $(SEED) \
+	    --workers 2 --l3dd fixtures/l3dd_demo.json
+	@echo "output: $(DEMO)/instrack"
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+test-slow: setup
+	$(BIN)/python -m pytest -q -m slow
+
+bench: setup
+	$(BIN)/python benchmarks/raster.py
+	$(BIN)/python benchmarks/subsample.py
+
+clean:
+	rm -rf out .pytest_cache

@@ -1,0 +1,281 @@
+"""The ``instrack`` command line: ``synth``, ``run`` and each stage alone."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("instrack")
+
+
+def _csv(s: str) -> list[str]:
+    return [x for x in s.split(",") if x]
+
+
+def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> None:
+    d = "(default: %(default)s)"
+    p.add_argument("--scannetpp", required=True, type=Path, metavar="ROOT",
+                   help="ScanNet++ dataset root (holds data/ and splits/)")
+    p.add_argument("--out", required=True, type=Path, help="output root")
+    p.add_argument("--split", action="append", default=None, metavar="NAME",
+                   help="split file(s) to take scenes from, repeatable (default: nvs_sem_train "
+                        "and nvs_sem_val; all scenes under data/ if there are no split files)")
+    p.add_argument("--split-file", action="append", default=[], metavar="NAME=PATH",
+                   help="override the file of split NAME")
+    p.add_argument("--scenes", type=_csv, default=None, metavar="ID,...",
+                   help="only these scene ids (default: every scene of the splits)")
+    p.add_argument("--camera", choices=["iphone", "dslr"], default="iphone",
+                   help=f"frame stream {d}")
+    if stage is None:
+        p.add_argument("--stages", type=_csv, default=None, metavar="NAME,...",
+                       help="per-scene stages to run (default: the pipeline's list)")
+    p.add_argument("--pipeline", default="default",
+                   help=f"pipeline name in pipelines/ or a .toml path {d}")
+    p.add_argument("--l3dd", action="append", default=[], type=Path, metavar="FILE",
+                   help="L3DD json file(s) for text prompts, repeatable")
+    p.add_argument("--surprise3d", action="append", default=[], type=Path, metavar="FILE",
+                   help="SURPRISE3D json file(s) for text prompts, repeatable")
+    p.add_argument("--workers", type=int, default=1, help=f"parallel scene workers {d}")
+    p.add_argument("--executor", choices=["auto", "serial", "local", "ray"], default="auto",
+                   help=f"auto = serial for 1 worker, a local process pool otherwise {d}")
+    p.add_argument("--ray-address", default=None,
+                   help="Ray cluster address (auto | HOST:PORT); default: start a local one")
+    p.add_argument("--seed", type=int, default=0, help=f"global seed {d}")
+    p.add_argument("--on-error", choices=["stop", "skip"], default="skip",
+                   help=f"stop at the first failed scene, or record it and go on {d}")
+    p.add_argument("--force", action="store_true", help="redo units that are complete")
+    p.add_argument("--overlap", choices=["smallest", "last", "first"], default="smallest",
+                   help=f"which segGroup owns a vertex in several {d}")
+    p.add_argument("--face-policy", choices=["majority", "first_vertex"], default="majority",
+                   help=f"face -> object rule {d}")
+    g = p.add_argument_group("stage settings (override the pipeline file)")
+    g.add_argument("--mode", choices=["pose", "coverage", "uniform"], default=None,
+                   help="subsample: selection rule (pipeline default: pose)")
+    g.add_argument("--target-keep", type=float, default=None,
+                   help="subsample: share of usable frames to keep (pipeline default: 0.2)")
+    g.add_argument("--max-side", type=int, default=None,
+                   help="raster: longer side of the maps in pixels (default: source size)")
+    g.add_argument("--image-scale", type=float, default=None,
+                   help="raster: scale of the maps relative to the source (alternative to "
+                        "--max-side)")
+    g.add_argument("--undistort", action="store_true", default=None,
+                   help="raster: rasterize into the undistorted pinhole camera")
+    g.add_argument("--backend", choices=["embree", "open3d"], default=None,
+                   help="raster: ray caster (default: embree)")
+    g.add_argument("--with-pix2face", action="store_true", default=False,
+                   help="shards: add fNNN.p2f.npy members")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    ap = argparse.ArgumentParser(prog="instrack", description="Regenerate the InsTrack dataset "
+                                 "from scenes in the ScanNet++ layout.")
+    ap.add_argument("--version", action="version", version=f"instrack {__version__}")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="write synthetic scenes in the ScanNet++ layout")
+    d = "(default: %(default)s)"
+    s.add_argument("root", type=Path, help="dataset root to write")
+    s.add_argument("--scenes", type=int, default=4, help=f"number of scenes {d}")
+    s.add_argument("--seed", type=int, default=0, help=f"seed {d}")
+    s.add_argument("--faces", type=int, default=20000, help=f"target faces per mesh {d}")
+    s.add_argument("--frames", type=int, default=240, help=f"iPhone frames per scene {d}")
+    s.add_argument("--image-stride", type=int, default=1,
+                   help=f"write an RGB image for every k-th frame only {d}")
+    s.add_argument("--width", type=int, default=192, help=f"iPhone image width, px {d}")
+    s.add_argument("--height", type=int, default=144, help=f"iPhone image height, px {d}")
+    s.add_argument("--objects", type=int, default=10, help=f"furniture per scene {d}")
+    s.add_argument("--dslr-frames", type=int, default=24, help=f"DSLR images per scene {d}")
+    s.add_argument("--laps", type=int, default=2, help=f"loops the iPhone walks {d}")
+    s.add_argument("--offset-m", type=lambda t: tuple(float(x) for x in t.split(",")),
+                   default=(0.0, 0.0, 0.0), help="translate scenes by X,Y,Z metres")
+    s.add_argument("--spec", type=Path, default=None,
+                   help="JSON spec of scene ids, splits, object ids and labels")
+    s.set_defaults(func=cmd_synth)
+
+    r = sub.add_parser("run", help="run the pipeline's stages over scenes")
+    add_run_options(r)
+    r.set_defaults(func=cmd_run, only_stage=None)
+    from .stages import STAGES
+
+    for name in STAGES:
+        sp = sub.add_parser(name, help=f"run the {name} stage alone")
+        add_run_options(sp, stage=name)
+        sp.set_defaults(func=cmd_run, only_stage=name)
+    _add_extra_commands(sub)
+    return ap
+
+
+def _add_extra_commands(sub) -> None:
+    """Commands that live in their own modules (bench, show)."""
+    for mod in EXTRA_COMMANDS:
+        import importlib
+
+        importlib.import_module(mod).add_commands(sub)
+
+
+#: modules with an ``add_commands(subparsers)`` function
+EXTRA_COMMANDS: list[str] = []
+
+
+def cmd_synth(a) -> int:
+    from .synth import SynthConfig, load_spec, synthesize
+
+    cfg = SynthConfig(faces=a.faces, frames=a.frames, image_stride=a.image_stride,
+                      width=a.width, height=a.height, n_objects=a.objects,
+                      dslr_frames=a.dslr_frames, laps=a.laps, offset_m=a.offset_m)
+    spec = load_spec(a.spec) if a.spec else None
+    bar = _bar(len(spec) if spec else a.scenes, "synth")
+    out = synthesize(a.root, a.scenes, a.seed, cfg, spec,
+                     progress=lambda k, n, sid: bar.update(1))
+    bar.close()
+    faces = sum(s["faces"] for s in out)
+    print(f"wrote {len(out)} synthetic scenes ({faces} faces) to {a.root}")
+    return 0
+
+
+def _bar(total, desc, disable=False):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=disable, file=sys.stderr, leave=False)
+
+
+def resolve_scenes(a) -> tuple[list[str], dict]:
+    """Scene ids to run and {split name: [scene ids]}. A scene in two splits is an error."""
+    from .errors import DataError
+    from .scannetpp import list_scenes, read_split, split_path
+
+    overrides = dict(x.split("=", 1) for x in a.split_file)
+    names = a.split or ["nvs_sem_train", "nvs_sem_val"]
+    splits = {}
+    for n in names:
+        p = overrides.get(n)
+        if p is None and not split_path(a.scannetpp, n).is_file():
+            if a.split:  # asked for explicitly
+                raise DataError(f"split {n!r} not found", path=split_path(a.scannetpp, n))
+            continue
+        splits[n] = read_split(a.scannetpp, n, p)
+    owner = {}
+    for n, ids in splits.items():
+        for s in ids:
+            if s in owner:
+                raise DataError(f"scene {s} is in both split {owner[s]!r} and {n!r}")
+            owner[s] = n
+    if not splits:
+        ids = list_scenes(a.scannetpp)
+        splits = {"all": ids}
+    scene_ids = [s for ids in splits.values() for s in ids]
+    if a.scenes:
+        unknown = [s for s in a.scenes if s not in scene_ids and
+                   not (Path(a.scannetpp) / "data" / s).is_dir()]
+        if unknown:
+            raise DataError(f"unknown scene ids {unknown}", path=Path(a.scannetpp) / "data")
+        scene_ids = [s for s in a.scenes]
+        splits = {n: [s for s in ids if s in set(scene_ids)] for n, ids in splits.items()}
+    return scene_ids, splits
+
+
+def configure(a):
+    """Pipeline + command-line overrides -> (Pipeline, RunContext)."""
+    import dataclasses
+
+    from .pipeline import load_pipeline, override
+    from .runner import RunContext
+
+    pl = load_pipeline(a.pipeline)
+    cfgs = dict(pl.configs)
+    from .stages import STAGES
+
+    for name in STAGES:
+        cfgs.setdefault(name, STAGES[name].config_cls())
+    if a.image_scale and not a.max_side:
+        raise SystemExit("--image-scale needs the source size: use --max-side for now")
+    cfgs["subsample"] = override(cfgs["subsample"], mode=a.mode, target_keep=a.target_keep)
+    cfgs["raster"] = override(cfgs["raster"], max_side=a.max_side, undistort=a.undistort,
+                              backend=a.backend)
+    extra = getattr(a, "_config_hooks", [])
+    for hook in extra:
+        hook(a, cfgs)
+    if "text" in cfgs and (a.l3dd or a.surprise3d):
+        cfgs["text"] = dataclasses.replace(
+            cfgs["text"], l3dd=tuple(str(p.resolve()) for p in a.l3dd),
+            surprise3d=tuple(str(p.resolve()) for p in a.surprise3d))
+    if "shards" in cfgs and a.with_pix2face:
+        cfgs["shards"] = dataclasses.replace(cfgs["shards"], with_pix2face=True)
+    run = RunContext(str(a.scannetpp.resolve()), str(a.out.resolve()), a.camera, a.seed, cfgs,
+                     a.overlap, a.face_policy)
+    return pl, run
+
+
+def cmd_run(a) -> int:
+    from .errors import DataError
+    from .runner import StopRun, make_executor, run_stages, write_json_atomic
+    from .stages import STAGES
+
+    try:
+        scene_ids, splits = resolve_scenes(a)
+        pl, run = configure(a)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if a.only_stage:
+        names = [a.only_stage]
+    else:
+        names = a.stages or list(pl.stages)
+    unknown = [n for n in names if n not in STAGES]
+    if unknown:
+        print(f"error: unknown stages {unknown} (known: {list(STAGES)})", file=sys.stderr)
+        return 2
+    stages = [STAGES[n] for n in names]
+    a.out.mkdir(parents=True, exist_ok=True)
+    ex = make_executor(a.executor, a.workers, **({"address": a.ray_address}
+                                                  if a.executor == "ray" else {}))
+    bars = {}
+
+    def progress(stage, k, n, res):
+        if a.quiet:
+            return
+        if stage not in bars:
+            bars[stage] = _bar(n, stage)
+        bars[stage].update(1)
+        bars[stage].set_postfix_str(f"{res.scene_id} {res.status}")
+        if k == n:
+            bars[stage].close()
+
+    status = 0
+    try:
+        summary = run_stages(stages, run, scene_ids, ex, a.force, a.on_error, progress)
+    except StopRun as stop:
+        summary = stop.summary
+        print(f"error: {stop.result.reason}", file=sys.stderr)
+        status = 1
+    finally:
+        ex.close()
+    write_json_atomic(a.out / "run_report.json", summary.to_json())
+    print(summary.table(names))
+    if status == 0 and not a.only_stage and not a.stages and pl.final:
+        from .final import run_final
+
+        status = run_final(pl, run, splits, summary, a)
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    return a.func(a)
+
+
+def entrypoint() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -1,0 +1,63 @@
+"""Declarative pipelines: ``pipelines/<name>.toml`` lists stages and their config overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PIPELINE_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """stages: per-scene stage names in order; final: split-level steps after them;
+    configs: stage name -> config dataclass instance."""
+
+    name: str
+    stages: tuple
+    final: tuple
+    configs: dict = field(default_factory=dict)
+
+
+def pipeline_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.is_file():
+        return p
+    q = PIPELINE_DIR / f"{name_or_path}.toml"
+    if q.is_file():
+        return q
+    raise FileNotFoundError(f"no pipeline {name_or_path!r} (looked for {p} and {q})")
+
+
+def load_pipeline(name_or_path: str = "default") -> Pipeline:
+    from .stages import STAGES
+    from .final import FINAL_STEPS
+
+    path = pipeline_path(name_or_path)
+    d = tomllib.loads(path.read_text())
+    stages = tuple(d.get("stages", []))
+    final = tuple(d.get("final", []))
+    configs = {}
+    for s in stages + final:
+        cls = STAGES[s].config_cls if s in STAGES else FINAL_STEPS.get(s, (None,))[0]
+        if cls is None:
+            raise ValueError(f"{path}: unknown stage {s!r}")
+        configs[s] = make_config(cls, d.get(s, {}), f"{path}: [{s}]")
+    return Pipeline(d.get("name", path.stem), stages, final, configs)
+
+
+def make_config(cls, overrides: dict, where: str = ""):
+    names = {f.name for f in dataclasses.fields(cls)}
+    bad = set(overrides) - names
+    if bad:
+        raise ValueError(f"{where}: unknown keys {sorted(bad)} (known: {sorted(names)})")
+    vals = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    return cls(**vals)
+
+
+def override(config, **changes):
+    """config with the non-None ``changes`` applied."""
+    ch = {k: v for k, v in changes.items() if v is not None}
+    return dataclasses.replace(config, **ch) if ch else config

@@ -1,0 +1,151 @@
+"""Caster backends (see the package docstring)."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import require
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Result of casting N rays.
+
+    face_id: (N,) int32, -1 = no hit.
+    t: (N,) float32 ray parameter (distance along the unnormalised direction), inf on a miss.
+    u, v: (N,) float32 barycentrics of the hit (point = (1-u-v) p0 + u p1 + v p2), or None.
+    """
+
+    face_id: np.ndarray
+    t: np.ndarray
+    u: np.ndarray | None = None
+    v: np.ndarray | None = None
+
+
+class Caster:
+    """Interface: build once per mesh, cast many frames."""
+
+    name = "base"
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, threads: int | None = None):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        #: (3,) float64 local origin subtracted before float32 conversion
+        self.offset = (lo + hi) / 2.0
+        self.n_faces = len(faces)
+        self.threads = threads or min(2, os.cpu_count() or 1)
+        self._build((vertices - self.offset).astype(np.float32),
+                    np.ascontiguousarray(faces, dtype=np.int32))
+
+    def _build(self, vertices32: np.ndarray, faces32: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def cast(self, origin: np.ndarray, directions: np.ndarray, barycentrics: bool = False) -> Hits:
+        """origin: (3,) float64 world point shared by all rays; directions: (N, 3).
+
+        Rays with non-finite directions are reported as misses.
+        """
+        raise NotImplementedError
+
+    def _local_origin(self, origin) -> np.ndarray:
+        return (np.asarray(origin, dtype=np.float64) - self.offset).astype(np.float32)
+
+
+class EmbreeCaster(Caster):
+    """embreex (Embree 4) single-ray intersection, chunked over a thread pool."""
+
+    name = "embree"
+    #: chunks per thread: small enough to balance load, large enough to amortise call overhead
+    chunks_per_thread = 8
+
+    def _build(self, vertices32, faces32):
+        rtcs = require("embreex.rtcore_scene", "pip install embreex")
+        mc = require("embreex.mesh_construction", "pip install embreex")
+        self._scene = rtcs.EmbreeScene()
+        mc.TriangleMesh(self._scene, vertices32, faces32)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def cast(self, origin, directions, barycentrics=False):
+        d = np.ascontiguousarray(directions, dtype=np.float32)
+        n = len(d)
+        bad = ~np.all(np.isfinite(d), axis=1)
+        if bad.any():
+            d = d.copy()
+            d[bad] = (0.0, 0.0, 1.0)
+        o = self._local_origin(origin)
+        face = np.empty(n, np.int32)
+        t = np.empty(n, np.float32)
+        u = np.empty(n, np.float32) if barycentrics else None
+        v = np.empty(n, np.float32) if barycentrics else None
+        n_chunks = max(1, self.threads * self.chunks_per_thread) if n > 65536 else 1
+        bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
+
+        def work(k):
+            a, b = bounds[k], bounds[k + 1]
+            if a == b:
+                return
+            origins = np.broadcast_to(o, (b - a, 3)).copy()
+            r = self._scene.run(origins, d[a:b], output=1)
+            face[a:b] = r["primID"]
+            t[a:b] = r["tfar"]
+            if barycentrics:
+                u[a:b] = r["u"]
+                v[a:b] = r["v"]
+
+        if self._pool is not None and n_chunks > 1:
+            list(self._pool.map(work, range(n_chunks)))
+        else:
+            for k in range(n_chunks):
+                work(k)
+        miss = face < 0
+        if bad.any():
+            miss |= bad
+            face[bad] = -1
+        t[miss] = np.inf
+        return Hits(face, t, u, v)
+
+
+class Open3dCaster(Caster):
+    """open3d ``t.geometry.RaycastingScene`` (needs Debian's libusb-1.0-0 to import)."""
+
+    name = "open3d"
+
+    def _build(self, vertices32, faces32):
+        o3d = require("open3d", "pip install open3d (and apt-get install libusb-1.0-0)")
+        self._o3d = o3d
+        self._scene = o3d.t.geometry.RaycastingScene(nthreads=self.threads)
+        self._scene.add_triangles(o3d.core.Tensor(vertices32),
+                                  o3d.core.Tensor(faces32.astype(np.uint32)))
+
+    def cast(self, origin, directions, barycentrics=False):
+        d = np.asarray(directions, dtype=np.float32)
+        bad = ~np.all(np.isfinite(d), axis=1)
+        rays = np.empty((len(d), 6), np.float32)
+        rays[:, :3] = self._local_origin(origin)
+        rays[:, 3:] = np.where(bad[:, None], np.float32([0, 0, 1]), d)
+        r = self._scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=self.threads)
+        prim = r["primitive_ids"].numpy()
+        face = np.where(prim == np.uint32(0xFFFFFFFF), -1, prim.astype(np.int64)).astype(np.int32)
+        t = r["t_hit"].numpy().astype(np.float32)
+        face[bad] = -1
+        t[face < 0] = np.inf
+        u = v = None
+        if barycentrics:
+            uv = r["primitive_uvs"].numpy()
+            u, v = uv[:, 0].copy(), uv[:, 1].copy()
+        return Hits(face, t, u, v)
+
+
+BACKENDS = {"embree": EmbreeCaster, "open3d": Open3dCaster}
+
+
+def make_caster(vertices, faces, backend: str = "embree", threads: int | None = None) -> Caster:
+    try:
+        cls = BACKENDS[backend]
+    except KeyError:
+        raise ValueError(f"unknown raster backend {backend!r} (known: {sorted(BACKENDS)})")
+    return cls(vertices, faces, threads=threads)

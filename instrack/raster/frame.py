@@ -1,0 +1,105 @@
+"""Rasterize one frame: pixel-to-face, instance-ID and depth maps, and per-object visibility."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import Camera
+from .casters import Caster
+
+
+@dataclass(frozen=True)
+class RasterMaps:
+    """Maps of one frame, all (H, W), row-major, pixel centres at +0.5.
+
+    face_id: int32 mesh face index, -1 = no hit.
+    instance: uint16 object id, 0 = background or unannotated.
+    depth: float32 camera z in metres, 0 = no hit (or outside [near, far]).
+    """
+
+    face_id: np.ndarray
+    instance: np.ndarray
+    depth: np.ndarray
+
+
+def world_rays(camera: Camera, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centre (3,) and per-pixel world directions (H*W, 3) float32 of unit length."""
+    d_cam = camera.ray_directions()
+    R = np.asarray(cam_to_world[:3, :3], dtype=np.float32)
+    return np.asarray(cam_to_world[:3, 3], dtype=np.float64), d_cam.astype(np.float32) @ R.T
+
+
+def rasterize(caster: Caster, camera: Camera, cam_to_world: np.ndarray,
+              face_object_ext: np.ndarray, near_m: float = 0.05,
+              far_m: float = 20.0) -> RasterMaps:
+    """Cast one ray per pixel centre and derive the three maps.
+
+    face_object_ext: (F + 1,) uint16 with ``[0] = 0`` and ``[f + 1]`` = face f's object id, so
+    that ``face_object_ext[face_id + 1]`` maps misses to background without a mask.
+    """
+    origin, dirs = world_rays(camera, cam_to_world)
+    hits = caster.cast(origin, dirs)
+    h, w = camera.height, camera.width
+    face = hits.face_id
+    zc = camera.ray_directions()[:, 2].astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        depth = hits.t * zc
+    valid = (face >= 0) & (depth >= near_m) & (depth <= far_m)
+    depth = np.where(valid, depth, np.float32(0.0)).astype(np.float32)
+    inst = face_object_ext[face + 1]
+    return RasterMaps(face.reshape(h, w), inst.reshape(h, w), depth.reshape(h, w))
+
+
+def face_object_lookup(face_object: np.ndarray) -> np.ndarray:
+    """(F,) object ids -> (F + 1,) uint16 lookup with a leading background entry."""
+    ext = np.zeros(len(face_object) + 1, np.uint16)
+    ext[1:] = face_object
+    return ext
+
+
+@dataclass(frozen=True)
+class ObjectVisibility:
+    """One object's visibility in one frame.
+
+    pixels: visible pixel count; bbox: inclusive xyxy; touches_border: the mask reaches the
+    image edge; vertex_fraction: share of the object's vertices on faces hit by some pixel.
+    """
+
+    object_id: int
+    pixels: int
+    bbox: tuple
+    touches_border: bool
+    vertex_fraction: float
+
+
+def object_visibility(maps: RasterMaps, faces: np.ndarray, vertex_object: np.ndarray,
+                      object_vertex_counts: dict) -> list[ObjectVisibility]:
+    """Per visible object: pixels, bbox, border contact, fraction of its vertices seen."""
+    inst = maps.instance
+    h, w = inst.shape
+    counts = np.bincount(inst.ravel(), minlength=1)
+    ids = np.nonzero(counts)[0]
+    ids = ids[ids != 0]
+    if ids.size == 0:
+        return []
+    hit_faces = np.unique(maps.face_id[maps.face_id >= 0])
+    seen_v = np.unique(faces[hit_faces].ravel())
+    seen_per_obj = np.bincount(vertex_object[seen_v], minlength=int(ids.max()) + 1)
+    out = []
+    ys, xs = np.nonzero(inst)
+    vals = inst[ys, xs]
+    order = np.argsort(vals, kind="stable")
+    vals, ys, xs = vals[order], ys[order], xs[order]
+    starts = np.searchsorted(vals, ids)
+    ends = np.searchsorted(vals, ids, side="right")
+    for oid, a, b in zip(ids, starts, ends):
+        x0, x1 = int(xs[a:b].min()), int(xs[a:b].max())
+        y0, y1 = int(ys[a:b].min()), int(ys[a:b].max())
+        border = x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1
+        nv = object_vertex_counts.get(int(oid), 0)
+        frac = float(seen_per_obj[oid] / nv) if nv and oid < len(seen_per_obj) else 0.0
+        out.append(ObjectVisibility(int(oid), int(counts[oid]), (x0, y0, x1, y1), bool(border),
+                                    round(min(frac, 1.0), 6)))
+    return out

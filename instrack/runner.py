@@ -1,0 +1,379 @@
+"""The stage runner: units, completion markers, atomic writes, error policy, executors.
+
+A *unit* is one (stage, scene). Its output directory ``OUT/scenes/<scene_id>/<stage>/`` is
+complete only when its marker ``_SUCCESS.json`` exists; the marker is written last, inside a
+temporary directory that is then renamed into place, so a killed run never leaves a directory
+that reads as complete. The marker records the stage, scene, package version, config (and its
+hash), seed, sha256 of every input (raw files and upstream markers) and of every output.
+
+A unit whose marker matches the current config, seed and inputs is skipped; ``force`` redoes it.
+Stages never see any of this: they get a :class:`UnitContext` and a directory to write into.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import traceback
+import uuid
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Literal
+
+from . import __version__
+from .errors import DataError
+from .scannetpp import Scene
+from .seeds import derive_rng
+
+log = logging.getLogger(__name__)
+
+MARKER = "_SUCCESS.json"
+ErrorPolicy = Literal["stop", "skip"]
+
+
+# ---------------------------------------------------------------------------------------------
+# checksums and atomic files
+_HASH_CACHE: dict = {}
+
+
+def sha256_file(path: Path) -> str:
+    """sha256 hex of a file, cached by (path, size, mtime) within a process."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key not in _HASH_CACHE:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 22), b""):
+                h.update(chunk)
+        _HASH_CACHE[key] = h.hexdigest()
+    return _HASH_CACHE[key]
+
+
+def config_hash(config) -> str:
+    d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """Write JSON (sorted keys, stable bytes) via a temp file and rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def read_marker(unit_dir: Path) -> dict | None:
+    m = Path(unit_dir) / MARKER
+    if not m.is_file():
+        return None
+    try:
+        return json.loads(m.read_text())
+    except json.JSONDecodeError:
+        return None
+
+
+# ---------------------------------------------------------------------------------------------
+# contexts
+@dataclass(frozen=True)
+class RunContext:
+    """Everything a worker needs to run any unit (picklable)."""
+
+    dataset_root: str
+    out_root: str
+    camera: str = "iphone"
+    seed: int = 0
+    configs: dict = field(default_factory=dict)
+    """stage name -> frozen config dataclass"""
+    overlap: str = "smallest"
+    face_policy: str = "majority"
+
+    def unit_dir(self, stage: str, scene_id: str) -> Path:
+        return Path(self.out_root) / "scenes" / scene_id / stage
+
+
+@dataclass
+class UnitContext:
+    """What a stage's unit function sees."""
+
+    run: RunContext
+    scene: Scene
+    stage: str
+    config: object
+    rng_seed: int
+
+    @property
+    def scene_id(self) -> str:
+        return self.scene.scene_id
+
+    def rng(self, *keys) -> "np.random.Generator":  # noqa: F821
+        """Seeded by (global seed, scene, stage, keys): independent of run order and workers."""
+        return derive_rng(self.rng_seed, self.scene_id, self.stage, *keys)
+
+    def upstream(self, stage: str) -> Path:
+        """The complete output directory of an upstream stage for this scene."""
+        d = self.run.unit_dir(stage, self.scene_id)
+        if read_marker(d) is None:
+            raise DataError(f"upstream stage {stage!r} has no complete output", scene=self.scene_id,
+                            path=d)
+        return d
+
+
+@dataclass(frozen=True)
+class StageDef:
+    """A per-scene stage as the runner knows it.
+
+    run: ``(ctx, out_dir) -> stats dict``; loads inputs through ``ctx``, calls the stage's pure
+    function, writes into ``out_dir`` (a fresh temporary directory).
+    inputs: ``(ctx) -> {name: path}`` raw files the unit reads (for the marker's checksums).
+    """
+
+    name: str
+    config_cls: type
+    depends: tuple
+    run: Callable
+    inputs: Callable
+
+
+@dataclass(frozen=True)
+class UnitResult:
+    stage: str
+    scene_id: str
+    status: Literal["done", "complete", "failed", "blocked"]
+    reason: str = ""
+    seconds: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# one unit
+def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
+    scene = Scene(Path(run.dataset_root), scene_id, run.overlap, run.face_policy)
+    ctx = UnitContext(run, scene, stage.name, run.configs.get(stage.name), run.seed)
+    sums = {}
+    for name, p in sorted(stage.inputs(ctx).items()):
+        p = Path(p)
+        if not p.is_file():
+            raise DataError("input file not found", scene=scene_id, path=p)
+        sums[name] = sha256_file(p)
+    for dep in stage.depends:
+        m = run.unit_dir(dep, scene_id) / MARKER
+        if not m.is_file():
+            raise DataError(f"upstream stage {dep!r} is not complete", scene=scene_id,
+                            path=m.parent)
+        sums[f"stage:{dep}"] = sha256_file(m)
+    return sums
+
+
+def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = False) -> UnitResult:
+    """Run one unit unless complete; never raises for bad input (returns a failed result)."""
+    t0 = time.perf_counter()
+    final = run.unit_dir(stage.name, scene_id)
+    cfg = run.configs.get(stage.name)
+    try:
+        inputs = unit_inputs(stage, run, scene_id)
+        expect = {"config_hash": config_hash(cfg), "seed": run.seed, "inputs": inputs,
+                  "package_version": __version__, "camera": run.camera,
+                  "policies": {"overlap": run.overlap, "face": run.face_policy}}
+        old = read_marker(final)
+        if not force and old is not None and all(old.get(k) == v for k, v in expect.items()):
+            return UnitResult(stage.name, scene_id, "complete", stats=old.get("stats", {}))
+        final.parent.mkdir(parents=True, exist_ok=True)
+        _clean_stale(final)
+        tmp = final.parent / f".{stage.name}.tmp-{uuid.uuid4().hex}"
+        tmp.mkdir()
+        try:
+            scene = Scene(Path(run.dataset_root), scene_id, run.overlap, run.face_policy)
+            ctx = UnitContext(run, scene, stage.name, cfg, run.seed)
+            stats = stage.run(ctx, tmp) or {}
+            outputs = {str(p.relative_to(tmp)): sha256_file(p)
+                       for p in sorted(tmp.rglob("*")) if p.is_file()}
+            marker = dict(expect, stage=stage.name, scene_id=scene_id,
+                          config=dataclasses.asdict(cfg) if cfg is not None else None,
+                          outputs=outputs, stats=stats)
+            write_json_atomic(tmp / MARKER, marker)
+            if final.exists():
+                trash = final.parent / f".{stage.name}.trash-{uuid.uuid4().hex}"
+                os.replace(final, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return UnitResult(stage.name, scene_id, "done", seconds=time.perf_counter() - t0,
+                          stats=stats)
+    except DataError as exc:
+        return UnitResult(stage.name, scene_id, "failed", str(exc), time.perf_counter() - t0)
+    except Exception as exc:  # a bug or an unexpected library error: report, keep the batch
+        log.debug("unit %s/%s crashed:\n%s", stage.name, scene_id, traceback.format_exc())
+        return UnitResult(stage.name, scene_id, "failed",
+                          f"scene {scene_id}: {type(exc).__name__}: {exc}",
+                          time.perf_counter() - t0)
+
+
+def _clean_stale(final: Path) -> None:
+    """Remove leftovers of killed runs (temp and trash dirs) and a final dir without marker."""
+    for p in final.parent.glob(f".{final.name}.*-*"):
+        shutil.rmtree(p, ignore_errors=True)
+    if final.exists() and read_marker(final) is None:
+        shutil.rmtree(final)
+
+
+def _run_unit_task(args):
+    stage, run, scene_id, force = args
+    return run_unit(stage, run, scene_id, force)
+
+
+# ---------------------------------------------------------------------------------------------
+# executors
+class Executor:
+    """Runs unit tasks; yields results in completion order."""
+
+    name = "base"
+
+    def map(self, tasks: list) -> Iterable[UnitResult]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class SerialExecutor(Executor):
+    name = "serial"
+
+    def map(self, tasks):
+        for t in tasks:
+            yield _run_unit_task(t)
+
+
+class LocalPoolExecutor(Executor):
+    """A local process pool (spawned workers: no state inherited from the parent)."""
+
+    name = "local"
+
+    def __init__(self, workers: int):
+        import multiprocessing as mp
+
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+
+    def map(self, tasks):
+        futures = {self._pool.submit(_run_unit_task, t): t for t in tasks}
+        for fut in as_completed(futures):
+            stage, _run, scene_id, _ = futures[fut]
+            try:
+                yield fut.result()
+            except Exception as exc:  # a worker died (killed, out of memory)
+                yield UnitResult(stage.name, scene_id, "failed",
+                                 f"scene {scene_id}: worker died ({type(exc).__name__}: {exc})")
+
+    def close(self):
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_executor(kind: str = "auto", workers: int = 1, **kw) -> Executor:
+    if kind == "ray":
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(workers=workers, **kw)
+    if kind == "serial" or (kind == "auto" and workers <= 1):
+        return SerialExecutor()
+    if kind in ("local", "auto"):
+        return LocalPoolExecutor(workers)
+    raise ValueError(f"unknown executor {kind!r} (serial, local, ray)")
+
+
+# ---------------------------------------------------------------------------------------------
+# a batch
+@dataclass
+class Summary:
+    """Outcome of a batch: per stage, scenes done / already complete / failed (with reasons)."""
+
+    results: list = field(default_factory=list)
+
+    def add(self, r: UnitResult) -> None:
+        self.results.append(r)
+
+    def by_status(self, status: str, stage: str | None = None) -> list[UnitResult]:
+        return sorted((r for r in self.results if r.status == status and
+                       (stage is None or r.stage == stage)), key=lambda r: (r.stage, r.scene_id))
+
+    def failed_scenes(self) -> dict:
+        """scene id -> first failure reason (over all stages)."""
+        out = {}
+        for r in sorted(self.results, key=lambda r: r.scene_id):
+            if r.status in ("failed", "blocked") and r.scene_id not in out:
+                out[r.scene_id] = f"{r.stage}: {r.reason}"
+        return out
+
+    def table(self, stages: list[str]) -> str:
+        lines = ["stage       done  complete  failed  blocked"]
+        for s in stages:
+            n = {k: len(self.by_status(k, s)) for k in ("done", "complete", "failed", "blocked")}
+            lines.append(f"{s:<10} {n['done']:>5} {n['complete']:>9} {n['failed']:>7} "
+                         f"{n['blocked']:>8}")
+        for sid, why in self.failed_scenes().items():
+            lines.append(f"skipped {sid}: {why}")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        return {"results": [dataclasses.asdict(r) for r in
+                            sorted(self.results, key=lambda r: (r.stage, r.scene_id))],
+                "failed": self.failed_scenes()}
+
+
+class StopRun(Exception):
+    """Raised under ``on_error='stop'`` after the first failed unit."""
+
+    def __init__(self, result: UnitResult, summary: Summary):
+        self.result, self.summary = result, summary
+        super().__init__(result.reason)
+
+
+def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
+               executor: Executor, force: bool = False, on_error: ErrorPolicy = "skip",
+               progress: Callable | None = None) -> Summary:
+    """Run ``stages`` in order (stage-major) over ``scene_ids``.
+
+    A scene that fails a stage is ``blocked`` for the stages after it. ``progress(stage, n_done,
+    n_total, result)`` is called after each unit.
+    """
+    summary = Summary()
+    alive = list(scene_ids)
+    for stage in stages:
+        tasks = [(stage, run, s, force) for s in alive]
+        failed = set()
+        for k, res in enumerate(executor.map(tasks), 1):
+            summary.add(res)
+            if progress:
+                progress(stage.name, k, len(tasks), res)
+            if res.status == "failed":
+                failed.add(res.scene_id)
+                log.warning("%s failed: %s", stage.name, res.reason)
+                if on_error == "stop":
+                    raise StopRun(res, summary)
+        for s in failed:
+            for later in stages[stages.index(stage) + 1:]:
+                summary.add(UnitResult(later.name, s, "blocked", f"{stage.name} failed"))
+        alive = [s for s in alive if s not in failed]
+    return summary

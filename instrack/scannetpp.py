@@ -1,0 +1,665 @@
+"""Reader for scenes in the ScanNet++ layout. Every path convention of the dataset lives here.
+
+Layout (see ``shared/docs/scannetpp.md``)::
+
+    ROOT/data/<scene_id>/scans/mesh_aligned_0.05.ply, segments.json, segments_anno.json
+    ROOT/data/<scene_id>/iphone/rgb/frame_%06d.jpg, depth/frame_%06d.png, pose_intrinsic_imu.json
+    ROOT/data/<scene_id>/iphone/colmap/{cameras,images}.txt            (optional)
+    ROOT/data/<scene_id>/dslr/resized_images/*.JPG, colmap/{cameras,images}.txt,
+                              nerfstudio/transforms.json
+    ROOT/splits/<name>.txt                                              (one scene id per line)
+
+Policies, recorded in every output's metadata:
+
+* overlapping segGroups (a vertex in two objects): ``smallest`` (default; the group with the
+  fewest vertices wins, ties to the later group in file order, as ScanNet++'s 3D ground truth
+  prefers the smallest instance), ``last`` (last group in file order wins, the toolkit's 2D
+  rule) or ``first``;
+* face -> object: ``majority`` (default; the id two or three of the face's vertices share, else
+  the first vertex's) or ``first_vertex`` (the toolkit's ``faces[:, 0]``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .camera import Camera
+from .errors import DataError
+from .geometry import (check_pose, colmap_to_cam_to_world, pose_problem,
+                       scannetpp_nerfstudio_to_c2w)
+
+log = logging.getLogger(__name__)
+
+OverlapPolicy = Literal["smallest", "last", "first"]
+FacePolicy = Literal["majority", "first_vertex"]
+Stream = Literal["iphone", "dslr"]
+
+SPLIT_NAMES = ("nvs_sem_train", "nvs_sem_val", "nvs_test", "sem_test")
+
+
+# ---------------------------------------------------------------------------------------------
+# paths
+@dataclass(frozen=True)
+class ScenePaths:
+    """Every file of one scene, by the ScanNet++ release's names."""
+
+    root: Path
+    scene_id: str
+
+    @property
+    def scene_dir(self) -> Path:
+        return Path(self.root) / "data" / self.scene_id
+
+    @property
+    def mesh(self) -> Path:
+        return self.scene_dir / "scans" / "mesh_aligned_0.05.ply"
+
+    @property
+    def mesh_mask(self) -> Path:
+        return self.scene_dir / "scans" / "mesh_aligned_0.05_mask.txt"
+
+    @property
+    def segments(self) -> Path:
+        return self.scene_dir / "scans" / "segments.json"
+
+    @property
+    def segments_anno(self) -> Path:
+        return self.scene_dir / "scans" / "segments_anno.json"
+
+    @property
+    def iphone_dir(self) -> Path:
+        return self.scene_dir / "iphone"
+
+    @property
+    def iphone_rgb_dir(self) -> Path:
+        return self.iphone_dir / "rgb"
+
+    @property
+    def iphone_depth_dir(self) -> Path:
+        return self.iphone_dir / "depth"
+
+    @property
+    def iphone_poses(self) -> Path:
+        return self.iphone_dir / "pose_intrinsic_imu.json"
+
+    @property
+    def iphone_colmap(self) -> Path:
+        return self.iphone_dir / "colmap"
+
+    @property
+    def dslr_dir(self) -> Path:
+        return self.scene_dir / "dslr"
+
+    @property
+    def dslr_images_dir(self) -> Path:
+        return self.dslr_dir / "resized_images"
+
+    @property
+    def dslr_colmap(self) -> Path:
+        return self.dslr_dir / "colmap"
+
+    @property
+    def dslr_transforms(self) -> Path:
+        return self.dslr_dir / "nerfstudio" / "transforms.json"
+
+    @property
+    def dslr_transforms_undistorted(self) -> Path:
+        return self.dslr_dir / "nerfstudio" / "transforms_undistorted.json"
+
+    def iphone_rgb(self, frame_id: str) -> Path:
+        return self.iphone_rgb_dir / f"{frame_id}.jpg"
+
+    def iphone_depth(self, frame_id: str) -> Path:
+        return self.iphone_depth_dir / f"{frame_id}.png"
+
+
+def split_path(root: Path, name: str) -> Path:
+    return Path(root) / "splits" / f"{name}.txt"
+
+
+def read_split(root: Path, name: str, path: Path | None = None) -> list[str]:
+    """Scene ids of split ``name`` (``ROOT/splits/<name>.txt`` unless ``path`` is given)."""
+    p = Path(path) if path is not None else split_path(root, name)
+    if not p.is_file():
+        raise DataError(f"split file for {name!r} not found", path=p)
+    ids = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+    if len(set(ids)) != len(ids):
+        raise DataError(f"split {name!r} lists a scene twice", path=p)
+    return ids
+
+
+def list_scenes(root: Path) -> list[str]:
+    d = Path(root) / "data"
+    return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.is_dir() else []
+
+
+def _load_json(path: Path, scene: str):
+    if not path.is_file():
+        raise DataError("file not found", scene=scene, path=path)
+    try:
+        with open(path, "rb") as f:
+            return json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"not valid JSON ({exc})", scene=scene, path=path)
+
+
+# ---------------------------------------------------------------------------------------------
+# mesh and annotation
+@dataclass(frozen=True)
+class Mesh:
+    """A scene mesh.
+
+    vertices: (V, 3) float64 metres, mesh frame.
+    faces: (F, 3) int32 vertex indices.
+    colors: (V, 3) uint8 RGB (zeros if the file has none).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.faces)
+
+    def face_areas(self) -> np.ndarray:
+        """(F,) float64 triangle areas in m^2."""
+        v = self.vertices[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+
+
+def read_mesh(path: Path, scene: str | None = None) -> Mesh:
+    """Read a PLY triangle mesh with trimesh (``process=False`` keeps per-vertex arrays aligned).
+
+    Truncated or corrupt files, non-triangle faces, out-of-range indices and non-finite
+    vertices raise :class:`DataError`.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("mesh file not found", scene=scene, path=path)
+    header_counts = _ply_header_counts(path, scene)
+    try:
+        m = trimesh.load(str(path), file_type="ply", process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types on corrupt input
+        raise DataError(f"cannot read PLY ({type(exc).__name__}: {exc})", scene=scene, path=path)
+    vertices = np.asarray(m.vertices, dtype=np.float64)
+    faces = np.asarray(m.faces)
+    nv, nf = header_counts.get("vertex"), header_counts.get("face")
+    if nv is not None and len(vertices) != nv or nf is not None and len(faces) != nf:
+        raise DataError(f"PLY is truncated or corrupt: header says {nv} vertices / {nf} faces, "
+                        f"read {len(vertices)} / {len(faces)}", scene=scene, path=path)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise DataError(f"mesh has no triangle faces (faces shape {faces.shape})",
+                        scene=scene, path=path)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise DataError("face indices out of range", scene=scene, path=path)
+    if not np.all(np.isfinite(vertices)):
+        raise DataError("mesh has non-finite vertex coordinates", scene=scene, path=path)
+    colors = getattr(m.visual, "vertex_colors", None)
+    if colors is None or len(colors) != len(vertices):
+        colors = np.zeros((len(vertices), 3), np.uint8)
+    return Mesh(vertices, faces.astype(np.int32), np.asarray(colors)[:, :3].astype(np.uint8))
+
+
+def _ply_header_counts(path: Path, scene) -> dict:
+    """Element counts from a PLY header, and a size check for binary files."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    if not head.startswith(b"ply"):
+        raise DataError("not a PLY file (no 'ply' magic)", scene=scene, path=path)
+    end = head.find(b"end_header")
+    if end < 0:
+        raise DataError("PLY header has no end_header", scene=scene, path=path)
+    counts, fmt = {}, "ascii"
+    sizes = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+             "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+             "float": 4, "float32": 4, "double": 8, "float64": 8}
+    fixed, current, has_list = {}, None, {}
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            fmt = tok[1]
+        elif tok[0] == "element":
+            current = tok[1]
+            counts[current] = int(tok[2])
+            fixed[current], has_list[current] = 0, False
+        elif tok[0] == "property" and current is not None:
+            if tok[1] == "list":
+                has_list[current] = True
+            else:
+                fixed[current] += sizes.get(tok[1], 0)
+    if fmt.startswith("binary") and not any(has_list.values()):
+        need = sum(fixed[k] * counts[k] for k in counts)
+        body = path.stat().st_size - (end + len(b"end_header\n"))
+        if body < need:
+            raise DataError(f"PLY is truncated: {body} body bytes, need {need}",
+                            scene=scene, path=path)
+    return counts
+
+
+@dataclass(frozen=True)
+class SegGroup:
+    """One annotated object: a segGroup of ``segments_anno.json``.
+
+    obb: dict with ``centroid`` (3,), ``axesLengths`` (3,), ``normalizedAxes`` (9,), or None.
+    """
+
+    id: int
+    object_id: int
+    label: str
+    segments: tuple
+    obb: dict | None = None
+
+
+@dataclass(frozen=True)
+class Annotation:
+    """The scene's objects and the per-vertex / per-face object ids they induce.
+
+    vertex_object: (V,) int32 object id per vertex, 0 = unannotated.
+    face_object: (F,) int32 object id per face, 0 = unannotated.
+    vertex_groups: (V,) int32 number of segGroups containing each vertex (overlap > 1).
+    """
+
+    groups: tuple
+    vertex_object: np.ndarray
+    face_object: np.ndarray
+    vertex_groups: np.ndarray
+    overlap_policy: str
+    face_policy: str
+
+    @property
+    def labels(self) -> dict:
+        return {g.id: g.label for g in self.groups}
+
+    def object_vertex_counts(self) -> dict:
+        """object id -> number of vertices assigned to it after overlap resolution."""
+        ids, counts = np.unique(self.vertex_object, return_counts=True)
+        return {int(i): int(c) for i, c in zip(ids, counts) if i != 0}
+
+
+def read_segments(path: Path, n_vertices: int, scene: str | None = None) -> np.ndarray:
+    """``segments.json`` -> (V,) int64 segment id per vertex (read as a map, not as 0..V-1)."""
+    d = _load_json(Path(path), scene)
+    seg = d.get("segIndices") if isinstance(d, dict) else None
+    if seg is None:
+        raise DataError("segments.json has no segIndices", scene=scene, path=path)
+    seg = np.asarray(seg)
+    if seg.ndim != 1 or not np.issubdtype(seg.dtype, np.integer):
+        raise DataError("segIndices is not a flat list of integers", scene=scene, path=path)
+    if len(seg) != n_vertices:
+        raise DataError(f"segIndices has {len(seg)} entries but the mesh has {n_vertices} "
+                        "vertices", scene=scene, path=path)
+    return seg.astype(np.int64)
+
+
+def read_annotation(path: Path, scene: str | None = None) -> list[SegGroup]:
+    """``segments_anno.json`` -> segGroups in file order."""
+    d = _load_json(Path(path), scene)
+    if not isinstance(d, dict) or not isinstance(d.get("segGroups"), list):
+        raise DataError("segments_anno.json has no segGroups list", scene=scene, path=path)
+    groups, seen = [], set()
+    for k, g in enumerate(d["segGroups"]):
+        try:
+            gid = int(g["id"])
+            oid = int(g.get("objectId", gid))
+            segs = tuple(int(s) for s in g["segments"])
+            label = str(g.get("label", ""))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"segGroup #{k} is malformed ({exc!r})", scene=scene, path=path)
+        if gid <= 0 or gid > 65535:
+            raise DataError(f"segGroup #{k} has id {gid}: ids must be 1..65535 (0 is "
+                            "background and maps are uint16)", scene=scene, path=path)
+        if gid in seen:
+            raise DataError(f"segGroup id {gid} appears twice", scene=scene, path=path)
+        seen.add(gid)
+        groups.append(SegGroup(gid, oid, label, segs, g.get("obb")))
+    return groups
+
+
+def resolve_objects(groups, seg_indices: np.ndarray, faces: np.ndarray, *,
+                    overlap: OverlapPolicy = "smallest", face_policy: FacePolicy = "majority",
+                    scene: str | None = None, path=None) -> Annotation:
+    """Vertex and face object ids from segGroups (see the module docstring for the policies).
+
+    A segGroup naming a segment id that no vertex has raises :class:`DataError`.
+    """
+    if overlap not in ("smallest", "last", "first"):
+        raise ValueError(f"unknown overlap policy {overlap!r}")
+    if face_policy not in ("majority", "first_vertex"):
+        raise ValueError(f"unknown face policy {face_policy!r}")
+    seg_ids, seg_inv = np.unique(seg_indices, return_inverse=True)
+    seg_inv = seg_inv.reshape(-1)
+    seg_size = np.bincount(seg_inv, minlength=len(seg_ids))
+    n_v = len(seg_indices)
+    # per group: its segment positions and its vertex count
+    members = []
+    for g in groups:
+        s = np.asarray(g.segments, dtype=np.int64)
+        pos = np.searchsorted(seg_ids, s)
+        bad = (pos >= len(seg_ids)) | (seg_ids[np.minimum(pos, len(seg_ids) - 1)] != s)
+        if s.size and bad.any():
+            raise DataError(f"segGroup {g.id} ({g.label!r}) names segment {int(s[bad][0])}, "
+                            f"which no vertex has (largest segment id {int(seg_ids[-1])})",
+                            scene=scene, path=path)
+        pos = np.unique(pos)
+        members.append((g, pos, int(seg_size[pos].sum())))
+    if overlap == "smallest":  # paint largest first so the smallest ends on top
+        order = sorted(range(len(members)), key=lambda k: (-members[k][2], k))
+    elif overlap == "last":
+        order = list(range(len(members)))
+    else:
+        order = list(range(len(members)))[::-1]
+    seg_obj = np.zeros(len(seg_ids), np.int32)
+    seg_count = np.zeros(len(seg_ids), np.int32)
+    for k in order:
+        g, pos, _ = members[k]
+        seg_obj[pos] = g.id
+        seg_count[pos] += 1
+    vertex_object = seg_obj[seg_inv]
+    vertex_groups = seg_count[seg_inv]
+    face_object = face_objects(faces, vertex_object, face_policy)
+    assert len(vertex_object) == n_v
+    return Annotation(tuple(groups), vertex_object, face_object, vertex_groups, overlap,
+                      face_policy)
+
+
+def face_objects(faces: np.ndarray, vertex_object: np.ndarray,
+                 policy: FacePolicy = "majority") -> np.ndarray:
+    """(F, 3) faces + (V,) vertex ids -> (F,) int32 face ids.
+
+    ``majority``: the id at least two vertices share, else the first vertex's (so a face whose
+    three vertices all differ keeps the toolkit's answer). ``first_vertex``: ``faces[:, 0]``.
+    """
+    a = vertex_object[faces[:, 0]]
+    if policy == "first_vertex":
+        return a.astype(np.int32)
+    b, c = vertex_object[faces[:, 1]], vertex_object[faces[:, 2]]
+    out = a.copy()
+    bc = (b == c) & (a != b)
+    out[bc] = b[bc]
+    return out.astype(np.int32)
+
+
+# ---------------------------------------------------------------------------------------------
+# cameras and frames
+@dataclass(frozen=True)
+class Frame:
+    """One image of a stream with its camera.
+
+    frame_id: the source's name without extension (``frame_000120``, ``DSC01234``).
+    position: index in the source's frame list (iPhone: key order of pose_intrinsic_imu.json).
+    cam_to_world: (4, 4) float64, OpenCV axes, mesh frame; may be invalid (``pose_problem``).
+    pose_problem: why the pose is unusable, or None.
+    is_bad: the source's own blur flag (DSLR ``is_bad``).
+    """
+
+    frame_id: str
+    position: int
+    image_path: Path
+    camera: Camera
+    cam_to_world: np.ndarray
+    pose_problem: str | None = None
+    is_bad: bool = False
+    depth_path: Path | None = None
+
+
+def read_colmap_cameras(path: Path, scene=None) -> dict[int, Camera]:
+    """COLMAP ``cameras.txt`` -> {camera_id: Camera}. Unknown models raise DataError."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("file not found", scene=scene, path=path)
+    cams = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        tok = line.split()
+        try:
+            cid, model, w, h = int(tok[0]), tok[1], int(tok[2]), int(tok[3])
+            params = tuple(float(t) for t in tok[4:])
+        except (IndexError, ValueError) as exc:
+            raise DataError(f"line {n} is malformed ({exc})", scene=scene, path=path)
+        try:
+            cams[cid] = Camera(model, w, h, params)
+        except DataError as exc:
+            raise DataError(f"line {n}: {exc.detail}", scene=scene, path=path)
+    if not cams:
+        raise DataError("no cameras", scene=scene, path=path)
+    return cams
+
+
+def read_colmap_images(path: Path, scene=None) -> list[tuple[str, int, np.ndarray, str | None]]:
+    """COLMAP ``images.txt`` -> [(name, camera_id, cam_to_world (4, 4), pose problem)].
+
+    Each image takes two lines (the pose line, then its 2D points, possibly empty).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("file not found", scene=scene, path=path)
+    lines = path.read_text().splitlines()
+    out, k = [], 0
+    while k < len(lines):
+        line = lines[k].strip()
+        if not line or line.startswith("#"):
+            k += 1
+            continue
+        tok = line.split()
+        try:
+            q = [float(t) for t in tok[1:5]]
+            t = [float(x) for x in tok[5:8]]
+            cam_id, name = int(tok[8]), tok[9]
+        except (IndexError, ValueError) as exc:
+            raise DataError(f"line {k + 1} is malformed ({exc})", scene=scene, path=path)
+        problem = None
+        if not np.all(np.isfinite(q + t)):
+            T, problem = np.full((4, 4), np.nan), "pose contains NaN or inf"
+        else:
+            qn = np.linalg.norm(q)
+            if abs(qn - 1) > 1e-3:
+                problem = f"quaternion norm {qn:.6g} is not 1"
+            T = colmap_to_cam_to_world(q, t)
+        out.append((name, cam_id, T, problem))
+        k += 2  # skip the POINTS2D line
+    return out
+
+
+def _image_size(path: Path) -> tuple[int, int] | None:
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, ValueError):
+        return None
+
+
+def read_iphone_frames(paths: ScenePaths, source: Literal["json", "colmap"] = "json") -> list[Frame]:
+    """iPhone frames in the order of ``pose_intrinsic_imu.json`` (positions = key order).
+
+    ``json`` (default): ``aligned_pose`` (camera-to-world, OpenCV axes, mesh frame) and the 3x3
+    ``intrinsic`` (PINHOLE, at the RGB size). ``colmap``: poses and the OPENCV camera of
+    ``iphone/colmap`` for the registered subset; positions still come from the JSON key order.
+    """
+    scene, pj = paths.scene_id, paths.iphone_poses
+    d = _load_json(pj, scene)
+    if not isinstance(d, dict) or not d:
+        raise DataError("expected a non-empty object of frames", scene=scene, path=pj)
+    keys = list(d.keys())
+    size = None
+    for key in keys:
+        p = paths.iphone_rgb(key)
+        if p.is_file():
+            size = _image_size(p)
+            if size:
+                break
+    if size is None:
+        raise DataError("no readable RGB frame in iphone/rgb (extract rgb.mkv to "
+                        "rgb/frame_%06d.jpg first)", scene=scene, path=paths.iphone_rgb_dir)
+    w, h = size
+    frames = []
+    if source == "colmap":
+        cams = read_colmap_cameras(paths.iphone_colmap / "cameras.txt", scene)
+        images = read_colmap_images(paths.iphone_colmap / "images.txt", scene)
+        pos = {k: i for i, k in enumerate(keys)}
+        for name, cid, T, problem in images:
+            fid = Path(name).stem
+            if fid not in pos:
+                raise DataError(f"colmap image {name} is not in pose_intrinsic_imu.json",
+                                scene=scene, path=paths.iphone_colmap / "images.txt")
+            if cid not in cams:
+                raise DataError(f"image {name} names unknown camera {cid}", scene=scene,
+                                path=paths.iphone_colmap / "images.txt")
+            problem = problem or pose_problem(T)
+            frames.append(Frame(fid, pos[fid], paths.iphone_rgb(fid), cams[cid], T, problem,
+                                False, paths.iphone_depth(fid)))
+        return sorted(frames, key=lambda f: f.position)
+    for i, key in enumerate(keys):
+        rec = d[key]
+        try:
+            T = np.asarray(rec["aligned_pose"], dtype=np.float64)
+            K = np.asarray(rec["intrinsic"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"frame record lacks aligned_pose/intrinsic ({exc!r})", scene=scene,
+                            path=pj, frame=key)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise DataError("intrinsic is not a finite 3x3 matrix", scene=scene, path=pj,
+                            frame=key)
+        problem = pose_problem(T) if T.shape == (4, 4) else f"pose has shape {T.shape}"
+        cam = Camera.pinhole(K, w, h)
+        frames.append(Frame(key, i, paths.iphone_rgb(key), cam, T, problem, False,
+                            paths.iphone_depth(key)))
+    return frames
+
+
+def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] = "colmap",
+                     include_test: bool = True) -> list[Frame]:
+    """DSLR frames sorted by image name, with the fisheye camera of ``dslr/colmap``.
+
+    ``colmap`` poses: ``images.txt`` (world-to-camera, inverted here). ``nerfstudio``: the
+    toolkit's ``transform_matrix`` with its axis permutation inverted exactly. ``is_bad`` comes
+    from ``transforms.json`` when the file exists.
+    """
+    scene = paths.scene_id
+    ns = _load_json(paths.dslr_transforms, scene) if paths.dslr_transforms.is_file() else None
+    ns_frames = {}
+    if ns is not None:
+        for key in ("frames", "test_frames") if include_test else ("frames",):
+            for fr in ns.get(key, []):
+                ns_frames[Path(fr["file_path"]).name] = fr
+    if source == "nerfstudio":
+        if ns is None:
+            raise DataError("file not found", scene=scene, path=paths.dslr_transforms)
+        cam = _nerfstudio_camera(ns, scene, paths.dslr_transforms)
+        items = []
+        for name, fr in ns_frames.items():
+            T = scannetpp_nerfstudio_to_c2w(fr["transform_matrix"])
+            items.append((name, cam, T, pose_problem(T)))
+    else:
+        cams = read_colmap_cameras(paths.dslr_colmap / "cameras.txt", scene)
+        items = []
+        for name, cid, T, problem in read_colmap_images(paths.dslr_colmap / "images.txt", scene):
+            if cid not in cams:
+                raise DataError(f"image {name} names unknown camera {cid}", scene=scene,
+                                path=paths.dslr_colmap / "images.txt")
+            items.append((name, cams[cid], T, problem or pose_problem(T)))
+    items.sort(key=lambda it: it[0])
+    frames = []
+    for i, (name, cam, T, problem) in enumerate(items):
+        is_bad = bool(ns_frames.get(name, {}).get("is_bad", False))
+        frames.append(Frame(Path(name).stem, i, paths.dslr_images_dir / name, cam, T, problem,
+                            is_bad))
+    return frames
+
+
+def _nerfstudio_camera(ns: dict, scene, path) -> Camera:
+    model = ns.get("camera_model", "OPENCV_FISHEYE")
+    try:
+        base = (ns["fl_x"], ns["fl_y"], ns["cx"], ns["cy"])
+        w, h = int(ns["w"]), int(ns["h"])
+        if model == "OPENCV_FISHEYE":
+            params = base + tuple(ns.get(k, 0.0) for k in ("k1", "k2", "k3", "k4"))
+        elif model == "OPENCV":
+            params = base + tuple(ns.get(k, 0.0) for k in ("k1", "k2", "p1", "p2"))
+        else:
+            params = base
+    except KeyError as exc:
+        raise DataError(f"transforms.json lacks {exc}", scene=scene, path=path)
+    return Camera(model if model != "PINHOLE" else "PINHOLE", w, h, params)
+
+
+def read_frames(paths: ScenePaths, camera: Stream, **kw) -> list[Frame]:
+    if camera == "iphone":
+        return read_iphone_frames(paths, **kw)
+    if camera == "dslr":
+        return read_dslr_frames(paths, **kw)
+    raise ValueError(f"unknown camera stream {camera!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# one scene
+@dataclass
+class Scene:
+    """Lazy accessors over one scene's files (each file read once)."""
+
+    root: Path
+    scene_id: str
+    overlap: OverlapPolicy = "smallest"
+    face_policy: FacePolicy = "majority"
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def paths(self) -> ScenePaths:
+        return ScenePaths(Path(self.root), self.scene_id)
+
+    def mesh(self) -> Mesh:
+        if "mesh" not in self._cache:
+            self._cache["mesh"] = read_mesh(self.paths.mesh, self.scene_id)
+        return self._cache["mesh"]
+
+    def annotation(self) -> Annotation:
+        if "anno" not in self._cache:
+            mesh = self.mesh()
+            seg = read_segments(self.paths.segments, mesh.n_vertices, self.scene_id)
+            groups = read_annotation(self.paths.segments_anno, self.scene_id)
+            self._cache["anno"] = resolve_objects(
+                groups, seg, mesh.faces, overlap=self.overlap, face_policy=self.face_policy,
+                scene=self.scene_id, path=self.paths.segments_anno)
+        return self._cache["anno"]
+
+    def frames(self, camera: Stream = "iphone") -> list[Frame]:
+        key = ("frames", camera)
+        if key not in self._cache:
+            self._cache[key] = read_frames(self.paths, camera)
+        return self._cache[key]
+
+    def input_files(self, camera: Stream) -> dict[str, Path]:
+        """The raw files a pipeline run over this scene depends on (for checksums)."""
+        p = self.paths
+        files = {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
+        if camera == "iphone":
+            files["poses"] = p.iphone_poses
+        else:
+            files["colmap_cameras"] = p.dslr_colmap / "cameras.txt"
+            files["colmap_images"] = p.dslr_colmap / "images.txt"
+            if p.dslr_transforms.is_file():
+                files["transforms"] = p.dslr_transforms
+        return files
+
+
+def validate_frame_pose(frame: Frame, scene: str, path=None) -> np.ndarray:
+    """The frame's pose, or a DataError naming the scene, file and frame."""
+    return check_pose(frame.cam_to_world, scene=scene, path=path, frame=frame.frame_id)

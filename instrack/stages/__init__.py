@@ -1,0 +1,16 @@
+"""The per-scene stages, registered by name for the runner and the pipeline files."""
+
+from __future__ import annotations
+
+from ..runner import StageDef
+from . import raster, subsample
+
+STAGES: dict[str, StageDef] = {
+    "subsample": StageDef("subsample", subsample.SubsampleConfig, (), subsample.run,
+                          subsample.inputs),
+    "raster": StageDef("raster", raster.RasterConfig, ("subsample",), raster.run, raster.inputs),
+}
+
+
+def register(stage: StageDef) -> None:
+    STAGES[stage.name] = stage

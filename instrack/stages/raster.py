@@ -1,0 +1,258 @@
+"""Stage 2: ray-cast rasterization of the scene mesh into every kept frame.
+
+Per kept frame (files under the unit directory, ``<id>`` = the source frame id):
+
+* ``maps/<id>.p2f.zlib``: pixel-to-face, (H, W) int32, -1 = no hit. Stored as zlib (level
+  ``zlib_level``) of an ``.npy`` file holding the map's horizontal deltas (first column
+  absolute, int32 wrap-around arithmetic): decode with ``np.cumsum(delta, axis=1,
+  dtype=np.int32)`` (:func:`read_p2f`). Deltas halve the size and the time of plain zlib.
+* ``maps/<id>.inst.png``: instance id, (H, W) uint16 PNG, 0 = background or unannotated.
+* ``maps/<id>.depth.png``: camera z, uint16 millimetres PNG, 0 = invalid (ScanNet++ convention).
+* ``rgb/<id>.jpg`` when the maps are resized or undistorted (else ``frames.json`` points at the
+  source image).
+* ``frames.json``: per frame its camera, pose, RGB path and per-object visibility (pixels,
+  inclusive xyxy bbox, border contact, share of the object's vertices seen), plus the scene's
+  objects (id, label, vertex count) and the face policy used.
+
+The caster is built once per scene; the frame loop keeps one frame's buffers alive at a time,
+and encoding/writing of frame i overlaps the cast of frame i+1 on a writer thread.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import DataError
+from ..raster.frame import RasterMaps, face_object_lookup, rasterize
+
+FRAMES_FILE = "frames.json"
+
+
+@dataclass(frozen=True)
+class RasterConfig:
+    """Rasterization settings."""
+
+    backend: Literal["embree", "open3d"] = "embree"
+    """ray caster (open3d is the independent cross-check)"""
+    max_side: int | None = None
+    """longer side of the maps in pixels (None = the source image size); RGB resized to match"""
+    undistort: bool = False
+    """rasterize into the undistorted pinhole camera (the toolkit's current path) and undistort
+    the RGB with cv2 to match; default: maps align with the distorted image as stored"""
+    near_m: float = 0.05
+    """depth below this is invalid (metres)"""
+    far_m: float = 20.0
+    """depth beyond this is invalid (metres)"""
+    png_level: int = 1
+    """zlib level of the uint16 PNGs (1 = fastest; measured in benchmarks/raster.py)"""
+    zlib_level: int = 1
+    """zlib level of the pixel-to-face files"""
+    write_pix2face: bool = True
+    """write the pixel-to-face maps (the largest output)"""
+    jpeg_quality: int = 92
+    """quality of re-encoded RGB (only when resized or undistorted)"""
+
+
+# ---------------------------------------------------------------------------------------------
+# encodings
+def encode_p2f(face_id: np.ndarray, level: int = 1) -> bytes:
+    delta = np.empty_like(face_id)
+    delta[:, 0] = face_id[:, 0]
+    np.subtract(face_id[:, 1:], face_id[:, :-1], out=delta[:, 1:])
+    buf = io.BytesIO()
+    np.save(buf, delta, allow_pickle=False)
+    return zlib.compress(buf.getvalue(), level)
+
+
+def decode_p2f(data: bytes) -> np.ndarray:
+    delta = np.load(io.BytesIO(zlib.decompress(data)), allow_pickle=False)
+    if delta.dtype != np.int32 or delta.ndim != 2:
+        raise ValueError(f"pixel-to-face payload has dtype {delta.dtype}, ndim {delta.ndim}")
+    return np.cumsum(delta, axis=1, dtype=np.int32)
+
+
+def read_p2f(path: Path) -> np.ndarray:
+    """(H, W) int32 pixel-to-face map from a ``.p2f.zlib`` file."""
+    return decode_p2f(Path(path).read_bytes())
+
+
+def encode_png16(img: np.ndarray, level: int = 1) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def read_png16(path: Path) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError("cannot read PNG", path=path)
+    return img
+
+
+def depth_to_mm(depth: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+
+
+# ---------------------------------------------------------------------------------------------
+# pure per-frame work
+def visibility(maps: RasterMaps, faces: np.ndarray, vertex_object: np.ndarray,
+               vertex_counts: np.ndarray) -> list[dict]:
+    """Per visible object: ``object_id, pixels, bbox (xyxy inclusive), touches_border,
+    vertex_fraction`` (share of its vertices on a face some pixel hit)."""
+    from scipy import ndimage
+
+    inst = maps.instance
+    h, w = inst.shape
+    counts = np.bincount(inst.ravel())
+    ids = np.nonzero(counts)[0]
+    ids = ids[ids != 0]
+    if ids.size == 0:
+        return []
+    seen = np.zeros(len(faces) + 1, bool)
+    seen[maps.face_id.ravel() + 1] = True
+    seen_faces = np.nonzero(seen[1:])[0]
+    vseen = np.zeros(len(vertex_object), bool)
+    vseen[faces[seen_faces].ravel()] = True
+    seen_per_obj = np.bincount(vertex_object[vseen], minlength=len(vertex_counts))
+    slices = ndimage.find_objects(inst.astype(np.int32) if inst.dtype != np.int32 else inst,
+                                  max_label=int(ids.max()))
+    out = []
+    for oid in ids.tolist():
+        sy, sx = slices[oid - 1]
+        x0, x1, y0, y1 = sx.start, sx.stop - 1, sy.start, sy.stop - 1
+        nv = int(vertex_counts[oid]) if oid < len(vertex_counts) else 0
+        out.append({"object_id": oid, "pixels": int(counts[oid]), "bbox": [x0, y0, x1, y1],
+                    "touches_border": bool(x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1),
+                    "vertex_fraction": round(float(seen_per_obj[oid]) / nv, 6) if nv else 0.0})
+    return out
+
+
+def output_camera(camera: Camera, cfg: RasterConfig) -> Camera:
+    cam = camera.undistorted() if cfg.undistort else camera
+    return cam.scaled_to_max_side(cfg.max_side)
+
+
+def transform_rgb(img: np.ndarray, src: Camera, dst: Camera, undistort: bool) -> np.ndarray:
+    """Resample a source RGB image into ``dst`` (undistorting when asked), cv2 pixel maps."""
+    import cv2
+
+    if undistort and not src.is_pinhole:
+        K = src.K.copy()
+        K[:2, 2] -= 0.5  # cv2 maps put pixel centres at integers
+        Kn = dst.K.copy()
+        Kn[:2, 2] -= 0.5
+        size = (dst.width, dst.height)
+        if src.model == "OPENCV_FISHEYE":
+            m1, m2 = cv2.fisheye.initUndistortRectifyMap(K, src.distortion.reshape(4, 1),
+                                                         np.eye(3), Kn, size, cv2.CV_32FC1)
+        else:
+            m1, m2 = cv2.initUndistortRectifyMap(K, src.distortion, np.eye(3), Kn, size,
+                                                 cv2.CV_32FC1)
+        return cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    if (src.width, src.height) != (dst.width, dst.height):
+        return cv2.resize(img, (dst.width, dst.height), interpolation=cv2.INTER_AREA)
+    return img
+
+
+# ---------------------------------------------------------------------------------------------
+# the unit
+def inputs(ctx) -> dict:
+    p = ctx.scene.paths
+    return {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
+
+
+def run(ctx, out_dir: Path) -> dict:
+    import cv2
+
+    from ..raster.casters import make_caster
+    from .subsample import read_selection
+
+    cfg: RasterConfig = ctx.config
+    sel = read_selection(ctx.upstream("subsample"))
+    kept_ids = [k["frame_id"] for k in sel["kept"]]
+    frames = {f.frame_id: f for f in ctx.scene.frames(ctx.run.camera)}
+    mesh = ctx.scene.mesh()
+    anno = ctx.scene.annotation()
+    caster = make_caster(mesh.vertices, mesh.faces, cfg.backend)
+    lookup = face_object_lookup(anno.face_object)
+    n_ids = int(max(anno.vertex_object.max(), 0)) + 1
+    vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
+    (out_dir / "maps").mkdir()
+    records = []
+    root = Path(ctx.run.dataset_root)
+    pool = ThreadPoolExecutor(1)
+    pending = []
+
+    def write(fid, maps, rgb):
+        m = out_dir / "maps"
+        if cfg.write_pix2face:
+            (m / f"{fid}.p2f.zlib").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
+        (m / f"{fid}.inst.png").write_bytes(encode_png16(maps.instance, cfg.png_level))
+        (m / f"{fid}.depth.png").write_bytes(encode_png16(depth_to_mm(maps.depth),
+                                                          cfg.png_level))
+        if rgb is not None:
+            ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+            (out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
+
+    hit_share = []
+    try:
+        for fid in kept_ids:
+            f = frames.get(fid)
+            if f is None:
+                raise DataError(f"kept frame {fid} is no longer in the scene's frame list",
+                                scene=ctx.scene_id)
+            cam = output_camera(f.camera, cfg)
+            maps = rasterize(caster, cam, f.cam_to_world, lookup, cfg.near_m, cfg.far_m)
+            vis = visibility(maps, mesh.faces, anno.vertex_object, vertex_counts)
+            rgb = None
+            if cam != f.camera:
+                src = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
+                if src is None:
+                    raise DataError("cannot read image", scene=ctx.scene_id, path=f.image_path)
+                if src.shape[:2] != (f.camera.height, f.camera.width):
+                    raise DataError(f"image is {src.shape[1]}x{src.shape[0]}, camera says "
+                                    f"{f.camera.width}x{f.camera.height}", scene=ctx.scene_id,
+                                    path=f.image_path)
+                rgb = transform_rgb(src, f.camera, cam, cfg.undistort)
+                (out_dir / "rgb").mkdir(exist_ok=True)
+                rgb_path = f"rgb/{fid}.jpg"
+            else:
+                rgb_path = "source:" + str(Path(f.image_path).relative_to(root))
+            while len(pending) > 1:  # at most one frame being written behind the cast
+                pending.pop(0).result()
+            pending.append(pool.submit(write, fid, maps, rgb))
+            hit_share.append(float(np.mean(maps.face_id >= 0)))
+            records.append({"frame_id": fid, "position": f.position, "camera": cam.to_json(),
+                            "cam_to_world": np.round(f.cam_to_world, 12).tolist(),
+                            "rgb": rgb_path, "visibility": vis})
+        for p in pending:
+            p.result()
+    finally:
+        pool.shutdown(wait=True)
+    objects = [{"object_id": g.id, "label": g.label,
+                "vertices": int(vertex_counts[g.id]) if g.id < len(vertex_counts) else 0}
+               for g in anno.groups]
+    doc = {"scene_id": ctx.scene_id, "camera": ctx.run.camera,
+           "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
+           "objects": objects, "frames": records}
+    (out_dir / FRAMES_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
+    return {"frames": len(records), "faces": mesh.n_faces,
+            "mean_hit_share": round(float(np.mean(hit_share)) if hit_share else 0.0, 6)}
+
+
+def read_frames_doc(unit_dir: Path) -> dict:
+    return json.loads((Path(unit_dir) / FRAMES_FILE).read_text())

@@ -1,0 +1,285 @@
+"""Stage 1: pose-based frame subsampling that keeps the scene's coverage.
+
+InsTrack keeps "only images with sufficiently distinct poses" (about 20% of the frames). The
+rule here is ours, not the SPAR dataset's (which is not public):
+
+* unusable frames go first, each with a reason: the source's ``is_bad`` flag, a missing image,
+  an invalid pose (NaN, scale, a rotation that is not orthonormal), optionally blur;
+* ``pose`` (default): greedy in source order; a frame is kept when, against EVERY frame kept so
+  far, it moved more than ``translation_m`` OR turned more than ``rotation_deg`` (so a second
+  lap over the same path adds nothing). ``target_keep`` finds one scale factor on both
+  thresholds by bisection so the kept share of usable frames is within ``tolerance``;
+* ``coverage``: greedy set cover over a low-resolution visibility pass (mesh faces each frame
+  sees, from the Embree caster): keep the frame adding the most unseen area until the budget
+  (``target_keep`` of the usable frames) is reached or the gain drops below ``min_gain``;
+* ``uniform``: every n-th usable frame (the baseline).
+
+Coverage of a kept set = area of mesh faces seen by at least one kept frame / area seen by any
+usable frame.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..errors import DataError
+from ..geometry import rotation_angle_deg
+
+SUBSAMPLE_FILE = "subsample.json"
+
+
+@dataclass(frozen=True)
+class SubsampleConfig:
+    """Frame selection settings."""
+
+    mode: Literal["pose", "coverage", "uniform"] = "pose"
+    """selection rule (see the module docstring)"""
+    translation_m: float = 0.25
+    """pose mode: a frame this far (metres) from every kept frame is new"""
+    rotation_deg: float = 20.0
+    """pose mode: a frame turned this much (degrees) from every kept frame is new"""
+    target_keep: float | None = 0.2
+    """share of usable frames to keep (pose: by bisection on the thresholds; coverage and
+    uniform: the budget); None = use the thresholds as given"""
+    tolerance: float = 0.02
+    """allowed distance of the kept share from ``target_keep``"""
+    min_gain: float = 0.0005
+    """coverage mode: stop when the next frame adds less than this share of the area"""
+    visibility_max_side: int = 96
+    """longer side (pixels) of the visibility pass used for coverage and its statistics"""
+    blur_threshold: float | None = None
+    """drop frames whose variance of the Laplacian is below this (None = off)"""
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Result of frame selection over N candidate frames.
+
+    kept: (K,) int64 indices into the candidates, ascending (source order).
+    thresholds: the translation (m) and rotation (deg) actually used (pose mode).
+    """
+
+    kept: np.ndarray
+    thresholds: tuple | None
+
+
+# ---------------------------------------------------------------------------------------------
+# pure selection functions
+def select_by_pose(poses: np.ndarray, translation_m: float, rotation_deg: float) -> np.ndarray:
+    """poses: (N, 4, 4) camera-to-world -> kept indices (ascending).
+
+    Frame i is kept when for every kept j: ``|t_i - t_j| > translation_m`` or
+    ``angle(R_i, R_j) > rotation_deg``.
+    """
+    n = len(poses)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    t = poses[:, :3, 3]
+    R = poses[:, :3, :3]
+    kept = [0]
+    kt = np.empty((n, 3))
+    kR = np.empty((n, 3, 3))
+    kt[0], kR[0] = t[0], R[0]
+    cos_thr = np.cos(np.radians(rotation_deg))
+    for i in range(1, n):
+        k = len(kept)
+        near = np.sum((kt[:k] - t[i]) ** 2, axis=1) <= translation_m ** 2
+        if near.any():
+            # cos(angle) = (trace(Rj^T Ri) - 1) / 2, only for the near ones
+            tr = np.einsum("kab,ab->k", kR[:k][near], R[i])
+            if np.any((tr - 1) / 2 >= cos_thr):
+                continue
+        kt[k], kR[k] = t[i], R[i]
+        kept.append(i)
+    return np.asarray(kept, np.int64)
+
+
+def select_pose_target(poses, translation_m, rotation_deg, target, tolerance,
+                       max_iter: int = 60) -> Selection:
+    """Bisection on one scale factor s (thresholds x s) until the kept share is near target."""
+    n = len(poses)
+    best = None
+    lo, hi = -8.0, 8.0  # log2 of the scale
+    for _ in range(max_iter):
+        mid = (lo + hi) / 2
+        s = 2.0 ** mid
+        kept = select_by_pose(poses, translation_m * s, rotation_deg * s)
+        share = len(kept) / n
+        if best is None or abs(share - target) < abs(best[0] - target):
+            best = (share, kept, (translation_m * s, rotation_deg * s))
+        if abs(share - target) <= tolerance:
+            break
+        if share > target:
+            lo = mid  # too many kept: larger thresholds
+        else:
+            hi = mid
+    return Selection(best[1], best[2])
+
+
+def select_uniform(n: int, keep: float) -> np.ndarray:
+    """Every n-th frame so that about ``keep`` of them stay."""
+    if n == 0:
+        return np.zeros(0, np.int64)
+    count = max(1, int(round(n * keep)))
+    return np.unique(np.floor(np.arange(count) * n / count).astype(np.int64))
+
+
+def select_by_coverage(visible: list[np.ndarray], areas: np.ndarray, budget: int,
+                       min_gain: float) -> np.ndarray:
+    """Lazy greedy weighted set cover. visible: per frame, (m,) int face indices it sees."""
+    covered = np.zeros(len(areas), bool)
+    total = float(areas[np.unique(np.concatenate(visible))].sum()) if visible else 0.0
+    if total <= 0:
+        return np.zeros(0, np.int64)
+    heap = [(-float(areas[v].sum()), i) for i, v in enumerate(visible)]
+    heapq.heapify(heap)
+    kept = []
+    while heap and len(kept) < budget:
+        neg, i = heapq.heappop(heap)
+        v = visible[i]
+        gain = float(areas[v[~covered[v]]].sum())
+        if heap and gain < -heap[0][0] - 1e-15:
+            heapq.heappush(heap, (-gain, i))
+            continue
+        if gain < min_gain * total:
+            break
+        covered[v] = True
+        kept.append(i)
+    return np.asarray(sorted(kept), np.int64)
+
+
+def coverage(visible: list[np.ndarray], kept: np.ndarray, areas: np.ndarray) -> float:
+    """Area seen by the kept frames / area seen by all frames (1.0 when nothing is seen)."""
+    if not visible:
+        return 1.0
+    all_f = np.unique(np.concatenate(visible))
+    total = float(areas[all_f].sum())
+    if total <= 0:
+        return 1.0
+    if len(kept) == 0:
+        return 0.0
+    kept_f = np.unique(np.concatenate([visible[i] for i in kept]))
+    return float(areas[kept_f].sum()) / total
+
+
+def select(poses: np.ndarray, visible: list[np.ndarray], areas: np.ndarray,
+           cfg: SubsampleConfig) -> Selection:
+    """Dispatch on ``cfg.mode`` over the usable frames."""
+    n = len(poses)
+    if n == 0:
+        return Selection(np.zeros(0, np.int64), None)
+    if cfg.mode == "pose":
+        if cfg.target_keep is None:
+            return Selection(select_by_pose(poses, cfg.translation_m, cfg.rotation_deg),
+                             (cfg.translation_m, cfg.rotation_deg))
+        return select_pose_target(poses, cfg.translation_m, cfg.rotation_deg, cfg.target_keep,
+                                  cfg.tolerance)
+    keep = cfg.target_keep if cfg.target_keep is not None else 0.2
+    if cfg.mode == "uniform":
+        return Selection(select_uniform(n, keep), None)
+    if cfg.mode == "coverage":
+        budget = max(1, int(round(n * keep)))
+        return Selection(select_by_coverage(visible, areas, budget, cfg.min_gain), None)
+    raise ValueError(f"unknown subsample mode {cfg.mode!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# inputs
+def usable_frames(frames, scene_id: str, blur_threshold: float | None = None):
+    """Split frames into usable ones and [(frame, reason)] dropped, in source order."""
+    usable, dropped = [], []
+    for f in frames:
+        if f.is_bad:
+            dropped.append((f, "is_bad flag"))
+        elif not Path(f.image_path).is_file():
+            dropped.append((f, "missing image"))
+        elif f.pose_problem:
+            dropped.append((f, f"invalid pose: {f.pose_problem}"))
+        elif blur_threshold is not None and blur_score(f.image_path) < blur_threshold:
+            dropped.append((f, f"blurry (variance of Laplacian < {blur_threshold})"))
+        else:
+            usable.append(f)
+    return usable, dropped
+
+
+def blur_score(path) -> float:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        return 0.0
+    return float(cv2.Laplacian(img, cv2.CV_64F).var())
+
+
+def visibility_pass(caster, frames, max_side: int) -> list[np.ndarray]:
+    """Per frame, the sorted unique face indices a low-resolution cast sees."""
+    from ..raster.frame import world_rays
+
+    out = []
+    for f in frames:
+        cam = f.camera.scaled_to_max_side(max_side)
+        origin, dirs = world_rays(cam, f.cam_to_world)
+        face = caster.cast(origin, dirs).face_id
+        out.append(np.unique(face[face >= 0]).astype(np.int32))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the unit
+def inputs(ctx) -> dict:
+    return ctx.scene.input_files(ctx.run.camera)
+
+
+def run(ctx, out_dir: Path) -> dict:
+    from ..raster.casters import make_caster
+
+    cfg: SubsampleConfig = ctx.config
+    frames = ctx.scene.frames(ctx.run.camera)
+    usable, dropped = usable_frames(frames, ctx.scene_id, cfg.blur_threshold)
+    if not usable:
+        raise DataError(f"no usable {ctx.run.camera} frame (of {len(frames)})",
+                        scene=ctx.scene_id, path=ctx.scene.paths.scene_dir)
+    mesh = ctx.scene.mesh()
+    caster = make_caster(mesh.vertices, mesh.faces)
+    visible = visibility_pass(caster, usable, cfg.visibility_max_side)
+    areas = mesh.face_areas()
+    poses = np.stack([f.cam_to_world for f in usable])
+    sel = select(poses, visible, areas, cfg)
+    kept_set = set(sel.kept.tolist())
+    reason = {"pose": "redundant pose", "coverage": "adds too little coverage",
+              "uniform": "not on the uniform grid"}[cfg.mode]
+    dropped += [(f, reason) for i, f in enumerate(usable) if i not in kept_set]
+    dropped.sort(key=lambda fr: fr[0].position)
+    stats = {
+        "frames_in": len(frames), "usable": len(usable), "kept": len(sel.kept),
+        "keep_ratio": round(len(sel.kept) / len(usable), 6),
+        "keep_ratio_of_all": round(len(sel.kept) / len(frames), 6),
+        "coverage": round(coverage(visible, sel.kept, areas), 6),
+        "unusable": len(frames) - len(usable),
+    }
+    record = {
+        "scene_id": ctx.scene_id, "camera": ctx.run.camera, "mode": cfg.mode,
+        "thresholds": None if sel.thresholds is None else
+        {"translation_m": round(sel.thresholds[0], 9), "rotation_deg": round(sel.thresholds[1], 9)},
+        "kept": [{"frame_id": usable[i].frame_id, "position": usable[i].position}
+                 for i in sel.kept],
+        "dropped": [{"frame_id": f.frame_id, "position": f.position, "reason": r}
+                    for f, r in dropped],
+        "stats": stats,
+    }
+    (out_dir / SUBSAMPLE_FILE).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return stats
+
+
+def read_selection(unit_dir: Path) -> dict:
+    return json.loads((Path(unit_dir) / SUBSAMPLE_FILE).read_text())
+
+
+__all__ = ["SubsampleConfig", "select", "select_by_pose", "select_by_coverage", "coverage",
+           "rotation_angle_deg"]

@@ -1,0 +1,519 @@
+"""Synthetic scenes written in exactly the ScanNet++ on-disk layout (see :mod:`instrack.scannetpp`).
+
+A scene is a closed room (floor, four walls, ceiling) with furniture-like instances (boxes,
+cylinders, spheres; several sharing a label; some resting on others; some touching), one
+segGroup that overlaps another object, unannotated surfaces (the ceiling and one clutter
+object), an iPhone stream that walks the room in ``laps`` loops (dense, with revisits) and a
+DSLR fisheye stream. Images are rendered from the mesh with the Embree caster, so every map the
+pipeline makes can be checked against what was drawn.
+
+Everything derives from ``(seed, scene_id)``: the same arguments give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera
+from .geometry import cam_to_world_to_colmap, look_at, scannetpp_nerfstudio_from_c2w
+from .scannetpp import ScenePaths, split_path
+from .seeds import derive_rng
+
+log = logging.getLogger(__name__)
+
+FURNITURE = [("table", "box"), ("chair", "box"), ("cabinet", "box"), ("box", "box"),
+             ("trash bin", "cylinder"), ("lamp", "cylinder"), ("ball", "sphere"),
+             ("plant pot", "cylinder"), ("monitor", "box"), ("bookshelf", "box"),
+             ("chair", "box"), ("pillow", "sphere")]
+SURFACE_LABELS = ("floor", "wall", "ceiling")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """How one synthetic scene is made."""
+
+    faces: int = 20000
+    """target face count (furniture ~30%, room surfaces the rest; reached within a few %)"""
+    frames: int = 240
+    """iPhone frames in pose_intrinsic_imu.json (the 'video')"""
+    image_stride: int = 1
+    """write an RGB JPEG for every k-th iPhone frame only (the rest are 'not extracted')"""
+    width: int = 192
+    """iPhone RGB width in pixels (the real stream is 1920)"""
+    height: int = 144
+    """iPhone RGB height in pixels (the real stream is 1440)"""
+    laps: int = 2
+    """loops of the room the iPhone walks; later laps revisit the first lap's views"""
+    lap_jitter_m: float = 0.01
+    """how far (metres) later laps stray from the first"""
+    n_objects: int = 10
+    """furniture instances when no spec gives the objects"""
+    dslr_frames: int = 24
+    """DSLR images (0 = no DSLR stream)"""
+    dslr_width: int = 219
+    """DSLR width in pixels (the real resized images are 1752)"""
+    dslr_height: int = 146
+    """DSLR height in pixels (the real resized images are 1168)"""
+    segment_size: int = 3
+    """vertices per segment (the current ScanNet++ release uses 1; >1 checks map reading)"""
+    offset_m: tuple = (0.0, 0.0, 0.0)
+    """translation of the whole scene (to test float32 precision far from the origin)"""
+    depth_noise: float = 0.005
+    """relative std of the iPhone sensor depth noise"""
+
+
+@dataclass
+class _Part:
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    object_id: int
+    label: str
+    yaw: float = 0.0
+    extra_groups: list = field(default_factory=list)  # (id, label, vertex mask)
+
+
+def make_scene_ids(n: int, seed: int) -> list[str]:
+    """n distinct 10-hex-digit ids, as ScanNet++ scene ids look."""
+    ids, k = [], 0
+    while len(ids) < n:
+        h = hashlib.sha256(f"instrack-synth:{seed}:{k}".encode()).hexdigest()[:10]
+        if h not in ids:
+            ids.append(h)
+        k += 1
+    return ids
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry
+def _grid(p0, e1, e2, n1, n2):
+    """A planar grid from corner p0 spanned by e1 (n1 cells) and e2 (n2 cells)."""
+    a = np.linspace(0, 1, n1 + 1)
+    b = np.linspace(0, 1, n2 + 1)
+    A, B = np.meshgrid(a, b, indexing="ij")
+    v = p0 + A.reshape(-1, 1) * e1 + B.reshape(-1, 1) * e2
+    idx = np.arange((n1 + 1) * (n2 + 1)).reshape(n1 + 1, n2 + 1)
+    q = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], axis=-1).reshape(-1, 4)
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    return v, f
+
+
+def _subdivide(v, f, times):
+    import trimesh
+
+    for _ in range(times):
+        v, f = trimesh.remesh.subdivide(v, f)
+    return v, f
+
+
+def _primitive(shape, size, rng):
+    import trimesh
+
+    if shape == "box":
+        m = trimesh.creation.box(extents=size)
+    elif shape == "cylinder":
+        m = trimesh.creation.cylinder(radius=size[0] / 2, height=size[2], sections=20)
+    else:
+        m = trimesh.creation.icosphere(subdivisions=2, radius=size[0] / 2)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+
+
+def _colors(n, base, rng, texture=0.35):
+    c = np.asarray(base, dtype=np.float64)[None, :] * (1 - texture + texture * 2 * rng.random((n, 1)))
+    return np.clip(c, 0, 255).astype(np.uint8)
+
+
+def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[int, str]],
+               label_surfaces: bool = True):
+    """Parts of one room. objects: [(object_id, label)] for the furniture and labelled surfaces.
+
+    Surfaces (floor, walls) take the ids of objects labelled so; without one they get fresh ids
+    when ``label_surfaces`` (the default scenes), else stay unannotated (a spec's scenes).
+    """
+    n_furn = sum(1 for _, lab in objects if lab not in SURFACE_LABELS)
+    area = max(20.0, 1.2 * n_furn)
+    W = float(np.sqrt(area) * rng.uniform(1.0, 1.25))
+    D = float(area / W)
+    H = float(rng.uniform(2.6, 3.0))
+    parts: list[_Part] = []
+    surf_ids = {lab: [oid for oid, l2 in objects if l2 == lab] for lab in SURFACE_LABELS}
+    furn = [(oid, lab) for oid, lab in objects if lab not in SURFACE_LABELS]
+
+    # furniture footprints: outside the camera corridor (elliptic radius 0.3..0.75)
+    placed = []  # (x, y, rx, ry, top, part_index)
+    shapes = {lab: shp for lab, shp in FURNITURE}
+    for k, (oid, lab) in enumerate(furn):
+        shape = shapes.get(lab, ["box", "cylinder", "sphere"][int(rng.integers(3))])
+        if shape == "sphere":
+            s = rng.uniform(0.25, 0.5)
+            size = np.array([s, s, s])
+        else:
+            size = np.array([rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.9), rng.uniform(0.3, 1.2)])
+        stack_on = None
+        if k % 5 == 4 and placed:  # rest on an earlier object
+            stack_on = placed[int(rng.integers(len(placed)))]
+        for _attempt in range(200):
+            if stack_on is not None:
+                x, y = stack_on[0], stack_on[1]
+                size[:2] = np.minimum(size[:2], 0.8 * 2 * np.array(stack_on[2:4]))
+                z0 = stack_on[4]
+                break
+            inner = rng.random() < 0.3
+            if inner:
+                r = rng.uniform(0.0, 0.22)
+            else:
+                r = rng.uniform(0.82, 0.98)
+            phi = rng.uniform(0, 2 * np.pi)
+            x, y = r * np.cos(phi) * W / 2, r * np.sin(phi) * D / 2
+            x = float(np.clip(x, -W / 2 + size[0] / 2 + 0.02, W / 2 - size[0] / 2 - 0.02))
+            y = float(np.clip(y, -D / 2 + size[1] / 2 + 0.02, D / 2 - size[1] / 2 - 0.02))
+            ok = all(abs(x - p[0]) >= (size[0] / 2 + p[2]) or abs(y - p[1]) >= (size[1] / 2 + p[3])
+                     for p in placed)
+            if ok:
+                z0 = 0.0
+                break
+        else:
+            z0 = 0.0  # crowded room: allow interpenetration rather than loop forever
+        v, f = _primitive(shape, size, rng)
+        v = v - [0, 0, v[:, 2].min()]
+        yaw = float(rng.uniform(-0.3, 0.3)) if shape == "box" else 0.0
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        v = v @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]).T + [x, y, z0]
+        base = rng.integers(40, 255, size=3)
+        parts.append(_Part(v, f, np.zeros((0, 3), np.uint8), oid, lab, yaw))
+        placed.append((x, y, size[0] / 2, size[1] / 2, z0 + size[2], len(parts) - 1))
+        parts[-1].colors = base  # replaced after subdivision
+
+    # an unannotated clutter object touching the first one
+    if placed:
+        x, y, rx, ry, _, _ = placed[0]
+        v, f = _primitive("box", np.array([0.25, 0.25, 0.25]), rng)
+        v = v - [0, 0, v[:, 2].min()] + [x + rx + 0.125, y, 0.0]
+        parts.append(_Part(v, f, rng.integers(40, 255, size=3), 0, "clutter"))
+
+    # subdivide furniture to ~30% of the face budget
+    furn_faces = sum(len(p.faces) for p in parts)
+    times = 0
+    while furn_faces * 4 ** (times + 1) <= 0.3 * cfg.faces:
+        times += 1
+    for p in parts:
+        p.vertices, p.faces = _subdivide(p.vertices, p.faces, times)
+        p.colors = _colors(len(p.vertices), p.colors, rng)
+    budget = max(cfg.faces - sum(len(p.faces) for p in parts), 12)
+
+    # room surfaces: cells in proportion to area
+    surfaces = [
+        ("floor", np.array([-W / 2, -D / 2, 0]), np.array([W, 0, 0]), np.array([0, D, 0])),
+        ("ceiling", np.array([-W / 2, -D / 2, H]), np.array([0, D, 0]), np.array([W, 0, 0])),
+        ("wall", np.array([-W / 2, -D / 2, 0]), np.array([0, 0, H]), np.array([W, 0, 0])),
+        ("wall", np.array([W / 2, -D / 2, 0]), np.array([0, 0, H]), np.array([0, D, 0])),
+        ("wall", np.array([W / 2, D / 2, 0]), np.array([0, 0, H]), np.array([-W, 0, 0])),
+        ("wall", np.array([-W / 2, D / 2, 0]), np.array([0, 0, H]), np.array([0, -D, 0])),
+    ]
+    total_area = sum(np.linalg.norm(e1) * np.linalg.norm(e2) for _, _, e1, e2 in surfaces)
+    default_ids = iter(range(max([oid for oid, _ in objects] + [0]) + 1, 65535))
+    wall_k = 0
+    for lab, p0, e1, e2 in surfaces:
+        a1, a2 = np.linalg.norm(e1), np.linalg.norm(e2)
+        cells = budget / 2 * a1 * a2 / total_area
+        n1 = max(1, int(round(np.sqrt(cells * a1 / a2))))
+        n2 = max(1, int(round(cells / n1)))
+        v, f = _grid(p0, e1, e2, n1, n2)
+        if lab == "wall":
+            ids = surf_ids["wall"]
+            oid = ids[wall_k] if wall_k < len(ids) else (next(default_ids) if label_surfaces
+                                                          else 0)
+            wall_k += 1
+        elif lab == "floor":
+            oid = surf_ids["floor"][0] if surf_ids["floor"] else (
+                next(default_ids) if label_surfaces else 0)
+        else:
+            oid = surf_ids["ceiling"][0] if surf_ids["ceiling"] else 0
+        base = {"floor": (150, 120, 90), "ceiling": (230, 230, 230), "wall": (200, 195, 185)}[lab]
+        parts.append(_Part(v, f, _colors(len(v), base, rng, 0.25), oid, lab))
+
+    # one segGroup overlapping the first box: its upper half, a 'drawer'
+    boxes = [p for p in parts if p.object_id and p.label not in SURFACE_LABELS]
+    if boxes:
+        p = boxes[0]
+        zmid = (p.vertices[:, 2].min() + p.vertices[:, 2].max()) / 2
+        used = {oid for oid, _ in objects} | {q.object_id for q in parts}
+        new_id = next(i for i in range(1, 65535) if i not in used)
+        p.extra_groups.append((new_id, "drawer", p.vertices[:, 2] > zmid))
+    return parts, (W, D, H)
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> None:
+    """Binary little-endian PLY: float x y z, uchar red green blue; uchar-counted int faces."""
+    vd = np.empty(len(vertices), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                        ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vd["x"], vd["y"], vd["z"] = vertices[:, 0], vertices[:, 1], vertices[:, 2]
+    vd["red"], vd["green"], vd["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
+    fd = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    fd["n"] = 3
+    fd["i"] = faces
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\n"
+              "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(vd.tobytes())
+        fh.write(fd.tobytes())
+
+
+def _dump_json(path: Path, obj, indent=None) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=indent))
+
+
+def assemble(parts, cfg: SynthConfig, scene_id: str):
+    """Concatenate parts -> vertices (float32-rounded), faces, colors, segIndices, segGroups."""
+    vs, fs, cs, seg = [], [], [], []
+    groups, nv, next_seg = [], 0, 0
+    seg_by_obj: dict[int, list] = {}
+    obb_pts: dict[int, list] = {}
+    labels: dict[int, str] = {}
+    rng = derive_rng(0, scene_id, "segments")
+    for p in parts:
+        n = len(p.vertices)
+        local = np.arange(n) // max(1, cfg.segment_size)
+        s = next_seg + local
+        next_seg = int(s.max()) + 1 + int(rng.integers(0, 3))  # gaps: ids are a map
+        vs.append(p.vertices)
+        fs.append(p.faces + nv)
+        cs.append(p.colors)
+        seg.append(s)
+        if p.object_id:
+            seg_by_obj.setdefault(p.object_id, []).extend(np.unique(s).tolist())
+            obb_pts.setdefault(p.object_id, []).append(p.vertices)
+            labels[p.object_id] = p.label
+        for gid, lab, vmask in p.extra_groups:
+            segs = np.unique(s[vmask])
+            # a segment straddling the cut belongs to both groups
+            seg_by_obj.setdefault(gid, []).extend(segs.tolist())
+            obb_pts.setdefault(gid, []).append(p.vertices[np.isin(s, segs)])
+            labels[gid] = lab
+        nv += n
+    vertices = np.concatenate(vs) + np.asarray(cfg.offset_m, dtype=np.float64)
+    vertices = vertices.astype(np.float32).astype(np.float64)
+    for oid in sorted(seg_by_obj):
+        pts = np.concatenate(obb_pts[oid]) + np.asarray(cfg.offset_m)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        groups.append({"id": int(oid), "objectId": int(oid), "label": labels[oid],
+                       "segments": sorted(set(int(x) for x in seg_by_obj[oid])),
+                       "obb": {"centroid": ((lo + hi) / 2).tolist(),
+                               "axesLengths": (hi - lo).tolist(),
+                               "normalizedAxes": [1, 0, 0, 0, 1, 0, 0, 0, 1]}})
+    return (vertices, np.concatenate(fs).astype(np.int32), np.concatenate(cs).astype(np.uint8),
+            np.concatenate(seg).astype(np.int64), groups)
+
+
+def iphone_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
+    """(T, 4, 4) camera-to-world poses: ``laps`` loops around the room, looking in and out."""
+    W, D, H = room
+    T = cfg.frames
+    per_lap = int(np.ceil(T / cfg.laps))
+    s = np.arange(per_lap) / per_lap
+    phi = 2 * np.pi * s
+    a, b = 0.5 * W / 2, 0.5 * D / 2
+    swing = 1.0 * np.sin(3 * phi + rng.uniform(0, 2 * np.pi))
+    poses = []
+    for lap in range(cfg.laps):
+        j = rng.normal(0, cfg.lap_jitter_m, size=(per_lap, 3)) if lap else np.zeros((per_lap, 3))
+        for k in range(per_lap):
+            if len(poses) == T:
+                break
+            eye = np.array([a * np.cos(phi[k]), b * np.sin(phi[k]), 1.4 + 0.15 * np.sin(5 * phi[k])])
+            eye = eye + j[k]
+            yaw = phi[k] + np.pi / 2 + swing[k]
+            look = np.array([np.cos(yaw), np.sin(yaw), -0.35 + 0.15 * np.sin(2 * phi[k])])
+            poses.append(look_at(eye, eye + look))
+    out = np.stack(poses)
+    out[:, :3, 3] += np.asarray(cfg.offset_m)
+    return out
+
+
+def dslr_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
+    W, D, H = room
+    n = cfg.dslr_frames
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, 1)
+    poses = []
+    for k in range(n):
+        eye = np.array([0.35 * W / 2 * np.cos(phi[k]), 0.35 * D / 2 * np.sin(phi[k]),
+                        1.2 + 0.3 * np.sin(3 * phi[k])])
+        target = np.array([0.9 * W / 2 * np.cos(phi[k] + 0.4), 0.9 * D / 2 * np.sin(phi[k] + 0.4),
+                           0.6])
+        poses.append(look_at(eye, target))
+    out = np.stack(poses)
+    out[:, :3, 3] += np.asarray(cfg.offset_m)
+    return out
+
+
+def render_rgb(caster, camera: Camera, pose, vertices, faces, colors, normals) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: barycentric vertex colours with a head-light shading."""
+    from .raster.frame import world_rays
+
+    origin, dirs = world_rays(camera, pose)
+    hits = caster.cast(origin, dirs, barycentrics=True)
+    f = hits.face_id
+    ok = f >= 0
+    img = np.zeros((len(f), 3), np.float32)
+    fo = f[ok]
+    u, v = hits.u[ok, None], hits.v[ok, None]
+    tri = faces[fo]
+    c = (1 - u - v) * colors[tri[:, 0]] + u * colors[tri[:, 1]] + v * colors[tri[:, 2]]
+    shade = 0.35 + 0.65 * np.abs(np.sum(normals[fo] * dirs[ok], axis=1, keepdims=True))
+    img[ok] = c * shade
+    return np.clip(img, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
+
+
+def render_depth(caster, camera: Camera, pose) -> np.ndarray:
+    from .raster.frame import world_rays
+
+    origin, dirs = world_rays(camera, pose)
+    hits = caster.cast(origin, dirs)
+    z = hits.t * camera.ray_directions()[:, 2].astype(np.float32)
+    z[hits.face_id < 0] = 0
+    return z.reshape(camera.height, camera.width)
+
+
+def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
+                objects: list[tuple[int, str]] | None = None) -> dict:
+    """Write one synthetic scene under ``root/data/scene_id``; returns a summary dict."""
+    import cv2
+
+    from .raster.casters import EmbreeCaster
+
+    rng = derive_rng(seed, scene_id, "synth")
+    from_spec = objects is not None
+    if objects is None:
+        objects = [(k + 1, FURNITURE[k % len(FURNITURE)][0]) for k in range(cfg.n_objects)]
+    parts, room = build_room(rng, cfg, objects, label_surfaces=not from_spec)
+    vertices, faces, colors, seg, groups = assemble(parts, cfg, scene_id)
+    paths = ScenePaths(Path(root), scene_id)
+    write_ply(paths.mesh, vertices, faces, colors)
+    paths.mesh_mask.write_text("")
+    _dump_json(paths.segments, {"params": {"segMinVerts": cfg.segment_size, "kThresh": 0.0},
+                                "sceneId": scene_id, "segIndices": seg.tolist()})
+    _dump_json(paths.segments_anno, {"sceneId": f"scannetpp.{scene_id}", "appId": "instrack.synth",
+                                     "annId": 0, "segGroups": groups}, indent=1)
+    caster = EmbreeCaster(vertices, faces)
+    v = vertices[faces]
+    normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    normals = normals.astype(np.float32)
+    colf = colors.astype(np.float32)
+
+    # iPhone
+    cam = Camera("PINHOLE", cfg.width, cfg.height,
+                 (0.78 * cfg.width, 0.78 * cfg.width, cfg.width / 2, cfg.height / 2))
+    dw, dh = max(8, round(cfg.width * 256 / 1920)), max(6, round(cfg.height * 192 / 1440))
+    dcam = cam.scaled(dw, dh)
+    poses = iphone_trajectory(rng, room, cfg)
+    unaligned = np.eye(4)
+    unaligned[:3, 3] = rng.normal(0, 1, 3)
+    meta, noise_rng = {}, derive_rng(seed, scene_id, "depth-noise")
+    for i, T in enumerate(poses):
+        fid = f"frame_{i:06d}"
+        meta[fid] = {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
+                     "intrinsic": cam.K.tolist(),
+                     "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
+                     "aligned_pose": T.tolist()}
+        if i % cfg.image_stride:
+            continue
+        rgb = render_rgb(caster, cam, T, vertices, faces, colf, normals)
+        paths.iphone_rgb_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(paths.iphone_rgb(fid)), rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])
+        z = render_depth(caster, dcam, T)
+        z = z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape).astype(np.float32))
+        mm = np.clip(np.round(z * 1000), 0, 65535).astype(np.uint16)
+        paths.iphone_depth_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(paths.iphone_depth(fid)), mm)
+    _dump_json(paths.iphone_poses, meta)
+
+    # DSLR (fisheye)
+    if cfg.dslr_frames:
+        w, h = cfg.dslr_width, cfg.dslr_height
+        fcam = Camera("OPENCV_FISHEYE", w, h, (0.46 * w, 0.46 * w, w / 2 + 0.7, h / 2 - 0.4,
+                                               -0.02, 0.003, -0.0005, 0.00005))
+        dposes = dslr_trajectory(rng, room, cfg)
+        paths.dslr_images_dir.mkdir(parents=True, exist_ok=True)
+        lines, frames, test_frames = [], [], []
+        for k, T in enumerate(dposes):
+            name = f"DSC{k + 1:05d}.JPG"
+            rgb = render_rgb(caster, fcam, T, vertices, faces, colf, normals)
+            cv2.imwrite(str(paths.dslr_images_dir / name), rgb[:, :, ::-1],
+                        [cv2.IMWRITE_JPEG_QUALITY, 92])
+            q, t = cam_to_world_to_colmap(T)
+            lines.append(f"{k + 1} {' '.join(f'{x:.17g}' for x in q)} "
+                         f"{' '.join(f'{x:.17g}' for x in t)} 1 {name}\n\n")
+            rec = {"file_path": name, "transform_matrix": scannetpp_nerfstudio_from_c2w(T).tolist(),
+                   "mask_path": name.replace(".JPG", ".png"), "is_bad": bool(k % 11 == 5)}
+            (test_frames if k % 10 == 9 else frames).append(rec)
+        (paths.dslr_colmap).mkdir(parents=True, exist_ok=True)
+        (paths.dslr_colmap / "cameras.txt").write_text(
+            "# Camera list with one line of data per camera:\n"
+            f"1 OPENCV_FISHEYE {w} {h} {' '.join(f'{p:.17g}' for p in fcam.params)}\n")
+        (paths.dslr_colmap / "images.txt").write_text(
+            "# Image list with two lines of data per image:\n" + "".join(lines))
+        fx, fy, cx, cy, k1, k2, k3, k4 = fcam.params
+        _dump_json(paths.dslr_transforms, {
+            "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k1, "k2": k2,
+            "k3": k3, "k4": k4, "camera_model": "OPENCV_FISHEYE", "frames": frames,
+            "test_frames": test_frames}, indent=1)
+    return {"scene_id": scene_id, "vertices": len(vertices), "faces": len(faces),
+            "objects": len(groups), "frames": len(poses)}
+
+
+def load_spec(path: Path) -> list[dict]:
+    """A spec: ``{"scenes": [{"scene_id", "split"?, "objects": [{"id", "label"}], "frames"?,
+    "image_stride"?}]}``; object ids and labels are used verbatim."""
+    d = json.loads(Path(path).read_text())
+    return d["scenes"] if isinstance(d, dict) else d
+
+
+def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = SynthConfig(),
+               spec: list[dict] | None = None, val_fraction: float = 0.25,
+               progress=None) -> list[dict]:
+    """Write a whole synthetic ScanNet++ root (scenes + split files + metadata)."""
+    from dataclasses import replace
+
+    root = Path(root)
+    if spec is None:
+        ids = make_scene_ids(n_scenes, seed)
+        n_val = max(1, int(round(n_scenes * val_fraction))) if n_scenes > 1 else 0
+        spec = [{"scene_id": s, "split": "nvs_sem_val" if k < n_val else "nvs_sem_train"}
+                for k, s in enumerate(ids)]
+    out, splits = [], {"nvs_sem_train": [], "nvs_sem_val": []}
+    for k, sc in enumerate(spec):
+        c = cfg
+        for key in ("frames", "image_stride", "faces", "n_objects"):
+            if key in sc:
+                c = replace(c, **{key: int(sc[key])})
+        objs = None
+        if sc.get("objects"):
+            objs = [(int(o["id"]), str(o["label"])) for o in sc["objects"]]
+        out.append(write_scene(root, sc["scene_id"], seed, c, objs))
+        splits.setdefault(sc.get("split", "nvs_sem_train"), []).append(sc["scene_id"])
+        if progress:
+            progress(k + 1, len(spec), sc["scene_id"])
+    for name, ids in splits.items():
+        p = split_path(root, name)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("".join(f"{s}\n" for s in ids))
+    meta = root / "metadata"
+    meta.mkdir(parents=True, exist_ok=True)
+    labels = sorted({g for lab, _ in FURNITURE for g in [lab]} | set(SURFACE_LABELS) | {"drawer"})
+    (meta / "instance_classes.txt").write_text("".join(f"{x}\n" for x in labels))
+    (meta / "semantic_classes.txt").write_text("".join(f"{x}\n" for x in labels))
+    return out

@@ -1,0 +1,23 @@
+"""Shared fixtures: small synthetic ScanNet++ roots generated in a temporary directory."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from instrack.synth import SynthConfig, synthesize  # noqa: E402
+
+#: the configuration of the shared tiny dataset (tests assert exact counts against synth output)
+TINY = SynthConfig(faces=6000, frames=120, width=96, height=72, n_objects=8, dslr_frames=12,
+                   dslr_width=110, dslr_height=74)
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory):
+    """A 3-scene synthetic root (2 train, 1 val) and the synthesizer's per-scene summaries."""
+    root = tmp_path_factory.mktemp("scannetpp")
+    summaries = synthesize(root, n_scenes=3, seed=7, cfg=TINY)
+    return root, summaries

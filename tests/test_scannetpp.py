@@ -1,0 +1,197 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from instrack.camera import Camera
+from instrack.errors import DataError
+from instrack.scannetpp import (Scene, ScenePaths, face_objects, read_annotation,
+                                read_dslr_frames, read_iphone_frames, read_mesh, read_segments,
+                                read_split, resolve_objects)
+
+from conftest import TINY
+
+
+def test_counts_match_what_was_written(tiny_root):
+    root, summaries = tiny_root
+    for s in summaries:
+        scene = Scene(root, s["scene_id"])
+        mesh = scene.mesh()
+        assert mesh.n_vertices == s["vertices"]
+        assert mesh.n_faces == s["faces"]
+        anno = scene.annotation()
+        assert len(anno.groups) == s["objects"]
+        assert len(scene.frames("iphone")) == TINY.frames
+        assert len(scene.frames("dslr")) == TINY.dslr_frames
+    train = read_split(root, "nvs_sem_train")
+    val = read_split(root, "nvs_sem_val")
+    assert len(train) == 2 and len(val) == 1 and not set(train) & set(val)
+
+
+def test_overlapping_group_resolved_smallest_wins(tiny_root):
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    scene = Scene(root, sid)
+    anno = scene.annotation()
+    drawer = [g for g in anno.groups if g.label == "drawer"][0]
+    assert (anno.vertex_groups > 1).any(), "the synthetic scene must contain overlapping groups"
+    overlap = anno.vertex_groups > 1
+    # the drawer is the smaller group, so it owns every overlapping vertex
+    assert np.all(anno.vertex_object[overlap] == drawer.id)
+    # the drawer group comes after the box it overlaps in file order
+    ids = [g.id for g in anno.groups]
+    first = Scene(root, sid, overlap="first").annotation()
+    owners = set(np.unique(first.vertex_object[overlap]).tolist())
+    assert drawer.id not in owners and all(ids.index(o) < ids.index(drawer.id) for o in owners)
+    last = Scene(root, sid, overlap="last").annotation()
+    assert np.all(last.vertex_object[overlap] == drawer.id)
+
+
+def test_face_policies_on_hand_made_faces():
+    vo = np.array([0, 5, 5, 7, 9])
+    faces = np.array([[0, 1, 2], [3, 1, 2], [1, 3, 4], [0, 3, 4], [3, 3, 1]])
+    np.testing.assert_array_equal(face_objects(faces, vo, "majority"), [5, 5, 5, 0, 7])
+    np.testing.assert_array_equal(face_objects(faces, vo, "first_vertex"), [0, 7, 5, 0, 7])
+
+
+def test_segments_read_as_a_map():
+    # segment ids with gaps, in any order: vertices 0,1 -> seg 40; 2 -> seg 3; 3 -> seg 900
+    seg = np.array([40, 40, 3, 900])
+    from instrack.scannetpp import SegGroup
+
+    groups = [SegGroup(1, 1, "a", (40,)), SegGroup(2, 2, "b", (900, 3))]
+    anno = resolve_objects(groups, seg, np.array([[0, 1, 2], [1, 2, 3]]))
+    np.testing.assert_array_equal(anno.vertex_object, [1, 1, 2, 2])
+    with pytest.raises(DataError, match="names segment 41"):
+        resolve_objects([SegGroup(1, 1, "a", (41,))], seg, np.array([[0, 1, 2]]), scene="s")
+
+
+def test_dslr_nerfstudio_pose_equals_colmap(tiny_root):
+    root, summaries = tiny_root
+    for s in summaries:
+        paths = ScenePaths(root, s["scene_id"])
+        a = {f.frame_id: f for f in read_dslr_frames(paths, "colmap")}
+        b = {f.frame_id: f for f in read_dslr_frames(paths, "nerfstudio")}
+        assert set(a) == set(b) and len(a) == TINY.dslr_frames
+        for k in a:
+            assert np.max(np.abs(a[k].cam_to_world - b[k].cam_to_world)) < 1e-6
+            assert a[k].camera.model == "OPENCV_FISHEYE"
+            assert a[k].is_bad == b[k].is_bad
+        assert any(f.is_bad for f in a.values())
+
+
+def _visible_vertices(mesh, frame):
+    w2c = np.linalg.inv(frame.cam_to_world)
+    p = mesh.vertices @ w2c[:3, :3].T + w2c[:3, 3]
+    uv = frame.camera.project(p)
+    inside = (p[:, 2] > 0.1) & np.all(np.isfinite(uv), 1) & (uv[:, 0] >= 0) & \
+        (uv[:, 1] >= 0) & (uv[:, 0] < frame.camera.width) & (uv[:, 1] < frame.camera.height)
+    return p[inside], uv[inside]
+
+
+@pytest.mark.parametrize("stream", ["iphone", "dslr"])
+def test_project_and_unproject_mesh_vertices(tiny_root, stream):
+    root, summaries = tiny_root
+    scene = Scene(root, summaries[1]["scene_id"])
+    mesh = scene.mesh()
+    frame = scene.frames(stream)[3]
+    p, uv = _visible_vertices(mesh, frame)
+    assert len(p) > 100
+    d = frame.camera.unproject(uv)
+    np.testing.assert_allclose(d * np.linalg.norm(p, axis=1, keepdims=True), p, atol=1e-6)
+
+
+def test_iphone_poses_are_camera_to_world_opencv(tiny_root):
+    """The camera sits inside the room and looks along +z of its own frame."""
+    root, summaries = tiny_root
+    scene = Scene(root, summaries[0]["scene_id"])
+    mesh = scene.mesh()
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    for f in scene.frames("iphone")[::17]:
+        c = f.cam_to_world[:3, 3]
+        assert np.all(c > lo) and np.all(c < hi)
+        assert f.cam_to_world[2, 1] < 0  # camera y (down) points down in the z-up world
+    assert [f.position for f in scene.frames("iphone")] == list(range(TINY.frames))
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input: one clear error naming scene and file
+@pytest.fixture()
+def scene_copy(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    sid = summaries[2]["scene_id"]
+    dst = tmp_path / "root"
+    shutil.copytree(root / "data" / sid, dst / "data" / sid)
+    return dst, sid
+
+
+def _expect(fn, *words):
+    with pytest.raises(DataError) as ei:
+        fn()
+    msg = str(ei.value)
+    assert "\n" not in msg
+    for w in words:
+        assert w in msg, msg
+    return msg
+
+
+def test_missing_mesh(scene_copy):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).mesh
+    p.unlink()
+    _expect(lambda: Scene(root, sid).mesh(), sid, str(p), "not found")
+
+
+def test_truncated_ply(scene_copy):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).mesh
+    b = p.read_bytes()
+    p.write_bytes(b[: len(b) * 2 // 3])
+    _expect(lambda: Scene(root, sid).mesh(), sid, str(p))
+
+
+def test_segments_vertex_count_mismatch(scene_copy):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).segments
+    d = json.loads(p.read_text())
+    d["segIndices"] = d["segIndices"][:-5]
+    p.write_text(json.dumps(d))
+    _expect(lambda: Scene(root, sid).annotation(), sid, str(p), "vertices")
+
+
+def test_seggroup_past_last_segment(scene_copy):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).segments_anno
+    d = json.loads(p.read_text())
+    d["segGroups"][0]["segments"].append(10 ** 7)
+    p.write_text(json.dumps(d))
+    _expect(lambda: Scene(root, sid).annotation(), sid, str(p), "10000000")
+
+
+@pytest.mark.parametrize("bad, words", [
+    ("nan", "NaN"), ("skew", "orthonormal"), ("scale", "orthonormal")])
+def test_bad_pose_is_marked(scene_copy, bad, words):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).iphone_poses
+    d = json.loads(p.read_text())
+    key = list(d)[4]
+    T = np.array(d[key]["aligned_pose"])
+    if bad == "nan":
+        T[0, 3] = np.nan
+    elif bad == "skew":
+        T[0, 1] += 0.2
+    else:
+        T[:3, :3] *= 1.5
+    d[key]["aligned_pose"] = T.tolist()
+    p.write_text(json.dumps(d))
+    frames = read_iphone_frames(ScenePaths(root, sid))
+    assert words in frames[4].pose_problem
+    assert all(f.pose_problem is None for i, f in enumerate(frames) if i != 4)
+
+
+def test_unknown_camera_model(scene_copy):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).dslr_colmap / "cameras.txt"
+    p.write_text("1 THIN_PRISM_FISHEYE 100 80 1 1 1 1 0 0 0 0 0 0 0 0\n")
+    _expect(lambda: read_dslr_frames(ScenePaths(root, sid)), sid, str(p), "THIN_PRISM_FISHEYE")
