@@ -1,0 +1,150 @@
+"""Cross-checks of the Embree rasterizer against independent ones on the same mesh and camera."""
+
+import os
+
+import numpy as np
+import pytest
+
+from instrack.camera import Camera
+from instrack.raster.casters import EmbreeCaster, Open3dCaster
+from instrack.raster.frame import face_object_lookup, rasterize, world_rays
+from instrack.scannetpp import Scene
+from instrack.stages.raster import decode_p2f, encode_p2f
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_root):
+    root, summaries = tiny_root
+    return Scene(root, summaries[0]["scene_id"])
+
+
+def _boundary(face: np.ndarray) -> np.ndarray:
+    """Pixels whose 8-neighbourhood holds another face id (a triangle edge runs through it)."""
+    p = np.pad(face, 1, mode="edge")
+    h, w = face.shape
+    out = np.zeros_like(face, bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            out |= p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] != face
+    return out
+
+
+@pytest.mark.parametrize("stream", ["iphone", "dslr"])
+def test_embree_matches_open3d(scene, stream):
+    mesh = scene.mesh()
+    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    o3d = Open3dCaster(mesh.vertices, mesh.faces)
+    total = agree = 0
+    for f in scene.frames(stream)[::5]:
+        cam = f.camera.scaled(f.camera.width * 2, f.camera.height * 2)
+        origin, dirs = world_rays(cam, f.cam_to_world)
+        a, b = emb.cast(origin, dirs), o3d.cast(origin, dirs)
+        total += len(dirs)
+        same = a.face_id == b.face_id
+        agree += same.sum()
+        hit = same & (a.face_id >= 0)
+        assert np.max(np.abs(a.t[hit] - b.t[hit])) < 1e-4
+    assert agree / total >= 0.9999, agree / total
+
+
+def _pyrender_face_ids(mesh, cam: Camera, cam_to_world, znear=0.05, zfar=20.0):
+    """Face ids rendered by pyrender (EGL): unshared vertices coloured by face id + 1,
+    flat shading, no back-face culling, 4x MSAA replaced by single-sample buffers."""
+    import pyrender
+    import pyrender.renderer as prr
+    from OpenGL import GL
+
+    prr.glRenderbufferStorageMultisample = (
+        lambda target, samples, fmt, w, h: GL.glRenderbufferStorageMultisample(target, 0, fmt, w, h))
+    tri = mesh.vertices[mesh.faces].reshape(-1, 3) - mesh.vertices.mean(0)
+    ids = np.repeat(np.arange(1, mesh.n_faces + 1), 3)
+    col = np.stack([(ids >> 16) & 255, (ids >> 8) & 255, ids & 255, np.full_like(ids, 255)], 1)
+    prim = pyrender.Primitive(positions=tri.astype(np.float32), color_0=col / 255.0,
+                              indices=np.arange(len(tri)).reshape(-1, 3), mode=4)
+    sc = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[1.0, 1.0, 1.0])
+    sc.add(pyrender.Mesh([prim]))
+    pose = cam_to_world.copy()
+    pose[:3, 3] -= mesh.vertices.mean(0)
+    pose = pose @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV -> OpenGL camera axes
+    sc.add(pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear, zfar), pose=pose)
+    r = pyrender.OffscreenRenderer(cam.width, cam.height)
+    try:
+        flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.SKIP_CULL_FACES
+        color, depth = r.render(sc, flags=flags)
+    finally:
+        r.delete()
+    c = color.astype(np.int64)
+    return ((c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]) - 1, depth
+
+
+def test_embree_matches_pyrender_off_edges(scene):
+    mesh = scene.mesh()
+    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    lookup = face_object_lookup(scene.annotation().face_object)
+    total = agree = 0
+    for f in scene.frames("iphone")[::20]:
+        cam = f.camera.scaled(f.camera.width * 2, f.camera.height * 2)
+        maps = rasterize(emb, cam, f.cam_to_world, lookup)
+        ref, depth = _pyrender_face_ids(mesh, cam, f.cam_to_world)
+        same = maps.face_id == ref
+        total += same.size
+        agree += same.sum()
+        # every disagreement lies on an edge between triangles, in both renderings
+        off = ~same
+        assert np.all(_boundary(maps.face_id)[off] | _boundary(ref)[off])
+        both = same & (ref >= 0)
+        assert np.median(np.abs(depth[both] - maps.depth[both])) < 1e-3
+    assert agree / total >= 0.999, agree / total
+
+
+def test_fisheye_matches_per_pixel_opencv_reference(scene):
+    """Rays from our Newton inversion vs cv2.fisheye.undistortPoints, pixel by pixel."""
+    import cv2
+
+    mesh = scene.mesh()
+    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    o3d = Open3dCaster(mesh.vertices, mesh.faces)
+    f = scene.frames("dslr")[2]
+    cam = f.camera
+    lookup = face_object_lookup(scene.annotation().face_object)
+    maps = rasterize(emb, cam, f.cam_to_world, lookup)
+    uv = cam.pixel_centres()
+    und = cv2.fisheye.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.distortion.reshape(4, 1),
+                                      criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                                200, 1e-14))
+    d = np.concatenate([und.reshape(-1, 2), np.ones((len(uv), 1))], 1)
+    R = f.cam_to_world[:3, :3]
+    hits = o3d.cast(f.cam_to_world[:3, 3], (d @ R.T).astype(np.float32))
+    ref = hits.face_id.reshape(cam.height, cam.width)
+    same = maps.face_id == ref
+    assert same.mean() >= 0.9999, same.mean()
+    depth_ref = (hits.t * 1.0).reshape(cam.height, cam.width)  # z = 1 directions: t is depth
+    ok = same & (ref >= 0)
+    assert np.max(np.abs(depth_ref[ok] - maps.depth[ok])) < 1e-4
+
+
+def test_far_from_origin_gives_the_same_maps(scene):
+    mesh = scene.mesh()
+    f = scene.frames("iphone")[10]
+    cam = f.camera.scaled(f.camera.width * 2, f.camera.height * 2)
+    lookup = face_object_lookup(scene.annotation().face_object)
+    base = rasterize(EmbreeCaster(mesh.vertices, mesh.faces), cam, f.cam_to_world, lookup)
+    shift = np.array([1000.0, -1000.0, 50.0])
+    T = f.cam_to_world.copy()
+    T[:3, 3] += shift
+    far = rasterize(EmbreeCaster(mesh.vertices + shift, mesh.faces), cam, T, lookup)
+    assert np.mean(base.face_id == far.face_id) >= 0.9999
+    assert np.array_equal(base.instance, far.instance) or np.mean(base.instance == far.instance) > 0.9999
+    assert np.max(np.abs(base.depth - far.depth)) < 1e-3
+
+
+def test_pix2face_encoding_roundtrip():
+    rng = np.random.default_rng(0)
+    m = rng.integers(-1, 2_100_000, size=(37, 53)).astype(np.int32)
+    m[:, :5] = -1
+    m[0, 0] = np.iinfo(np.int32).max
+    m[0, 1] = -1
+    out = decode_p2f(encode_p2f(m))
+    assert out.dtype == np.int32 and np.array_equal(out, m)

@@ -1,0 +1,131 @@
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from instrack.cli import main
+from instrack.runner import MARKER, read_marker
+
+
+def tree_digest(d: Path) -> dict:
+    """relative path -> sha256 of every file below d (the bytes a reader would see)."""
+    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def run_cli(root, out, *extra):
+    return main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", *extra])
+
+
+@pytest.fixture(scope="module")
+def reference_run(tiny_root, tmp_path_factory):
+    root, _ = tiny_root
+    out = tmp_path_factory.mktemp("ref")
+    assert run_cli(root, out, "--workers", "1") == 0
+    return out
+
+
+def test_two_workers_give_identical_bytes(tiny_root, reference_run, tmp_path):
+    root, _ = tiny_root
+    assert run_cli(root, tmp_path, "--workers", "2") == 0
+    a, b = tree_digest(reference_run / "scenes"), tree_digest(tmp_path / "scenes")
+    assert a == b and len(a) > 50
+
+
+def test_rerun_skips_complete_units(tiny_root, reference_run, tmp_path):
+    root, _ = tiny_root
+    shutil.copytree(reference_run, tmp_path / "o")
+    before = tree_digest(tmp_path / "o" / "scenes")
+    assert run_cli(root, tmp_path / "o") == 0
+    rep = json.loads((tmp_path / "o" / "run_report.json").read_text())
+    assert {r["status"] for r in rep["results"]} == {"complete"}
+    assert tree_digest(tmp_path / "o" / "scenes") == before
+
+
+def test_unit_without_marker_is_redone(tiny_root, reference_run, tmp_path):
+    root, summaries = tiny_root
+    out = tmp_path / "o"
+    shutil.copytree(reference_run, out)
+    unit = out / "scenes" / summaries[0]["scene_id"] / "raster"
+    (unit / MARKER).unlink()
+    victim = sorted((unit / "maps").iterdir())[0]
+    victim.write_bytes(b"half-written")
+    assert read_marker(unit) is None
+    assert run_cli(root, out) == 0
+    rep = json.loads((out / "run_report.json").read_text())
+    redone = [(r["stage"], r["scene_id"]) for r in rep["results"] if r["status"] == "done"]
+    assert redone == [("raster", summaries[0]["scene_id"])]
+    assert tree_digest(out / "scenes") == tree_digest(reference_run / "scenes")
+
+
+def test_sigkill_then_restart_is_byte_identical(tiny_root, reference_run, tmp_path):
+    root, _ = tiny_root
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "instrack.cli", "run", "--scannetpp", str(root), "--out",
+           str(out), "--quiet", "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while (time.time() < deadline and proc.poll() is None
+           and not list(out.glob("scenes/*/.raster.tmp-*"))):
+        time.sleep(0.002)
+    killed_running = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert killed_running, "the run ended before it could be killed"
+    # something was left unfinished, and nothing unfinished reads as complete
+    units = [p for p in out.glob("scenes/*/*") if not p.name.startswith(".")]
+    assert len([u for u in units if read_marker(u)]) < 6
+    assert list(out.glob("scenes/*/.*tmp-*"))
+    assert run_cli(root, out) == 0
+    assert not list(out.glob("scenes/*/.*"))
+    assert tree_digest(out / "scenes") == tree_digest(reference_run / "scenes")
+
+
+def _broken_root(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    dst = tmp_path / "root"
+    shutil.copytree(root, dst)
+    bad = summaries[1]["scene_id"]
+    (dst / "data" / bad / "scans" / "mesh_aligned_0.05.ply").unlink()
+    return dst, bad, [s["scene_id"] for s in summaries if s["scene_id"] != bad]
+
+
+def test_skip_goes_on_and_reports(tiny_root, tmp_path, capsys):
+    root, bad, good = _broken_root(tiny_root, tmp_path)
+    assert run_cli(root, tmp_path / "o", "--on-error", "skip") == 0
+    printed = capsys.readouterr().out
+    assert f"skipped {bad}" in printed and "mesh_aligned_0.05.ply" in printed
+    rep = json.loads((tmp_path / "o" / "run_report.json").read_text())
+    assert set(rep["failed"]) == {bad}
+    for s in good:
+        assert read_marker(tmp_path / "o" / "scenes" / s / "raster") is not None
+    assert not (tmp_path / "o" / "scenes" / bad / "raster").exists()
+
+
+def test_stop_stops_with_an_error(tiny_root, tmp_path, capsys):
+    root, bad, _ = _broken_root(tiny_root, tmp_path)
+    assert run_cli(root, tmp_path / "o", "--on-error", "stop") == 1
+    assert bad in capsys.readouterr().err
+
+
+def test_stage_alone_and_force(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    args = ["subsample", "--scannetpp", str(root), "--out", str(tmp_path), "--quiet",
+            "--scenes", sid]
+    assert main(args) == 0
+    m1 = read_marker(tmp_path / "scenes" / sid / "subsample")
+    assert m1["scene_id"] == sid and m1["seed"] == 0 and "mesh" in m1["inputs"]
+    assert main(args + ["--force"]) == 0
+    rep = json.loads((tmp_path / "run_report.json").read_text())
+    assert [r["status"] for r in rep["results"]] == ["done"]
+    assert main(args + ["--target-keep", "0.3"]) == 0  # a new config redoes the unit
+    m2 = read_marker(tmp_path / "scenes" / sid / "subsample")
+    assert m2["config_hash"] != m1["config_hash"]
