@@ -52,6 +52,9 @@ class SynthConfig:
     """loops of the room the iPhone walks; later laps revisit the first lap's views"""
     lap_jitter_m: float = 0.01
     """how far (metres) later laps stray from the first"""
+    speed_variation: float = 0.8
+    """walking speed varies by this fraction along the loop (people slow down and dwell;
+    0 = constant speed)"""
     n_objects: int = 10
     """furniture instances when no spec gives the objects"""
     dslr_frames: int = 24
@@ -324,7 +327,9 @@ def iphone_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
     T = cfg.frames
     per_lap = int(np.ceil(T / cfg.laps))
     s = np.arange(per_lap) / per_lap
-    phi = 2 * np.pi * s
+    # speed 1 + v cos(3 * 2 pi s): slow stretches where frames pile up, as in real captures
+    v = cfg.speed_variation
+    phi = 2 * np.pi * s + v * np.sin(3 * 2 * np.pi * s) / 3
     a, b = 0.5 * W / 2, 0.5 * D / 2
     swing = 1.0 * np.sin(3 * phi + rng.uniform(0, 2 * np.pi))
     poses = []

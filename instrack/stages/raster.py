@@ -175,83 +175,112 @@ def inputs(ctx) -> dict:
     return {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
 
 
-def run(ctx, out_dir: Path) -> dict:
-    import cv2
+class SceneRasterizer:
+    """Rasterizes and writes the frames of one scene; the caster is built once.
 
-    from ..raster.casters import make_caster
+    ``process(frame)`` casts the frame and hands its encoding and writing to a writer thread
+    (at most one frame behind), so the cast of the next frame overlaps the writes of this one.
+    ``close()`` waits for the writes and returns the frame records.
+    """
+
+    def __init__(self, mesh, anno, cfg: RasterConfig, out_dir: Path, dataset_root: Path,
+                 scene_id: str = ""):
+        from ..raster.casters import make_caster
+
+        self.cfg, self.out_dir, self.root, self.scene_id = cfg, Path(out_dir), dataset_root, scene_id
+        self.faces = mesh.faces
+        self.anno = anno
+        self.caster = make_caster(mesh.vertices, mesh.faces, cfg.backend)
+        self.lookup = face_object_lookup(anno.face_object)
+        n_ids = int(max(anno.vertex_object.max(), 0)) + 1
+        self.vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
+        (self.out_dir / "maps").mkdir(parents=True, exist_ok=True)
+        self._pool = ThreadPoolExecutor(1)
+        self._pending = []
+        self.records = []
+        self.hit_share = []
+
+    def _write(self, fid, maps, rgb):
+        import cv2
+
+        cfg, m = self.cfg, self.out_dir / "maps"
+        if cfg.write_pix2face:
+            (m / f"{fid}.p2f.zlib").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
+        (m / f"{fid}.inst.png").write_bytes(encode_png16(maps.instance, cfg.png_level))
+        (m / f"{fid}.depth.png").write_bytes(encode_png16(depth_to_mm(maps.depth), cfg.png_level))
+        if rgb is not None:
+            ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+            (self.out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
+
+    def _rgb(self, f, cam):
+        import cv2
+
+        if cam == f.camera:
+            return None, "source:" + str(Path(f.image_path).relative_to(self.root))
+        src = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
+        if src is None:
+            raise DataError("cannot read image", scene=self.scene_id, path=f.image_path)
+        if src.shape[:2] != (f.camera.height, f.camera.width):
+            raise DataError(f"image is {src.shape[1]}x{src.shape[0]}, camera says "
+                            f"{f.camera.width}x{f.camera.height}", scene=self.scene_id,
+                            path=f.image_path)
+        (self.out_dir / "rgb").mkdir(exist_ok=True)
+        return transform_rgb(src, f.camera, cam, self.cfg.undistort), f"rgb/{f.frame_id}.jpg"
+
+    def process(self, f) -> dict:
+        cfg = self.cfg
+        cam = output_camera(f.camera, cfg)
+        maps = rasterize(self.caster, cam, f.cam_to_world, self.lookup, cfg.near_m, cfg.far_m)
+        vis = visibility(maps, self.faces, self.anno.vertex_object, self.vertex_counts)
+        rgb, rgb_path = self._rgb(f, cam)
+        while self._pending:  # at most one frame being written behind the cast
+            self._pending.pop(0).result()
+        self._pending.append(self._pool.submit(self._write, f.frame_id, maps, rgb))
+        self.hit_share.append(float(np.mean(maps.face_id >= 0)))
+        rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
+               "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
+               "visibility": vis}
+        self.records.append(rec)
+        return rec
+
+    def close(self) -> list[dict]:
+        try:
+            for p in self._pending:
+                p.result()
+        finally:
+            self._pending = []
+            self._pool.shutdown(wait=True)
+        return self.records
+
+
+def run(ctx, out_dir: Path) -> dict:
     from .subsample import read_selection
 
     cfg: RasterConfig = ctx.config
     sel = read_selection(ctx.upstream("subsample"))
-    kept_ids = [k["frame_id"] for k in sel["kept"]]
     frames = {f.frame_id: f for f in ctx.scene.frames(ctx.run.camera)}
     mesh = ctx.scene.mesh()
     anno = ctx.scene.annotation()
-    caster = make_caster(mesh.vertices, mesh.faces, cfg.backend)
-    lookup = face_object_lookup(anno.face_object)
-    n_ids = int(max(anno.vertex_object.max(), 0)) + 1
-    vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
-    (out_dir / "maps").mkdir()
-    records = []
-    root = Path(ctx.run.dataset_root)
-    pool = ThreadPoolExecutor(1)
-    pending = []
-
-    def write(fid, maps, rgb):
-        m = out_dir / "maps"
-        if cfg.write_pix2face:
-            (m / f"{fid}.p2f.zlib").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
-        (m / f"{fid}.inst.png").write_bytes(encode_png16(maps.instance, cfg.png_level))
-        (m / f"{fid}.depth.png").write_bytes(encode_png16(depth_to_mm(maps.depth),
-                                                          cfg.png_level))
-        if rgb is not None:
-            ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-            (out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
-
-    hit_share = []
+    r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
     try:
-        for fid in kept_ids:
-            f = frames.get(fid)
+        for k in sel["kept"]:
+            f = frames.get(k["frame_id"])
             if f is None:
-                raise DataError(f"kept frame {fid} is no longer in the scene's frame list",
-                                scene=ctx.scene_id)
-            cam = output_camera(f.camera, cfg)
-            maps = rasterize(caster, cam, f.cam_to_world, lookup, cfg.near_m, cfg.far_m)
-            vis = visibility(maps, mesh.faces, anno.vertex_object, vertex_counts)
-            rgb = None
-            if cam != f.camera:
-                src = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
-                if src is None:
-                    raise DataError("cannot read image", scene=ctx.scene_id, path=f.image_path)
-                if src.shape[:2] != (f.camera.height, f.camera.width):
-                    raise DataError(f"image is {src.shape[1]}x{src.shape[0]}, camera says "
-                                    f"{f.camera.width}x{f.camera.height}", scene=ctx.scene_id,
-                                    path=f.image_path)
-                rgb = transform_rgb(src, f.camera, cam, cfg.undistort)
-                (out_dir / "rgb").mkdir(exist_ok=True)
-                rgb_path = f"rgb/{fid}.jpg"
-            else:
-                rgb_path = "source:" + str(Path(f.image_path).relative_to(root))
-            while len(pending) > 1:  # at most one frame being written behind the cast
-                pending.pop(0).result()
-            pending.append(pool.submit(write, fid, maps, rgb))
-            hit_share.append(float(np.mean(maps.face_id >= 0)))
-            records.append({"frame_id": fid, "position": f.position, "camera": cam.to_json(),
-                            "cam_to_world": np.round(f.cam_to_world, 12).tolist(),
-                            "rgb": rgb_path, "visibility": vis})
-        for p in pending:
-            p.result()
+                raise DataError(f"kept frame {k['frame_id']} is no longer in the scene's frame "
+                                "list", scene=ctx.scene_id)
+            r.process(f)
     finally:
-        pool.shutdown(wait=True)
+        records = r.close()
     objects = [{"object_id": g.id, "label": g.label,
-                "vertices": int(vertex_counts[g.id]) if g.id < len(vertex_counts) else 0}
+                "vertices": int(r.vertex_counts[g.id]) if g.id < len(r.vertex_counts) else 0}
                for g in anno.groups]
     doc = {"scene_id": ctx.scene_id, "camera": ctx.run.camera,
            "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
            "objects": objects, "frames": records}
     (out_dir / FRAMES_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
+    hs = r.hit_share
     return {"frames": len(records), "faces": mesh.n_faces,
-            "mean_hit_share": round(float(np.mean(hit_share)) if hit_share else 0.0, 6)}
+            "mean_hit_share": round(float(np.mean(hs)) if hs else 0.0, 6)}
 
 
 def read_frames_doc(unit_dir: Path) -> dict:

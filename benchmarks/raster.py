@@ -1,0 +1,192 @@
+"""Raster stage at ScanNet++ scale: time per frame against peers measured in the same process.
+
+    python benchmarks/raster.py [--faces 2100000] [--frames 5] [--width 1920 --height 1440]
+
+Prints, for the same mesh and rays: the raw embreex cast on 2 threads, open3d's cast_rays, the
+straightforward open3d implementation of the whole stage (cast_rays, numpy, cv2 PNG defaults,
+np.savez_compressed, written to disk), this stage (all outputs computed, encoded and written),
+the encoders one by one, and the stage's peak RSS measured in a child process over all frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from instrack.raster.casters import EmbreeCaster, Open3dCaster  # noqa: E402
+from instrack.raster.frame import world_rays  # noqa: E402
+from instrack.scannetpp import Scene  # noqa: E402
+from instrack.stages.raster import (RasterConfig, SceneRasterizer, depth_to_mm,  # noqa: E402
+                                    encode_p2f, encode_png16)
+from instrack.synth import SynthConfig, synthesize  # noqa: E402
+
+
+def median_time(fn, repeat=3):
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def raw_embree_2threads(caster: EmbreeCaster, origin, dirs):
+    """embreex's own call on 2 threads x 8 chunks, nothing around it."""
+    o = np.broadcast_to((origin - caster.offset).astype(np.float32), dirs.shape).copy()
+    bounds = np.linspace(0, len(dirs), 17).astype(int)
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(lambda k: caster._scene.run(o[bounds[k]:bounds[k + 1]],
+                                                  dirs[bounds[k]:bounds[k + 1]], output=1),
+                      range(16)))
+
+
+def straightforward_open3d_stage(o3d_caster, cam, f, face_object, out: Path):
+    """The plain way to write the same outputs (the peer the issue names)."""
+    import cv2
+
+    origin, dirs = world_rays(cam, f.cam_to_world)
+    hits = o3d_caster.cast(origin, dirs)
+    face = hits.face_id.reshape(cam.height, cam.width)
+    inst = np.where(face >= 0, face_object[np.maximum(face, 0)], 0).astype(np.uint16)
+    z = (hits.t * cam.ray_directions()[:, 2]).reshape(cam.height, cam.width)
+    z = np.where(np.isfinite(z), z, 0)
+    cv2.imwrite(str(out / f"{f.frame_id}.inst.png"), inst)
+    cv2.imwrite(str(out / f"{f.frame_id}.depth.png"), depth_to_mm(z))
+    np.savez_compressed(out / f"{f.frame_id}.p2f.npz", face)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--faces", type=int, default=2_100_000)
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1440)
+    ap.add_argument("--root", type=Path, default=None, help="reuse/keep the synthetic scene here")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    a = ap.parse_args()
+    root = a.root or Path(tempfile.mkdtemp(prefix="instrack-bench-"))
+    cfg = SynthConfig(faces=a.faces, frames=max(a.frames, 2), width=a.width, height=a.height,
+                      dslr_frames=0, n_objects=24)
+    if not (root / "data").is_dir():
+        t0 = time.perf_counter()
+        synthesize(root, 1, 0, cfg)
+        print(f"synthetic scene written in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    sid = sorted(p.name for p in (root / "data").iterdir())[0]
+    scene = Scene(root, sid)
+    t0 = time.perf_counter()
+    mesh = scene.mesh()
+    anno = scene.annotation()
+    t_load = time.perf_counter() - t0
+    frames = scene.frames("iphone")[: a.frames]
+    cam = frames[0].camera
+    n_rays = cam.width * cam.height
+
+    t0 = time.perf_counter()
+    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    t_build_emb = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    o3d = Open3dCaster(mesh.vertices, mesh.faces)
+    t_build_o3d = time.perf_counter() - t0
+
+    origin, dirs = world_rays(cam, frames[0].cam_to_world)
+    dirs = np.ascontiguousarray(dirs, dtype=np.float32)
+    t_raw = median_time(lambda: raw_embree_2threads(emb, origin, dirs))
+    t_cast = median_time(lambda: emb.cast(origin, dirs))
+    t_o3d = median_time(lambda: o3d.cast(origin, dirs))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        t0 = time.perf_counter()
+        for f in frames:
+            straightforward_open3d_stage(o3d, cam, f, anno.face_object, out)
+        t_plain = (time.perf_counter() - t0) / len(frames)
+        plain_bytes = sum(p.stat().st_size for p in out.iterdir()) / len(frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        r = SceneRasterizer(mesh, anno, RasterConfig(), Path(tmp), root, sid)
+        r.process(frames[0])  # warm the per-camera ray cache, as every later frame finds it
+        t0 = time.perf_counter()
+        for f in frames:
+            r.process(f)
+        r.close()
+        t_stage = (time.perf_counter() - t0) / len(frames)
+        stage_bytes = sum(p.stat().st_size for p in (Path(tmp) / "maps").iterdir()) / (
+            len(frames) + 1)
+
+    # encoders one by one, on the first frame's maps
+    from instrack.raster.frame import face_object_lookup, rasterize
+
+    maps = rasterize(emb, cam, frames[0].cam_to_world, face_object_lookup(anno.face_object))
+    enc = {}
+    for name, fn in [
+        ("p2f zlib-1 of row deltas", lambda: encode_p2f(maps.face_id, 1)),
+        ("p2f np.savez_compressed", lambda: _savez(maps.face_id)),
+        ("inst PNG level 1", lambda: encode_png16(maps.instance, 1)),
+        ("inst PNG cv2 default (3)", lambda: encode_png16(maps.instance, 3)),
+        ("depth PNG level 1", lambda: encode_png16(depth_to_mm(maps.depth), 1)),
+        ("depth PNG cv2 default (3)", lambda: encode_png16(depth_to_mm(maps.depth), 3)),
+    ]:
+        data = fn()
+        enc[name] = (median_time(fn), len(data))
+
+    rss = peak_rss_child(root, sid, a.frames)
+    res = {
+        "faces": mesh.n_faces, "image": f"{cam.width}x{cam.height}", "frames": len(frames),
+        "mesh_load_s": t_load, "build_embree_s": t_build_emb, "build_open3d_s": t_build_o3d,
+        "raw_embree_2t_s": t_raw, "embree_caster_s": t_cast, "open3d_cast_s": t_o3d,
+        "plain_open3d_stage_s": t_plain, "stage_s": t_stage,
+        "stage_over_raw": t_stage / t_raw, "plain_over_raw": t_plain / t_raw,
+        "stage_bytes_per_frame": stage_bytes, "plain_bytes_per_frame": plain_bytes,
+        "peak_rss_gb": rss, "encoders": {k: {"s": v[0], "bytes": v[1]} for k, v in enc.items()},
+    }
+    print(f"mesh: {mesh.n_faces:,} faces; frame {cam.width}x{cam.height} "
+          f"({n_rays / 1e6:.2f} Mrays); {len(frames)} frames; load {t_load:.2f} s, "
+          f"BVH build embree {t_build_emb:.2f} s / open3d {t_build_o3d:.2f} s")
+    print("| what (per frame) | s | Mrays/s | x raw embreex 2 threads |")
+    print("|---|---|---|---|")
+    for name, t in [("raw embreex cast, 2 threads", t_raw),
+                    ("instrack EmbreeCaster.cast", t_cast),
+                    ("open3d cast_rays", t_o3d),
+                    ("straightforward open3d stage (all outputs, written)", t_plain),
+                    ("instrack raster stage (all outputs, written)", t_stage)]:
+        print(f"| {name} | {t:.3f} | {n_rays / t / 1e6:.1f} | {t / t_raw:.2f} |")
+    print(f"\nbytes per frame: stage {stage_bytes / 1e6:.2f} MB, straightforward "
+          f"{plain_bytes / 1e6:.2f} MB")
+    print("| encoder (one frame) | ms | MB |\n|---|---|---|")
+    for k, (t, n) in enc.items():
+        print(f"| {k} | {t * 1000:.0f} | {n / 1e6:.2f} |")
+    print(f"\npeak RSS of the raster stage over {a.frames} frames (child process): {rss:.2f} GB")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+
+
+def _savez(face):
+    import io
+
+    b = io.BytesIO()
+    np.savez_compressed(b, face)
+    return b.getvalue()
+
+
+def peak_rss_child(root: Path, sid: str, frames: int) -> float:
+    """Run subsample (keep everything) + raster in a child; its ru_maxrss in GB."""
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, "-m", "instrack.cli", "run", "--scannetpp", str(root), "--out",
+               out, "--scenes", sid, "--quiet", "--stages", "subsample,raster",
+               "--target-keep", "1.0"]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024 ** 2
+
+
+if __name__ == "__main__":
+    main()
