@@ -42,13 +42,16 @@ def median_time(fn, repeat=3):
 
 
 def raw_embree_2threads(caster: EmbreeCaster, origin, dirs):
-    """embreex's own call on 2 threads x 8 chunks, nothing around it."""
+    """embreex's own call on 2 threads x 8 chunks with everything prepared: just the cast."""
     o = np.broadcast_to((origin - caster.offset).astype(np.float32), dirs.shape).copy()
     bounds = np.linspace(0, len(dirs), 17).astype(int)
-    with ThreadPoolExecutor(2) as pool:
+    pool = ThreadPoolExecutor(2)
+
+    def cast():
         list(pool.map(lambda k: caster._scene.run(o[bounds[k]:bounds[k + 1]],
                                                   dirs[bounds[k]:bounds[k + 1]], output=1),
                       range(16)))
+    return cast
 
 
 def straightforward_open3d_stage(o3d_caster, cam, f, face_object, out: Path):
@@ -101,7 +104,7 @@ def main():
 
     origin, dirs = world_rays(cam, frames[0].cam_to_world)
     dirs = np.ascontiguousarray(dirs, dtype=np.float32)
-    t_raw = median_time(lambda: raw_embree_2threads(emb, origin, dirs))
+    t_raw = median_time(raw_embree_2threads(emb, origin, dirs), repeat=5)
     t_cast = median_time(lambda: emb.cast(origin, dirs))
     t_o3d = median_time(lambda: o3d.cast(origin, dirs))
 
@@ -131,10 +134,12 @@ def main():
     for name, fn in [
         ("p2f zlib-1 of row deltas", lambda: encode_p2f(maps.face_id, 1)),
         ("p2f np.savez_compressed", lambda: _savez(maps.face_id)),
+        ("inst PNG cv2 default (level 3)", lambda: encode_png16(maps.instance, 3)),
         ("inst PNG level 1", lambda: encode_png16(maps.instance, 1)),
-        ("inst PNG cv2 default (3)", lambda: encode_png16(maps.instance, 3)),
+        ("inst PNG level 1, up filter, RLE (stage)", lambda: encode_png16(maps.instance, 1, "up", True)),
+        ("depth PNG cv2 default (level 3)", lambda: encode_png16(depth_to_mm(maps.depth), 3)),
         ("depth PNG level 1", lambda: encode_png16(depth_to_mm(maps.depth), 1)),
-        ("depth PNG cv2 default (3)", lambda: encode_png16(depth_to_mm(maps.depth), 3)),
+        ("depth PNG level 1, sub filter (stage)", lambda: encode_png16(depth_to_mm(maps.depth), 1, "sub")),
     ]:
         data = fn()
         enc[name] = (median_time(fn), len(data))

@@ -44,15 +44,28 @@ class Caster:
     def _build(self, vertices32: np.ndarray, faces32: np.ndarray) -> None:
         raise NotImplementedError
 
-    def cast(self, origin: np.ndarray, directions: np.ndarray, barycentrics: bool = False) -> Hits:
+    def cast(self, origin: np.ndarray, directions: np.ndarray, barycentrics: bool = False,
+             check_finite: bool = True, rotation: np.ndarray | None = None) -> Hits:
         """origin: (3,) float64 world point shared by all rays; directions: (N, 3).
 
-        Rays with non-finite directions are reported as misses.
+        rotation: optional (3, 3); the rays are then ``directions @ rotation.T`` (camera-frame
+        directions and a camera-to-world rotation), rotated chunk by chunk by the backend.
+        Rays with non-finite directions are reported as misses (``check_finite=False`` skips
+        the check for callers that guarantee finite directions).
         """
         raise NotImplementedError
 
     def _local_origin(self, origin) -> np.ndarray:
         return (np.asarray(origin, dtype=np.float64) - self.offset).astype(np.float32)
+
+
+def _rotate(d: np.ndarray, Rt: np.ndarray) -> np.ndarray:
+    """d @ Rt with elementwise ufuncs: they release the GIL and start no BLAS threads, so the
+    chunks rotate in parallel on the caster's threads."""
+    out = d[:, 0:1] * Rt[0]
+    out += d[:, 1:2] * Rt[1]
+    out += d[:, 2:3] * Rt[2]
+    return out
 
 
 class EmbreeCaster(Caster):
@@ -69,10 +82,14 @@ class EmbreeCaster(Caster):
         mc.TriangleMesh(self._scene, vertices32, faces32)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
-    def cast(self, origin, directions, barycentrics=False):
+    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None):
         d = np.ascontiguousarray(directions, dtype=np.float32)
+        Rt = None if rotation is None else np.ascontiguousarray(
+            np.asarray(rotation, dtype=np.float32).T)
         n = len(d)
-        bad = ~np.all(np.isfinite(d), axis=1)
+        bad = np.zeros(0, bool)
+        if check_finite and not np.isfinite(d).all():  # fast path: one pass, no reduction axis
+            bad = ~np.isfinite(d).all(axis=1)
         if bad.any():
             d = d.copy()
             d[bad] = (0.0, 0.0, 1.0)
@@ -84,12 +101,20 @@ class EmbreeCaster(Caster):
         n_chunks = max(1, self.threads * self.chunks_per_thread) if n > 65536 else 1
         bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
 
+        step = int(np.max(np.diff(bounds))) if n else 0
+        # one origin buffer reused across calls (the caster is not shared between threads)
+        if getattr(self, "_origins", None) is None or len(self._origins) < step:
+            self._origins = np.empty((step, 3), np.float32)
+            self._origins[:] = o
+        elif not np.array_equal(self._origins[0], o):
+            self._origins[:] = o
+
         def work(k):
             a, b = bounds[k], bounds[k + 1]
             if a == b:
                 return
-            origins = np.broadcast_to(o, (b - a, 3)).copy()
-            r = self._scene.run(origins, d[a:b], output=1)
+            dd = d[a:b] if Rt is None else _rotate(d[a:b], Rt)
+            r = self._scene.run(self._origins[: b - a], dd, output=1)
             face[a:b] = r["primID"]
             t[a:b] = r["tfar"]
             if barycentrics:
@@ -121,9 +146,13 @@ class Open3dCaster(Caster):
         self._scene.add_triangles(o3d.core.Tensor(vertices32),
                                   o3d.core.Tensor(faces32.astype(np.uint32)))
 
-    def cast(self, origin, directions, barycentrics=False):
+    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None):
         d = np.asarray(directions, dtype=np.float32)
-        bad = ~np.all(np.isfinite(d), axis=1)
+        if rotation is not None:
+            d = d @ np.asarray(rotation, dtype=np.float32).T
+        bad = np.zeros(len(d), bool)
+        if check_finite and not np.isfinite(d).all():
+            bad = ~np.isfinite(d).all(axis=1)
         rays = np.empty((len(d), 6), np.float32)
         rays[:, :3] = self._local_origin(origin)
         rays[:, 3:] = np.where(bad[:, None], np.float32([0, 0, 1]), d)

@@ -24,11 +24,35 @@ class RasterMaps:
     depth: np.ndarray
 
 
+def camera_rays32(camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per camera, cached: float32 unit directions (H*W, 3) with unrecoverable pixels replaced
+    by +z, their z components (H*W,), and the (H*W,) bool mask of valid pixels."""
+    hit = _RAYS32.get(camera)
+    if hit is None:
+        d = camera.ray_directions()
+        valid = np.all(np.isfinite(d), axis=1)
+        d32 = np.where(valid[:, None], d, (0.0, 0.0, 1.0)).astype(np.float32)
+        z32 = np.ascontiguousarray(d32[:, 2])
+        for x in (d32, z32, valid):
+            x.setflags(write=False)
+        if len(_RAYS32) > 4:
+            _RAYS32.clear()
+        hit = _RAYS32[camera] = (d32, z32, valid)
+    return hit
+
+
+_RAYS32: dict = {}
+
+
 def world_rays(camera: Camera, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera centre (3,) and per-pixel world directions (H*W, 3) float32 of unit length."""
-    d_cam = camera.ray_directions()
+    """Camera centre (3,) float64 and per-pixel world directions (H*W, 3) float32, unit length;
+    unrecoverable pixels (outside a fisheye's range) get NaN rows."""
+    d32, _, valid = camera_rays32(camera)
     R = np.asarray(cam_to_world[:3, :3], dtype=np.float32)
-    return np.asarray(cam_to_world[:3, 3], dtype=np.float64), d_cam.astype(np.float32) @ R.T
+    dirs = d32 @ R.T
+    if not valid.all():
+        dirs[~valid] = np.nan
+    return np.asarray(cam_to_world[:3, 3], dtype=np.float64), dirs
 
 
 def rasterize(caster: Caster, camera: Camera, cam_to_world: np.ndarray,
@@ -39,15 +63,15 @@ def rasterize(caster: Caster, camera: Camera, cam_to_world: np.ndarray,
     face_object_ext: (F + 1,) uint16 with ``[0] = 0`` and ``[f + 1]`` = face f's object id, so
     that ``face_object_ext[face_id + 1]`` maps misses to background without a mask.
     """
-    origin, dirs = world_rays(camera, cam_to_world)
-    hits = caster.cast(origin, dirs)
-    h, w = camera.height, camera.width
+    d32, z32, valid = camera_rays32(camera)
+    hits = caster.cast(np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32,
+                       check_finite=False, rotation=cam_to_world[:3, :3])
     face = hits.face_id
-    zc = camera.ray_directions()[:, 2].astype(np.float32)
-    with np.errstate(invalid="ignore"):
-        depth = hits.t * zc
-    valid = (face >= 0) & (depth >= near_m) & (depth <= far_m)
-    depth = np.where(valid, depth, np.float32(0.0)).astype(np.float32)
+    if not valid.all():
+        face[~valid] = -1
+    h, w = camera.height, camera.width
+    depth = hits.t * z32  # inf on misses
+    depth[(depth < near_m) | (depth > far_m)] = 0.0
     inst = face_object_ext[face + 1]
     return RasterMaps(face.reshape(h, w), inst.reshape(h, w), depth.reshape(h, w))
 

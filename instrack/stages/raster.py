@@ -54,6 +54,12 @@ class RasterConfig:
     """depth beyond this is invalid (metres)"""
     png_level: int = 1
     """zlib level of the uint16 PNGs (1 = fastest; measured in benchmarks/raster.py)"""
+    depth_png_filter: Literal["none", "sub", "up", "fast", "all"] = "sub"
+    """PNG row filter of depth maps (sub: half the time of libpng's adaptive default, smaller)"""
+    inst_png_filter: Literal["none", "sub", "up", "fast", "all"] = "up"
+    """PNG row filter of instance maps"""
+    inst_png_rle: bool = True
+    """zlib RLE strategy for instance maps (large flat regions: faster and 2x smaller)"""
     zlib_level: int = 1
     """zlib level of the pixel-to-face files"""
     write_pix2face: bool = True
@@ -85,10 +91,22 @@ def read_p2f(path: Path) -> np.ndarray:
     return decode_p2f(Path(path).read_bytes())
 
 
-def encode_png16(img: np.ndarray, level: int = 1) -> bytes:
+_PNG_FILTERS = {"none": "IMWRITE_PNG_FILTER_NONE", "sub": "IMWRITE_PNG_FILTER_SUB",
+                "up": "IMWRITE_PNG_FILTER_UP", "fast": "IMWRITE_PNG_FAST_FILTERS",
+                "all": "IMWRITE_PNG_ALL_FILTERS"}
+
+
+def encode_png16(img: np.ndarray, level: int = 1, row_filter: str | None = None,
+                 rle: bool = False) -> bytes:
+    """PNG bytes of a uint16 (or uint8) image; ``row_filter`` None = libpng's adaptive default."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    if row_filter is not None:
+        params += [cv2.IMWRITE_PNG_FILTER, getattr(cv2, _PNG_FILTERS[row_filter])]
+    if rle:
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    ok, buf = cv2.imencode(".png", img, params)
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
@@ -128,8 +146,7 @@ def visibility(maps: RasterMaps, faces: np.ndarray, vertex_object: np.ndarray,
     vseen = np.zeros(len(vertex_object), bool)
     vseen[faces[seen_faces].ravel()] = True
     seen_per_obj = np.bincount(vertex_object[vseen], minlength=len(vertex_counts))
-    slices = ndimage.find_objects(inst.astype(np.int32) if inst.dtype != np.int32 else inst,
-                                  max_label=int(ids.max()))
+    slices = ndimage.find_objects(inst, max_label=int(ids.max()))
     out = []
     for oid in ids.tolist():
         sy, sx = slices[oid - 1]
@@ -200,14 +217,19 @@ class SceneRasterizer:
         self.records = []
         self.hit_share = []
 
-    def _write(self, fid, maps, rgb):
+    def _finish(self, fid, maps, rgb, rec):
+        """Writer thread: per-object visibility into the record, then encode and write."""
         import cv2
 
+        rec["visibility"] = visibility(maps, self.faces, self.anno.vertex_object,
+                                       self.vertex_counts)
         cfg, m = self.cfg, self.out_dir / "maps"
         if cfg.write_pix2face:
             (m / f"{fid}.p2f.zlib").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
-        (m / f"{fid}.inst.png").write_bytes(encode_png16(maps.instance, cfg.png_level))
-        (m / f"{fid}.depth.png").write_bytes(encode_png16(depth_to_mm(maps.depth), cfg.png_level))
+        (m / f"{fid}.inst.png").write_bytes(
+            encode_png16(maps.instance, cfg.png_level, cfg.inst_png_filter, cfg.inst_png_rle))
+        (m / f"{fid}.depth.png").write_bytes(
+            encode_png16(depth_to_mm(maps.depth), cfg.png_level, cfg.depth_png_filter))
         if rgb is not None:
             ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
             (self.out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
@@ -228,18 +250,19 @@ class SceneRasterizer:
         return transform_rgb(src, f.camera, cam, self.cfg.undistort), f"rgb/{f.frame_id}.jpg"
 
     def process(self, f) -> dict:
+        """Rasterize frame ``f``; its record's ``visibility`` is filled in by the writer (read
+        the records after :meth:`close`)."""
         cfg = self.cfg
         cam = output_camera(f.camera, cfg)
         maps = rasterize(self.caster, cam, f.cam_to_world, self.lookup, cfg.near_m, cfg.far_m)
-        vis = visibility(maps, self.faces, self.anno.vertex_object, self.vertex_counts)
         rgb, rgb_path = self._rgb(f, cam)
-        while self._pending:  # at most one frame being written behind the cast
-            self._pending.pop(0).result()
-        self._pending.append(self._pool.submit(self._write, f.frame_id, maps, rgb))
-        self.hit_share.append(float(np.mean(maps.face_id >= 0)))
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
-               "visibility": vis}
+               "visibility": None}
+        while self._pending:  # at most one frame being written behind the cast
+            self._pending.pop(0).result()
+        self._pending.append(self._pool.submit(self._finish, f.frame_id, maps, rgb, rec))
+        self.hit_share.append(float(np.count_nonzero(maps.face_id >= 0)) / maps.face_id.size)
         self.records.append(rec)
         return rec
 
