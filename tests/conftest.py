@@ -21,3 +21,14 @@ def tiny_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("scannetpp")
     summaries = synthesize(root, n_scenes=3, seed=7, cfg=TINY)
     return root, summaries
+
+
+@pytest.fixture(scope="session")
+def pipeline_out(tiny_root, tmp_path_factory):
+    """The default pipeline's per-scene stages run once over the tiny root (seed 0)."""
+    from instrack.cli import main
+
+    root, _ = tiny_root
+    out = tmp_path_factory.mktemp("pipeline")
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet"]) == 0
+    return out

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from ..runner import StageDef
-from . import raster, subsample
+from . import prompts, raster, subsample
 
 STAGES: dict[str, StageDef] = {
     "subsample": StageDef("subsample", subsample.SubsampleConfig, (), subsample.run,
                           subsample.inputs),
     "raster": StageDef("raster", raster.RasterConfig, ("subsample",), raster.run, raster.inputs),
+    "prompts": StageDef("prompts", prompts.PromptsConfig, ("raster",), prompts.run,
+                        prompts.inputs),
 }
 
 

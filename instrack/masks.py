@@ -1,0 +1,123 @@
+"""Binary masks: COCO RLE (pycocotools-compatible), tight boxes, interior points.
+
+RLE: column-major run lengths starting with a 0-run, compressed to pycocotools' string form;
+``{"size": [H, W], "counts": str}``. Boxes are tight inclusive ``xyxy`` pixel indices. Points
+are pixel-centre floats ``(x + 0.5, y + 0.5)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def encode_rle(mask: np.ndarray) -> dict:
+    """(H, W) bool -> COCO RLE with ``counts`` as a UTF-8 string."""
+    from pycocotools import mask as mask_utils
+
+    rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
+    return {"size": [int(rle["size"][0]), int(rle["size"][1])],
+            "counts": rle["counts"].decode("utf-8")}
+
+
+def decode_rle(rle: dict) -> np.ndarray:
+    """COCO RLE (string or bytes counts) -> (H, W) bool. Malformed input raises ValueError."""
+    from pycocotools import mask as mask_utils
+
+    try:
+        size = [int(rle["size"][0]), int(rle["size"][1])]
+        counts = rle["counts"]
+    except (KeyError, TypeError, IndexError, ValueError) as exc:
+        raise ValueError(f"not a COCO RLE: {exc!r}")
+    if isinstance(counts, list):
+        counts = mask_utils.frPyObjects({"size": size, "counts": counts}, *size)["counts"]
+    if isinstance(counts, str):
+        counts = counts.encode("utf-8")
+    if not isinstance(counts, bytes):
+        raise ValueError("RLE counts must be a string, bytes or a list of ints")
+    _check_total(counts, size)  # pycocotools does not validate; runs must sum to H * W
+    return mask_utils.decode({"size": size, "counts": counts}).astype(bool)
+
+
+def _check_total(counts: bytes, size) -> None:
+    """Decode the compressed counts (LEB128-like, 5 bits a char, delta from two back) and
+    check the runs sum to H * W."""
+    runs, p, m = [], 0, 0
+    s = counts
+    while p < len(s):
+        x, k, more = 0, 0, True
+        while more:
+            if p >= len(s):
+                raise ValueError("RLE counts string ends inside a number")
+            c = s[p] - 48
+            if c < 0 or c > 63:
+                raise ValueError("RLE counts string has an invalid character")
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if m > 2:
+            x += runs[m - 2]
+        runs.append(x)
+        m += 1
+    if any(r < 0 for r in runs) or sum(runs) != size[0] * size[1]:
+        raise ValueError(f"RLE runs add up to {sum(runs)}, expected {size[0] * size[1]}")
+
+
+def tight_box(mask: np.ndarray) -> list[int]:
+    """Inclusive ``[x0, y0, x1, y1]`` of the True pixels (every component)."""
+    ys = np.flatnonzero(mask.any(axis=1))
+    xs = np.flatnonzero(mask.any(axis=0))
+    if ys.size == 0:
+        raise ValueError("empty mask has no box")
+    return [int(xs[0]), int(ys[0]), int(xs[-1]), int(ys[-1])]
+
+
+def centre_point(mask: np.ndarray) -> list[float]:
+    """The deepest interior pixel (distance-transform maximum, the image border counting as
+    outside; first in row-major order on ties), as a pixel-centre ``[x, y]``."""
+    import cv2
+
+    padded = np.pad(mask.astype(np.uint8), 1)
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    i = int(np.argmax(dist))
+    y, x = divmod(i, mask.shape[1])
+    return [x + 0.5, y + 0.5]
+
+
+def erode(mask: np.ndarray, px: int) -> np.ndarray:
+    """Erode by ``px`` pixels (3x3 cross kernel, ``px`` iterations; the border is outside)."""
+    import cv2
+
+    if px <= 0:
+        return mask.copy()
+    k = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    padded = np.pad(mask.astype(np.uint8), px)
+    out = cv2.erode(padded, k, iterations=px)[px:-px, px:-px]
+    return out.astype(bool)
+
+
+def sample_points(mask: np.ndarray, n: int, rng: np.random.Generator) -> list[list[float]]:
+    """n distinct pixels drawn uniformly from ``mask`` as pixel-centre ``[x, y]`` floats."""
+    idx = np.flatnonzero(mask.ravel())
+    if idx.size < n:
+        raise ValueError(f"mask has {idx.size} pixels, need {n}")
+    pick = np.sort(rng.choice(idx, size=n, replace=False))
+    ys, xs = np.divmod(pick, mask.shape[1])
+    return [[float(x) + 0.5, float(y) + 0.5] for x, y in zip(xs, ys)]
+
+
+def components(mask: np.ndarray) -> int:
+    """Number of 8-connected components."""
+    import cv2
+
+    n, _ = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    return int(n - 1)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two boolean masks; 1.0 when both are empty."""
+    inter = np.count_nonzero(a & b)
+    union = np.count_nonzero(a | b)
+    return 1.0 if union == 0 else inter / union

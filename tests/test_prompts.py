@@ -1,0 +1,141 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+from pycocotools import mask as mask_utils
+
+from instrack import masks
+from instrack.cli import main
+from instrack.stages.prompts import PromptsConfig, build_prompts, make_clips
+from instrack.stages.raster import read_png16
+
+
+def _scene_dirs(out):
+    return sorted(p for p in (out / "scenes").iterdir() if p.is_dir())
+
+
+def test_prompt_properties(pipeline_out):
+    n_prompts = 0
+    for sd in _scene_dirs(pipeline_out):
+        rec = json.loads((sd / "prompts" / "prompts.json").read_text())
+        frames = json.loads((sd / "raster" / "frames.json").read_text())["frames"]
+        fidx = {f["frame_id"]: k for k, f in enumerate(frames)}
+        assert len(rec["chosen"]) <= 20
+        # every chosen object is visible in >= 5 kept frames
+        for oid in rec["chosen"]:
+            n = sum(any(v["object_id"] == oid and v["pixels"] >= max(1, 0.001 * f["camera"]["width"] * f["camera"]["height"])
+                        for v in f["visibility"]) for f in frames)
+            assert n >= 5
+        for p in rec["prompts"]:
+            n_prompts += 1
+            oid = p["object_ids"][0]
+            assert oid in rec["chosen"]
+            clip = rec["clips"][p["clip"]]
+            assert clip["frame_ids"][p["ref_frame"]] == p["ref_frame_id"]
+            inst = read_png16(sd / "raster" / "maps" / f"{p['ref_frame_id']}.inst.png")
+            gt = inst == oid
+            if p["type"] == "mask":
+                rle = dict(p["mask"], counts=p["mask"]["counts"].encode())
+                dec = mask_utils.decode(rle).astype(bool)  # pycocotools itself
+                assert np.array_equal(dec, gt)
+            elif p["type"] == "box":
+                ys, xs = np.nonzero(gt)
+                assert p["box"] == [xs.min(), ys.min(), xs.max(), ys.max()]
+            else:
+                pts = p["points"]
+                assert len(pts) == 5 and len({tuple(q) for q in pts}) == 5
+                for x, y in pts + [p["centre_point"]]:
+                    assert x % 1 == 0.5 and y % 1 == 0.5
+                    assert gt[int(y), int(x)]
+                if not p["erosion_fallback"]:
+                    er = masks.erode(gt, 2)
+                    assert all(er[int(y), int(x)] for x, y in pts)
+            # the object is visible in at least min(5, clip length) frames of its clip
+            px = clip["objects"][str(oid)]
+            assert sum(v >= 1 for v in px) >= min(5, len(clip["frame_ids"]))
+            assert all(k in fidx for k in clip["frame_ids"])
+    assert n_prompts > 30
+
+
+def test_clips_cover_every_frame():
+    assert make_clips(50, 24, 24) == [(0, 24), (24, 48), (26, 50)]
+    assert make_clips(10, 24, 24) == [(0, 10)]
+    assert make_clips(30, 24, 12) == [(0, 24), (6, 30)]
+    assert make_clips(0, 24, 24) == []
+
+
+def test_prompts_identical_across_worker_counts(tiny_root, pipeline_out, tmp_path):
+    root, _ = tiny_root
+    assert main(["run", "--scannetpp", str(root), "--out", str(tmp_path), "--quiet",
+                 "--workers", "2"]) == 0
+    for sd in _scene_dirs(pipeline_out):
+        a = (sd / "prompts" / "prompts.json").read_bytes()
+        b = (tmp_path / "scenes" / sd.name / "prompts" / "prompts.json").read_bytes()
+        assert a == b
+
+
+def test_seed_changes_prompts_but_not_frames(tiny_root, pipeline_out, tmp_path):
+    root, _ = tiny_root
+    out = tmp_path / "o"
+    shutil.copytree(pipeline_out, out)
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--seed", "5"]) == 0
+    changed = 0
+    for sd in _scene_dirs(pipeline_out):
+        assert (sd / "raster" / "frames.json").read_bytes() == \
+            (out / "scenes" / sd.name / "raster" / "frames.json").read_bytes()
+        changed += (sd / "prompts" / "prompts.json").read_bytes() != \
+            (out / "scenes" / sd.name / "prompts" / "prompts.json").read_bytes()
+    assert changed >= 2
+
+
+def _toy_doc(n_frames, objects, width=20, height=10):
+    """A frames document with given per-frame visible pixel counts {oid: [px per frame]}."""
+    frames = []
+    for k in range(n_frames):
+        vis = [{"object_id": o, "pixels": px[k], "bbox": [0, 0, 1, 1], "touches_border": True,
+                "vertex_fraction": 0.5} for o, px in objects.items() if px[k] > 0]
+        frames.append({"frame_id": f"frame_{k:06d}", "position": k, "visibility": vis,
+                       "camera": {"model": "PINHOLE", "width": width, "height": height,
+                                  "params": [10, 10, 10, 5]}, "cam_to_world": np.eye(4).tolist(),
+                       "rgb": ""})
+    return {"frames": frames, "objects": [{"object_id": o, "label": f"l{o}", "vertices": 9}
+                                          for o in objects]}
+
+
+def test_edge_cases_split_thin_border_tiny():
+    from instrack.seeds import derive_rng
+
+    # object 1: split in two by an occluder; 2: one pixel thick (thinner than the erosion);
+    # 3: touches the border; 4: only 3 pixels
+    inst = np.zeros((20, 30), np.uint16)
+    inst[2:9, 1:8] = 1
+    inst[2:9, 15:22] = 1
+    inst[12, 2:15] = 2
+    inst[0:8, 24:30] = 3
+    inst[15, 17:20] = 4
+    objs = {1: [98] * 6, 2: [13] * 6, 3: [48] * 6, 4: [3] * 6}
+    doc = _toy_doc(6, objs, 30, 20)
+    cfg = PromptsConfig(min_visible_share=0.001, clip_frames=6)  # 1 px suffices to be visible
+    rec = build_prompts("s", doc, lambda k: inst, cfg, lambda *k: derive_rng(0, *k))
+    by = {(p["object_ids"][0], p["type"]): p for p in rec["prompts"]}
+    assert by[(1, "box")]["box"] == [1, 2, 21, 8] and by[(1, "box")]["components"] == 2
+    assert by[(2, "point")]["erosion_fallback"] is True
+    assert all(inst[int(y), int(x)] == 2 for x, y in by[(2, "point")]["points"])
+    assert by[(3, "mask")]["touches_border"] is True and by[(1, "mask")]["touches_border"] is False
+    assert (4, "point") not in by and rec["stats"]["skipped_too_small"] == 1
+    assert rec["stats"]["erosion_fallbacks"] == 1
+
+
+def test_max_objects_and_exclusions():
+    from instrack.seeds import derive_rng
+
+    objs = {o: [50] * 6 for o in range(1, 31)}
+    doc = _toy_doc(6, objs)
+    cfg = PromptsConfig(min_visible_share=0.01, exclude_labels=("L7",))
+    inst = np.zeros((10, 20), np.uint16)
+    rec = build_prompts("s", doc, lambda k: inst, cfg, lambda *k: derive_rng(3, *k))
+    assert len(rec["chosen"]) == 20 and 7 not in rec["candidates"]
+    again = build_prompts("s", doc, lambda k: inst, cfg, lambda *k: derive_rng(3, *k))
+    assert again["chosen"] == rec["chosen"]
