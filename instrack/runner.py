@@ -267,25 +267,52 @@ class SerialExecutor(Executor):
 
 
 class LocalPoolExecutor(Executor):
-    """A local process pool (spawned workers: no state inherited from the parent)."""
+    """A local process pool (spawned workers: no state inherited from the parent).
+
+    When a worker dies (killed, out of memory) the pool breaks and every unit still running
+    or queued fails with it; those units are retried once on a fresh pool, and a unit that
+    breaks the pool again is reported failed.
+    """
 
     name = "local"
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, retries: int = 1):
+        self.workers, self.retries = workers, retries
+        self._pool = self._new_pool()
+
+    def _new_pool(self):
         import multiprocessing as mp
 
-        self.workers = workers
-        self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
 
     def map(self, tasks):
-        futures = {self._pool.submit(_run_unit_task, t): t for t in tasks}
-        for fut in as_completed(futures):
-            stage, _run, scene_id, _ = futures[fut]
-            try:
-                yield fut.result()
-            except Exception as exc:  # a worker died (killed, out of memory)
-                yield UnitResult(stage.name, scene_id, "failed",
-                                 f"scene {scene_id}: worker died ({type(exc).__name__}: {exc})")
+        from concurrent.futures.process import BrokenProcessPool
+
+        todo, attempt = list(tasks), 0
+        while todo:
+            futures = {self._pool.submit(_run_unit_task, t): t for t in todo}
+            broken = []
+            for fut in as_completed(futures):
+                stage, _run, scene_id, _ = futures[fut]
+                try:
+                    yield fut.result()
+                except BrokenProcessPool:
+                    broken.append(futures[fut])
+                except Exception as exc:
+                    yield UnitResult(stage.name, scene_id, "failed",
+                                     f"scene {scene_id}: {type(exc).__name__}: {exc}")
+            if not broken:
+                return
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+            attempt += 1
+            if attempt > self.retries:
+                for stage, _run, scene_id, _ in broken:
+                    yield UnitResult(stage.name, scene_id, "failed",
+                                     f"scene {scene_id}: worker died {attempt} times")
+                return
+            log.warning("a worker died; retrying %d unit(s) on a fresh pool", len(broken))
+            todo = sorted(broken, key=lambda t: t[2])
 
     def close(self):
         self._pool.shutdown(wait=True, cancel_futures=True)

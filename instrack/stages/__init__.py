@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..runner import StageDef
-from . import prompts, raster, subsample
+from . import prompts, raster, subsample, text
 
 STAGES: dict[str, StageDef] = {
     "subsample": StageDef("subsample", subsample.SubsampleConfig, (), subsample.run,
@@ -11,6 +11,7 @@ STAGES: dict[str, StageDef] = {
     "raster": StageDef("raster", raster.RasterConfig, ("subsample",), raster.run, raster.inputs),
     "prompts": StageDef("prompts", prompts.PromptsConfig, ("raster",), prompts.run,
                         prompts.inputs),
+    "text": StageDef("text", text.TextConfig, ("raster", "prompts"), text.run, text.inputs),
 }
 
 

@@ -1,0 +1,184 @@
+"""Stage 4: text prompts joined from L3DD and SURPRISE3D onto the scene's clips.
+
+A text prompt targets one or more objects (their union is the ground truth) and is attached
+to the clip that fits it best:
+
+* L3DD: the clip whose kept frames' source positions overlap the record's ``frames_used`` span
+  most (positions in the iPhone frame list), among clips where the target is visible; ties go
+  to the clip where the target is most visible, then the earlier clip. A record whose span
+  overlaps no qualifying clip goes to the clip where the target is most visible
+  (``frames_used_overlap`` = 0 says so).
+* SURPRISE3D: the clip where the target is most visible (sum of its visible pixels).
+
+A clip qualifies when the target (union) is visible, with at least ``min_visible_share`` of the
+image, in at least ``min(min_frames, clip length)`` of its frames. Each prompt carries an
+oracle reference frame (the frame of the clip where the target is most visible), used by
+weight-free reference models for text rows.
+
+Rejects, counted per reason: ``object id not in segments_anno``, ``target never visible in a
+kept frame``, ``no clip with enough visibility`` (here), and ``scene not in the run`` and
+``malformed record`` (in the split-level report, which sees every record).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..textsources import SOURCES, TextRecord, read_sources
+
+TEXT_FILE = "text.json"
+REASONS = ("scene not in the run", "object id not in segments_anno",
+           "target never visible in a kept frame", "no clip with enough visibility",
+           "malformed record")
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """Text prompt sources and join settings."""
+
+    l3dd: tuple = ()
+    """L3DD json files (absolute paths)"""
+    surprise3d: tuple = ()
+    """SURPRISE3D json files (absolute paths)"""
+    min_visible_share: float = 0.001
+    """the target is visible in a frame with at least this share of the image's pixels"""
+    min_frames: int = 5
+    """frames of a clip the target must be visible in (capped at the clip's length)"""
+
+
+def _pixels_by_frame(clip: dict, targets, n: int) -> list[int]:
+    px = [0] * n
+    for t in targets:
+        for k, v in enumerate(clip["objects"].get(str(t), [0] * n)):
+            px[k] += v
+    return px
+
+
+def safe_id(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]", "_", text)
+
+
+def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, frames_doc: dict,
+                 cfg: TextConfig) -> tuple[list[dict], list[dict]]:
+    """The stage's pure core: (text prompts, rejects) for one scene's records."""
+    known = {o["object_id"] for o in frames_doc["objects"]}
+    positions = {f["frame_id"]: f["position"] for f in frames_doc["frames"]}
+    sizes = {f["frame_id"]: f["camera"]["width"] * f["camera"]["height"]
+             for f in frames_doc["frames"]}
+    clips = prompts_doc["clips"]
+    prompts, rejects = [], []
+    for r in records:
+        missing = [t for t in r.targets if t not in known]
+        if missing:
+            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
+                            "reason": "object id not in segments_anno"})
+            continue
+        stats = []  # (clip index, visible frames, total pixels, overlap, px per frame)
+        ever = False
+        for c in clips:
+            n = len(c["frame_ids"])
+            px = _pixels_by_frame(c, r.targets, n)
+            vis = [p >= max(1.0, cfg.min_visible_share * sizes[f])
+                   for p, f in zip(px, c["frame_ids"])]
+            ever |= any(vis)
+            if sum(vis) < min(cfg.min_frames, n):
+                continue
+            overlap = 0
+            if r.frames_used:
+                lo, hi = min(r.frames_used), max(r.frames_used)
+                a, b = positions[c["frame_ids"][0]], positions[c["frame_ids"][-1]]
+                overlap = max(0, min(hi, b) - max(lo, a) + 1)
+            stats.append((c["clip"], sum(vis), sum(px), overlap, px))
+        if not stats:
+            reason = ("no clip with enough visibility" if ever
+                      else "target never visible in a kept frame")
+            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
+                            "reason": reason})
+            continue
+        if r.source == "l3dd":
+            best = max(stats, key=lambda s: (s[3], s[2], -s[0]))
+        else:
+            best = max(stats, key=lambda s: (s[2], -s[0]))
+        clip_i, _, _, overlap, px = best
+        ref = max(range(len(px)), key=lambda k: (px[k], -k))
+        prompts.append({
+            "prompt_id": f"{scene_id}_{clip_i:04d}_{r.source}_{safe_id(r.key)}",
+            "type": "text", "clip": clip_i, "object_ids": list(r.targets),
+            "anchor_ids": [a for a in r.anchors if a in known], "text": r.text,
+            "source": r.source, "category": r.category, "source_key": r.key,
+            "ann_id": r.ann_id, "ref_frame": ref,
+            "ref_frame_id": clips[clip_i]["frame_ids"][ref],
+            "frames_used_overlap": overlap if r.source == "l3dd" else None,
+        })
+    prompts.sort(key=lambda p: p["prompt_id"])
+    return prompts, rejects
+
+
+def inputs(ctx) -> dict:
+    cfg: TextConfig = ctx.config
+    return {f"{src}:{k}": Path(p) for src, files in (("l3dd", cfg.l3dd),
+                                                     ("surprise3d", cfg.surprise3d))
+            for k, p in enumerate(files)}
+
+
+def run(ctx, out_dir: Path) -> dict:
+    from .prompts import read_prompts
+    from .raster import read_frames_doc
+
+    cfg: TextConfig = ctx.config
+    records, _ = read_sources(cfg.l3dd, cfg.surprise3d)
+    mine = [r for r in records if r.scene_id == ctx.scene_id]
+    prompts_doc = read_prompts(ctx.upstream("prompts"))
+    frames_doc = read_frames_doc(ctx.upstream("raster"))
+    prompts, rejects = join_records(ctx.scene_id, mine, prompts_doc, frames_doc, cfg)
+    by_reason = {k: sum(r["reason"] == k for r in rejects) for k in REASONS[1:4]}
+    report = {"read": len(mine), "joined": len(prompts), "rejected": by_reason,
+              "by_source": {s: sum(p["source"] == s for p in prompts) for s in SOURCES}}
+    doc = {"scene_id": ctx.scene_id, "prompts": prompts, "rejects": rejects, "report": report,
+           "licenses": {s: SOURCES[s]["license"] for s in SOURCES
+                        if any(r.source == s for r in mine)}}
+    (out_dir / TEXT_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
+    return {"text_prompts": len(prompts), "text_read": len(mine),
+            "text_rejected": len(rejects)}
+
+
+def read_text(unit_dir: Path) -> dict:
+    return json.loads((Path(unit_dir) / TEXT_FILE).read_text())
+
+
+def split_report(cfg: TextConfig, split_scenes: dict, text_docs: dict) -> dict:
+    """Join report per split: records read, joined, rejected by reason.
+
+    split_scenes: {split: [scene ids]} of the run; text_docs: {scene id: text.json} of the
+    scenes whose text unit completed. Records of scenes outside the run count once, under
+    ``"(not in the run)"``; malformed records (which may name no scene) likewise."""
+    records, parse_rejects = read_sources(cfg.l3dd, cfg.surprise3d)
+    owner = {s: sp for sp, ids in split_scenes.items() for s in ids}
+    empty = lambda: {"read": 0, "joined": 0, "rejected": {k: 0 for k in REASONS},  # noqa: E731
+                     "by_source": {s: 0 for s in SOURCES}}
+    out = {sp: empty() for sp in split_scenes}
+    out["(not in the run)"] = empty()
+    for r in records:
+        sp = owner.get(r.scene_id)
+        rep = out[sp if sp is not None else "(not in the run)"]
+        rep["read"] += 1
+        if sp is None or r.scene_id not in text_docs:
+            rep["rejected"]["scene not in the run"] += 1
+    for rj in parse_rejects:
+        rep = out[owner.get(rj.scene_id, "(not in the run)")]
+        rep["read"] += 1
+        rep["rejected"]["malformed record"] += 1
+    for sid, doc in text_docs.items():
+        sp = owner.get(sid)
+        if sp is None:
+            continue
+        rep = out[sp]
+        rep["joined"] += doc["report"]["joined"]
+        for p in doc["prompts"]:
+            rep["by_source"][p["source"]] += 1
+        for k, v in doc["report"]["rejected"].items():
+            rep["rejected"][k] += v
+    return out
