@@ -107,8 +107,32 @@ def build_parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=f"run the {name} stage alone")
         add_run_options(sp, stage=name)
         sp.set_defaults(func=cmd_run, only_stage=name)
+    v = sub.add_parser("verify", help="check every shard's size and sha256 against the manifest")
+    v.add_argument("--dataset", type=Path, required=True, help="output root of a run")
+    v.add_argument("--split", action="append", default=None,
+                   help="split(s) to check (default: every manifest under shards/)")
+    v.set_defaults(func=cmd_verify)
     _add_extra_commands(sub)
     return ap
+
+
+def cmd_verify(a) -> int:
+    from .errors import DataError
+    from .shards import verify_split
+
+    splits = a.split or sorted(p.stem for p in (a.dataset / "shards").glob("*.json"))
+    bad = 0
+    for sp in splits:
+        try:
+            problems = verify_split(a.dataset, sp)
+        except DataError as exc:
+            problems = [str(exc)]
+        for p in problems:
+            print(f"{sp}: {p}", file=sys.stderr)
+        bad += bool(problems)
+        if not problems:
+            print(f"{sp}: ok")
+    return 1 if bad or not splits else 0
 
 
 def _add_extra_commands(sub) -> None:
@@ -191,8 +215,12 @@ def configure(a):
     cfgs = dict(pl.configs)
     from .stages import STAGES
 
+    from .final import FINAL_STEPS
+
     for name in STAGES:
         cfgs.setdefault(name, STAGES[name].config_cls())
+    for name, (cls, _) in FINAL_STEPS.items():
+        cfgs.setdefault(name, cls())
     if a.image_scale and not a.max_side:
         raise SystemExit("--image-scale needs the source size: use --max-side for now")
     cfgs["subsample"] = override(cfgs["subsample"], mode=a.mode, target_keep=a.target_keep)

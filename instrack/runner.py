@@ -57,7 +57,12 @@ def sha256_file(path: Path) -> str:
 
 
 def config_hash(config) -> str:
+    """Hash of a config's fields, less those named in its ``hash_exclude`` (file paths, whose
+    contents count through the input checksums instead, so outputs do not depend on where
+    the inputs happen to live)."""
     d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
+    for k in getattr(config, "hash_exclude", ()):
+        d.pop(k, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

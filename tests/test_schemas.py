@@ -17,7 +17,8 @@ def test_schemas_are_valid_2020_12(path):
                                        ("frames", "raster/frames.json"),
                                        ("prompts", "prompts/prompts.json"),
                                        ("marker", "raster/_SUCCESS.json"),
-                                       ("marker", "prompts/_SUCCESS.json")])
+                                       ("marker", "prompts/_SUCCESS.json"),
+                                       ("text", "text/text.json")])
 def test_stage_records_validate(pipeline_out, name, rel):
     files = sorted(pipeline_out.glob(f"scenes/*/{rel}"))
     assert len(files) == 3

@@ -26,6 +26,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from ..textsources import SOURCES, TextRecord, read_sources
 
@@ -39,6 +40,7 @@ REASONS = ("scene not in the run", "object id not in segments_anno",
 class TextConfig:
     """Text prompt sources and join settings."""
 
+    hash_exclude: ClassVar[tuple] = ("l3dd", "surprise3d")  # their contents are inputs
     l3dd: tuple = ()
     """L3DD json files (absolute paths)"""
     surprise3d: tuple = ()

@@ -1,0 +1,229 @@
+"""Loading InsTrack shards for training: samples, one item per prompt, sharding over workers.
+
+::
+
+    from instrack.data import InsTrack
+    ds = InsTrack("out/instrack", "nvs_sem_train", shuffle=True, seed=0)
+    for item in ds.prompts(epoch=0):      # one item per prompt
+        item.prompt, item.rgb[i], item.gt_masks[i], item.depth_m[i]
+
+``TorchPrompts`` wraps it as a ``torch.utils.data.IterableDataset`` that splits the work over
+DataLoader workers and distributed ranks (each prompt exactly once per epoch). Reading never
+trusts a tar (see :func:`instrack.shards.iter_tar_samples`) and unpickles nothing.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataError
+from .masks import decode_rle
+from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard_paths,
+                     verify_split)
+
+
+@dataclass
+class Sample:
+    """One clip. ``meta`` is the sample's json; frames decode on first access.
+
+    rgb: list of (H, W, 3) uint8; depth_m: list of (H, W) float32 metres (0 = invalid);
+    instance: list of (H, W) uint16 object ids (0 = background); pix2face: list of (H, W)
+    int32 (-1 = none) or None when the shards have no p2f members.
+    """
+
+    key: str
+    meta: dict
+    members: dict
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.meta["frames"])
+
+    def _member(self, i: int, suffix: str) -> bytes:
+        name = f"f{i:03d}.{suffix}"
+        if name not in self.members:
+            raise DataError(f"sample {self.key} has no member {name}")
+        return self.members[name]
+
+    @cached_property
+    def rgb(self) -> list:
+        return [decode_jpg(self._member(i, "jpg")) for i in range(self.n_frames)]
+
+    @cached_property
+    def depth_m(self) -> list:
+        return [decode_png(self._member(i, "depth.png")).astype(np.float32) / 1000.0
+                for i in range(self.n_frames)]
+
+    @cached_property
+    def instance(self) -> list:
+        return [decode_png(self._member(i, "inst.png")) for i in range(self.n_frames)]
+
+    @cached_property
+    def pix2face(self):
+        if f"f{0:03d}.p2f.npy" not in self.members:
+            return None
+        return [decode_npy(self._member(i, "p2f.npy")) for i in range(self.n_frames)]
+
+    def gt_masks(self, object_ids) -> list:
+        """Per frame, the (H, W) bool union of ``inst == id`` over ``object_ids``."""
+        ids = np.asarray(list(object_ids), dtype=np.uint16)
+        return [np.isin(m, ids) for m in self.instance]
+
+
+@dataclass
+class PromptItem:
+    """One training item: a prompt of a clip and its ground truth in every frame."""
+
+    sample: Sample
+    prompt: dict
+
+    @property
+    def rgb(self) -> list:
+        return self.sample.rgb
+
+    @property
+    def depth_m(self) -> list:
+        return self.sample.depth_m
+
+    @cached_property
+    def gt_masks(self) -> list:
+        return self.sample.gt_masks(self.prompt["object_ids"])
+
+    def mask_prompt(self) -> np.ndarray | None:
+        m = self.prompt.get("mask")
+        return None if m is None else decode_rle(m)
+
+
+class InsTrack:
+    """A split of an InsTrack output directory.
+
+    rank / world_size: this consumer's place among all consumers (distributed ranks x
+    DataLoader workers). With at least as many shards as consumers, whole shards are dealt
+    round-robin; otherwise every consumer reads every shard and keeps every n-th sample.
+    Either way each sample, and so each prompt, goes to exactly one consumer.
+    """
+
+    def __init__(self, root, split: str, shuffle: bool = False, seed: int = 0,
+                 rank: int = 0, world_size: int = 1, types: tuple | None = None):
+        self.root, self.split = Path(root), split
+        self.shards = shard_paths(self.root, split)
+        self.shuffle, self.seed = shuffle, seed
+        self.rank, self.world_size = rank, world_size
+        self.types = types
+
+    def __len__(self) -> int:
+        return sum(s["nsamples"] for _, s in self.shards)
+
+    def verify(self) -> None:
+        """Raise DataError if any shard's size or sha256 differs from the manifest."""
+        problems = verify_split(self.root, self.split)
+        if problems:
+            raise DataError("; ".join(problems))
+
+    def _plan(self, epoch: int, rank: int, world: int):
+        order = list(range(len(self.shards)))
+        rng = np.random.default_rng([self.seed, epoch])
+        if self.shuffle:
+            rng.shuffle(order)
+        if len(order) >= world:
+            return [self.shards[k][0] for k in order[rank::world]], None
+        return [self.shards[k][0] for k in order], (rank, world)
+
+    def samples(self, epoch: int = 0, rank: int | None = None, world: int | None = None):
+        """Yield this consumer's samples (shuffled within a buffer of each shard when asked)."""
+        rank = self.rank if rank is None else rank
+        world = self.world_size if world is None else world
+        paths, stride = self._plan(epoch, rank, world)
+        rng = np.random.default_rng([self.seed, epoch, rank, 1])
+        index = 0
+        for path in paths:
+            batch = []
+            for key, members in iter_tar_samples(path):
+                take = stride is None or index % stride[1] == stride[0]
+                index += 1
+                if not take:
+                    continue
+                if "json" not in members:
+                    raise DataError(f"sample {key} has no json member", path=path)
+                try:
+                    meta = json.loads(members["json"])
+                except json.JSONDecodeError as exc:
+                    raise DataError(f"sample {key}: json member is not valid ({exc})", path=path)
+                batch.append(Sample(key, meta, members))
+            if self.shuffle:
+                rng.shuffle(batch)
+            yield from batch
+
+    def prompts(self, epoch: int = 0, rank: int | None = None, world: int | None = None):
+        """Yield one :class:`PromptItem` per prompt of this consumer's samples."""
+        for s in self.samples(epoch, rank, world):
+            for p in s.meta["prompts"]:
+                if self.types is None or p["type"] in self.types:
+                    yield PromptItem(s, p)
+
+
+def _torch_dataset_base():
+    try:
+        from torch.utils.data import IterableDataset
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        from .errors import MissingDependency
+
+        raise MissingDependency("TorchPrompts needs torch: pip install 'instrack[torch]'") from exc
+    return IterableDataset
+
+
+def TorchPrompts(root, split: str, shuffle: bool = True, seed: int = 0, rank: int | None = None,
+                 world_size: int | None = None, transform=None, types=None):
+    """A torch ``IterableDataset`` of prompt items (``transform(item)`` -> what to yield;
+    default: a dict of numpy arrays). Ranks come from torch.distributed when initialised
+    unless given; DataLoader workers are detected inside ``__iter__``. Call
+    ``set_epoch(e)`` between epochs to reshuffle."""
+    base = _torch_dataset_base()
+
+    class _TorchPrompts(base):
+        def __init__(self):
+            super().__init__()
+            self.epoch = 0
+
+        def set_epoch(self, epoch: int) -> None:
+            self.epoch = epoch
+
+        def __iter__(self):
+            import torch.distributed as dist
+            from torch.utils.data import get_worker_info
+
+            r, w = rank, world_size
+            if r is None or w is None:
+                if dist.is_available() and dist.is_initialized():
+                    r, w = dist.get_rank(), dist.get_world_size()
+                else:
+                    r, w = 0, 1
+            info = get_worker_info()
+            wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+            ds = InsTrack(root, split, shuffle=shuffle, seed=seed, types=types)
+            fn = transform or default_transform
+            for item in ds.prompts(self.epoch, rank=r * nw + wid, world=w * nw):
+                yield fn(item)
+
+    return _TorchPrompts()
+
+
+def default_transform(item: PromptItem) -> dict:
+    """numpy arrays: rgb (N, H, W, 3) uint8, depth (N, H, W) float32 m, masks (N, H, W) bool,
+    plus the prompt's id, type and fields."""
+    p = item.prompt
+    out = {"key": item.sample.key, "prompt_id": p["prompt_id"], "type": p["type"],
+           "rgb": np.stack(item.rgb), "depth_m": np.stack(item.depth_m),
+           "gt_masks": np.stack(item.gt_masks), "ref_frame": p["ref_frame"]}
+    if "points" in p:
+        out["points"] = np.asarray(p["points"], np.float32)
+    if "box" in p:
+        out["box"] = np.asarray(p["box"], np.int64)
+    if "text" in p:
+        out["text"] = p["text"]
+    return out

@@ -1,0 +1,214 @@
+"""From complete scene units to shard samples, statistics and the dataset card."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .camera import Camera
+from .runner import RunContext, read_marker
+from .shards import ShardsConfig, write_split
+from .textsources import SOURCES
+
+log = logging.getLogger(__name__)
+
+#: the G2TAM paper's InsTrack figures (shared/docs/text-sources.md)
+PAPER = {"train": {"scenes": 856, "text": 99666, "visual": 77007, "point": 64213, "box": 12794},
+         "val": {"scenes": 50, "text": 3784, "visual": 2018, "point": 1270, "box": 748}}
+
+
+def scene_units(run: RunContext, scene_id: str) -> dict | None:
+    """{stage: unit dir} when the scene's raster, prompts and text units are complete."""
+    dirs = {s: run.unit_dir(s, scene_id) for s in ("subsample", "raster", "prompts", "text")}
+    if any(read_marker(d) is None for d in dirs.values()):
+        return None
+    return dirs
+
+
+def _frame_json(fr: dict) -> dict:
+    cam = Camera.from_json(fr["camera"])
+    return {"frame_id": fr["frame_id"], "position": fr["position"], "width": cam.width,
+            "height": cam.height, "K": cam.K.tolist(),
+            "distortion": {"model": cam.model, "params": cam.distortion.tolist()},
+            "cam_to_world": fr["cam_to_world"]}
+
+
+def _prompt_json(p: dict) -> dict:
+    out = {"prompt_id": p["prompt_id"], "type": p["type"], "object_ids": p["object_ids"],
+           "ref_frame": p["ref_frame"]}
+    if p["type"] == "text":
+        out.update(text=p["text"], source=p["source"], category=p["category"],
+                   anchor_ids=p["anchor_ids"], source_key=p["source_key"])
+    else:
+        out.update(source="instrack", category=p["type"], label=p["label"],
+                   touches_border=p["touches_border"], components=p["components"])
+        for k in ("points", "centre_point", "box", "mask", "erosion_fallback"):
+            if k in p:
+                out[k] = p[k]
+    return out
+
+
+def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
+                  provenance: dict):
+    """Yield ``(key, members)`` per clip of a complete scene."""
+    from .stages.raster import read_p2f
+
+    dirs = scene_units(run, scene_id)
+    frames_doc = json.loads((dirs["raster"] / "frames.json").read_text())
+    prompts_doc = json.loads((dirs["prompts"] / "prompts.json").read_text())
+    text_doc = json.loads((dirs["text"] / "text.json").read_text())
+    labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
+    by_id = {f["frame_id"]: f for f in frames_doc["frames"]}
+    all_prompts = prompts_doc["prompts"] + text_doc["prompts"]
+    root = Path(run.dataset_root)
+    for clip in prompts_doc["clips"]:
+        c = clip["clip"]
+        key = f"{scene_id}_{c:04d}"
+        frames = [by_id[f] for f in clip["frame_ids"]]
+        meta = {
+            "key": key, "scene_id": scene_id, "split": split, "camera": run.camera,
+            "clip": c, "frames": [_frame_json(f) for f in frames],
+            "objects": [{"object_id": int(o), "label": labels.get(int(o), ""),
+                         "visible_px": px} for o, px in clip["objects"].items()],
+            "prompts": [_prompt_json(p) for p in sorted(all_prompts, key=lambda p: p["prompt_id"])
+                        if p["clip"] == c],
+            "provenance": provenance,
+        }
+        members = {"json": json.dumps(meta, sort_keys=True).encode()}
+        for i, f in enumerate(frames):
+            fid = f["frame_id"]
+            rgb = f["rgb"]
+            src = root / rgb[len("source:"):] if rgb.startswith("source:") else dirs["raster"] / rgb
+            members[f"f{i:03d}.jpg"] = src.read_bytes()
+            members[f"f{i:03d}.depth.png"] = (dirs["raster"] / "maps" / f"{fid}.depth.png").read_bytes()
+            members[f"f{i:03d}.inst.png"] = (dirs["raster"] / "maps" / f"{fid}.inst.png").read_bytes()
+            if cfg.with_pix2face:
+                import io
+
+                buf = io.BytesIO()
+                np.save(buf, read_p2f(dirs["raster"] / "maps" / f"{fid}.p2f.zlib"),
+                        allow_pickle=False)
+                members[f"f{i:03d}.p2f.npy"] = buf.getvalue()
+        yield key, members
+
+
+def provenance_for(run: RunContext, scene_ids: list[str]) -> dict:
+    hashes = {}
+    for s in scene_ids:
+        dirs = scene_units(run, s)
+        if dirs:
+            for st, d in dirs.items():
+                hashes[st] = read_marker(d)["config_hash"]
+            break
+    used = [k for k in SOURCES if (k == "l3dd" and run.configs["text"].l3dd) or
+            (k == "surprise3d" and run.configs["text"].surprise3d)]
+    return {"package_version": __version__, "seed": run.seed, "config_hash": hashes,
+            "source_licenses": {k: SOURCES[k]["license"] for k in used},
+            "policies": {"overlap": run.overlap, "face": run.face_policy}}
+
+
+def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary) -> dict:
+    """Write every split's shards; returns per-split statistics (and what was skipped)."""
+    from .stages.text import split_report
+
+    stats = {}
+    text_docs = {}
+    for sp, ids in splits.items():
+        complete = [s for s in sorted(ids) if scene_units(run, s)]
+        for s in complete:
+            text_docs[s] = json.loads((run.unit_dir("text", s) / "text.json").read_text())
+        prov = provenance_for(run, complete)
+
+        def samples():
+            for s in complete:
+                yield from scene_samples(run, s, sp, cfg, prov)
+
+        manifest = write_split(Path(run.out_root), sp, samples(), cfg)
+        st = {"scenes": len(complete), "scenes_listed": len(ids),
+              "skipped": {s: summary.failed_scenes().get(s, "not complete")
+                          for s in ids if s not in complete},
+              "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
+              "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
+              "text": 0}
+        for s in complete:
+            sub = read_marker(run.unit_dir("subsample", s))["stats"]
+            pr = read_marker(run.unit_dir("prompts", s))["stats"]
+            st["frames_in"] += sub["frames_in"]
+            st["frames_kept"] += sub["kept"]
+            st["objects"] += pr["prompted_objects"]
+            st["point"] += pr["point_prompts"]
+            st["box"] += pr["box_prompts"]
+            st["mask"] += pr["mask_prompts"]
+            st["text"] += text_docs[s]["report"]["joined"]
+        stats[sp] = st
+    joins = split_report(run.configs["text"], splits, text_docs)
+    for sp in stats:
+        stats[sp]["join"] = joins[sp]
+    stats["(not in the run)"] = {"join": joins["(not in the run)"]}
+    return stats
+
+
+def paper_key(split: str) -> str | None:
+    return {"nvs_sem_train": "train", "nvs_sem_val": "val", "train": "train",
+            "val": "val"}.get(split)
+
+
+def write_card(run: RunContext, stats: dict, path: Path) -> str:
+    """The dataset card (Markdown): what was built from what, config, licenses, statistics."""
+    lines = ["# InsTrack (regenerated with instrack)", "",
+             f"Built by instrack {__version__} from the ScanNet++-layout root "
+             f"`{run.dataset_root}` ({run.camera} stream), seed {run.seed}.", "",
+             "## Statistics", "",
+             "| split | scenes | frames in | kept | clips | objects | point | box | mask | text |"
+             " paper: scenes / text / point / box |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for sp, st in stats.items():
+        if "scenes" not in st:
+            continue
+        pk = PAPER.get(paper_key(sp) or "", {})
+        ref = (f"{pk['scenes']} / {pk['text']} / {pk['point']} / {pk['box']}" if pk else "-")
+        lines.append(f"| {sp} | {st['scenes']} | {st['frames_in']} | {st['frames_kept']} | "
+                     f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
+                     f"{st['mask']} | {st['text']} | {ref} |")
+    lines += ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 val "
+              "scenes); a synthetic run only shows the pipeline works.", "",
+              "## Text join report", "",
+              "| split | read | joined | " + " | ".join(
+                  ["scene not in the run", "object id not in segments_anno",
+                   "target never visible", "no clip with enough visibility", "malformed"]) + " |",
+              "|---|---|---|---|---|---|---|---|"]
+    for sp, st in stats.items():
+        j = st["join"]
+        r = j["rejected"]
+        lines.append(f"| {sp} | {j['read']} | {j['joined']} | {r['scene not in the run']} | "
+                     f"{r['object id not in segments_anno']} | "
+                     f"{r['target never visible in a kept frame']} | "
+                     f"{r['no clip with enough visibility']} | {r['malformed record']} |")
+    skipped = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()}
+    lines += ["", "## Skipped scenes", ""]
+    lines += [f"- `{s}`: {why}" for s, why in sorted(skipped.items())] or ["none"]
+    lines += ["", "## Configuration", "", "```json",
+              json.dumps({k: _asdict(v) for k, v in sorted(run.configs.items())}, indent=1,
+                         sort_keys=True), "```", "",
+              "## Licenses", "",
+              "- ScanNet++ data: the ScanNet++ Terms of Use apply to everything derived from it."]
+    for k, v in SOURCES.items():
+        lines.append(f"- {v['name']}: {v['license']}")
+    lines += ["", "## Files", "",
+              "- `shards/<split>/instrack-<split>-NNNNNN.tar`: WebDataset shards, one sample per "
+              "clip (`<scene>_<clip>`): `json`, `fNNN.jpg`, `fNNN.depth.png` (uint16 mm), "
+              "`fNNN.inst.png` (uint16 objectId)", "- `shards/<split>.json`: wids manifest "
+              "(url, nsamples, filesize, sha256)", "- `stats.json`: these tables as data", ""]
+    text = "\n".join(lines)
+    path.write_text(text)
+    return text
+
+
+def _asdict(cfg):
+    import dataclasses
+
+    return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg

@@ -1,0 +1,245 @@
+"""WebDataset shards, their manifest, and safe reading.
+
+Layout: ``OUT/shards/<split>/instrack-<split>-%06d.tar`` and the manifest
+``OUT/shards/<split>.json`` (the wids shard-list format: ``{"__kind__":
+"wids-shard-index-v1", "wids_version": 1, "name", "shardlist": [{"url", "nsamples",
+"filesize", "sha256"}]}``, urls relative to the manifest). One sample per clip, key
+``<scene_id>_<clip:04d>`` (no dots); members ``<key>.json`` and per frame i
+``<key>.fNNN.jpg`` (RGB), ``<key>.fNNN.depth.png`` (uint16 mm, 0 invalid), ``<key>.fNNN.inst.png``
+(uint16 objectId, 0 background) and, with ``with_pix2face``, ``<key>.fNNN.p2f.npy`` (int32,
+-1 = none). Members are sorted within a sample, samples by key; mtime, uid, gid, names and mode
+are fixed, so the same inputs give byte-identical tars. Shards roll at ``max_count`` samples or
+``max_bytes``. A split's shards are written into a temporary directory and swapped in; the
+manifest is written last (a split without its manifest is not complete).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import tarfile
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import DataError
+
+MANIFEST_KIND = "wids-shard-index-v1"
+
+
+@dataclass(frozen=True)
+class ShardsConfig:
+    """Shard writing settings."""
+
+    max_count: int = 256
+    """samples per shard at most"""
+    max_bytes: int = 768 * 1024 ** 2
+    """bytes per shard at most (a sample larger than this gets a shard of its own)"""
+    with_pix2face: bool = False
+    """add ``fNNN.p2f.npy`` members (int32 pixel-to-face; large)"""
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+class ShardWriter:
+    """Writes samples (``{member suffix: bytes}``) into rolling, deterministic tar shards."""
+
+    def __init__(self, directory: Path, pattern: str, max_count: int, max_bytes: int):
+        self.dir, self.pattern = Path(directory), pattern
+        self.max_count, self.max_bytes = max_count, max_bytes
+        self.shards: list[dict] = []
+        self._tar = None
+        self._fh = None
+        self._count = 0
+
+    def _open(self):
+        name = self.pattern % len(self.shards)
+        self._path = self.dir / name
+        self._fh = open(self._path, "wb")
+        self._tar = tarfile.open(fileobj=self._fh, mode="w", format=tarfile.USTAR_FORMAT)
+        self._count = 0
+
+    def _close(self):
+        if self._tar is None:
+            return
+        self._tar.close()
+        self._fh.close()
+        data_sha = sha256_path(self._path)
+        self.shards.append({"url": self._path.name, "nsamples": self._count,
+                            "filesize": self._path.stat().st_size, "sha256": data_sha})
+        self._tar = self._fh = None
+
+    def write(self, key: str, members: dict) -> None:
+        if "." in key or "/" in key:
+            raise ValueError(f"sample key {key!r} must not contain '.' or '/'")
+        size = sum(len(v) + 512 for v in members.values())
+        if self._tar is not None and (self._count >= self.max_count or
+                                      self._fh.tell() + size > self.max_bytes):
+            self._close()
+        if self._tar is None:
+            self._open()
+        for suffix in sorted(members):
+            data = members[suffix]
+            ti = tarfile.TarInfo(f"{key}.{suffix}")
+            ti.size, ti.mtime, ti.mode = len(data), 0, 0o644
+            ti.uid = ti.gid = 0
+            ti.uname = ti.gname = ""
+            self._tar.addfile(ti, io.BytesIO(data))
+        self._count += 1
+
+    def close(self) -> list[dict]:
+        self._close()
+        return self.shards
+
+
+def sha256_path(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_split(out_root: Path, split: str, samples, cfg: ShardsConfig) -> dict:
+    """Write ``samples`` (iterable of ``(key, members)``) as the shards of ``split``.
+
+    Returns the manifest. Shards go to a temporary directory first; the old split (if any)
+    loses its manifest, is swapped out, and the new manifest is written last.
+    """
+    base = Path(out_root) / "shards"
+    base.mkdir(parents=True, exist_ok=True)
+    tmp = base / f".{split}.tmp-{uuid.uuid4().hex}"
+    tmp.mkdir()
+    try:
+        w = ShardWriter(tmp, f"instrack-{split}-%06d.tar", cfg.max_count, cfg.max_bytes)
+        for key, members in samples:
+            w.write(key, members)
+        shards = w.close()
+        manifest = {"__kind__": MANIFEST_KIND, "wids_version": 1, "name": f"instrack-{split}",
+                    "instrack_version": __version__,
+                    "shardlist": [dict(s, url=f"{split}/{s['url']}") for s in shards],
+                    "nsamples": sum(s["nsamples"] for s in shards)}
+        final, mpath = base / split, base / f"{split}.json"
+        if mpath.exists():
+            mpath.unlink()
+        if final.exists():
+            trash = base / f".{split}.trash-{uuid.uuid4().hex}"
+            os.replace(final, trash)
+            shutil.rmtree(trash, ignore_errors=True)
+        os.replace(tmp, final)
+        t = mpath.with_name(f".{mpath.name}.tmp")
+        t.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        os.replace(t, mpath)
+        return manifest
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+def read_manifest(out_root: Path, split: str) -> dict:
+    p = Path(out_root) / "shards" / f"{split}.json"
+    if not p.is_file():
+        raise DataError(f"no manifest for split {split!r} (the split is not complete)", path=p)
+    try:
+        m = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"manifest is not valid JSON ({exc})", path=p)
+    if m.get("__kind__") != MANIFEST_KIND or not isinstance(m.get("shardlist"), list):
+        raise DataError("not a wids shard-list manifest", path=p)
+    return m
+
+
+def shard_paths(out_root: Path, split: str) -> list[tuple[Path, dict]]:
+    base = Path(out_root) / "shards"
+    return [(base / s["url"], s) for s in read_manifest(out_root, split)["shardlist"]]
+
+
+def verify_split(out_root: Path, split: str) -> list[str]:
+    """sha256 and size of every shard against the manifest; returns problems (empty = ok)."""
+    problems = []
+    for path, s in shard_paths(out_root, split):
+        if not path.is_file():
+            problems.append(f"{path}: missing")
+            continue
+        if path.stat().st_size != s["filesize"]:
+            problems.append(f"{path}: {path.stat().st_size} bytes, manifest says {s['filesize']}")
+        elif sha256_path(path) != s["sha256"]:
+            problems.append(f"{path}: sha256 differs from the manifest")
+    return problems
+
+
+def _check_name(name: str, shard: Path) -> None:
+    if (not name or name.startswith("/") or "/" in name or "\\" in name or ".." in name.split(".")
+            or name.startswith("..")):
+        raise DataError(f"unsafe member name {name!r}", path=shard)
+
+
+def iter_tar_samples(shard: Path):
+    """Yield ``(key, {suffix: bytes})`` from one shard, never trusting the tar.
+
+    Member names with ``/``, ``..`` or an absolute path, non-regular members and truncated
+    data raise :class:`DataError` naming the shard. Nothing is unpickled here or downstream.
+    """
+    shard = Path(shard)
+    try:
+        tf = tarfile.open(shard, mode="r:")
+    except (tarfile.TarError, OSError) as exc:
+        raise DataError(f"cannot open shard ({exc})", path=shard)
+    key, members = None, {}
+    with tf:
+        try:
+            for ti in tf:
+                _check_name(ti.name, shard)
+                if not ti.isreg():
+                    raise DataError(f"member {ti.name!r} is not a regular file", path=shard)
+                k, _, suffix = ti.name.partition(".")
+                if not suffix:
+                    raise DataError(f"member {ti.name!r} has no extension", path=shard)
+                f = tf.extractfile(ti)
+                data = f.read() if f is not None else b""
+                if len(data) != ti.size:
+                    raise DataError(f"member {ti.name!r} is truncated ({len(data)} of "
+                                    f"{ti.size} bytes)", path=shard)
+                if k != key:
+                    if key is not None:
+                        yield key, members
+                    key, members = k, {}
+                if suffix in members:
+                    raise DataError(f"member {ti.name!r} appears twice", path=shard)
+                members[suffix] = data
+        except (tarfile.TarError, EOFError, OSError) as exc:
+            raise DataError(f"shard is truncated or corrupt ({type(exc).__name__}: {exc})",
+                            path=shard)
+    if key is not None:
+        yield key, members
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError("not a PNG")
+    return img
+
+
+def decode_jpg(data: bytes) -> np.ndarray:
+    """JPEG -> (H, W, 3) uint8 RGB."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("not a JPEG")
+    return img[:, :, ::-1].copy()
+
+
+def decode_npy(data: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(data), allow_pickle=False)
