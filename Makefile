@@ -18,10 +18,13 @@ $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	touch $@
 
 demo: setup
-	$(BIN)/instrack synth $(DEMO)/scannetpp --scenes $(SCENES) --seed $(SEED)
+	$(BIN)/instrack synth $(DEMO)/scannetpp --scenes $(SCENES) --seed $(SEED) \
+	    --l3dd fixtures/l3dd_demo.json
 	$(BIN)/instrack run --scannetpp $(DEMO)/scannetpp --out $(DEMO)/instrack --seed $(SEED) \
 	    --workers 2 --l3dd fixtures/l3dd_demo.json
-	@echo "output: $(DEMO)/instrack"
+	$(BIN)/instrack bench run --model copy,flow,lift --dataset $(DEMO)/instrack --split val \
+	    --scannetpp $(DEMO)/scannetpp --report $(DEMO)/bench
+	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench"
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
                    default=(0.0, 0.0, 0.0), help="translate scenes by X,Y,Z metres")
     s.add_argument("--spec", type=Path, default=None,
                    help="JSON spec of scene ids, splits, object ids and labels")
+    s.add_argument("--l3dd", type=Path, default=None, metavar="FILE",
+                   help="take scene ids, object ids and labels from an L3DD file (the first "
+                        "--scenes of its scenes; a quarter go to nvs_sem_val)")
     s.set_defaults(func=cmd_synth)
 
     r = sub.add_parser("run", help="run the pipeline's stages over scenes")
@@ -144,7 +147,7 @@ def _add_extra_commands(sub) -> None:
 
 
 #: modules with an ``add_commands(subparsers)`` function
-EXTRA_COMMANDS: list[str] = []
+EXTRA_COMMANDS: list[str] = ["instrack.bench.cli"]
 
 
 def cmd_synth(a) -> int:
@@ -154,6 +157,13 @@ def cmd_synth(a) -> int:
                       width=a.width, height=a.height, n_objects=a.objects,
                       dslr_frames=a.dslr_frames, laps=a.laps, offset_m=a.offset_m)
     spec = load_spec(a.spec) if a.spec else None
+    if a.l3dd:
+        from .l3ddspec import spec_from_l3dd
+
+        spec = spec_from_l3dd(a.l3dd)[: a.scenes]
+        n_val = max(1, len(spec) // 4) if len(spec) > 1 else 0
+        for k, sc in enumerate(spec):
+            sc["split"] = "nvs_sem_val" if k < n_val else "nvs_sem_train"
     bar = _bar(len(spec) if spec else a.scenes, "synth")
     out = synthesize(a.root, a.scenes, a.seed, cfg, spec,
                      progress=lambda k, n, sid: bar.update(1))
@@ -268,8 +278,9 @@ def cmd_run(a) -> int:
     def progress(stage, k, n, res):
         if a.quiet:
             return
-        if stage not in bars:
+        if res is None:
             bars[stage] = _bar(n, stage)
+            return
         bars[stage].update(1)
         bars[stage].set_postfix_str(f"{res.scene_id} {res.status}")
         if k == n:

@@ -388,13 +388,16 @@ def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
     """Run ``stages`` in order (stage-major) over ``scene_ids``.
 
     A scene that fails a stage is ``blocked`` for the stages after it. ``progress(stage, n_done,
-    n_total, result)`` is called after each unit.
+    n_total, result)`` is called when a stage starts (``n_done = 0``, ``result = None``) and
+    after each unit.
     """
     summary = Summary()
     alive = list(scene_ids)
     for stage in stages:
         tasks = [(stage, run, s, force) for s in alive]
         failed = set()
+        if progress:
+            progress(stage.name, 0, len(tasks), None)
         for k, res in enumerate(executor.map(tasks), 1):
             summary.add(res)
             if progress:

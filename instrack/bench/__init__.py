@@ -1,0 +1,1 @@
+"""The PIST benchmark: metrics, a predictions format, weight-free reference models, reports."""

@@ -1,0 +1,85 @@
+"""Promptable Instance Spatial Tracking metrics (the G2TAM paper's S-mIoU and S-SR).
+
+Conventions, pinned down and tested:
+
+* Per prompt over the clip's N frames: frame IoU = |P & G| / |P | G|; a frame where the target
+  is absent (G empty) scores 1 if the prediction is empty too, else 0 (SA-V's convention).
+* S-mIoU = mean of the frame IoUs; S-SR = 1 if EVERY frame's IoU > 0.5, else 0 (the strict
+  form of DAVIS recall).
+* The reference (prompted) frame counts, as the paper's formula covers all N views;
+  ``exclude_reference=True`` drops it (the semi-supervised protocol). A one-frame clip with the
+  reference excluded has no frame to score and is left out, counted.
+* Aggregates, each with its prompt count: Text (text prompts), Visual (point and box), Mask
+  (mask prompts, reported on its own), Overall (mean over all text, point and box prompts).
+  Means are over prompts (every prompt weighs the same), reported in percent.
+* Depth: per frame, the prediction is scaled by median(gt) / median(pred) over valid pixels
+  (gt > 0 and pred > 0); Abs Rel = mean |s*pred - gt| / gt and delta < 1.03 = share of pixels
+  with max(s*pred/gt, gt/(s*pred)) < 1.03, both averaged over all valid pixels of the split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def frame_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    g = np.count_nonzero(gt)
+    if g == 0:
+        return 1.0 if np.count_nonzero(pred) == 0 else 0.0
+    inter = np.count_nonzero(pred & gt)
+    return inter / (np.count_nonzero(pred) + g - inter)
+
+
+def prompt_scores(preds: list, gts: list, ref_frame: int, exclude_reference: bool = False):
+    """(S-mIoU in [0, 1], S-SR in {0, 1}, frame IoUs) for one prompt, or None when no frame
+    is left to score."""
+    if len(preds) != len(gts):
+        raise ValueError(f"{len(preds)} predicted frames for {len(gts)} ground-truth frames")
+    ious = [frame_iou(p, g) for k, (p, g) in enumerate(zip(preds, gts))
+            if not (exclude_reference and k == ref_frame)]
+    if not ious:
+        return None
+    return float(np.mean(ious)), float(all(i > 0.5 for i in ious)), ious
+
+
+GROUPS = {"text": ("text",), "visual": ("point", "box"), "mask": ("mask",),
+          "overall": ("text", "point", "box")}
+
+
+def aggregate(rows: list[dict]) -> dict:
+    """rows: {"type", "s_miou", "s_sr"} per prompt -> {group: {s_miou, s_sr, n}} in percent."""
+    out = {}
+    for g, types in GROUPS.items():
+        sel = [r for r in rows if r["type"] in types]
+        out[g] = {"s_miou": 100 * float(np.mean([r["s_miou"] for r in sel])) if sel else None,
+                  "s_sr": 100 * float(np.mean([r["s_sr"] for r in sel])) if sel else None,
+                  "n": len(sel)}
+    return out
+
+
+@dataclass
+class DepthAccumulator:
+    """Pixel-weighted Abs Rel and delta < 1.03 after per-frame median scaling."""
+
+    abs_rel_sum: float = 0.0
+    delta_hits: int = 0
+    pixels: int = 0
+    threshold: float = 1.03
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        valid = (gt > 0) & (pred > 0) & np.isfinite(pred)
+        if not valid.any():
+            return
+        p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
+        p = p * (np.median(g) / np.median(p))
+        self.abs_rel_sum += float(np.sum(np.abs(p - g) / g))
+        self.delta_hits += int(np.count_nonzero(np.maximum(p / g, g / p) < self.threshold))
+        self.pixels += int(valid.sum())
+
+    def result(self) -> dict:
+        if not self.pixels:
+            return {"abs_rel": None, "delta_1_03": None, "pixels": 0}
+        return {"abs_rel": 100 * self.abs_rel_sum / self.pixels,
+                "delta_1_03": 100 * self.delta_hits / self.pixels, "pixels": self.pixels}

@@ -1,0 +1,131 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from instrack.bench.metrics import DepthAccumulator, aggregate, frame_iou, prompt_scores
+from instrack.bench.run import score
+from instrack.cli import main
+from instrack.errors import DataError
+from instrack.masks import encode_rle
+
+
+def _m(h, w, box=None):
+    m = np.zeros((h, w), bool)
+    if box:
+        x0, y0, x1, y1 = box
+        m[y0:y1, x0:x1] = True
+    return m
+
+
+def test_metrics_on_hand_made_masks():
+    g = [_m(10, 10, (0, 0, 4, 4)), _m(10, 10, (2, 2, 6, 6)), _m(10, 10)]
+    # perfect, including an absent-target frame predicted empty
+    assert prompt_scores([x.copy() for x in g], g, 0)[:2] == (1.0, 1.0)
+    # empty prediction: 0, 0 and the absent frame scores 1 -> mean 1/3, S-SR 0
+    s = prompt_scores([_m(10, 10)] * 3, g, 0)
+    assert s[0] == pytest.approx(1 / 3) and s[1] == 0.0
+    # a false positive on the absent frame scores 0
+    assert prompt_scores([g[0], g[1], _m(10, 10, (0, 0, 1, 1))], g, 0)[2] == [1.0, 1.0, 0.0]
+    # one bad frame: 4 shared pixels of 16 + 13 - 4 in frame 1
+    bad = _m(10, 10, (2, 2, 4, 4)) | _m(10, 10, (6, 6, 9, 9))
+    s = prompt_scores([g[0], bad, g[2]], g, 0)
+    assert s[2][1] == pytest.approx(4 / 25) and s[1] == 0.0
+    assert s[0] == pytest.approx((1 + 4 / 25 + 1) / 3)
+    # IoU exactly 0.5 is not a success (strictly greater)
+    half = _m(10, 10, (0, 0, 4, 2))
+    assert frame_iou(half, g[0]) == 0.5
+    assert prompt_scores([half], [g[0]], 0)[1] == 0.0
+    # the reference frame counts unless excluded
+    assert prompt_scores([_m(10, 10), g[1]], g[:2], 0, exclude_reference=True)[:2] == (1.0, 1.0)
+    assert prompt_scores([g[0]], [g[0]], 0, exclude_reference=True) is None
+
+
+def test_aggregation_groups():
+    rows = [{"type": "text", "s_miou": 1.0, "s_sr": 1.0},
+            {"type": "point", "s_miou": 0.5, "s_sr": 0.0},
+            {"type": "box", "s_miou": 0.0, "s_sr": 0.0},
+            {"type": "mask", "s_miou": 0.9, "s_sr": 1.0}]
+    a = aggregate(rows)
+    assert a["text"] == {"s_miou": 100.0, "s_sr": 100.0, "n": 1}
+    assert a["visual"] == {"s_miou": 25.0, "s_sr": 0.0, "n": 2}
+    assert a["overall"]["s_miou"] == pytest.approx(50.0) and a["overall"]["n"] == 3
+    assert a["mask"]["n"] == 1
+
+
+def test_depth_metrics_median_scaled():
+    gt = np.array([[1.0, 2.0], [4.0, 0.0]], np.float32)
+    acc = DepthAccumulator()
+    acc.add(gt * 3, gt)  # a global scale is removed by median scaling
+    assert acc.result()["abs_rel"] == pytest.approx(0.0) and acc.result()["pixels"] == 3
+    acc = DepthAccumulator()
+    pred = np.array([[1.0, 2.0], [4.4, 5.0]], np.float32)  # median(pred)=2 = median(gt)
+    acc.add(pred, gt)
+    r = acc.result()
+    assert r["abs_rel"] == pytest.approx(100 * (0.4 / 4) / 3)
+    assert r["delta_1_03"] == pytest.approx(100 * 2 / 3)
+
+
+@pytest.fixture(scope="module")
+def bench_report(pipeline_out, tmp_path_factory):
+    rep = tmp_path_factory.mktemp("bench")
+    assert main(["bench", "run", "--dataset", str(pipeline_out), "--split", "val",
+                 "--report", str(rep)]) == 0
+    return rep
+
+
+def test_lift_beats_flow_and_copy(bench_report):
+    r = json.loads((bench_report / "results.json").read_text())
+    v = {m: r[m]["visual"]["s_miou"] for m in ("copy", "flow", "lift")}
+    assert v["lift"] > v["flow"] and v["lift"] > v["copy"]
+    assert r["lift"]["visual"]["n"] > 10
+    assert (bench_report / "results.png").stat().st_size > 5000
+    md = (bench_report / "results.md").read_text()
+    assert "| lift |" in md and "G2TAM (paper)" in md and "REAL ScanNet++" in md
+
+
+def test_scoring_a_predictions_dir_reproduces_the_table(pipeline_out, bench_report, tmp_path):
+    r = json.loads((bench_report / "results.json").read_text())
+    for m in ("copy", "lift"):
+        again = score(pipeline_out, "val", bench_report / "predictions" / m)
+        assert again == r[m]
+    assert main(["bench", "score", "--dataset", str(pipeline_out), "--split", "val",
+                 "--predictions", str(bench_report / "predictions" / "lift"),
+                 "--report", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "results.json").read_text())["lift"] == r["lift"]
+
+
+def _broken_copy(bench_report, tmp_path):
+    pred = tmp_path / "pred"
+    shutil.copytree(bench_report / "predictions" / "copy", pred)
+    return pred, sorted((pred / "masks").glob("*.json"))
+
+
+def test_missing_prompt(pipeline_out, bench_report, tmp_path):
+    pred, files = _broken_copy(bench_report, tmp_path)
+    victim = files[0]
+    victim.unlink()
+    with pytest.raises(DataError, match=victim.stem):
+        score(pipeline_out, "val", pred)
+    r = score(pipeline_out, "val", pred, allow_missing=True)
+    assert r["missing"] == 1
+    full = json.loads((bench_report / "results.json").read_text())["copy"]
+    assert r["mask"]["n"] + r["visual"]["n"] == full["mask"]["n"] + full["visual"]["n"]
+
+
+def test_wrong_size_and_malformed_rle(pipeline_out, bench_report, tmp_path):
+    pred, files = _broken_copy(bench_report, tmp_path)
+    doc = json.loads(files[1].read_text())
+    h, w = doc["masks"][0]["size"]
+    doc["masks"][0] = encode_rle(np.zeros((h + 1, w), bool))
+    files[1].write_text(json.dumps(doc))
+    with pytest.raises(DataError, match=f"{files[1].name}.*frame 0: mask is"):
+        score(pipeline_out, "val", pred)
+    doc["masks"][0] = {"size": [h, w], "counts": "not an rle!"}
+    files[1].write_text(json.dumps(doc))
+    with pytest.raises(DataError, match="malformed RLE"):
+        score(pipeline_out, "val", pred)
+    files[1].write_text("{not json")
+    with pytest.raises(DataError, match="malformed"):
+        score(pipeline_out, "val", pred)
