@@ -24,7 +24,10 @@ demo: setup
 	    --workers 2 --l3dd fixtures/l3dd_demo.json
 	$(BIN)/instrack bench run --model copy,flow,lift --dataset $(DEMO)/instrack --split val \
 	    --scannetpp $(DEMO)/scannetpp --report $(DEMO)/bench
-	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench"
+	$(BIN)/instrack show --dataset $(DEMO)/instrack --split val --random 3 --out $(DEMO)/sheets
+	$(BIN)/instrack show --dataset $(DEMO)/instrack --stats --out $(DEMO)/instrack/plots
+	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench;" \
+	    "contact sheets: $(DEMO)/sheets"
 
 test: setup
 	$(BIN)/python -m pytest -q

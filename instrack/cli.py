@@ -147,7 +147,7 @@ def _add_extra_commands(sub) -> None:
 
 
 #: modules with an ``add_commands(subparsers)`` function
-EXTRA_COMMANDS: list[str] = ["instrack.bench.cli"]
+EXTRA_COMMANDS: list[str] = ["instrack.bench.cli", "instrack.show"]
 
 
 def cmd_synth(a) -> int:

@@ -1,0 +1,270 @@
+"""Look at what was made: contact sheets per sample or prompt, and statistics plots.
+
+A sheet shows the clip's frames in a grid: the target's ground-truth mask overlaid in colour,
+the reference frame outlined, its 5 clicks, centre point and box drawn on it, the prompt (text
+and source) as the caption, and the frame id and visible pixels under each frame. With
+predictions, each frame shows ground truth and prediction side by side with the frame IoU.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+GT_COLOUR = (40, 220, 60)      # RGB
+PRED_COLOUR = (230, 60, 200)
+REF_COLOUR = (255, 200, 0)
+ALPHA = 0.5
+
+
+def overlay(rgb: np.ndarray, mask: np.ndarray, colour, alpha: float = ALPHA) -> np.ndarray:
+    """rgb (H, W, 3) uint8 with ``mask`` blended toward ``colour``; pixels off the mask unchanged."""
+    out = rgb.copy()
+    c = np.asarray(colour, np.float32)
+    out[mask] = np.clip((1 - alpha) * rgb[mask].astype(np.float32) + alpha * c, 0, 255).astype(
+        np.uint8)
+    return out
+
+
+@dataclass(frozen=True)
+class Tile:
+    """Where frame ``index`` sits in a sheet: top-left (x, y), scale from frame pixels."""
+
+    index: int
+    x: int
+    y: int
+    scale: float
+    kind: str  # "gt" or "pred"
+
+
+def _text(img, s, org, scale=0.4, colour=(255, 255, 255)):
+    import cv2
+
+    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    words, lines, cur = text.split(), [], ""
+    for w in words:
+        if len(cur) + len(w) + 1 > width and cur:
+            lines.append(cur)
+            cur = w
+        else:
+            cur = f"{cur} {w}".strip()
+    return lines + ([cur] if cur else [])
+
+
+def render_sheet(item, predictions: list | None = None, cols: int = 6,
+                 tile_width: int = 240) -> tuple[np.ndarray, list[Tile]]:
+    """(sheet (H, W, 3) uint8 RGB, tiles) for one prompt item."""
+    import cv2
+
+    from .masks import iou
+
+    s, p = item.sample, item.prompt
+    n = s.n_frames
+    h0, w0 = s.rgb[0].shape[:2]
+    scale = tile_width / w0
+    th = int(round(h0 * scale))
+    per = 2 if predictions is not None else 1
+    cols = max(1, min(cols, n)) if per == 1 else max(1, min(cols // 2 or 1, n))
+    rows = (n + cols - 1) // cols
+    cap_lines = [f"{p['prompt_id']}  [{p['type']}]  objects {p['object_ids']}"]
+    if p.get("text"):
+        cap_lines += _wrap(f"\"{p['text']}\" ({p.get('source')}, {p.get('category')})",
+                           int(tile_width * cols * per / 7))
+    cap_h = 18 * len(cap_lines) + 8
+    foot = 30
+    sheet = np.full((cap_h + rows * (th + foot), cols * per * tile_width, 3), 24, np.uint8)
+    for k, line in enumerate(cap_lines):
+        _text(sheet, line, (6, 16 + 18 * k), 0.45)
+    obj = {o["object_id"]: o for o in s.meta["objects"]}
+    vis = [sum(obj[t]["visible_px"][i] for t in p["object_ids"] if t in obj) for i in range(n)]
+    tiles = []
+    for i in range(n):
+        r, c = divmod(i, cols)
+        y = cap_h + r * (th + foot)
+        for j in range(per):
+            x = (c * per + j) * tile_width
+            if j == 0:
+                img = overlay(s.rgb[i], item.gt_masks[i], GT_COLOUR)
+            else:
+                img = overlay(s.rgb[i], predictions[i], PRED_COLOUR)
+            big = cv2.resize(img, (tile_width, th), interpolation=cv2.INTER_NEAREST)
+            if i == p["ref_frame"] and j == 0:
+                _draw_prompt(big, p, scale)
+                cv2.rectangle(big, (1, 1), (tile_width - 2, th - 2), REF_COLOUR, 3)
+            sheet[y:y + th, x:x + tile_width] = big
+            tiles.append(Tile(i, x, y, scale, "gt" if j == 0 else "pred"))
+            label = (f"{s.meta['frames'][i]['frame_id']}  {vis[i]} px" if j == 0 else
+                     f"pred IoU {iou(predictions[i], item.gt_masks[i]):.2f}")
+            _text(sheet, label, (x + 4, y + th + 18), 0.4)
+    return sheet, tiles
+
+
+def _draw_prompt(img, p, scale):
+    import cv2
+
+    if "box" in p:
+        x0, y0, x1, y1 = p["box"]
+        cv2.rectangle(img, (int(x0 * scale), int(y0 * scale)),
+                      (int((x1 + 1) * scale) - 1, int((y1 + 1) * scale) - 1), (255, 60, 60), 2)
+    for x, y in p.get("points", []):
+        cv2.circle(img, (int(x * scale), int(y * scale)), 4, (255, 255, 255), -1)
+        cv2.circle(img, (int(x * scale), int(y * scale)), 4, (0, 0, 0), 1)
+    if "centre_point" in p:
+        x, y = p["centre_point"]
+        cv2.drawMarker(img, (int(x * scale), int(y * scale)), (255, 40, 40), cv2.MARKER_CROSS,
+                       12, 2)
+
+
+def write_sheet(path: Path, sheet: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), sheet[:, :, ::-1])
+
+
+def select_items(dataset: Path, split: str, sample: str | None = None,
+                 prompt: str | None = None, random_n: int | None = None, seed: int = 0):
+    from .data import InsTrack
+
+    items = []
+    for it in InsTrack(dataset, split).prompts():
+        if prompt and it.prompt["prompt_id"] != prompt:
+            continue
+        if sample and it.sample.key != sample:
+            continue
+        items.append(it)
+    if random_n:
+        rng = np.random.default_rng(seed)
+        pick = rng.choice(len(items), size=min(random_n, len(items)), replace=False)
+        items = [items[k] for k in sorted(pick)]
+    return items
+
+
+# ---------------------------------------------------------------------------------------------
+# statistics plots
+def stats_plots(dataset: Path, out: Path) -> list[Path]:
+    """PNG plots of the dataset (all splits with a manifest)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .data import InsTrack
+
+    out.mkdir(parents=True, exist_ok=True)
+    per_scene_kept, per_scene_objs, obj_frames, areas = {}, {}, [], []
+    by_type, by_source = {}, {}
+    for m in sorted((Path(dataset) / "shards").glob("*.json")):
+        sp = m.stem
+        for s in InsTrack(dataset, sp).samples():
+            sid = s.meta["scene_id"]
+            per_scene_kept[sid] = per_scene_kept.get(sid, 0) + s.n_frames
+            per_scene_objs.setdefault(sid, set()).update(
+                p["object_ids"][0] for p in s.meta["prompts"] if p["type"] != "text")
+            for o in s.meta["objects"]:
+                obj_frames.append(sum(v > 0 for v in o["visible_px"]))
+                areas += [v for v in o["visible_px"] if v > 0]
+            for p in s.meta["prompts"]:
+                by_type[p["type"]] = by_type.get(p["type"], 0) + 1
+                by_source[p["source"]] = by_source.get(p["source"], 0) + 1
+    paths = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        p = out / name
+        fig.savefig(p)
+        plt.close(fig)
+        paths.append(p)
+
+    scenes = sorted(per_scene_kept)
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3), dpi=100)
+    ax[0].bar(range(len(scenes)), [per_scene_kept[s] for s in scenes], color="tab:blue")
+    ax[0].set_title("frames in clips per scene")
+    ax[0].set_xlabel("scene")
+    ax[1].bar(range(len(scenes)), [len(per_scene_objs[s]) for s in scenes], color="tab:green")
+    ax[1].set_title("prompted objects per scene")
+    ax[1].set_xlabel("scene")
+    save(fig, "per_scene.png")
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3), dpi=100)
+    ax[0].hist(obj_frames, bins=range(0, max(obj_frames + [1]) + 2), color="tab:orange")
+    ax[0].set_title("frames of a clip an object is visible in")
+    if areas:
+        ax[1].hist(np.log10(areas), bins=30, color="tab:purple")
+    ax[1].set_title("mask area (log10 pixels)")
+    save(fig, "visibility.png")
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3), dpi=100)
+    ax[0].bar(list(by_type), list(by_type.values()), color="tab:red")
+    ax[0].set_title("prompts by type")
+    ax[1].bar(list(by_source), list(by_source.values()), color="tab:gray")
+    ax[1].set_title("prompts by source")
+    save(fig, "prompts.png")
+    return paths
+
+
+def add_commands(sub) -> None:
+    d = "(default: %(default)s)"
+    s = sub.add_parser("show", help="contact sheets of samples/prompts, or statistics plots")
+    s.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
+    s.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--sample", default=None, help="one sample key: a sheet per prompt of it")
+    g.add_argument("--prompt", default=None, help="one prompt id")
+    g.add_argument("--random", type=int, default=None, metavar="N", help="N random prompts")
+    g.add_argument("--stats", action="store_true", help="statistics plots of the whole dataset")
+    s.add_argument("--predictions", type=Path, default=None,
+                   help="a predictions directory: draw them beside the ground truth")
+    s.add_argument("--out", type=Path, required=True, help="where the PNGs go")
+    s.add_argument("--seed", type=int, default=0, help=f"seed of --random {d}")
+    s.set_defaults(func=cmd_show)
+
+
+def cmd_show(a) -> int:
+    from .bench.run import load_prediction, resolve_split
+    from .errors import DataError
+
+    if a.stats:
+        plots = stats_plots(a.dataset, a.out)
+        card = a.dataset / "README.md"
+        if card.is_file() and a.out.resolve().is_relative_to(a.dataset.resolve()):
+            link_plots_in_card(card, [p.resolve() for p in plots])
+        for p in plots:
+            print(p)
+        return 0
+    try:
+        split = resolve_split(a.dataset, a.split)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    items = select_items(a.dataset, split, a.sample, a.prompt,
+                         a.random if a.random else (None if (a.sample or a.prompt) else 3),
+                         a.seed)
+    if not items:
+        print("error: nothing matched", file=sys.stderr)
+        return 2
+    for it in items:
+        preds = load_prediction(a.predictions, it) if a.predictions else None
+        sheet, _ = render_sheet(it, preds)
+        p = a.out / f"{it.prompt['prompt_id']}.png"
+        write_sheet(p, sheet)
+        print(p)
+    return 0
+
+
+def link_plots_in_card(card: Path, plots: list[Path]) -> None:
+    """Append (once) links to the plots to a dataset card."""
+    text = card.read_text()
+    if "## Plots" in text:
+        return
+    base = card.parent.resolve()
+    rel = [p.relative_to(base) if p.is_relative_to(base) else p for p in plots]
+    text += "\n## Plots\n\n" + "\n".join(f"![{p.stem}]({p})" for p in rel) + "\n"
+    card.write_text(text)
+
+
