@@ -36,5 +36,8 @@ def run_final(pl, run, splits: dict, summary, args) -> int:
                     print(f"{sp}: {st['scenes']} scenes, {st['samples']} samples, "
                           f"{st['point']} point / {st['box']} box / {st['mask']} mask / "
                           f"{st['text']} text prompts -> {Path(run.out_root) / 'shards' / sp}")
-            print(f"dataset card: {Path(run.out_root) / 'README.md'}", file=sys.stdout)
+            card = (Path(run.out_root) / "README.md").read_text().split("\n## ")
+            table = next((c for c in card if c.startswith("Statistics")), "")
+            print("\n## " + table.strip())
+            print(f"\ndataset card: {Path(run.out_root) / 'README.md'}", file=sys.stdout)
     return 0
