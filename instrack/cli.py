@@ -271,8 +271,12 @@ def cmd_run(a) -> int:
         return 2
     stages = [STAGES[n] for n in names]
     a.out.mkdir(parents=True, exist_ok=True)
-    ex = make_executor(a.executor, a.workers, **({"address": a.ray_address}
-                                                  if a.executor == "ray" else {}))
+    try:
+        ex = make_executor(a.executor, a.workers, **({"address": a.ray_address}
+                                                      if a.executor == "ray" else {}))
+    except ImportError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     bars = {}
 
     def progress(stage, k, n, res):

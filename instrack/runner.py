@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import shutil
+import signal
 import time
 import traceback
 import uuid
@@ -211,6 +212,7 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
             scene = Scene(Path(run.dataset_root), scene_id, run.overlap, run.face_policy)
             ctx = UnitContext(run, scene, stage.name, cfg, run.seed)
             stats = stage.run(ctx, tmp) or {}
+            _fault_point(stage.name, scene_id)
             outputs = {str(p.relative_to(tmp)): sha256_file(p)
                        for p in sorted(tmp.rglob("*")) if p.is_file()}
             marker = dict(expect, stage=stage.name, scene_id=scene_id,
@@ -234,6 +236,19 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
         return UnitResult(stage.name, scene_id, "failed",
                           f"scene {scene_id}: {type(exc).__name__}: {exc}",
                           time.perf_counter() - t0)
+
+
+def _fault_point(stage: str, scene_id: str) -> None:
+    """Test hook for worker deaths: ``INSTRACK_KILL_ONCE=<stage>:<scene>:<flag file>`` kills
+    the running process with SIGKILL the first time that unit gets here (outputs written into
+    its temporary directory, marker not yet), creating the flag file so a retry goes through."""
+    spec = os.environ.get("INSTRACK_KILL_ONCE")
+    if not spec:
+        return
+    st, sid, flag = spec.split(":", 2)
+    if st == stage and sid == scene_id and not os.path.exists(flag):
+        Path(flag).write_text("killed\n")
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _clean_stale(final: Path) -> None:

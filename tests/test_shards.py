@@ -135,7 +135,7 @@ def test_loader_reproduces_prompt_stage_masks(pipeline_out):
 
 
 def test_torch_workers_and_ranks_yield_each_prompt_once(pipeline_out):
-    torch = pytest.importorskip("torch")  # installed by the test extra; skip only without it
+    import torch  # noqa: F401  (the test extra installs it)
     from torch.utils.data import DataLoader
 
     from instrack.data import TorchPrompts

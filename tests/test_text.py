@@ -13,7 +13,14 @@ from instrack.stages.text import TextConfig, join_records, split_report
 from instrack.synth import SynthConfig, synthesize
 from instrack.textsources import parse_surprise3d, read_source
 
-L3DD = Path(__file__).resolve().parents[2] / "shared" / "real" / "l3dd" / "val_scannetpp.json"
+L3DD = Path(__file__).resolve().parents[1] / "fixtures" / "l3dd_val_scannetpp.json"
+L3DD_SHA256 = "8e6279a26b373226d12f3a26a1d7b860207502e0940282472d79daa11d576814"
+
+
+def test_fixture_is_the_real_file():
+    import hashlib
+
+    assert hashlib.sha256(L3DD.read_bytes()).hexdigest() == L3DD_SHA256
 
 
 def test_parse_all_l3dd_records():

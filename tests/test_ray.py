@@ -1,0 +1,65 @@
+"""The Ray executor: a local loopback instance, byte-identical outputs, a worker killed."""
+
+import json
+import os
+
+import pytest
+
+from instrack.cli import main
+from instrack.runner import read_marker
+
+from test_runner import tree_digest
+
+import ray  # noqa: F401  (make test installs the ray extra: a missing Ray fails here)
+
+
+def _run(root, out, *extra):
+    return main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", *extra])
+
+
+def test_ray_matches_local_pool_and_survives_a_killed_worker(tiny_root, pipeline_out, tmp_path,
+                                                            monkeypatch):
+    root, summaries = tiny_root
+    victim = summaries[1]["scene_id"]
+    flag = tmp_path / "killed.flag"
+    monkeypatch.setenv("INSTRACK_KILL_ONCE", f"raster:{victim}:{flag}")
+    out = tmp_path / "ray"
+    assert _run(root, out, "--executor", "ray", "--workers", "2") == 0
+    assert flag.exists(), "the worker was not killed"
+    rep = json.loads((out / "run_report.json").read_text())
+    assert all(r["status"] == "done" for r in rep["results"])
+    assert tree_digest(out / "scenes") == tree_digest(pipeline_out / "scenes")
+    for sp in ("nvs_sem_train", "nvs_sem_val"):
+        assert (out / "shards" / f"{sp}.json").read_bytes() == \
+            (pipeline_out / "shards" / f"{sp}.json").read_bytes()
+
+
+def test_local_pool_retries_a_killed_worker(tiny_root, pipeline_out, tmp_path, monkeypatch):
+    root, summaries = tiny_root
+    victim = summaries[0]["scene_id"]
+    flag = tmp_path / "killed.flag"
+    monkeypatch.setenv("INSTRACK_KILL_ONCE", f"prompts:{victim}:{flag}")
+    out = tmp_path / "pool"
+    assert _run(root, out, "--workers", "2") == 0
+    assert flag.exists()
+    assert read_marker(out / "scenes" / victim / "prompts") is not None
+    assert tree_digest(out / "scenes") == tree_digest(pipeline_out / "scenes")
+
+
+def test_killed_unit_never_reads_complete(tiny_root, tmp_path, monkeypatch):
+    """Serial executor: the kill takes the whole run down mid-unit."""
+    import subprocess
+    import sys
+
+    root, summaries = tiny_root
+    victim = summaries[2]["scene_id"]
+    flag = tmp_path / "killed.flag"
+    env = dict(os.environ, INSTRACK_KILL_ONCE=f"raster:{victim}:{flag}")
+    out = tmp_path / "serial"
+    r = subprocess.run([sys.executable, "-m", "instrack.cli", "run", "--scannetpp", str(root),
+                        "--out", str(out), "--quiet"], env=env, capture_output=True)
+    assert r.returncode == -9 and flag.exists()
+    assert read_marker(out / "scenes" / victim / "raster") is None
+    assert not (out / "scenes" / victim / "raster").exists()
+    assert _run(root, out) == 0
+    assert read_marker(out / "scenes" / victim / "raster") is not None
