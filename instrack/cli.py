@@ -231,11 +231,9 @@ def configure(a):
         cfgs.setdefault(name, STAGES[name].config_cls())
     for name, (cls, _) in FINAL_STEPS.items():
         cfgs.setdefault(name, cls())
-    if a.image_scale and not a.max_side:
-        raise SystemExit("--image-scale needs the source size: use --max-side for now")
     cfgs["subsample"] = override(cfgs["subsample"], mode=a.mode, target_keep=a.target_keep)
     cfgs["raster"] = override(cfgs["raster"], max_side=a.max_side, undistort=a.undistort,
-                              backend=a.backend)
+                              backend=a.backend, image_scale=a.image_scale)
     extra = getattr(a, "_config_hooks", [])
     for hook in extra:
         hook(a, cfgs)

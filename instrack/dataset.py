@@ -133,10 +133,12 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary) -> d
                           for s in ids if s not in complete},
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
-              "text": 0}
+              "text": 0, "subsample": {}}
         for s in complete:
             sub = read_marker(run.unit_dir("subsample", s))["stats"]
             pr = read_marker(run.unit_dir("prompts", s))["stats"]
+            st["subsample"][s] = {k: sub[k] for k in ("frames_in", "usable", "kept",
+                                                      "keep_ratio", "coverage")}
             st["frames_in"] += sub["frames_in"]
             st["frames_kept"] += sub["kept"]
             st["objects"] += pr["prompted_objects"]
@@ -176,6 +178,15 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
                      f"{st['mask']} | {st['text']} | {ref} |")
     lines += ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 val "
               "scenes); a synthetic run only shows the pipeline works.", "",
+              "## Frame subsampling", "",
+              "| split | scene | frames in | usable | kept | keep ratio (of usable) | coverage |",
+              "|---|---|---|---|---|---|---|"]
+    for sp, st in stats.items():
+        for sid, sub in sorted(st.get("subsample", {}).items()):
+            lines.append(f"| {sp} | {sid} | {sub['frames_in']} | {sub['usable']} | "
+                         f"{sub['kept']} | {sub['keep_ratio']:.3f} | {sub['coverage']:.4f} |")
+    lines += ["", "Coverage: area of mesh faces seen by the kept frames / area seen by all "
+              "usable frames (low-resolution visibility pass).", "",
               "## Text join report", "",
               "| split | read | joined | " + " | ".join(
                   ["scene not in the run", "object id not in segments_anno",

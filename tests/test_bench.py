@@ -129,3 +129,15 @@ def test_wrong_size_and_malformed_rle(pipeline_out, bench_report, tmp_path):
     files[1].write_text("{not json")
     with pytest.raises(DataError, match="malformed"):
         score(pipeline_out, "val", pred)
+
+
+def test_shuffled_order_changes_flow_not_lift(pipeline_out, bench_report, tmp_path):
+    assert main(["bench", "run", "--model", "flow,lift", "--dataset", str(pipeline_out),
+                 "--split", "val", "--report", str(tmp_path), "--shuffle"]) == 0
+    plain = json.loads((bench_report / "results.json").read_text())
+    shuf = json.loads((tmp_path / "results.json").read_text())
+    assert shuf["lift"] == plain["lift"]  # geometry as memory does not care about order
+    lift_dir = bench_report / "predictions" / "lift"
+    for f in sorted((lift_dir / "masks").glob("*.json"))[:5]:
+        assert f.read_bytes() == (tmp_path / "predictions" / "lift" / "masks" / f.name).read_bytes()
+    assert shuf["flow"] != plain["flow"]

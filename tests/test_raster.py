@@ -148,3 +148,63 @@ def test_pix2face_encoding_roundtrip():
     m[0, 1] = -1
     out = decode_p2f(encode_p2f(m))
     assert out.dtype == np.int32 and np.array_equal(out, m)
+
+
+def test_undistorted_maps_match_remapped_distorted_maps(tiny_root, tmp_path):
+    """--undistort rasterizes into the toolkit's pinhole camera; remapping the distorted maps
+    with cv2's fisheye undistortion (nearest) must give the same instance ids."""
+    import json
+
+    import cv2
+
+    from instrack.cli import main
+    from instrack.stages.raster import read_png16
+
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    base = ["--scannetpp", str(root), "--scenes", sid, "--camera", "dslr", "--quiet",
+            "--target-keep", "0.5"]
+    assert main(["run", *base, "--out", str(tmp_path / "d"), "--stages", "subsample,raster"]) == 0
+    assert main(["run", *base, "--out", str(tmp_path / "u"), "--stages", "subsample,raster",
+                 "--undistort"]) == 0
+    d = json.loads((tmp_path / "d/scenes" / sid / "raster/frames.json").read_text())["frames"]
+    u = json.loads((tmp_path / "u/scenes" / sid / "raster/frames.json").read_text())["frames"]
+    assert [f["frame_id"] for f in d] == [f["frame_id"] for f in u]
+    agree = []
+    for fd, fu in zip(d, u):
+        cd, cu = Camera.from_json(fd["camera"]), Camera.from_json(fu["camera"])
+        assert cd.model == "OPENCV_FISHEYE" and cu.model == "PINHOLE"
+        K, Kn = cd.K.copy(), cu.K.copy()
+        K[:2, 2] -= 0.5
+        Kn[:2, 2] -= 0.5
+        m1, m2 = cv2.fisheye.initUndistortRectifyMap(K, cd.distortion.reshape(4, 1), np.eye(3),
+                                                     Kn, (cu.width, cu.height), cv2.CV_32FC1)
+        inst_d = read_png16(tmp_path / "d/scenes" / sid / "raster/maps" / f"{fd['frame_id']}.inst.png")
+        inst_u = read_png16(tmp_path / "u/scenes" / sid / "raster/maps" / f"{fu['frame_id']}.inst.png")
+        remapped = cv2.remap(inst_d, m1, m2, cv2.INTER_NEAREST)
+        agree.append(np.mean(remapped == inst_u))
+        rgb = cv2.imread(str(tmp_path / "u/scenes" / sid / "raster" / fu["rgb"]))
+        assert rgb.shape[:2] == (cu.height, cu.width)
+    assert np.mean(agree) > 0.97, agree
+
+
+def test_max_side_and_image_scale(tiny_root, tmp_path):
+    import json
+
+    import cv2
+
+    from instrack.cli import main
+
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    for flag, val, expect_w in (("--max-side", "48", 48), ("--image-scale", "0.25", 24)):
+        out = tmp_path / flag.strip("-")
+        assert main(["run", "--scannetpp", str(root), "--out", str(out), "--scenes", sid,
+                     "--quiet", "--stages", "subsample,raster,prompts", flag, val]) == 0
+        fr = json.loads((out / "scenes" / sid / "raster/frames.json").read_text())["frames"]
+        assert fr[0]["camera"]["width"] == expect_w
+        rgb = cv2.imread(str(out / "scenes" / sid / "raster" / fr[0]["rgb"]))
+        assert rgb.shape[1] == expect_w
+        inst = cv2.imread(str(out / "scenes" / sid / "raster/maps" / f"{fr[0]['frame_id']}.inst.png"),
+                          cv2.IMREAD_UNCHANGED)
+        assert inst.shape[1] == expect_w and inst.dtype == np.uint16

@@ -88,29 +88,72 @@ def test_sigkill_then_restart_is_byte_identical(tiny_root, reference_run, tmp_pa
     assert tree_digest(out / "scenes") == tree_digest(reference_run / "scenes")
 
 
-def _broken_root(tiny_root, tmp_path):
+def _truncate(p):
+    b = p.read_bytes()
+    p.write_bytes(b[: len(b) // 2])
+
+
+def _drop_segments(p):
+    d = json.loads(p.read_text())
+    d["segIndices"] = d["segIndices"][:-3]
+    p.write_text(json.dumps(d))
+
+
+def _past_last_segment(p):
+    d = json.loads(p.read_text())
+    d["segGroups"][-1]["segments"].append(10 ** 8)
+    p.write_text(json.dumps(d))
+
+
+def _all_poses_nan(p):
+    d = json.loads(p.read_text())
+    for v in d.values():
+        v["aligned_pose"][0][0] = float("nan")
+    p.write_text(json.dumps(d))
+
+
+def _unknown_model(p):
+    p.write_text("1 FOV 100 80 50 50 50 40 0.1\n")
+
+
+CORRUPTIONS = {
+    "missing mesh": ("scans/mesh_aligned_0.05.ply", lambda p: p.unlink(), "iphone"),
+    "truncated PLY": ("scans/mesh_aligned_0.05.ply", _truncate, "iphone"),
+    "segments count": ("scans/segments.json", _drop_segments, "iphone"),
+    "segGroup past the last segment": ("scans/segments_anno.json", _past_last_segment, "iphone"),
+    "NaN poses": ("iphone/pose_intrinsic_imu.json", _all_poses_nan, "iphone"),
+    "unknown camera model": ("dslr/colmap/cameras.txt", _unknown_model, "dslr"),
+}
+
+
+def _broken_root(tiny_root, tmp_path, case="missing mesh"):
     root, summaries = tiny_root
     dst = tmp_path / "root"
     shutil.copytree(root, dst)
     bad = summaries[1]["scene_id"]
-    (dst / "data" / bad / "scans" / "mesh_aligned_0.05.ply").unlink()
-    return dst, bad, [s["scene_id"] for s in summaries if s["scene_id"] != bad]
+    rel, corrupt, camera = CORRUPTIONS[case]
+    corrupt(dst / "data" / bad / rel)
+    return dst, bad, [s["scene_id"] for s in summaries if s["scene_id"] != bad], rel, camera
 
 
-def test_skip_goes_on_and_reports(tiny_root, tmp_path, capsys):
-    root, bad, good = _broken_root(tiny_root, tmp_path)
-    assert run_cli(root, tmp_path / "o", "--on-error", "skip") == 0
+@pytest.mark.parametrize("case", sorted(CORRUPTIONS))
+def test_skip_goes_on_and_reports(tiny_root, tmp_path, capsys, case):
+    root, bad, good, rel, camera = _broken_root(tiny_root, tmp_path, case)
+    assert run_cli(root, tmp_path / "o", "--on-error", "skip", "--camera", camera) == 0
     printed = capsys.readouterr().out
-    assert f"skipped {bad}" in printed and "mesh_aligned_0.05.ply" in printed
+    line = next(ln for ln in printed.splitlines() if ln.startswith(f"skipped {bad}"))
+    assert Path(rel).name in line  # one line naming the scene and the file
     rep = json.loads((tmp_path / "o" / "run_report.json").read_text())
     assert set(rep["failed"]) == {bad}
     for s in good:
-        assert read_marker(tmp_path / "o" / "scenes" / s / "raster") is not None
+        assert read_marker(tmp_path / "o" / "scenes" / s / "text") is not None
     assert not (tmp_path / "o" / "scenes" / bad / "raster").exists()
+    card = (tmp_path / "o" / "README.md").read_text()
+    assert f"`{bad}`" in card  # the dataset card lists what was skipped and why
 
 
 def test_stop_stops_with_an_error(tiny_root, tmp_path, capsys):
-    root, bad, _ = _broken_root(tiny_root, tmp_path)
+    root, bad, _, _, _ = _broken_root(tiny_root, tmp_path)
     assert run_cli(root, tmp_path / "o", "--on-error", "stop") == 1
     assert bad in capsys.readouterr().err
 

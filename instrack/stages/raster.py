@@ -45,6 +45,8 @@ class RasterConfig:
     """ray caster (open3d is the independent cross-check)"""
     max_side: int | None = None
     """longer side of the maps in pixels (None = the source image size); RGB resized to match"""
+    image_scale: float | None = None
+    """scale of the maps relative to the source image (applied before ``max_side``)"""
     undistort: bool = False
     """rasterize into the undistorted pinhole camera (the toolkit's current path) and undistort
     the RGB with cv2 to match; default: maps align with the distorted image as stored"""
@@ -159,7 +161,11 @@ def visibility(maps: RasterMaps, faces: np.ndarray, vertex_object: np.ndarray,
 
 
 def output_camera(camera: Camera, cfg: RasterConfig) -> Camera:
+    """The camera the maps are made in: undistorted if asked, then scaled."""
     cam = camera.undistorted() if cfg.undistort else camera
+    if cfg.image_scale and cfg.image_scale != 1.0:
+        cam = cam.scaled(max(1, round(cam.width * cfg.image_scale)),
+                         max(1, round(cam.height * cfg.image_scale)))
     return cam.scaled_to_max_side(cfg.max_side)
 
 

@@ -243,8 +243,13 @@ def run(ctx, out_dir: Path) -> dict:
     frames = ctx.scene.frames(ctx.run.camera)
     usable, dropped = usable_frames(frames, ctx.scene_id, cfg.blur_threshold)
     if not usable:
-        raise DataError(f"no usable {ctx.run.camera} frame (of {len(frames)})",
-                        scene=ctx.scene_id, path=ctx.scene.paths.scene_dir)
+        from collections import Counter
+
+        why = ", ".join(f"{n} x {r}" for r, n in Counter(r for _, r in dropped).most_common(3))
+        src = ctx.scene.input_files(ctx.run.camera)
+        path = src.get("poses") or src.get("colmap_images")
+        raise DataError(f"no usable {ctx.run.camera} frame of {len(frames)} ({why})",
+                        scene=ctx.scene_id, path=path)
     mesh = ctx.scene.mesh()
     caster = make_caster(mesh.vertices, mesh.faces)
     visible = visibility_pass(caster, usable, cfg.visibility_max_side)
