@@ -1,9 +1,10 @@
 """A Ray executor: one Ray task per (stage, scene), behind the runner's Executor interface.
 
 ``ray.init()`` starts a local instance bound to the loopback interface when no address is
-given, or attaches to a cluster (``address="auto"`` or ``HOST:PORT``). Each task declares one
-CPU and a memory estimate from the scene's mesh size; a task whose worker dies is retried by
-Ray (``max_retries``), and what still fails comes back through the same summary and error
+given, or attaches to a cluster (``address="auto"`` or ``HOST:PORT``). Each task declares its
+stage's CPUs (raster: 2, it casts on 2 threads; the rest: 1) and a memory estimate from the
+scene's mesh size; a task whose worker dies is retried by Ray (``max_retries``), and what
+still fails comes back through the same summary and error
 policy as the local executors. Outputs are byte-identical to the local executors: the per-scene
 seeds and the marker protocol do not depend on where a unit runs.
 
@@ -42,6 +43,7 @@ class RayExecutor(Executor):
 
     def __init__(self, workers: int = 2, address: str | None = None, retries: int = 2):
         self.ray = require("ray", "the Ray executor is an extra: pip install 'instrack[ray]'")
+        self.cpus = workers if address is None else None  # a local instance has this many
         self._owns = False
         if not self.ray.is_initialized():
             kw = {"include_dashboard": False, "log_to_driver": False,
@@ -61,7 +63,8 @@ class RayExecutor(Executor):
         refs = {}
         for t in tasks:
             stage, run, scene_id, _force = t
-            ref = self._task.options(num_cpus=1, memory=task_memory(run, scene_id),
+            cpus = min(stage.cpus, self.cpus) if self.cpus else stage.cpus
+            ref = self._task.options(num_cpus=cpus, memory=task_memory(run, scene_id),
                                      name=f"{stage.name}:{scene_id}").remote(t)
             refs[ref] = t
         pending = list(refs)

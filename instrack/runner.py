@@ -159,6 +159,9 @@ class StageDef:
     depends: tuple
     run: Callable
     inputs: Callable
+    cpus: int = 1
+    """cores one unit keeps busy (the raster stage casts on 2 threads); cluster executors
+    reserve this many"""
 
 
 @dataclass(frozen=True)

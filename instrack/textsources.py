@@ -72,6 +72,18 @@ def _int(x):
     raise ValueError(f"{x!r} is not an integer id")
 
 
+def _scene_and_text(r) -> tuple[str, str]:
+    """The record's scene id and description, or ValueError (a malformed record)."""
+    if not isinstance(r, dict):
+        raise ValueError("record is not an object")
+    scene, text = r.get("scene_id"), r.get("description")
+    if not isinstance(scene, str) or not scene:
+        raise ValueError("no scene_id")
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError("no description")
+    return scene, text
+
+
 def _load_list(path: Path) -> list:
     with open(path, "rb") as f:
         data = json.load(f)
@@ -95,17 +107,10 @@ def parse_l3dd(records: list, file_tag: str = "l3dd") -> tuple[list[TextRecord],
         key = str(r.get("primary_key", f"{file_tag}:{k}")) if isinstance(r, dict) else \
             f"{file_tag}:{k}"
         try:
-            if not isinstance(r, dict):
-                raise ValueError("record is not an object")
-            scene = r.get("scene_id")
-            if not isinstance(scene, str) or not scene:
-                raise ValueError("no scene_id")
+            scene, text = _scene_and_text(r)
             target = _int(r["object_id"]) if "object_id" in r else None
             if target is None:
                 raise ValueError("no object_id")
-            text = r.get("description")
-            if not isinstance(text, str) or not text.strip():
-                raise ValueError("no description")
             anchors = []
             for ent in r.get("entities") or []:
                 for name in (ent[1] if isinstance(ent, (list, tuple)) and len(ent) > 1 else []):
@@ -133,19 +138,12 @@ def parse_surprise3d(records: list, file_tag: str = "s3d") -> tuple[list[TextRec
     for k, r in enumerate(records):
         key = f"{file_tag}:{k}"
         try:
-            if not isinstance(r, dict):
-                raise ValueError("record is not an object")
-            scene = r.get("scene_id")
-            if not isinstance(scene, str) or not scene:
-                raise ValueError("no scene_id")
+            scene, text = _scene_and_text(r)
             raw = r.get("object_id")
             ids = raw if isinstance(raw, list) else [raw]
             targets = tuple(dict.fromkeys(_int(x) for x in ids if x is not None))
             if not targets:
                 raise ValueError("no object_id")
-            text = r.get("description")
-            if not isinstance(text, str) or not text.strip():
-                raise ValueError("no description")
             cat = r.get("question_type")
             refs = r.get("reference_id")
             anchors = ()
