@@ -132,7 +132,8 @@ def main():
     maps = rasterize(emb, cam, frames[0].cam_to_world, face_object_lookup(anno.face_object))
     enc = {}
     for name, fn in [
-        ("p2f zlib-1 of row deltas", lambda: encode_p2f(maps.face_id, 1)),
+        ("p2f runs + zlib-1 (stage)", lambda: encode_p2f(maps.face_id, 1)),
+        ("p2f zlib-1 of row deltas", lambda: _row_delta_zlib(maps.face_id)),
         ("p2f np.savez_compressed", lambda: _savez(maps.face_id)),
         ("inst PNG cv2 default (level 3)", lambda: encode_png16(maps.instance, 3)),
         ("inst PNG level 1", lambda: encode_png16(maps.instance, 1)),
@@ -173,6 +174,18 @@ def main():
     print(f"\npeak RSS of the raster stage over {a.frames} frames (child process): {rss:.2f} GB")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
+
+
+def _row_delta_zlib(face):
+    import io
+    import zlib
+
+    d = np.empty_like(face)
+    d[:, 0] = face[:, 0]
+    np.subtract(face[:, 1:], face[:, :-1], out=d[:, 1:])
+    b = io.BytesIO()
+    np.save(b, d)
+    return zlib.compress(b.getvalue(), 1)
 
 
 def _savez(face):

@@ -90,7 +90,7 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
                 import io
 
                 buf = io.BytesIO()
-                np.save(buf, read_p2f(dirs["raster"] / "maps" / f"{fid}.p2f.zlib"),
+                np.save(buf, read_p2f(dirs["raster"] / "maps" / f"{fid}.p2f.zrle"),
                         allow_pickle=False)
                 members[f"f{i:03d}.p2f.npy"] = buf.getvalue()
         yield key, members

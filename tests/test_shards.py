@@ -185,3 +185,32 @@ def test_evil_member_is_an_error(pipeline_out, tmp_path):
     with pytest.raises(DataError, match=f"{shard.name}.*unsafe member name"):
         list(InsTrack(out, "nvs_sem_train").samples())
     assert not (tmp_path / "evil.json").exists()
+
+
+def test_with_pix2face_members_match_instance_maps(tiny_root, pipeline_out, tmp_path):
+    from instrack.scannetpp import Scene
+
+    root, _ = tiny_root
+    out = tmp_path / "o"
+    shutil.copytree(pipeline_out, out)
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--with-pix2face"]) == 0
+    s = next(InsTrack(out, "nvs_sem_val").samples())
+    lookup = Scene(root, s.meta["scene_id"]).annotation().face_object
+    for p2f, inst in zip(s.pix2face, s.instance):
+        assert p2f.dtype == np.int32 and (p2f >= -1).all()
+        expect = np.where(p2f >= 0, lookup[np.maximum(p2f, 0)], 0)
+        assert np.array_equal(expect, inst)
+
+
+def test_corrupt_pix2face_payload_is_rejected():
+    import zlib
+
+    from instrack.stages.raster import decode_p2f, encode_p2f
+
+    m = np.arange(12, dtype=np.int32).reshape(3, 4)
+    good = zlib.decompress(encode_p2f(m))
+    with pytest.raises(ValueError, match="bytes"):
+        decode_p2f(zlib.compress(good[:-4]))
+    with pytest.raises(ValueError, match="P2F1"):
+        decode_p2f(zlib.compress(b"XXXX" + good[4:]))

@@ -45,11 +45,15 @@ class Caster:
         raise NotImplementedError
 
     def cast(self, origin: np.ndarray, directions: np.ndarray, barycentrics: bool = False,
-             check_finite: bool = True, rotation: np.ndarray | None = None) -> Hits:
+             check_finite: bool = True, rotation: np.ndarray | None = None,
+             post=None) -> Hits:
         """origin: (3,) float64 world point shared by all rays; directions: (N, 3).
 
         rotation: optional (3, 3); the rays are then ``directions @ rotation.T`` (camera-frame
         directions and a camera-to-world rotation), rotated chunk by chunk by the backend.
+        post: optional ``post(a, b, face_id[a:b], t[a:b])`` run on each finished chunk (on the
+        backend's threads, so per-ray post-processing runs in parallel too; it may modify
+        ``face_id`` in place).
         Rays with non-finite directions are reported as misses (``check_finite=False`` skips
         the check for callers that guarantee finite directions).
         """
@@ -82,7 +86,8 @@ class EmbreeCaster(Caster):
         mc.TriangleMesh(self._scene, vertices32, faces32)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
-    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None):
+    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
+             post=None):
         d = np.ascontiguousarray(directions, dtype=np.float32)
         Rt = None if rotation is None else np.ascontiguousarray(
             np.asarray(rotation, dtype=np.float32).T)
@@ -115,22 +120,23 @@ class EmbreeCaster(Caster):
                 return
             dd = d[a:b] if Rt is None else _rotate(d[a:b], Rt)
             r = self._scene.run(self._origins[: b - a], dd, output=1)
-            face[a:b] = r["primID"]
-            t[a:b] = r["tfar"]
+            fc, tc = r["primID"], r["tfar"]
+            if bad.size:
+                fc[bad[a:b]] = -1
+            tc[fc < 0] = np.inf
+            face[a:b] = fc
+            t[a:b] = tc
             if barycentrics:
                 u[a:b] = r["u"]
                 v[a:b] = r["v"]
+            if post is not None:
+                post(a, b, face[a:b], t[a:b])
 
         if self._pool is not None and n_chunks > 1:
             list(self._pool.map(work, range(n_chunks)))
         else:
             for k in range(n_chunks):
                 work(k)
-        miss = face < 0
-        if bad.any():
-            miss |= bad
-            face[bad] = -1
-        t[miss] = np.inf
         return Hits(face, t, u, v)
 
 
@@ -146,7 +152,8 @@ class Open3dCaster(Caster):
         self._scene.add_triangles(o3d.core.Tensor(vertices32),
                                   o3d.core.Tensor(faces32.astype(np.uint32)))
 
-    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None):
+    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
+             post=None):
         d = np.asarray(directions, dtype=np.float32)
         if rotation is not None:
             d = d @ np.asarray(rotation, dtype=np.float32).T
@@ -166,6 +173,8 @@ class Open3dCaster(Caster):
         if barycentrics:
             uv = r["primitive_uvs"].numpy()
             u, v = uv[:, 0].copy(), uv[:, 1].copy()
+        if post is not None:
+            post(0, len(face), face, t)
         return Hits(face, t, u, v)
 
 

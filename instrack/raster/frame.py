@@ -64,16 +64,24 @@ def rasterize(caster: Caster, camera: Camera, cam_to_world: np.ndarray,
     that ``face_object_ext[face_id + 1]`` maps misses to background without a mask.
     """
     d32, z32, valid = camera_rays32(camera)
+    n = len(d32)
+    depth = np.empty(n, np.float32)
+    inst = np.empty(n, np.uint16)
+    all_valid = bool(valid.all())
+
+    def post(a, b, face, t):  # on the caster's threads, chunk by chunk
+        if not all_valid:
+            face[~valid[a:b]] = -1
+            t[~valid[a:b]] = np.inf
+        d = t * z32[a:b]  # inf on misses
+        d[(d < near_m) | (d > far_m)] = 0.0
+        depth[a:b] = d
+        inst[a:b] = face_object_ext[face + 1]
+
     hits = caster.cast(np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32,
-                       check_finite=False, rotation=cam_to_world[:3, :3])
-    face = hits.face_id
-    if not valid.all():
-        face[~valid] = -1
+                       check_finite=False, rotation=cam_to_world[:3, :3], post=post)
     h, w = camera.height, camera.width
-    depth = hits.t * z32  # inf on misses
-    depth[(depth < near_m) | (depth > far_m)] = 0.0
-    inst = face_object_ext[face + 1]
-    return RasterMaps(face.reshape(h, w), inst.reshape(h, w), depth.reshape(h, w))
+    return RasterMaps(hits.face_id.reshape(h, w), inst.reshape(h, w), depth.reshape(h, w))
 
 
 def face_object_lookup(face_object: np.ndarray) -> np.ndarray:

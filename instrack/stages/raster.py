@@ -2,10 +2,11 @@
 
 Per kept frame (files under the unit directory, ``<id>`` = the source frame id):
 
-* ``maps/<id>.p2f.zlib``: pixel-to-face, (H, W) int32, -1 = no hit. Stored as zlib (level
-  ``zlib_level``) of an ``.npy`` file holding the map's horizontal deltas (first column
-  absolute, int32 wrap-around arithmetic): decode with ``np.cumsum(delta, axis=1,
-  dtype=np.int32)`` (:func:`read_p2f`). Deltas halve the size and the time of plain zlib.
+* ``maps/<id>.p2f.zrle``: pixel-to-face, (H, W) int32, -1 = no hit, run-length encoded in
+  row-major order and zlib-compressed (level ``zlib_level``) as one stream of little-endian
+  ``b"P2F1", uint32 H, W, N, int32 value_delta[N], uint32 run_length[N]`` (run values are
+  ``cumsum(value_delta)``; the runs cover H * W pixels): :func:`read_p2f`. Half the bytes and
+  two thirds of the time of zlib over row deltas, a third of ``np.savez_compressed``'s time.
 * ``maps/<id>.inst.png``: instance id, (H, W) uint16 PNG, 0 = background or unannotated.
 * ``maps/<id>.depth.png``: camera z, uint16 millimetres PNG, 0 = invalid (ScanNet++ convention).
 * ``rgb/<id>.jpg`` when the maps are resized or undistorted (else ``frames.json`` points at the
@@ -72,24 +73,42 @@ class RasterConfig:
 
 # ---------------------------------------------------------------------------------------------
 # encodings
+P2F_MAGIC = b"P2F1"
+
+
 def encode_p2f(face_id: np.ndarray, level: int = 1) -> bytes:
-    delta = np.empty_like(face_id)
-    delta[:, 0] = face_id[:, 0]
-    np.subtract(face_id[:, 1:], face_id[:, :-1], out=delta[:, 1:])
-    buf = io.BytesIO()
-    np.save(buf, delta, allow_pickle=False)
-    return zlib.compress(buf.getvalue(), level)
+    """(H, W) int32 pixel-to-face -> run-length + zlib bytes (see the module docstring)."""
+    h, w = face_id.shape
+    flat = face_id.ravel()
+    starts = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    starts = np.concatenate([np.zeros(1, np.int64), starts])
+    vals = flat[starts].astype(np.int32)
+    lengths = np.diff(np.append(starts, flat.size)).astype(np.uint32)
+    dvals = np.empty_like(vals)  # value deltas: neighbouring runs hold nearby faces
+    dvals[0] = vals[0]
+    np.subtract(vals[1:], vals[:-1], out=dvals[1:])
+    header = P2F_MAGIC + np.array([h, w, len(vals)], "<u4").tobytes()
+    return zlib.compress(header + dvals.astype("<i4").tobytes() +
+                         lengths.astype("<u4").tobytes(), level)
 
 
 def decode_p2f(data: bytes) -> np.ndarray:
-    delta = np.load(io.BytesIO(zlib.decompress(data)), allow_pickle=False)
-    if delta.dtype != np.int32 or delta.ndim != 2:
-        raise ValueError(f"pixel-to-face payload has dtype {delta.dtype}, ndim {delta.ndim}")
-    return np.cumsum(delta, axis=1, dtype=np.int32)
+    raw = zlib.decompress(data)
+    if raw[:4] != P2F_MAGIC or len(raw) < 16:
+        raise ValueError("not a P2F1 pixel-to-face payload")
+    h, w, n = (int(x) for x in np.frombuffer(raw[4:16], "<u4"))
+    if len(raw) != 16 + 8 * n:
+        raise ValueError(f"pixel-to-face payload has {len(raw)} bytes, expected {16 + 8 * n}")
+    dvals = np.frombuffer(raw[16:16 + 4 * n], "<i4")
+    lengths = np.frombuffer(raw[16 + 4 * n:], "<u4")
+    if int(lengths.sum()) != h * w:
+        raise ValueError("pixel-to-face runs do not cover the image")
+    vals = np.cumsum(dvals, dtype=np.int32)
+    return np.repeat(vals, lengths).reshape(h, w)
 
 
 def read_p2f(path: Path) -> np.ndarray:
-    """(H, W) int32 pixel-to-face map from a ``.p2f.zlib`` file."""
+    """(H, W) int32 pixel-to-face map from a ``.p2f.zrle`` file."""
     return decode_p2f(Path(path).read_bytes())
 
 
@@ -231,7 +250,7 @@ class SceneRasterizer:
                                        self.vertex_counts)
         cfg, m = self.cfg, self.out_dir / "maps"
         if cfg.write_pix2face:
-            (m / f"{fid}.p2f.zlib").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
+            (m / f"{fid}.p2f.zrle").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
         (m / f"{fid}.inst.png").write_bytes(
             encode_png16(maps.instance, cfg.png_level, cfg.inst_png_filter, cfg.inst_png_rle))
         (m / f"{fid}.depth.png").write_bytes(
