@@ -57,6 +57,17 @@ def sha256_file(path: Path) -> str:
     return _HASH_CACHE[key]
 
 
+def sha256_listing(directory: Path) -> str:
+    """sha256 of a directory's (name, size) listing: which images exist, not their pixels
+    (hashing thousands of JPEGs per scene would cost more than the stage)."""
+    h = hashlib.sha256()
+    with os.scandir(directory) as it:
+        for e in sorted(it, key=lambda e: e.name):
+            if e.is_file():
+                h.update(f"{e.name}\0{e.stat().st_size}\n".encode())
+    return h.hexdigest()
+
+
 def config_hash(config) -> str:
     """Hash of a config's fields, less those named in its ``hash_exclude`` (file paths, whose
     contents count through the input checksums instead, so outputs do not depend on where
@@ -182,9 +193,12 @@ def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
     sums = {}
     for name, p in sorted(stage.inputs(ctx).items()):
         p = Path(p)
-        if not p.is_file():
+        if p.is_dir():
+            sums[name] = sha256_listing(p)
+        elif not p.is_file():
             raise DataError("input file not found", scene=scene_id, path=p)
-        sums[name] = sha256_file(p)
+        else:
+            sums[name] = sha256_file(p)
     for dep in stage.depends:
         m = run.unit_dir(dep, scene_id) / MARKER
         if not m.is_file():

@@ -652,7 +652,11 @@ class Scene:
         files = {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
         if camera == "iphone":
             files["poses"] = p.iphone_poses
+            if p.iphone_rgb_dir.is_dir():
+                files["rgb_listing"] = p.iphone_rgb_dir
         else:
+            if p.dslr_images_dir.is_dir():
+                files["image_listing"] = p.dslr_images_dir
             files["colmap_cameras"] = p.dslr_colmap / "cameras.txt"
             files["colmap_images"] = p.dslr_colmap / "images.txt"
             if p.dslr_transforms.is_file():

@@ -172,3 +172,18 @@ def test_stage_alone_and_force(tiny_root, tmp_path):
     assert main(args + ["--target-keep", "0.3"]) == 0  # a new config redoes the unit
     m2 = read_marker(tmp_path / "scenes" / sid / "subsample")
     assert m2["config_hash"] != m1["config_hash"]
+
+
+def test_removing_an_image_redoes_the_scene(tiny_root, reference_run, tmp_path):
+    root, summaries = tiny_root
+    dst = tmp_path / "root"
+    shutil.copytree(root, dst)
+    out = tmp_path / "o"
+    shutil.copytree(reference_run, out)
+    sid = summaries[0]["scene_id"]
+    (dst / "data" / sid / "iphone" / "rgb" / "frame_000003.jpg").unlink()
+    assert run_cli(dst, out) == 0
+    rep = json.loads((out / "run_report.json").read_text())
+    redone = {(r["stage"], r["scene_id"]) for r in rep["results"] if r["status"] == "done"}
+    assert ("subsample", sid) in redone
+    assert all(r["status"] == "complete" for r in rep["results"] if r["scene_id"] != sid)
