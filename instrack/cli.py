@@ -30,7 +30,8 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                    help=f"frame stream {d}")
     if stage is None:
         p.add_argument("--stages", type=_csv, default=None, metavar="NAME,...",
-                       help="per-scene stages to run (default: the pipeline's list)")
+                       help="stages to run, per-scene ones and 'shards' (default: the "
+                            "pipeline's list, then its final steps)")
     p.add_argument("--pipeline", default="default",
                    help=f"pipeline name in pipelines/ or a .toml path {d}")
     p.add_argument("--l3dd", action="append", default=[], type=Path, metavar="FILE",
@@ -259,13 +260,19 @@ def cmd_run(a) -> int:
     except DataError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from .final import FINAL_STEPS
+
     if a.only_stage:
-        names = [a.only_stage]
+        names, finals = [a.only_stage], []
+    elif a.stages:
+        names = [n for n in a.stages if n not in FINAL_STEPS]
+        finals = [n for n in a.stages if n in FINAL_STEPS]
     else:
-        names = a.stages or list(pl.stages)
+        names, finals = list(pl.stages), list(pl.final)
     unknown = [n for n in names if n not in STAGES]
     if unknown:
-        print(f"error: unknown stages {unknown} (known: {list(STAGES)})", file=sys.stderr)
+        print(f"error: unknown stages {unknown} (known: {list(STAGES) + list(FINAL_STEPS)})",
+              file=sys.stderr)
         return 2
     stages = [STAGES[n] for n in names]
     a.out.mkdir(parents=True, exist_ok=True)
@@ -299,10 +306,10 @@ def cmd_run(a) -> int:
         ex.close()
     write_json_atomic(a.out / "run_report.json", summary.to_json())
     print(summary.table(names))
-    if status == 0 and not a.only_stage and not a.stages and pl.final:
+    if status == 0 and finals:
         from .final import run_final
 
-        status = run_final(pl, run, splits, summary, a)
+        status = run_final(finals, run, splits, summary, a)
     return status
 
 

@@ -111,8 +111,11 @@ def provenance_for(run: RunContext, scene_ids: list[str]) -> dict:
             "policies": {"overlap": run.overlap, "face": run.face_policy}}
 
 
-def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary) -> dict:
-    """Write every split's shards; returns per-split statistics (and what was skipped)."""
+def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
+                 progress=None) -> dict:
+    """Write every split's shards; returns per-split statistics (and what was skipped).
+
+    ``progress(split, n_done, n_total)`` is called as scenes are packed."""
     from .stages.text import split_report
 
     stats = {}
@@ -124,8 +127,10 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary) -> d
         prov = provenance_for(run, complete)
 
         def samples():
-            for s in complete:
+            for k, s in enumerate(complete):
                 yield from scene_samples(run, s, sp, cfg, prov)
+                if progress:
+                    progress(sp, k + 1, len(complete))
 
         manifest = write_split(Path(run.out_root), sp, samples(), cfg)
         st = {"scenes": len(complete), "scenes_listed": len(ids),

@@ -11,25 +11,39 @@ from .shards import ShardsConfig
 log = logging.getLogger(__name__)
 
 
-def run_shards(run, splits: dict, summary) -> dict:
+def run_shards(run, splits: dict, summary, quiet: bool = False) -> dict:
+    from tqdm import tqdm
+
     from .dataset import build_splits, write_card
     from .runner import write_json_atomic
 
-    stats = build_splits(run, splits, run.configs["shards"], summary)
+    bars = {}
+
+    def progress(sp, k, n):
+        if quiet:
+            return
+        if sp not in bars:
+            bars[sp] = tqdm(total=n, desc=f"shards {sp}", file=sys.stderr, leave=False)
+        bars[sp].update(1)
+        if k == n:
+            bars[sp].close()
+
+    stats = build_splits(run, splits, run.configs["shards"], summary, progress)
     out = Path(run.out_root)
     write_json_atomic(out / "stats.json", stats)
     write_card(run, stats, out / "README.md")
     return stats
 
 
-#: name -> (config class, function(run, splits, summary) -> stats)
+#: name -> (config class, function(run, splits, summary, quiet) -> stats)
 FINAL_STEPS: dict = {"shards": (ShardsConfig, run_shards)}
 
 
-def run_final(pl, run, splits: dict, summary, args) -> int:
-    for name in pl.final:
+def run_final(names, run, splits: dict, summary, args) -> int:
+    """Run the split-level steps ``names`` (after the per-scene stages)."""
+    for name in names:
         _, fn = FINAL_STEPS[name]
-        stats = fn(run, splits, summary)
+        stats = fn(run, splits, summary, getattr(args, "quiet", False))
         if name == "shards":
             for sp, st in stats.items():
                 if "samples" in st:

@@ -105,3 +105,24 @@ def test_unusable_frames_dropped_with_reasons(tiny_root, tmp_path):
     rec = json.loads((out / "scenes" / sid / "subsample" / "subsample.json").read_text())
     assert any(r["reason"] == "is_bad flag" for r in rec["dropped"])
     assert not {k["frame_id"] for k in rec["kept"]} & {r["frame_id"] for r in rec["dropped"]}
+
+
+def test_blur_filter_drops_flat_frames(tiny_root, tmp_path):
+    import cv2
+
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    dst = tmp_path / "root"
+    shutil.copytree(root / "data" / sid, dst / "data" / sid)
+    paths = ScenePaths(dst, sid)
+    for k in (2, 9):  # two frames made featureless: no edges, variance of Laplacian 0
+        p = paths.iphone_rgb(f"frame_{k:06d}")
+        img = cv2.imread(str(p))
+        cv2.imwrite(str(p), np.full_like(img, 128))
+    from instrack.stages.subsample import usable_frames
+
+    frames = Scene(dst, sid).frames()
+    usable, dropped = usable_frames(frames, sid, blur_threshold=1.0)
+    assert [f.frame_id for f, _ in dropped] == ["frame_000002", "frame_000009"]
+    assert all(r.startswith("blurry") for _, r in dropped)
+    assert len(usable_frames(frames, sid, blur_threshold=None)[0]) == len(frames)

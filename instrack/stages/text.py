@@ -7,7 +7,8 @@ to the clip that fits it best:
   most (positions in the iPhone frame list), among clips where the target is visible; ties go
   to the clip where the target is most visible, then the earlier clip. A record whose span
   overlaps no qualifying clip goes to the clip where the target is most visible
-  (``frames_used_overlap`` = 0 says so).
+  (``frames_used_overlap`` = 0 says so). On the DSLR stream positions mean nothing, and L3DD
+  records are placed by visibility alone.
 * SURPRISE3D: the clip where the target is most visible (sum of its visible pixels).
 
 A clip qualifies when the target (union) is visible, with at least ``min_visible_share`` of the
@@ -64,8 +65,12 @@ def safe_id(text: str) -> str:
 
 
 def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, frames_doc: dict,
-                 cfg: TextConfig) -> tuple[list[dict], list[dict]]:
-    """The stage's pure core: (text prompts, rejects) for one scene's records."""
+                 cfg: TextConfig, use_frames_used: bool = True) -> tuple[list[dict], list[dict]]:
+    """The stage's pure core: (text prompts, rejects) for one scene's records.
+
+    ``use_frames_used``: L3DD's ``frames_used`` are iPhone positions, meaningful only when the
+    clips are iPhone frames; otherwise L3DD records go to the clip where the target is most
+    visible, like SURPRISE3D's."""
     known = {o["object_id"] for o in frames_doc["objects"]}
     positions = {f["frame_id"]: f["position"] for f in frames_doc["frames"]}
     sizes = {f["frame_id"]: f["camera"]["width"] * f["camera"]["height"]
@@ -89,7 +94,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
             if sum(vis) < min(cfg.min_frames, n):
                 continue
             overlap = 0
-            if r.frames_used:
+            if r.frames_used and use_frames_used:
                 lo, hi = min(r.frames_used), max(r.frames_used)
                 a, b = positions[c["frame_ids"][0]], positions[c["frame_ids"][-1]]
                 overlap = max(0, min(hi, b) - max(lo, a) + 1)
@@ -135,7 +140,8 @@ def run(ctx, out_dir: Path) -> dict:
     mine = [r for r in records if r.scene_id == ctx.scene_id]
     prompts_doc = read_prompts(ctx.upstream("prompts"))
     frames_doc = read_frames_doc(ctx.upstream("raster"))
-    prompts, rejects = join_records(ctx.scene_id, mine, prompts_doc, frames_doc, cfg)
+    prompts, rejects = join_records(ctx.scene_id, mine, prompts_doc, frames_doc, cfg,
+                                    use_frames_used=ctx.run.camera == "iphone")
     by_reason = {k: sum(r["reason"] == k for r in rejects) for k in REASONS[1:4]}
     report = {"read": len(mine), "joined": len(prompts), "rejected": by_reason,
               "by_source": {s: sum(p["source"] == s for p in prompts) for s in SOURCES}}
