@@ -10,7 +10,6 @@ kept frames, and prints one row per (scene, mode) plus the mean per mode.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import tempfile
 from pathlib import Path

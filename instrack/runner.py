@@ -143,7 +143,7 @@ class UnitContext:
     def scene_id(self) -> str:
         return self.scene.scene_id
 
-    def rng(self, *keys) -> "np.random.Generator":  # noqa: F821
+    def rng(self, *keys):
         """Seeded by (global seed, scene, stage, keys): independent of run order and workers."""
         return derive_rng(self.rng_seed, self.scene_id, self.stage, *keys)
 

@@ -31,8 +31,7 @@ import numpy as np
 
 from .camera import Camera
 from .errors import DataError
-from .geometry import (check_pose, colmap_to_cam_to_world, pose_problem,
-                       scannetpp_nerfstudio_to_c2w)
+from .geometry import colmap_to_cam_to_world, pose_problem, scannetpp_nerfstudio_to_c2w
 
 log = logging.getLogger(__name__)
 
@@ -344,7 +343,6 @@ def resolve_objects(groups, seg_indices: np.ndarray, faces: np.ndarray, *,
     seg_ids, seg_inv = np.unique(seg_indices, return_inverse=True)
     seg_inv = seg_inv.reshape(-1)
     seg_size = np.bincount(seg_inv, minlength=len(seg_ids))
-    n_v = len(seg_indices)
     # per group: its segment positions and its vertex count
     members = []
     for g in groups:
@@ -372,7 +370,6 @@ def resolve_objects(groups, seg_indices: np.ndarray, faces: np.ndarray, *,
     vertex_object = seg_obj[seg_inv]
     vertex_groups = seg_count[seg_inv]
     face_object = face_objects(faces, vertex_object, face_policy)
-    assert len(vertex_object) == n_v
     return Annotation(tuple(groups), vertex_object, face_object, vertex_groups, overlap,
                       face_policy)
 
@@ -662,8 +659,3 @@ class Scene:
             if p.dslr_transforms.is_file():
                 files["transforms"] = p.dslr_transforms
         return files
-
-
-def validate_frame_pose(frame: Frame, scene: str, path=None) -> np.ndarray:
-    """The frame's pose, or a DataError naming the scene, file and frame."""
-    return check_pose(frame.cam_to_world, scene=scene, path=path, frame=frame.frame_id)

@@ -115,7 +115,7 @@ def _subdivide(v, f, times):
     return v, f
 
 
-def _primitive(shape, size, rng):
+def _primitive(shape, size):
     import trimesh
 
     if shape == "box":
@@ -183,7 +183,7 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
                 break
         else:
             z0 = 0.0  # crowded room: allow interpenetration rather than loop forever
-        v, f = _primitive(shape, size, rng)
+        v, f = _primitive(shape, size)
         v = v - [0, 0, v[:, 2].min()]
         yaw = float(rng.uniform(-0.3, 0.3)) if shape == "box" else 0.0
         c, s_ = np.cos(yaw), np.sin(yaw)
@@ -196,7 +196,7 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
     # an unannotated clutter object touching the first one
     if placed:
         x, y, rx, ry, _, _ = placed[0]
-        v, f = _primitive("box", np.array([0.25, 0.25, 0.25]), rng)
+        v, f = _primitive("box", np.array([0.25, 0.25, 0.25]))
         v = v - [0, 0, v[:, 2].min()] + [x + rx + 0.125, y, 0.0]
         parts.append(_Part(v, f, rng.integers(40, 255, size=3), 0, "clutter"))
 

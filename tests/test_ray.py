@@ -3,8 +3,6 @@
 import json
 import os
 
-import pytest
-
 from instrack.cli import main
 from instrack.runner import read_marker
 

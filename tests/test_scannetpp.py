@@ -4,11 +4,9 @@ import shutil
 import numpy as np
 import pytest
 
-from instrack.camera import Camera
 from instrack.errors import DataError
-from instrack.scannetpp import (Scene, ScenePaths, face_objects, read_annotation,
-                                read_dslr_frames, read_iphone_frames, read_mesh, read_segments,
-                                read_split, resolve_objects)
+from instrack.scannetpp import (Scene, ScenePaths, face_objects, read_dslr_frames,
+                                read_iphone_frames, read_split, resolve_objects)
 
 from conftest import TINY
 

@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from instrack.cli import main
 from instrack.data import InsTrack

@@ -1,6 +1,5 @@
 """Text prompts: the real L3DD validation file joined onto synthetic scenes with its own ids."""
 
-import dataclasses
 import json
 from pathlib import Path
 

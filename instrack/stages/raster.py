@@ -21,7 +21,6 @@ and encoding/writing of frame i overlaps the cast of frame i+1 on a writer threa
 
 from __future__ import annotations
 
-import io
 import json
 import zlib
 from concurrent.futures import ThreadPoolExecutor

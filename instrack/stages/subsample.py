@@ -29,7 +29,6 @@ from typing import Literal
 import numpy as np
 
 from ..errors import DataError
-from ..geometry import rotation_angle_deg
 
 SUBSAMPLE_FILE = "subsample.json"
 
@@ -285,6 +284,3 @@ def run(ctx, out_dir: Path) -> dict:
 def read_selection(unit_dir: Path) -> dict:
     return json.loads((Path(unit_dir) / SUBSAMPLE_FILE).read_text())
 
-
-__all__ = ["SubsampleConfig", "select", "select_by_pose", "select_by_coverage", "coverage",
-           "rotation_angle_deg"]
