@@ -524,22 +524,42 @@ def read_iphone_frames(paths: ScenePaths, source: Literal["json", "colmap"] = "j
             frames.append(Frame(fid, pos[fid], paths.iphone_rgb(fid), cams[cid], T, problem,
                                 False, paths.iphone_depth(fid)))
         return sorted(frames, key=lambda f: f.position)
-    for i, key in enumerate(keys):
+    fallback = None  # frames with a broken record keep a camera, and a reason to be dropped
+    parsed = []
+    for key in keys:
         rec = d[key]
-        try:
-            T = np.asarray(rec["aligned_pose"], dtype=np.float64)
-            K = np.asarray(rec["intrinsic"], dtype=np.float64)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DataError(f"frame record lacks aligned_pose/intrinsic ({exc!r})", scene=scene,
-                            path=pj, frame=key)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise DataError("intrinsic is not a finite 3x3 matrix", scene=scene, path=pj,
-                            frame=key)
-        problem = pose_problem(T) if T.shape == (4, 4) else f"pose has shape {T.shape}"
-        cam = Camera.pinhole(K, w, h)
-        frames.append(Frame(key, i, paths.iphone_rgb(key), cam, T, problem, False,
-                            paths.iphone_depth(key)))
+        T = _matrix(rec.get("aligned_pose") if isinstance(rec, dict) else None, (4, 4))
+        K = _matrix(rec.get("intrinsic") if isinstance(rec, dict) else None, (3, 3))
+        if K is not None and fallback is None:
+            fallback = K
+        parsed.append((T, K))
+    if fallback is None:
+        raise DataError("no frame has a finite 3x3 intrinsic", scene=scene, path=pj)
+    for i, (key, (T, K)) in enumerate(zip(keys, parsed)):
+        if T is None:
+            problem = "no valid 4x4 aligned_pose"
+            T = np.full((4, 4), np.nan)
+        else:
+            problem = pose_problem(T)
+        if K is None:
+            problem = problem or "no finite 3x3 intrinsic"
+            K = fallback
+        frames.append(Frame(key, i, paths.iphone_rgb(key), Camera.pinhole(K, w, h), T, problem,
+                            False, paths.iphone_depth(key)))
     return frames
+
+
+def _matrix(value, shape) -> np.ndarray | None:
+    """value as a float64 array of ``shape`` with finite entries, else None (K) / as is (T)."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if m.shape != shape:
+        return None
+    if shape == (3, 3) and not np.all(np.isfinite(m)):
+        return None
+    return m
 
 
 def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] = "colmap",

@@ -193,3 +193,24 @@ def test_unknown_camera_model(scene_copy):
     p = ScenePaths(root, sid).dslr_colmap / "cameras.txt"
     p.write_text("1 THIN_PRISM_FISHEYE 100 80 1 1 1 1 0 0 0 0 0 0 0 0\n")
     _expect(lambda: read_dslr_frames(ScenePaths(root, sid)), sid, str(p), "THIN_PRISM_FISHEYE")
+
+
+def test_broken_frame_records_are_dropped_not_fatal(scene_copy):
+    root, sid = scene_copy
+    p = ScenePaths(root, sid).iphone_poses
+    d = json.loads(p.read_text())
+    keys = list(d)
+    del d[keys[1]]["aligned_pose"]
+    d[keys[2]]["intrinsic"] = [[1, 0], [0, 1]]
+    d[keys[3]]["aligned_pose"] = "identity"
+    p.write_text(json.dumps(d))
+    frames = read_iphone_frames(ScenePaths(root, sid))
+    assert len(frames) == len(keys)
+    assert frames[1].pose_problem == "no valid 4x4 aligned_pose"
+    assert frames[2].pose_problem == "no finite 3x3 intrinsic"
+    assert frames[3].pose_problem == "no valid 4x4 aligned_pose"
+    assert frames[0].pose_problem is None and frames[4].pose_problem is None
+    for v in d.values():
+        v["intrinsic"] = None
+    p.write_text(json.dumps(d))
+    _expect(lambda: read_iphone_frames(ScenePaths(root, sid)), sid, str(p), "intrinsic")
