@@ -148,7 +148,7 @@ def _add_extra_commands(sub) -> None:
 
 
 #: modules with an ``add_commands(subparsers)`` function
-EXTRA_COMMANDS: list[str] = ["instrack.bench.cli", "instrack.show"]
+EXTRA_COMMANDS: list[str] = ["instrack.bench.cli", "instrack.show", "instrack.check"]
 
 
 def cmd_synth(a) -> int:
@@ -210,8 +210,13 @@ def resolve_scenes(a) -> tuple[list[str], dict]:
                    not (Path(a.scannetpp) / "data" / s).is_dir()]
         if unknown:
             raise DataError(f"unknown scene ids {unknown}", path=Path(a.scannetpp) / "data")
-        scene_ids = [s for s in a.scenes]
-        splits = {n: [s for s in ids if s in set(scene_ids)] for n, ids in splits.items()}
+        scene_ids = list(a.scenes)
+        chosen = set(scene_ids)
+        splits = {n: [s for s in ids if s in chosen] for n, ids in splits.items()}
+        listed = {s for ids in splits.values() for s in ids}
+        extra = [s for s in scene_ids if s not in listed]
+        if extra:  # asked for by id but in no split file: their own split, never dropped
+            splits["unsplit"] = extra
     return scene_ids, splits
 
 

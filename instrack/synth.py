@@ -364,24 +364,6 @@ def dslr_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
     return out
 
 
-def render_rgb(caster, camera: Camera, pose, vertices, faces, colors, normals) -> np.ndarray:
-    """(H, W, 3) uint8 RGB: barycentric vertex colours with a head-light shading."""
-    from .raster.frame import world_rays
-
-    origin, dirs = world_rays(camera, pose)
-    hits = caster.cast(origin, dirs, barycentrics=True)
-    f = hits.face_id
-    ok = f >= 0
-    img = np.zeros((len(f), 3), np.float32)
-    fo = f[ok]
-    u, v = hits.u[ok, None], hits.v[ok, None]
-    tri = faces[fo]
-    c = (1 - u - v) * colors[tri[:, 0]] + u * colors[tri[:, 1]] + v * colors[tri[:, 2]]
-    shade = 0.35 + 0.65 * np.abs(np.sum(normals[fo] * dirs[ok], axis=1, keepdims=True))
-    img[ok] = c * shade
-    return np.clip(img, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
-
-
 def render_depth(caster, camera: Camera, pose) -> np.ndarray:
     from .raster.frame import world_rays
 
@@ -398,6 +380,7 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
     import cv2
 
     from .raster.casters import EmbreeCaster
+    from .raster.frame import render_colours
 
     rng = derive_rng(seed, scene_id, "synth")
     from_spec = objects is not None
@@ -436,7 +419,7 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
                      "aligned_pose": T.tolist()}
         if i % cfg.image_stride:
             continue
-        rgb = render_rgb(caster, cam, T, vertices, faces, colf, normals)
+        rgb = render_colours(caster, cam, T, faces, colf, normals)
         paths.iphone_rgb_dir.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(paths.iphone_rgb(fid)), rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])
         z = render_depth(caster, dcam, T)
@@ -456,7 +439,7 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
         lines, frames, test_frames = [], [], []
         for k, T in enumerate(dposes):
             name = f"DSC{k + 1:05d}.JPG"
-            rgb = render_rgb(caster, fcam, T, vertices, faces, colf, normals)
+            rgb = render_colours(caster, fcam, T, faces, colf, normals)
             cv2.imwrite(str(paths.dslr_images_dir / name), rgb[:, :, ::-1],
                         [cv2.IMWRITE_JPEG_QUALITY, 92])
             q, t = cam_to_world_to_colmap(T)

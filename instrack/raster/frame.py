@@ -89,3 +89,24 @@ def face_object_lookup(face_object: np.ndarray) -> np.ndarray:
     ext = np.zeros(len(face_object) + 1, np.uint16)
     ext[1:] = face_object
     return ext
+
+
+def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, faces: np.ndarray,
+                   colours: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of the mesh's vertex colours (barycentric), black on misses.
+
+    colours: (V, 3) float32; normals: optional (F, 3) unit face normals for a head-light
+    shading (the synthetic scenes' look); None renders flat colours."""
+    origin, dirs = world_rays(camera, cam_to_world)
+    hits = caster.cast(origin, dirs, barycentrics=True)
+    f = hits.face_id
+    ok = f >= 0
+    img = np.zeros((len(f), 3), np.float32)
+    fo = f[ok]
+    u, v = hits.u[ok, None], hits.v[ok, None]
+    tri = faces[fo]
+    c = (1 - u - v) * colours[tri[:, 0]] + u * colours[tri[:, 1]] + v * colours[tri[:, 2]]
+    if normals is not None:
+        c = c * (0.35 + 0.65 * np.abs(np.sum(normals[fo] * dirs[ok], axis=1, keepdims=True)))
+    img[ok] = c
+    return np.clip(img, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
