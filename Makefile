@@ -6,9 +6,18 @@ DEMO   ?= out/demo
 SCENES ?= 4
 SEED   ?= 0
 
-.PHONY: setup demo test test-slow bench clean
+.PHONY: setup build demo test test-slow bench clean
 
-setup: $(VENV)/.installed
+PACKETS := instrack/raster/_packets.so
+
+setup: $(VENV)/.installed $(PACKETS)
+
+build: $(PACKETS)
+
+# the embree-packets ray caster: a small C++ kernel over Debian's Embree 3, loaded with ctypes
+$(PACKETS): instrack/raster/_packets.cpp scripts/install-system-deps.sh
+	bash scripts/install-system-deps.sh
+	g++ -O3 -shared -fPIC -o $@ $< -lembree3
 
 $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh
@@ -38,6 +47,7 @@ test-slow: setup
 bench: setup
 	$(BIN)/python benchmarks/raster.py
 	$(BIN)/python benchmarks/subsample.py
+	$(BIN)/python benchmarks/scale.py
 
 clean:
-	rm -rf out .pytest_cache
+	rm -rf out .pytest_cache $(PACKETS)

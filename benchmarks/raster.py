@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from instrack.raster.casters import EmbreeCaster, Open3dCaster  # noqa: E402
+from instrack.raster.casters import EmbreeCaster, EmbreePacketCaster, Open3dCaster  # noqa: E402
 from instrack.raster.frame import world_rays  # noqa: E402
 from instrack.scannetpp import Scene  # noqa: E402
 from instrack.stages.raster import (RasterConfig, SceneRasterizer, depth_to_mm,  # noqa: E402
@@ -101,12 +101,16 @@ def main():
     t0 = time.perf_counter()
     o3d = Open3dCaster(mesh.vertices, mesh.faces)
     t_build_o3d = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pk = EmbreePacketCaster(mesh.vertices, mesh.faces)
+    t_build_pk = time.perf_counter() - t0
 
     origin, dirs = world_rays(cam, frames[0].cam_to_world)
     dirs = np.ascontiguousarray(dirs, dtype=np.float32)
     t_raw = median_time(raw_embree_2threads(emb, origin, dirs), repeat=5)
     t_cast = median_time(lambda: emb.cast(origin, dirs))
     t_o3d = median_time(lambda: o3d.cast(origin, dirs))
+    t_pk = median_time(lambda: pk.cast(origin, dirs))
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -115,16 +119,21 @@ def main():
             straightforward_open3d_stage(o3d, cam, f, anno.face_object, out)
         t_plain = (time.perf_counter() - t0) / len(frames)
         plain_bytes = sum(p.stat().st_size for p in out.iterdir()) / len(frames)
-    with tempfile.TemporaryDirectory() as tmp:
-        r = SceneRasterizer(mesh, anno, RasterConfig(), Path(tmp), root, sid)
-        r.process(frames[0])  # warm the per-camera ray cache, as every later frame finds it
-        t0 = time.perf_counter()
-        for f in frames:
-            r.process(f)
-        r.close()
-        t_stage = (time.perf_counter() - t0) / len(frames)
-        stage_bytes = sum(p.stat().st_size for p in (Path(tmp) / "maps").iterdir()) / (
-            len(frames) + 1)
+    def stage(backend):
+        with tempfile.TemporaryDirectory() as tmp:
+            r = SceneRasterizer(mesh, anno, RasterConfig(backend=backend), Path(tmp), root, sid)
+            r.process(frames[0])  # warm the per-camera ray cache, as every later frame finds it
+            t0 = time.perf_counter()
+            for f in frames:
+                r.process(f)
+            r.close()
+            dt = (time.perf_counter() - t0) / len(frames)
+            size = sum(p.stat().st_size for p in (Path(tmp) / "maps").iterdir()) / (
+                len(frames) + 1)
+        return dt, size
+
+    t_stage, stage_bytes = stage("embree")
+    t_stage_pk, _ = stage("embree-packets")
 
     # encoders one by one, on the first frame's maps
     from instrack.raster.frame import face_object_lookup, rasterize
@@ -150,6 +159,7 @@ def main():
         "faces": mesh.n_faces, "image": f"{cam.width}x{cam.height}", "frames": len(frames),
         "mesh_load_s": t_load, "build_embree_s": t_build_emb, "build_open3d_s": t_build_o3d,
         "raw_embree_2t_s": t_raw, "embree_caster_s": t_cast, "open3d_cast_s": t_o3d,
+        "packets_cast_s": t_pk, "build_packets_s": t_build_pk, "stage_packets_s": t_stage_pk,
         "plain_open3d_stage_s": t_plain, "stage_s": t_stage,
         "stage_over_raw": t_stage / t_raw, "plain_over_raw": t_plain / t_raw,
         "stage_bytes_per_frame": stage_bytes, "plain_bytes_per_frame": plain_bytes,
@@ -157,14 +167,18 @@ def main():
     }
     print(f"mesh: {mesh.n_faces:,} faces; frame {cam.width}x{cam.height} "
           f"({n_rays / 1e6:.2f} Mrays); {len(frames)} frames; load {t_load:.2f} s, "
-          f"BVH build embree {t_build_emb:.2f} s / open3d {t_build_o3d:.2f} s")
+          f"BVH build embreex {t_build_emb:.2f} s / open3d {t_build_o3d:.2f} s / "
+          f"embree-packets {t_build_pk:.2f} s")
     print("| what (per frame) | s | Mrays/s | x raw embreex 2 threads |")
     print("|---|---|---|---|")
     for name, t in [("raw embreex cast, 2 threads", t_raw),
                     ("instrack EmbreeCaster.cast", t_cast),
                     ("open3d cast_rays", t_o3d),
+                    ("instrack EmbreePacketCaster.cast (16-ray coherent packets)", t_pk),
                     ("straightforward open3d stage (all outputs, written)", t_plain),
-                    ("instrack raster stage (all outputs, written)", t_stage)]:
+                    ("instrack raster stage, embreex (all outputs, written)", t_stage),
+                    ("instrack raster stage, embree-packets (all outputs, written)",
+                     t_stage_pk)]:
         print(f"| {name} | {t:.3f} | {n_rays / t / 1e6:.1f} | {t / t_raw:.2f} |")
     print(f"\nbytes per frame: stage {stage_bytes / 1e6:.2f} MB, straightforward "
           f"{plain_bytes / 1e6:.2f} MB")

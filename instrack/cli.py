@@ -63,8 +63,9 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                         "--max-side)")
     g.add_argument("--undistort", action="store_true", default=None,
                    help="raster: rasterize into the undistorted pinhole camera")
-    g.add_argument("--backend", choices=["embree", "open3d"], default=None,
-                   help="raster: ray caster (default: embree)")
+    g.add_argument("--backend", choices=["embree", "embree-packets", "open3d"], default=None,
+                   help="raster: ray caster (default: embree, i.e. embreex single rays; "
+                        "embree-packets: compiled 16-ray packets, ~5x faster casts)")
     g.add_argument("--with-pix2face", action="store_true", default=False,
                    help="shards: add fNNN.p2f.npy members")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

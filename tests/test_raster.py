@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from instrack.camera import Camera
-from instrack.raster.casters import EmbreeCaster, Open3dCaster
+from instrack.raster.casters import EmbreeCaster, Open3dCaster, make_caster
 from instrack.raster.frame import face_object_lookup, rasterize, world_rays
 from instrack.scannetpp import Scene
 from instrack.stages.raster import decode_p2f, encode_p2f
@@ -31,10 +31,14 @@ def _boundary(face: np.ndarray) -> np.ndarray:
     return out
 
 
+EMBREE = ["embree", "embree-packets"]  # embreex single rays; the compiled packet kernel
+
+
+@pytest.mark.parametrize("backend", EMBREE)
 @pytest.mark.parametrize("stream", ["iphone", "dslr"])
-def test_embree_matches_open3d(scene, stream):
+def test_embree_matches_open3d(scene, stream, backend):
     mesh = scene.mesh()
-    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    emb = make_caster(mesh.vertices, mesh.faces, backend)
     o3d = Open3dCaster(mesh.vertices, mesh.faces)
     total = agree = 0
     for f in scene.frames(stream)[::5]:
@@ -79,9 +83,10 @@ def _pyrender_face_ids(mesh, cam: Camera, cam_to_world, znear=0.05, zfar=20.0):
     return ((c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]) - 1, depth
 
 
-def test_embree_matches_pyrender_off_edges(scene):
+@pytest.mark.parametrize("backend", EMBREE)
+def test_embree_matches_pyrender_off_edges(scene, backend):
     mesh = scene.mesh()
-    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    emb = make_caster(mesh.vertices, mesh.faces, backend)
     lookup = face_object_lookup(scene.annotation().face_object)
     total = agree = 0
     for f in scene.frames("iphone")[::20]:
@@ -99,12 +104,13 @@ def test_embree_matches_pyrender_off_edges(scene):
     assert agree / total >= 0.999, agree / total
 
 
-def test_fisheye_matches_per_pixel_opencv_reference(scene):
+@pytest.mark.parametrize("backend", EMBREE)
+def test_fisheye_matches_per_pixel_opencv_reference(scene, backend):
     """Rays from our Newton inversion vs cv2.fisheye.undistortPoints, pixel by pixel."""
     import cv2
 
     mesh = scene.mesh()
-    emb = EmbreeCaster(mesh.vertices, mesh.faces)
+    emb = make_caster(mesh.vertices, mesh.faces, backend)
     o3d = Open3dCaster(mesh.vertices, mesh.faces)
     f = scene.frames("dslr")[2]
     cam = f.camera
@@ -125,16 +131,18 @@ def test_fisheye_matches_per_pixel_opencv_reference(scene):
     assert np.max(np.abs(depth_ref[ok] - maps.depth[ok])) < 1e-4
 
 
-def test_far_from_origin_gives_the_same_maps(scene):
+@pytest.mark.parametrize("backend", EMBREE)
+def test_far_from_origin_gives_the_same_maps(scene, backend):
     mesh = scene.mesh()
     f = scene.frames("iphone")[10]
     cam = f.camera.scaled(f.camera.width * 2, f.camera.height * 2)
     lookup = face_object_lookup(scene.annotation().face_object)
-    base = rasterize(EmbreeCaster(mesh.vertices, mesh.faces), cam, f.cam_to_world, lookup)
+    base = rasterize(make_caster(mesh.vertices, mesh.faces, backend), cam, f.cam_to_world,
+                     lookup)
     shift = np.array([1000.0, -1000.0, 50.0])
     T = f.cam_to_world.copy()
     T[:3, 3] += shift
-    far = rasterize(EmbreeCaster(mesh.vertices + shift, mesh.faces), cam, T, lookup)
+    far = rasterize(make_caster(mesh.vertices + shift, mesh.faces, backend), cam, T, lookup)
     assert np.mean(base.face_id == far.face_id) >= 0.9999
     assert np.array_equal(base.instance, far.instance) or np.mean(base.instance == far.instance) > 0.9999
     assert np.max(np.abs(base.depth - far.depth)) < 1e-3
@@ -208,3 +216,17 @@ def test_max_side_and_image_scale(tiny_root, tmp_path):
         inst = cv2.imread(str(out / "scenes" / sid / "raster/maps" / f"{fr[0]['frame_id']}.inst.png"),
                           cv2.IMREAD_UNCHANGED)
         assert inst.shape[1] == expect_w and inst.dtype == np.uint16
+
+
+def test_packet_kernel_gives_embreex_ids(scene):
+    """Same mesh, same rays: the compiled packet kernel and embreex agree on every pixel."""
+    mesh = scene.mesh()
+    a = EmbreeCaster(mesh.vertices, mesh.faces)
+    b = make_caster(mesh.vertices, mesh.faces, "embree-packets")
+    lookup = face_object_lookup(scene.annotation().face_object)
+    for f in scene.frames("iphone")[::15] + scene.frames("dslr")[::4]:
+        ma = rasterize(a, f.camera, f.cam_to_world, lookup)
+        mb = rasterize(b, f.camera, f.cam_to_world, lookup)
+        assert np.mean(ma.face_id == mb.face_id) >= 0.9999
+        same = ma.face_id == mb.face_id
+        assert np.max(np.abs(ma.depth[same] - mb.depth[same])) < 1e-5

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -178,7 +179,89 @@ class Open3dCaster(Caster):
         return Hits(face, t, u, v)
 
 
-BACKENDS = {"embree": EmbreeCaster, "open3d": Open3dCaster}
+PACKETS_LIB = Path(__file__).with_name("_packets.so")
+
+
+def _load_packets():
+    import ctypes
+
+    if not PACKETS_LIB.is_file():
+        from ..errors import MissingDependency
+
+        raise MissingDependency(
+            f"the embree-packets backend is not built ({PACKETS_LIB} missing): apt-get install "
+            "libembree-dev, then make build (g++ -O3 -shared -fPIC -o "
+            "instrack/raster/_packets.so instrack/raster/_packets.cpp -lembree3)")
+    lib = ctypes.CDLL(str(PACKETS_LIB))
+    P, i64 = ctypes.c_void_p, ctypes.c_int64
+    lib.pk_build.restype = P
+    lib.pk_build.argtypes = [P, i64, P, i64, ctypes.c_int]
+    lib.pk_free.argtypes = [P]
+    lib.pk_cast.argtypes = [P, P, P, P, i64, i64, P, P]
+    return lib
+
+
+class EmbreePacketCaster(Caster):
+    """Embree 3 (Debian's libembree3) with 16-ray packets and the coherent-rays flag, through a
+    small compiled kernel (``_packets.cpp``) called with ctypes, which drops the GIL: the
+    frame is split over ``threads`` Python threads. Scene flag ROBUST, as embreex uses."""
+
+    name = "embree-packets"
+
+    def _build(self, vertices32, faces32):
+        self._lib = _load_packets()
+        self._v, self._f = np.ascontiguousarray(vertices32), np.ascontiguousarray(faces32)
+        self._h = self._lib.pk_build(self._v.ctypes.data, len(self._v), self._f.ctypes.data,
+                                     len(self._f), 1)
+        if not self._h:
+            raise RuntimeError("Embree could not create a device")
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def __del__(self):
+        h = getattr(self, "_h", None)
+        if h:
+            self._lib.pk_free(h)
+            self._h = None
+
+    def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
+             post=None):
+        if barycentrics:
+            raise NotImplementedError("embree-packets returns face ids and t only")
+        d = np.ascontiguousarray(directions, dtype=np.float32)
+        n = len(d)
+        bad = np.zeros(0, bool)
+        if check_finite and not np.isfinite(d).all():
+            bad = ~np.isfinite(d).all(axis=1)
+            d = np.where(bad[:, None], np.float32([0, 0, 1]), d)
+        R = np.ascontiguousarray(np.eye(3) if rotation is None else rotation, dtype=np.float32)
+        o = self._local_origin(origin)
+        face = np.empty(n, np.int32)
+        t = np.empty(n, np.float32)
+        k = max(1, self.threads * 4) if n > 65536 else 1
+        bounds = (np.linspace(0, n // 16, k + 1).astype(np.int64) * 16)
+        bounds[-1] = n
+
+        def work(j):
+            a, b = int(bounds[j]), int(bounds[j + 1])
+            if a == b:
+                return
+            self._lib.pk_cast(self._h, o.ctypes.data, d.ctypes.data, R.ctypes.data, a, b,
+                              face.ctypes.data, t.ctypes.data)
+            if bad.size:
+                face[a:b][bad[a:b]] = -1
+                t[a:b][bad[a:b]] = np.inf
+            if post is not None:
+                post(a, b, face[a:b], t[a:b])
+
+        if self._pool is not None and k > 1:
+            list(self._pool.map(work, range(k)))
+        else:
+            for j in range(k):
+                work(j)
+        return Hits(face, t)
+
+
+BACKENDS = {"embree": EmbreeCaster, "open3d": Open3dCaster, "embree-packets": EmbreePacketCaster}
 
 
 def make_caster(vertices, faces, backend: str = "embree", threads: int | None = None) -> Caster:

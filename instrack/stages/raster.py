@@ -41,8 +41,10 @@ FRAMES_FILE = "frames.json"
 class RasterConfig:
     """Rasterization settings."""
 
-    backend: Literal["embree", "open3d"] = "embree"
-    """ray caster (open3d is the independent cross-check)"""
+    backend: Literal["embree", "embree-packets", "open3d"] = "embree"
+    """ray caster: embreex single rays (default); embree-packets, 16-ray coherent packets
+    through a compiled kernel (``make build``; ~5x faster casts, same ids); open3d, the
+    independent cross-check"""
     max_side: int | None = None
     """longer side of the maps in pixels (None = the source image size); RGB resized to match"""
     image_scale: float | None = None
