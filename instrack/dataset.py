@@ -220,7 +220,9 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
               "`fNNN.inst.png` (uint16 objectId)", "- `shards/<split>.json`: wids manifest "
               "(url, nsamples, filesize, sha256)", "- `stats.json`: these tables as data", ""]
     text = "\n".join(lines)
-    path.write_text(text)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)  # never a half-written card
     return text
 
 

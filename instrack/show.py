@@ -265,6 +265,8 @@ def link_plots_in_card(card: Path, plots: list[Path]) -> None:
     base = card.parent.resolve()
     rel = [p.relative_to(base) if p.is_relative_to(base) else p for p in plots]
     text += "\n## Plots\n\n" + "\n".join(f"![{p.stem}]({p})" for p in rel) + "\n"
-    card.write_text(text)
+    tmp = card.with_name(f".{card.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(card)
 
 
