@@ -141,3 +141,16 @@ def test_shuffled_order_changes_flow_not_lift(pipeline_out, bench_report, tmp_pa
     for f in sorted((lift_dir / "masks").glob("*.json"))[:5]:
         assert f.read_bytes() == (tmp_path / "predictions" / "lift" / "masks" / f.name).read_bytes()
     assert shuf["flow"] != plain["flow"]
+
+
+def test_lift_on_fisheye_frames(tiny_root, tmp_path):
+    """DSLR maps stay fisheye (no --undistort): lift must project through the fisheye model."""
+    root, _ = tiny_root
+    out = tmp_path / "dslr"
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", "--camera",
+                 "dslr", "--target-keep", "0.6", "--split", "nvs_sem_val"]) == 0
+    assert main(["bench", "run", "--model", "copy,lift", "--dataset", str(out), "--split",
+                 "val", "--report", str(tmp_path / "rep")]) == 0
+    r = json.loads((tmp_path / "rep" / "results.json").read_text())
+    assert r["lift"]["visual"]["n"] > 0
+    assert r["lift"]["mask"]["s_miou"] > r["copy"]["mask"]["s_miou"] + 10

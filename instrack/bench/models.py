@@ -179,33 +179,45 @@ def track_flow(ref_mask, ref, n, rgbs, order, **_):
     return [out[k] for k in range(n)]
 
 
+def frame_camera(fr: dict):
+    """The shard frame's camera (K and distortion) as a :class:`instrack.camera.Camera`."""
+    from ..camera import Camera
+
+    K = np.asarray(fr["K"])
+    model, dist = fr["distortion"]["model"], list(fr["distortion"]["params"])
+    params = (K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist)
+    if model == "SIMPLE_PINHOLE":
+        model = "PINHOLE"
+    return Camera(model, fr["width"], fr["height"], params[:4] if model == "PINHOLE" else params)
+
+
 def track_lift(ref_mask, ref, n, depths, frames, **_):
+    """Lift with the frames' own camera models (fisheye frames stay fisheye)."""
     import cv2
 
-    f = frames[ref]
-    K = np.asarray(f["K"])
+    cam = frame_camera(frames[ref])
     ys, xs = np.nonzero(ref_mask & (depths[ref] > 0))
-    out = []
     if ys.size == 0:
         return [np.zeros_like(ref_mask) for _ in range(n)]
     z = depths[ref][ys, xs].astype(np.float64)
-    pc = np.stack([(xs + 0.5 - K[0, 2]) / K[0, 0] * z, (ys + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
-    T = np.asarray(f["cam_to_world"])
+    d = cam.unproject(np.stack([xs + 0.5, ys + 0.5], 1))
+    pc = d / d[:, 2:3] * z[:, None]  # depth is camera z
+    T = np.asarray(frames[ref]["cam_to_world"])
     pw = pc @ T[:3, :3].T + T[:3, 3]
+    out = []
+    h, w = ref_mask.shape
     for k in range(n):
         if k == ref:
             out.append(ref_mask.copy())
             continue
-        fk = frames[k]
-        Kk, Tk = np.asarray(fk["K"]), np.asarray(fk["cam_to_world"])
-        w2c = np.linalg.inv(Tk)
+        ck = frame_camera(frames[k])
+        w2c = np.linalg.inv(np.asarray(frames[k]["cam_to_world"]))
         p = pw @ w2c[:3, :3].T + w2c[:3, 3]
-        h, w = ref_mask.shape
-        ok = p[:, 2] > 0.05
-        u = Kk[0, 0] * p[ok, 0] / p[ok, 2] + Kk[0, 2]
-        v = Kk[1, 1] * p[ok, 1] / p[ok, 2] + Kk[1, 2]
-        zz = p[ok, 2]
-        iu, iv = np.floor(u).astype(int), np.floor(v).astype(int)
+        p = p[p[:, 2] > 0.05]
+        uv = ck.project(p)
+        good = np.all(np.isfinite(uv), axis=1)
+        iu, iv = np.floor(uv[good, 0]).astype(int), np.floor(uv[good, 1]).astype(int)
+        zz = p[good, 2]
         inside = (iu >= 0) & (iv >= 0) & (iu < w) & (iv < h)
         iu, iv, zz = iu[inside], iv[inside], zz[inside]
         dk = depths[k][iv, iu]
