@@ -31,10 +31,24 @@ def pipeline_path(name_or_path: str) -> Path:
     raise FileNotFoundError(f"no pipeline {name_or_path!r} (looked for {p} and {q})")
 
 
+#: the stage graph of pipelines/default.toml, for installs without the repository's files
+BUILTIN = {"name": "instrack", "stages": ["subsample", "raster", "prompts", "text"],
+           "final": ["shards"]}
+
+
 def load_pipeline(name_or_path: str = "default") -> Pipeline:
     from .stages import STAGES
     from .final import FINAL_STEPS
 
+    if name_or_path == "default" and not (PIPELINE_DIR / "default.toml").is_file():
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "%s not found (not a source checkout): using the built-in default stage graph "
+            "with every stage's dataclass defaults", PIPELINE_DIR / "default.toml")
+        cfgs = {s: (STAGES[s].config_cls if s in STAGES else FINAL_STEPS[s][0])()
+                for s in BUILTIN["stages"] + BUILTIN["final"]}
+        return Pipeline(BUILTIN["name"], tuple(BUILTIN["stages"]), tuple(BUILTIN["final"]), cfgs)
     path = pipeline_path(name_or_path)
     d = tomllib.loads(path.read_text())
     stages = tuple(d.get("stages", []))

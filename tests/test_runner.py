@@ -186,3 +186,17 @@ def test_removing_an_image_redoes_the_scene(tiny_root, reference_run, tmp_path):
     redone = {(r["stage"], r["scene_id"]) for r in rep["results"] if r["status"] == "done"}
     assert ("subsample", sid) in redone
     assert all(r["status"] == "complete" for r in rep["results"] if r["scene_id"] != sid)
+
+
+def test_builtin_default_pipeline_matches_the_file(monkeypatch, tmp_path):
+    """An install without pipelines/ falls back to the same graph and settings."""
+    import dataclasses
+
+    import instrack.pipeline as pl
+
+    from_file = pl.load_pipeline("default")
+    monkeypatch.setattr(pl, "PIPELINE_DIR", tmp_path)
+    builtin = pl.load_pipeline("default")
+    assert (builtin.stages, builtin.final) == (from_file.stages, from_file.final)
+    for name in from_file.stages + from_file.final:
+        assert dataclasses.asdict(builtin.configs[name]) == dataclasses.asdict(from_file.configs[name])
