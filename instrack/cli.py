@@ -256,16 +256,11 @@ def configure(a):
 
 
 def cmd_run(a) -> int:
-    from .errors import DataError
     from .runner import StopRun, make_executor, run_stages, write_json_atomic
     from .stages import STAGES
 
-    try:
-        scene_ids, splits = resolve_scenes(a)
-        pl, run = configure(a)
-    except DataError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
+    pl, run = configure(a)
     from .final import FINAL_STEPS
 
     if a.only_stage:
@@ -324,7 +319,13 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    return a.func(a)
+    from .errors import DataError
+
+    try:
+        return a.func(a)
+    except DataError as exc:  # bad input: one line naming scene and file, exit 2
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 def entrypoint() -> None:

@@ -120,6 +120,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
 
     stats = {}
     text_docs = {}
+    failed = summary.failed_scenes()
     for sp, ids in splits.items():
         complete = [s for s in sorted(ids) if scene_units(run, s)]
         for s in complete:
@@ -134,7 +135,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
 
         manifest = write_split(Path(run.out_root), sp, samples(), cfg)
         st = {"scenes": len(complete), "scenes_listed": len(ids),
-              "skipped": {s: summary.failed_scenes().get(s, "not complete")
+              "skipped": {s: failed.get(s, "not complete")
                           for s in ids if s not in complete},
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,

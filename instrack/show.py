@@ -227,7 +227,6 @@ def add_commands(sub) -> None:
 
 def cmd_show(a) -> int:
     from .bench.run import load_prediction, resolve_split
-    from .errors import DataError
 
     if a.stats:
         plots = stats_plots(a.dataset, a.out)
@@ -237,11 +236,7 @@ def cmd_show(a) -> int:
         for p in plots:
             print(p)
         return 0
-    try:
-        split = resolve_split(a.dataset, a.split)
-    except DataError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
     items = select_items(a.dataset, split, a.sample, a.prompt,
                          a.random if a.random else (None if (a.sample or a.prompt) else 3),
                          a.seed)

@@ -53,7 +53,6 @@ def cmd_run(a) -> int:
     from tqdm import tqdm
 
     from ..data import InsTrack
-    from ..errors import DataError
     from .models import MODELS
     from .run import resolve_split, run_model, score
 
@@ -62,11 +61,7 @@ def cmd_run(a) -> int:
     if bad:
         print(f"error: unknown models {bad} (known: {list(MODELS)})", file=sys.stderr)
         return 2
-    try:
-        split = resolve_split(a.dataset, a.split)
-    except DataError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
     n = sum(len(s.meta["prompts"]) for s in InsTrack(a.dataset, split).samples())
     results = {}
     for m in models:
@@ -81,14 +76,9 @@ def cmd_run(a) -> int:
 
 
 def cmd_score(a) -> int:
-    from ..errors import DataError
     from .run import score
 
-    try:
-        r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing)
-    except DataError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing)
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)
     name = a.name or a.predictions.name

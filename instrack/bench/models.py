@@ -247,15 +247,23 @@ def _fill_holes(m: np.ndarray) -> np.ndarray:
 TRACKERS = {"copy": track_copy, "flow": track_flow, "lift": track_lift}
 
 
-def predict(model: str, item, dataset_root=None, shuffle_seed: int | None = None, seed: int = 0):
-    """Masks per frame (clip order) and the depth per frame the model outputs."""
+def sample_depths(sample, dataset_root=None, seed: int = 0) -> list:
+    """The sensor depth of every frame of a sample (shared by all of its prompts)."""
+    return [sensor_depth(sample, k, dataset_root, seed) for k in range(sample.n_frames)]
+
+
+def predict(model: str, item, dataset_root=None, shuffle_seed: int | None = None, seed: int = 0,
+            depths: list | None = None):
+    """Masks per frame (clip order) and the depth per frame the model outputs. ``depths``: the
+    sample's sensor depths when the caller already has them (:func:`sample_depths`)."""
     sample = item.sample
     n = sample.n_frames
     order = list(range(n))
     if shuffle_seed is not None:
         rng = derive_rng(shuffle_seed, sample.key, "shuffle")
         rng.shuffle(order)
-    depths = [sensor_depth(sample, k, dataset_root, seed) for k in range(n)]
+    if depths is None:
+        depths = sample_depths(sample, dataset_root, seed)
     ref = item.prompt["ref_frame"]
     ref_mask = reference_mask(item, sample.rgb[ref])
     masks = TRACKERS[model](ref_mask, ref, n, rgbs=sample.rgb, order=order, depths=depths,

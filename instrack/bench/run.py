@@ -145,11 +145,15 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
 
 def run_model(model: str, dataset: Path, split: str, pred_dir: Path, dataset_root=None,
               shuffle: bool = False, seed: int = 0, progress=None) -> None:
-    from .models import predict
+    from .models import predict, sample_depths
 
     split = resolve_split(dataset, split)
+    key, depths = None, None
     for k, item in enumerate(InsTrack(dataset, split).prompts()):
-        masks, depths = predict(model, item, dataset_root, seed if shuffle else None, seed)
+        if item.sample.key != key:  # prompts come sample by sample: one depth pass each
+            key, depths = item.sample.key, sample_depths(item.sample, dataset_root, seed)
+        masks, depths = predict(model, item, dataset_root, seed if shuffle else None, seed,
+                                depths)
         write_prediction(pred_dir, item, masks, depths)
         if progress:
             progress(k)

@@ -63,6 +63,25 @@ class Caster:
     def _local_origin(self, origin) -> np.ndarray:
         return (np.asarray(origin, dtype=np.float64) - self.offset).astype(np.float32)
 
+    @staticmethod
+    def _finite_directions(d: np.ndarray, check: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(directions with non-finite rows replaced by +z, (N,) bool of those rows, or an
+        empty array when all are finite or unchecked)."""
+        if not check or np.isfinite(d).all():  # fast path: one pass, no reduction axis
+            return d, np.zeros(0, bool)
+        bad = ~np.isfinite(d).all(axis=1)
+        return np.where(bad[:, None], np.float32([0.0, 0.0, 1.0]), d).astype(np.float32), bad
+
+    def _map_chunks(self, work, n_chunks: int) -> None:
+        """Run ``work(k)`` for every chunk k, on the caster's thread pool when it has one."""
+        if self.threads > 1 and n_chunks > 1:
+            if getattr(self, "_pool", None) is None:
+                self._pool = ThreadPoolExecutor(self.threads)
+            list(self._pool.map(work, range(n_chunks)))
+        else:
+            for k in range(n_chunks):
+                work(k)
+
 
 def _rotate(d: np.ndarray, Rt: np.ndarray) -> np.ndarray:
     """d @ Rt with elementwise ufuncs: they release the GIL and start no BLAS threads, so the
@@ -85,7 +104,6 @@ class EmbreeCaster(Caster):
         mc = require("embreex.mesh_construction", "pip install embreex")
         self._scene = rtcs.EmbreeScene()
         mc.TriangleMesh(self._scene, vertices32, faces32)
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
              post=None):
@@ -93,12 +111,7 @@ class EmbreeCaster(Caster):
         Rt = None if rotation is None else np.ascontiguousarray(
             np.asarray(rotation, dtype=np.float32).T)
         n = len(d)
-        bad = np.zeros(0, bool)
-        if check_finite and not np.isfinite(d).all():  # fast path: one pass, no reduction axis
-            bad = ~np.isfinite(d).all(axis=1)
-        if bad.any():
-            d = d.copy()
-            d[bad] = (0.0, 0.0, 1.0)
+        d, bad = self._finite_directions(d, check_finite)
         o = self._local_origin(origin)
         face = np.empty(n, np.int32)
         t = np.empty(n, np.float32)
@@ -133,11 +146,7 @@ class EmbreeCaster(Caster):
             if post is not None:
                 post(a, b, face[a:b], t[a:b])
 
-        if self._pool is not None and n_chunks > 1:
-            list(self._pool.map(work, range(n_chunks)))
-        else:
-            for k in range(n_chunks):
-                work(k)
+        self._map_chunks(work, n_chunks)
         return Hits(face, t, u, v)
 
 
@@ -158,17 +167,16 @@ class Open3dCaster(Caster):
         d = np.asarray(directions, dtype=np.float32)
         if rotation is not None:
             d = d @ np.asarray(rotation, dtype=np.float32).T
-        bad = np.zeros(len(d), bool)
-        if check_finite and not np.isfinite(d).all():
-            bad = ~np.isfinite(d).all(axis=1)
+        d, bad = self._finite_directions(d, check_finite)
         rays = np.empty((len(d), 6), np.float32)
         rays[:, :3] = self._local_origin(origin)
-        rays[:, 3:] = np.where(bad[:, None], np.float32([0, 0, 1]), d)
+        rays[:, 3:] = d
         r = self._scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=self.threads)
         prim = r["primitive_ids"].numpy()
         face = np.where(prim == np.uint32(0xFFFFFFFF), -1, prim.astype(np.int64)).astype(np.int32)
         t = r["t_hit"].numpy().astype(np.float32)
-        face[bad] = -1
+        if bad.size:
+            face[bad] = -1
         t[face < 0] = np.inf
         u = v = None
         if barycentrics:
@@ -215,7 +223,6 @@ class EmbreePacketCaster(Caster):
                                      len(self._f), 1)
         if not self._h:
             raise RuntimeError("Embree could not create a device")
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def __del__(self):
         h = getattr(self, "_h", None)
@@ -229,10 +236,8 @@ class EmbreePacketCaster(Caster):
             raise NotImplementedError("embree-packets returns face ids and t only")
         d = np.ascontiguousarray(directions, dtype=np.float32)
         n = len(d)
-        bad = np.zeros(0, bool)
-        if check_finite and not np.isfinite(d).all():
-            bad = ~np.isfinite(d).all(axis=1)
-            d = np.where(bad[:, None], np.float32([0, 0, 1]), d)
+        d, bad = self._finite_directions(d, check_finite)
+        d = np.ascontiguousarray(d)
         R = np.ascontiguousarray(np.eye(3) if rotation is None else rotation, dtype=np.float32)
         o = self._local_origin(origin)
         face = np.empty(n, np.int32)
@@ -253,11 +258,7 @@ class EmbreePacketCaster(Caster):
             if post is not None:
                 post(a, b, face[a:b], t[a:b])
 
-        if self._pool is not None and k > 1:
-            list(self._pool.map(work, range(k)))
-        else:
-            for j in range(k):
-                work(j)
+        self._map_chunks(work, k)
         return Hits(face, t)
 
 
