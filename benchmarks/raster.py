@@ -111,6 +111,11 @@ def main():
     t_cast = median_time(lambda: emb.cast(origin, dirs))
     t_o3d = median_time(lambda: o3d.cast(origin, dirs))
     t_pk = median_time(lambda: pk.cast(origin, dirs))
+    # release the Embree 3 device (and its worker threads) before timing the embreex stage
+    del pk
+    import gc
+
+    gc.collect()
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
