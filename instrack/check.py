@@ -58,6 +58,7 @@ def check_scene(scene, camera: str = "iphone", n_frames: int = 8, max_side: int 
 
     from .raster.casters import make_caster
     from .raster.frame import render_colours
+    from .scannetpp import iter_frame_data
     from .stages.subsample import usable_frames
 
     mesh = scene.mesh()
@@ -69,10 +70,13 @@ def check_scene(scene, camera: str = "iphone", n_frames: int = 8, max_side: int 
     colours = mesh.colors.astype(np.float32)
     per = {c: [] for c in CONVENTIONS}
     pictures = []
-    for f in pick:
+    for fd in iter_frame_data(scene.paths, pick, camera, masks=False, depth=False):
+        f = fd.frame
+        if fd.rgb is None:
+            continue
         cam = f.camera.scaled_to_max_side(max_side)
-        img = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
-        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)[:, :, ::-1]
+        img = cv2.resize(fd.rgb, (cam.width, cam.height),
+                         interpolation=cv2.INTER_AREA)[:, :, ::-1]
         grey = img.mean(axis=2)
         best_render = None
         for name, conv in CONVENTIONS.items():

@@ -51,6 +51,12 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                    help=f"which segGroup owns a vertex in several {d}")
     p.add_argument("--face-policy", choices=["majority", "first_vertex"], default="majority",
                    help=f"face -> object rule {d}")
+    p.add_argument("--pose-source", choices=["aligned", "colmap"], default="aligned",
+                   help="iPhone poses: aligned_pose of pose_intrinsic_imu.json, or iphone/colmap "
+                        f"(the toolkit's own; unregistered frames are dropped) {d}")
+    p.add_argument("--rgb-source", choices=["auto", "video", "extracted"], default="auto",
+                   help="iPhone RGB: decoded from rgb.mkv / rgb.mp4, or extracted rgb/*.jpg; "
+                        f"auto = extracted frames when rgb/ holds JPEGs, else the video {d}")
     g = p.add_argument_group("stage settings (override the pipeline file)")
     g.add_argument("--mode", choices=["pose", "coverage", "uniform"], default=None,
                    help="subsample: selection rule (pipeline default: pose)")
@@ -66,6 +72,10 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
     g.add_argument("--backend", choices=["embree", "embree-packets", "open3d"], default=None,
                    help="raster: ray caster (default: embree, i.e. embreex single rays; "
                         "embree-packets: compiled 16-ray packets, ~5x faster casts)")
+    g.add_argument("--min-fit", type=float, default=None, metavar="F",
+                   help="raster: drop iPhone frames whose pose fit (share of pixels where "
+                        "rendered and LiDAR depth agree within max(5 cm, 5%%)) is below F "
+                        "(default: measure and report only)")
     g.add_argument("--with-pix2face", action="store_true", default=False,
                    help="shards: add fNNN.p2f.npy members")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -96,6 +106,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--laps", type=int, default=2, help=f"loops the iPhone walks {d}")
     s.add_argument("--offset-m", type=lambda t: tuple(float(x) for x in t.split(",")),
                    default=(0.0, 0.0, 0.0), help="translate scenes by X,Y,Z metres")
+    s.add_argument("--extracted", action="store_true",
+                   help="write the iPhone stream as extracted frames (rgb/*.jpg, depth/*.png, "
+                        "rgb_masks/*.png) instead of the release form (rgb.mkv, depth.bin, "
+                        "rgb_mask.mkv)")
+    s.add_argument("--depth-encoding", choices=["lz4-u16", "deflate-f32", "deflate-f32-frames"],
+                   default="lz4-u16", help=f"depth.bin encoding (release form) {d}")
+    s.add_argument("--workers", type=int, default=1, help=f"scenes written in parallel {d}")
+    s.add_argument("--stamp-frames", action="store_true",
+                   help="draw each iPhone frame's number into its pixels (12-bit block code)")
     s.add_argument("--spec", type=Path, default=None,
                    help="JSON spec of scene ids, splits, object ids and labels")
     s.add_argument("--l3dd", type=Path, default=None, metavar="FILE",
@@ -149,7 +168,8 @@ def _add_extra_commands(sub) -> None:
 
 
 #: modules with an ``add_commands(subparsers)`` function
-EXTRA_COMMANDS: list[str] = ["instrack.bench.cli", "instrack.show", "instrack.check"]
+EXTRA_COMMANDS: list[str] = ["instrack.bench.cli", "instrack.show", "instrack.check",
+                             "instrack.doctor"]
 
 
 def cmd_synth(a) -> int:
@@ -157,7 +177,9 @@ def cmd_synth(a) -> int:
 
     cfg = SynthConfig(faces=a.faces, frames=a.frames, image_stride=a.image_stride,
                       width=a.width, height=a.height, n_objects=a.objects,
-                      dslr_frames=a.dslr_frames, laps=a.laps, offset_m=a.offset_m)
+                      dslr_frames=a.dslr_frames, laps=a.laps, offset_m=a.offset_m,
+                      release_form=not a.extracted, depth_encoding=a.depth_encoding,
+                      stamp_frames=a.stamp_frames)
     spec = load_spec(a.spec) if a.spec else None
     if a.l3dd:
         from .l3ddspec import spec_from_l3dd
@@ -168,7 +190,7 @@ def cmd_synth(a) -> int:
             sc["split"] = "nvs_sem_val" if k < n_val else "nvs_sem_train"
     bar = _bar(len(spec) if spec else a.scenes, "synth")
     out = synthesize(a.root, a.scenes, a.seed, cfg, spec,
-                     progress=lambda k, n, sid: bar.update(1))
+                     progress=lambda k, n, sid: bar.update(1), workers=a.workers)
     bar.close()
     faces = sum(s["faces"] for s in out)
     print(f"wrote {len(out)} synthetic scenes ({faces} faces) to {a.root}")
@@ -240,7 +262,7 @@ def configure(a):
         cfgs.setdefault(name, cls())
     cfgs["subsample"] = override(cfgs["subsample"], mode=a.mode, target_keep=a.target_keep)
     cfgs["raster"] = override(cfgs["raster"], max_side=a.max_side, undistort=a.undistort,
-                              backend=a.backend, image_scale=a.image_scale)
+                              backend=a.backend, image_scale=a.image_scale, min_fit=a.min_fit)
     extra = getattr(a, "_config_hooks", [])
     for hook in extra:
         hook(a, cfgs)
@@ -251,7 +273,7 @@ def configure(a):
     if "shards" in cfgs and a.with_pix2face:
         cfgs["shards"] = dataclasses.replace(cfgs["shards"], with_pix2face=True)
     run = RunContext(str(a.scannetpp.resolve()), str(a.out.resolve()), a.camera, a.seed, cfgs,
-                     a.overlap, a.face_policy)
+                     a.overlap, a.face_policy, a.pose_source, a.rgb_source)
     return pl, run
 
 

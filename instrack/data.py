@@ -32,8 +32,9 @@ class Sample:
     """One clip. ``meta`` is the sample's json; frames decode on first access.
 
     rgb: list of (H, W, 3) uint8; depth_m: list of (H, W) float32 metres (0 = invalid);
-    instance: list of (H, W) uint16 object ids (0 = background); pix2face: list of (H, W)
-    int32 (-1 = none) or None when the shards have no p2f members.
+    instance: list of (H, W) uint16 object ids (0 = background); valid: list of (H, W) bool,
+    False on anonymized pixels and outside the source image (scoring ignores them);
+    pix2face: list of (H, W) int32 (-1 = none) or None when the shards have no p2f members.
     """
 
     key: str
@@ -62,6 +63,10 @@ class Sample:
     @cached_property
     def instance(self) -> list:
         return [decode_png(self._member(i, "inst.png")) for i in range(self.n_frames)]
+
+    @cached_property
+    def valid(self) -> list:
+        return [decode_png(self._member(i, "valid.png")) >= 128 for i in range(self.n_frames)]
 
     @cached_property
     def pix2face(self):

@@ -12,6 +12,7 @@ from . import __version__
 from .camera import Camera
 from .runner import RunContext, read_marker
 from .shards import ShardsConfig, write_split
+from .stages.text import REASONS
 from .textsources import SOURCES
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,7 @@ def _frame_json(fr: dict) -> dict:
     return {"frame_id": fr["frame_id"], "position": fr["position"], "width": cam.width,
             "height": cam.height, "K": cam.K.tolist(),
             "distortion": {"model": cam.model, "params": cam.distortion.tolist()},
-            "cam_to_world": fr["cam_to_world"]}
+            "cam_to_world": fr["cam_to_world"], "pose_fit": fr.get("pose_fit")}
 
 
 def _prompt_json(p: dict) -> dict:
@@ -86,6 +87,7 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             members[f"f{i:03d}.jpg"] = src.read_bytes()
             members[f"f{i:03d}.depth.png"] = (dirs["raster"] / "maps" / f"{fid}.depth.png").read_bytes()
             members[f"f{i:03d}.inst.png"] = (dirs["raster"] / "maps" / f"{fid}.inst.png").read_bytes()
+            members[f"f{i:03d}.valid.png"] = (dirs["raster"] / "maps" / f"{fid}.valid.png").read_bytes()
             if cfg.with_pix2face:
                 import io
 
@@ -108,7 +110,7 @@ def provenance_for(run: RunContext, scene_ids: list[str]) -> dict:
             (k == "surprise3d" and run.configs["text"].surprise3d)]
     return {"package_version": __version__, "seed": run.seed, "config_hash": hashes,
             "source_licenses": {k: SOURCES[k]["license"] for k in used},
-            "policies": {"overlap": run.overlap, "face": run.face_policy}}
+            "policies": run.policies()}
 
 
 def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
@@ -194,17 +196,12 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
     lines += ["", "Coverage: area of mesh faces seen by the kept frames / area seen by all "
               "usable frames (low-resolution visibility pass).", "",
               "## Text join report", "",
-              "| split | read | joined | " + " | ".join(
-                  ["scene not in the run", "object id not in segments_anno",
-                   "target never visible", "no clip with enough visibility", "malformed"]) + " |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| split | read | joined | " + " | ".join(REASONS) + " |",
+              "|---|---|---|" + "---|" * len(REASONS)]
     for sp, st in stats.items():
         j = st["join"]
-        r = j["rejected"]
-        lines.append(f"| {sp} | {j['read']} | {j['joined']} | {r['scene not in the run']} | "
-                     f"{r['object id not in segments_anno']} | "
-                     f"{r['target never visible in a kept frame']} | "
-                     f"{r['no clip with enough visibility']} | {r['malformed record']} |")
+        lines.append(f"| {sp} | {j['read']} | {j['joined']} | " +
+                     " | ".join(str(j["rejected"][k]) for k in REASONS) + " |")
     skipped = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()}
     lines += ["", "## Skipped scenes", ""]
     lines += [f"- `{s}`: {why}" for s, why in sorted(skipped.items())] or ["none"]

@@ -57,6 +57,26 @@ def sha256_file(path: Path) -> str:
     return _HASH_CACHE[key]
 
 
+#: inputs larger than this are fingerprinted, not hashed whole (an rgb.mkv is several GB)
+FINGERPRINT_BYTES = 64 << 20
+
+
+def input_checksum(path: Path) -> str:
+    """sha256 of an input file; for files over :data:`FINGERPRINT_BYTES` (the iPhone videos
+    and depth.bin) ``fp:`` + sha256 of its size and its first and last 4 MiB: a re-encoded or
+    replaced video changes both ends, and a rerun over 900 scenes does not read terabytes."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size <= FINGERPRINT_BYTES:
+        return sha256_file(path)
+    h = hashlib.sha256(str(size).encode())
+    with open(path, "rb") as f:
+        h.update(f.read(4 << 20))
+        f.seek(size - (4 << 20))
+        h.update(f.read(4 << 20))
+    return "fp:" + h.hexdigest()
+
+
 def sha256_listing(directory: Path) -> str:
     """sha256 of a directory's (name, size) listing: which images exist, not their pixels
     (hashing thousands of JPEGs per scene would cost more than the stage)."""
@@ -124,6 +144,19 @@ class RunContext:
     """stage name -> frozen config dataclass"""
     overlap: str = "smallest"
     face_policy: str = "majority"
+    pose_source: str = "aligned"
+    """iPhone poses: ``aligned`` (pose_intrinsic_imu.json) or ``colmap`` (iphone/colmap)"""
+    rgb_source: str = "auto"
+    """iPhone RGB: ``auto``, ``video`` (rgb.mkv / rgb.mp4) or ``extracted`` (rgb/*.jpg)"""
+
+    def policies(self) -> dict:
+        """The reader policies every marker records (a change redoes the units)."""
+        return {"overlap": self.overlap, "face": self.face_policy, "pose_source": self.pose_source,
+                "rgb_source": self.rgb_source}
+
+    def scene(self, scene_id: str) -> Scene:
+        return Scene(Path(self.dataset_root), scene_id, self.overlap, self.face_policy,
+                     self.pose_source, self.rgb_source)
 
     def unit_dir(self, stage: str, scene_id: str) -> Path:
         return Path(self.out_root) / "scenes" / scene_id / stage
@@ -188,8 +221,7 @@ class UnitResult:
 # ---------------------------------------------------------------------------------------------
 # one unit
 def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
-    scene = Scene(Path(run.dataset_root), scene_id, run.overlap, run.face_policy)
-    ctx = UnitContext(run, scene, stage.name, run.configs.get(stage.name), run.seed)
+    ctx = UnitContext(run, run.scene(scene_id), stage.name, run.configs.get(stage.name), run.seed)
     sums = {}
     for name, p in sorted(stage.inputs(ctx).items()):
         p = Path(p)
@@ -198,7 +230,7 @@ def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
         elif not p.is_file():
             raise DataError("input file not found", scene=scene_id, path=p)
         else:
-            sums[name] = sha256_file(p)
+            sums[name] = input_checksum(p)
     for dep in stage.depends:
         m = run.unit_dir(dep, scene_id) / MARKER
         if not m.is_file():
@@ -217,7 +249,7 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
         inputs = unit_inputs(stage, run, scene_id)
         expect = {"config_hash": config_hash(cfg), "seed": run.seed, "inputs": inputs,
                   "package_version": __version__, "camera": run.camera,
-                  "policies": {"overlap": run.overlap, "face": run.face_policy}}
+                  "policies": run.policies()}
         old = read_marker(final)
         if not force and old is not None and all(old.get(k) == v for k, v in expect.items()):
             return UnitResult(stage.name, scene_id, "complete", stats=old.get("stats", {}))
@@ -226,8 +258,7 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
         tmp = final.parent / f".{stage.name}.tmp-{uuid.uuid4().hex}"
         tmp.mkdir()
         try:
-            scene = Scene(Path(run.dataset_root), scene_id, run.overlap, run.face_policy)
-            ctx = UnitContext(run, scene, stage.name, cfg, run.seed)
+            ctx = UnitContext(run, run.scene(scene_id), stage.name, cfg, run.seed)
             stats = stage.run(ctx, tmp) or {}
             _fault_point(stage.name, scene_id)
             outputs = {str(p.relative_to(tmp)): sha256_file(p)

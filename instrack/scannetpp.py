@@ -21,6 +21,7 @@ Policies, recorded in every output's metadata:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from dataclasses import dataclass, field
@@ -36,6 +37,8 @@ from .geometry import colmap_to_cam_to_world, pose_problem, scannetpp_nerfstudio
 log = logging.getLogger(__name__)
 
 OverlapPolicy = Literal["smallest", "last", "first"]
+PoseSource = Literal["aligned", "colmap"]
+RgbSource = Literal["auto", "video", "extracted"]
 FacePolicy = Literal["majority", "first_vertex"]
 Stream = Literal["iphone", "dslr"]
 
@@ -110,6 +113,34 @@ class ScenePaths:
     @property
     def dslr_transforms_undistorted(self) -> Path:
         return self.dslr_dir / "nerfstudio" / "transforms_undistorted.json"
+
+    @property
+    def iphone_video(self) -> Path:
+        """``rgb.mkv`` (v2), else ``rgb.mp4`` (v1) if that exists."""
+        mkv = self.iphone_dir / "rgb.mkv"
+        mp4 = self.iphone_dir / "rgb.mp4"
+        return mp4 if not mkv.is_file() and mp4.is_file() else mkv
+
+    @property
+    def iphone_mask_video(self) -> Path:
+        mkv = self.iphone_dir / "rgb_mask.mkv"
+        mp4 = self.iphone_dir / "rgb_mask.mp4"
+        return mp4 if not mkv.is_file() and mp4.is_file() else mkv
+
+    @property
+    def iphone_mask_dir(self) -> Path:
+        return self.iphone_dir / "rgb_masks"
+
+    @property
+    def iphone_depth_bin(self) -> Path:
+        return self.iphone_dir / "depth.bin"
+
+    @property
+    def dslr_mask_dir(self) -> Path:
+        return self.dslr_dir / "resized_anon_masks"
+
+    def iphone_mask(self, frame_id: str) -> Path:
+        return self.iphone_mask_dir / f"{frame_id}.png"
 
     def iphone_rgb(self, frame_id: str) -> Path:
         return self.iphone_rgb_dir / f"{frame_id}.jpg"
@@ -279,6 +310,8 @@ class Annotation:
     vertex_groups: np.ndarray
     overlap_policy: str
     face_policy: str
+    skipped_groups: tuple = ()
+    """segGroups left out, each ``{"id", "label", "reason"}``"""
 
     @property
     def labels(self) -> dict:
@@ -305,8 +338,13 @@ def read_segments(path: Path, n_vertices: int, scene: str | None = None) -> np.n
     return seg.astype(np.int64)
 
 
-def read_annotation(path: Path, scene: str | None = None) -> list[SegGroup]:
-    """``segments_anno.json`` -> segGroups in file order."""
+def read_annotation(path: Path, scene: str | None = None,
+                    skipped: list | None = None) -> list[SegGroup]:
+    """``segments_anno.json`` -> segGroups in file order.
+
+    A group with id <= 0 (0 is background; the release's ids start at 1) is left out and
+    appended to ``skipped`` as ``{"id", "label", "reason"}``; other malformed groups, ids
+    above 65535 and repeated ids raise DataError."""
     d = _load_json(Path(path), scene)
     if not isinstance(d, dict) or not isinstance(d.get("segGroups"), list):
         raise DataError("segments_anno.json has no segGroups list", scene=scene, path=path)
@@ -319,7 +357,14 @@ def read_annotation(path: Path, scene: str | None = None) -> list[SegGroup]:
             label = str(g.get("label", ""))
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"segGroup #{k} is malformed ({exc!r})", scene=scene, path=path)
-        if gid <= 0 or gid > 65535:
+        if gid <= 0:
+            log.warning("scene %s: segGroup #%d (%r) has id %d <= 0 (background): skipped",
+                        scene, k, label, gid)
+            if skipped is not None:
+                skipped.append({"id": gid, "label": label,
+                                "reason": f"segGroup #{k} has id {gid} <= 0 (0 is background)"})
+            continue
+        if gid > 65535:
             raise DataError(f"segGroup #{k} has id {gid}: ids must be 1..65535 (0 is "
                             "background and maps are uint16)", scene=scene, path=path)
         if gid in seen:
@@ -402,6 +447,11 @@ class Frame:
     cam_to_world: (4, 4) float64, OpenCV axes, mesh frame; may be invalid (``pose_problem``).
     pose_problem: why the pose is unusable, or None.
     is_bad: the source's own blur flag (DSLR ``is_bad``).
+    image_path: the extracted image (may not exist when the RGB comes from the video).
+    video: the video the RGB is decoded from (iPhone release form), else None.
+    video_index: the frame's index among the video's decoded frames (``frame_%06d`` -> n).
+    image_problem: why the frame has no image (missing file, past the end of the video).
+    mask_path: the extracted anonymization mask (PNG, 255 = valid), if the scene has them.
     """
 
     frame_id: str
@@ -412,6 +462,10 @@ class Frame:
     pose_problem: str | None = None
     is_bad: bool = False
     depth_path: Path | None = None
+    video: Path | None = None
+    video_index: int | None = None
+    image_problem: str | None = None
+    mask_path: Path | None = None
 
 
 def read_colmap_cameras(path: Path, scene=None) -> dict[int, Camera]:
@@ -484,46 +538,86 @@ def _image_size(path: Path) -> tuple[int, int] | None:
         return None
 
 
-def read_iphone_frames(paths: ScenePaths, source: Literal["json", "colmap"] = "json") -> list[Frame]:
+def iphone_rgb_form(paths: ScenePaths, rgb_source: RgbSource = "auto") -> str:
+    """``video`` or ``extracted``: where the iPhone RGB comes from.
+
+    ``auto``: extracted ``rgb/frame_%06d.jpg`` when that directory holds JPEGs (the bytes are
+    packed as they are, nothing re-encoded), else ``rgb.mkv`` / ``rgb.mp4``.
+    """
+    has_dir = paths.iphone_rgb_dir.is_dir() and any(paths.iphone_rgb_dir.glob("*.jpg"))
+    has_video = paths.iphone_video.is_file()
+    if rgb_source == "extracted" or (rgb_source == "auto" and has_dir):
+        if not has_dir:
+            raise DataError("no extracted RGB frames (rgb/*.jpg)", scene=paths.scene_id,
+                            path=paths.iphone_rgb_dir)
+        return "extracted"
+    if rgb_source not in ("auto", "video"):
+        raise ValueError(f"unknown rgb source {rgb_source!r}")
+    if not has_video:
+        raise DataError("no iPhone RGB: neither rgb.mkv / rgb.mp4 nor extracted rgb/*.jpg",
+                        scene=paths.scene_id, path=paths.iphone_video)
+    return "video"
+
+
+def frame_number(frame_id: str) -> int | None:
+    """``frame_000123`` -> 123 (the video index the toolkit extracts it from), else None."""
+    head, _, num = frame_id.rpartition("_")
+    return int(num) if head and num.isdigit() else None
+
+
+def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
+                       rgb_source: RgbSource = "auto") -> list[Frame]:
     """iPhone frames in the order of ``pose_intrinsic_imu.json`` (positions = key order).
 
-    ``json`` (default): ``aligned_pose`` (camera-to-world, OpenCV axes, mesh frame) and the 3x3
-    ``intrinsic`` (PINHOLE, at the RGB size). ``colmap``: poses and the OPENCV camera of
-    ``iphone/colmap`` for the registered subset; positions still come from the JSON key order.
+    ``aligned`` (default): ``aligned_pose`` (camera-to-world, OpenCV axes, mesh frame) and the
+    3x3 ``intrinsic`` (PINHOLE, at the RGB size). ``colmap``: poses and the OPENCV camera of
+    ``iphone/colmap`` for the registered subset; the other frames are kept with the reason
+    "not registered by colmap". RGB from the video or extracted frames (:func:`iphone_rgb_form`);
+    a posed frame past the end of the video keeps an ``image_problem``; video frames without a
+    pose are never listed.
     """
     scene, pj = paths.scene_id, paths.iphone_poses
+    if pose_source not in ("aligned", "colmap"):
+        raise ValueError(f"unknown pose source {pose_source!r} (aligned, colmap)")
     d = _load_json(pj, scene)
     if not isinstance(d, dict) or not d:
         raise DataError("expected a non-empty object of frames", scene=scene, path=pj)
     keys = list(d.keys())
-    size = None
-    for key in keys:
-        p = paths.iphone_rgb(key)
-        if p.is_file():
-            size = _image_size(p)
-            if size:
-                break
-    if size is None:
-        raise DataError("no readable RGB frame in iphone/rgb (extract rgb.mkv to "
-                        "rgb/frame_%06d.jpg first)", scene=scene, path=paths.iphone_rgb_dir)
+    form = iphone_rgb_form(paths, rgb_source)
+    video, n_video = None, None
+    if form == "video":
+        from .streams import video_info
+
+        info = video_info(paths.iphone_video, scene)
+        video, n_video, size = paths.iphone_video, info.frames, (info.width, info.height)
+    else:
+        size = None
+        for key in keys:
+            p = paths.iphone_rgb(key)
+            if p.is_file():
+                size = _image_size(p)
+                if size:
+                    break
+        if size is None:
+            raise DataError("no readable RGB frame in iphone/rgb", scene=scene,
+                            path=paths.iphone_rgb_dir)
     w, h = size
-    frames = []
-    if source == "colmap":
-        cams = read_colmap_cameras(paths.iphone_colmap / "cameras.txt", scene)
-        images = read_colmap_images(paths.iphone_colmap / "images.txt", scene)
-        pos = {k: i for i, k in enumerate(keys)}
-        for name, cid, T, problem in images:
-            fid = Path(name).stem
-            if fid not in pos:
-                raise DataError(f"colmap image {name} is not in pose_intrinsic_imu.json",
-                                scene=scene, path=paths.iphone_colmap / "images.txt")
-            if cid not in cams:
-                raise DataError(f"image {name} names unknown camera {cid}", scene=scene,
-                                path=paths.iphone_colmap / "images.txt")
-            problem = problem or pose_problem(T)
-            frames.append(Frame(fid, pos[fid], paths.iphone_rgb(fid), cams[cid], T, problem,
-                                False, paths.iphone_depth(fid)))
-        return sorted(frames, key=lambda f: f.position)
+    has_masks = paths.iphone_mask_dir.is_dir()
+
+    def frame(key, i, cam, T, problem):
+        idx = frame_number(key)
+        idx = i if idx is None else idx
+        if video is not None:
+            img_problem = (f"past the end of {video.name} ({n_video} frames)"
+                           if idx >= n_video else None)
+        else:
+            img_problem = None if paths.iphone_rgb(key).is_file() else "missing image"
+        return Frame(key, i, paths.iphone_rgb(key), cam, T, problem, False,
+                     paths.iphone_depth(key), video, idx if video is not None else None,
+                     img_problem, paths.iphone_mask(key) if has_masks else None)
+
+    if pose_source == "colmap":
+        return _iphone_colmap_frames(paths, keys, frame)
     fallback = None  # frames with a broken record keep a camera, and a reason to be dropped
     parsed = []
     for key in keys:
@@ -535,6 +629,7 @@ def read_iphone_frames(paths: ScenePaths, source: Literal["json", "colmap"] = "j
         parsed.append((T, K))
     if fallback is None:
         raise DataError("no frame has a finite 3x3 intrinsic", scene=scene, path=pj)
+    frames = []
     for i, (key, (T, K)) in enumerate(zip(keys, parsed)):
         if T is None:
             problem = "no valid 4x4 aligned_pose"
@@ -544,9 +639,44 @@ def read_iphone_frames(paths: ScenePaths, source: Literal["json", "colmap"] = "j
         if K is None:
             problem = problem or "no finite 3x3 intrinsic"
             K = fallback
-        frames.append(Frame(key, i, paths.iphone_rgb(key), Camera.pinhole(K, w, h), T, problem,
-                            False, paths.iphone_depth(key)))
+        frames.append(frame(key, i, Camera.pinhole(K, w, h), T, problem))
     return frames
+
+
+def _iphone_colmap_frames(paths: ScenePaths, keys: list, frame) -> list[Frame]:
+    scene = paths.scene_id
+    images_txt = paths.iphone_colmap / "images.txt"
+    cams = read_colmap_cameras(paths.iphone_colmap / "cameras.txt", scene)
+    pos = {k: i for i, k in enumerate(keys)}
+    registered = {}
+    for name, cid, T, problem in read_colmap_images(images_txt, scene):
+        fid = Path(strip_image_prefix(name)).stem
+        if fid not in pos:
+            raise DataError(f"colmap image {name} is not in pose_intrinsic_imu.json",
+                            scene=scene, path=images_txt)
+        if cid not in cams:
+            raise DataError(f"image {name} names unknown camera {cid}", scene=scene,
+                            path=images_txt)
+        registered[fid] = (cams[cid], T, problem or pose_problem(T))
+    if not registered:
+        raise DataError("colmap registered no image", scene=scene, path=images_txt)
+    any_cam = next(iter(registered.values()))[0]
+    frames = []
+    for i, key in enumerate(keys):
+        if key in registered:
+            cam, T, problem = registered[key]
+        else:
+            cam, T, problem = any_cam, np.full((4, 4), np.nan), "not registered by iphone/colmap"
+        frames.append(frame(key, i, cam, T, problem))
+    return frames
+
+
+def strip_image_prefix(name: str) -> str:
+    """A colmap image name without the ``dslr/`` or ``video/`` prefix some releases carry."""
+    for prefix in ("dslr/", "video/", "iphone/", "rgb/"):
+        if name.startswith(prefix):
+            return name[len(prefix):]
+    return name
 
 
 def _matrix(value, shape) -> np.ndarray | None:
@@ -576,7 +706,7 @@ def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] 
     if ns is not None:
         for key in ("frames", "test_frames") if include_test else ("frames",):
             for fr in ns.get(key, []):
-                ns_frames[Path(fr["file_path"]).name] = fr
+                ns_frames[Path(strip_image_prefix(fr["file_path"])).name] = fr
     if source == "nerfstudio":
         if ns is None:
             raise DataError("file not found", scene=scene, path=paths.dslr_transforms)
@@ -592,13 +722,17 @@ def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] 
             if cid not in cams:
                 raise DataError(f"image {name} names unknown camera {cid}", scene=scene,
                                 path=paths.dslr_colmap / "images.txt")
-            items.append((name, cams[cid], T, problem or pose_problem(T)))
+            items.append((strip_image_prefix(name), cams[cid], T, problem or pose_problem(T)))
     items.sort(key=lambda it: it[0])
     frames = []
+    has_masks = paths.dslr_mask_dir.is_dir()
     for i, (name, cam, T, problem) in enumerate(items):
         is_bad = bool(ns_frames.get(name, {}).get("is_bad", False))
-        frames.append(Frame(Path(name).stem, i, paths.dslr_images_dir / name, cam, T, problem,
-                            is_bad))
+        img = paths.dslr_images_dir / name
+        mask = paths.dslr_mask_dir / f"{Path(name).stem}.png" if has_masks else None
+        frames.append(Frame(Path(name).stem, i, img, cam, T, problem, is_bad,
+                            image_problem=None if img.is_file() else "missing image",
+                            mask_path=mask))
     return frames
 
 
@@ -618,11 +752,13 @@ def _nerfstudio_camera(ns: dict, scene, path) -> Camera:
     return Camera(model if model != "PINHOLE" else "PINHOLE", w, h, params)
 
 
-def read_frames(paths: ScenePaths, camera: Stream, **kw) -> list[Frame]:
+def read_frames(paths: ScenePaths, camera: Stream, pose_source: PoseSource = "aligned",
+                rgb_source: RgbSource = "auto") -> list[Frame]:
+    """The frames of one stream (``pose_source`` / ``rgb_source`` apply to the iPhone)."""
     if camera == "iphone":
-        return read_iphone_frames(paths, **kw)
+        return read_iphone_frames(paths, pose_source, rgb_source)
     if camera == "dslr":
-        return read_dslr_frames(paths, **kw)
+        return read_dslr_frames(paths)
     raise ValueError(f"unknown camera stream {camera!r}")
 
 
@@ -636,6 +772,8 @@ class Scene:
     scene_id: str
     overlap: OverlapPolicy = "smallest"
     face_policy: FacePolicy = "majority"
+    pose_source: PoseSource = "aligned"
+    rgb_source: RgbSource = "auto"
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -651,16 +789,19 @@ class Scene:
         if "anno" not in self._cache:
             mesh = self.mesh()
             seg = read_segments(self.paths.segments, mesh.n_vertices, self.scene_id)
-            groups = read_annotation(self.paths.segments_anno, self.scene_id)
-            self._cache["anno"] = resolve_objects(
+            skipped: list = []
+            groups = read_annotation(self.paths.segments_anno, self.scene_id, skipped)
+            anno = resolve_objects(
                 groups, seg, mesh.faces, overlap=self.overlap, face_policy=self.face_policy,
                 scene=self.scene_id, path=self.paths.segments_anno)
+            self._cache["anno"] = dataclasses.replace(anno, skipped_groups=tuple(skipped))
         return self._cache["anno"]
 
     def frames(self, camera: Stream = "iphone") -> list[Frame]:
         key = ("frames", camera)
         if key not in self._cache:
-            self._cache[key] = read_frames(self.paths, camera)
+            self._cache[key] = read_frames(self.paths, camera, self.pose_source,
+                                           self.rgb_source)
         return self._cache[key]
 
     def input_files(self, camera: Stream) -> dict[str, Path]:
@@ -669,8 +810,18 @@ class Scene:
         files = {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
         if camera == "iphone":
             files["poses"] = p.iphone_poses
-            if p.iphone_rgb_dir.is_dir():
+            if iphone_rgb_form(p, self.rgb_source) == "extracted":
                 files["rgb_listing"] = p.iphone_rgb_dir
+            else:
+                files["rgb_video"] = p.iphone_video
+            if self.pose_source == "colmap":
+                files["colmap_cameras"] = p.iphone_colmap / "cameras.txt"
+                files["colmap_images"] = p.iphone_colmap / "images.txt"
+            for k, q in (("depth_bin", p.iphone_depth_bin), ("mask_video", p.iphone_mask_video),
+                         ("depth_listing", p.iphone_depth_dir),
+                         ("mask_listing", p.iphone_mask_dir)):
+                if q.exists():
+                    files[k] = q
         else:
             if p.dslr_images_dir.is_dir():
                 files["image_listing"] = p.dslr_images_dir
@@ -678,4 +829,120 @@ class Scene:
             files["colmap_images"] = p.dslr_colmap / "images.txt"
             if p.dslr_transforms.is_file():
                 files["transforms"] = p.dslr_transforms
+            if p.dslr_mask_dir.is_dir():
+                files["mask_listing"] = p.dslr_mask_dir
         return files
+
+
+# ---------------------------------------------------------------------------------------------
+# pixels: RGB, anonymization masks and sensor depth of chosen frames, in one pass per stream
+@dataclass
+class FrameData:
+    """The decoded inputs of one frame.
+
+    rgb: (H, W, 3) uint8 BGR at the camera's size, or None with ``problem`` saying why.
+    valid: (H, W) bool anonymization mask (True = usable pixel), or None when the scene has
+    no masks. depth_mm: (192, 256) uint16 LiDAR depth, 0 = invalid, or None (DSLR, or none
+    on disk).
+    """
+
+    frame: Frame
+    rgb: np.ndarray | None
+    problem: str | None = None
+    valid: np.ndarray | None = None
+    depth_mm: np.ndarray | None = None
+
+
+def depth_form(paths: ScenePaths) -> str | None:
+    """``png`` (extracted ``depth/``), ``bin`` (``depth.bin``) or None: the iPhone depth."""
+    if paths.iphone_depth_dir.is_dir() and any(paths.iphone_depth_dir.glob("*.png")):
+        return "png"
+    return "bin" if paths.iphone_depth_bin.is_file() else None
+
+
+def mask_form(paths: ScenePaths, camera: Stream) -> str | None:
+    """``png`` (extracted masks), ``video`` (``rgb_mask.mkv``) or None."""
+    if camera == "dslr":
+        return "png" if paths.dslr_mask_dir.is_dir() else None
+    if paths.iphone_mask_dir.is_dir():
+        return "png"
+    return "video" if paths.iphone_mask_video.is_file() else None
+
+
+class _Lockstep:
+    """Pulls ``(index, value)`` items from a sorted stream up to a wanted index."""
+
+    def __init__(self, it):
+        self.it, self.head = iter(it), None
+
+    def get(self, index: int):
+        while self.head is None or self.head[0] < index:
+            try:
+                self.head = next(self.it)
+            except StopIteration:
+                self.head = (float("inf"), None)
+        return self.head[1] if self.head[0] == index else None
+
+
+def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, rgb: bool = True,
+                    masks: bool = True, depth: bool = True):
+    """Yield a :class:`FrameData` per frame, in video order for the iPhone video form (else the
+    given order). Each video and depth.bin is read in one sequential pass; an unreadable image
+    is a ``problem`` of its frame, never an exception; a broken depth.bin or mask video raises
+    DataError naming the file."""
+    import cv2
+
+    from . import streams
+
+    scene = paths.scene_id
+    frames = sorted(frames, key=lambda f: (f.video_index if f.video_index is not None
+                                           else f.position))
+    key = [f.video_index if f.video_index is not None else (frame_number(f.frame_id) or
+                                                              f.position) for f in frames]
+    video = frames[0].video if frames and rgb else None
+    rgb_stream = (_Lockstep(streams.iter_video_frames(video, key, scene))
+                  if video is not None else None)
+    mform = mask_form(paths, camera) if masks else None
+    mask_stream = (_Lockstep(streams.iter_video_frames(paths.iphone_mask_video, key, scene,
+                                                       gray=True))
+                   if mform == "video" else None)
+    dform = depth_form(paths) if depth and camera == "iphone" else None
+    depth_stream = (_Lockstep(streams.iter_depth_bin(paths.iphone_depth_bin, key, scene))
+                    if dform == "bin" else None)
+    for f, k in zip(frames, key):
+        img, problem = None, f.image_problem
+        if rgb and problem is None:
+            if rgb_stream is not None:
+                img = rgb_stream.get(k)
+                if img is None:
+                    problem = f"not decoded from {video.name}"
+            else:
+                img = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
+                if img is None:
+                    problem = f"unreadable image {f.image_path.name}"
+            if img is not None and img.shape[:2] != (f.camera.height, f.camera.width):
+                problem = (f"image is {img.shape[1]}x{img.shape[0]}, the camera says "
+                           f"{f.camera.width}x{f.camera.height}")
+                img = None
+        valid = None
+        if mform == "png" and f.mask_path is not None:
+            m = cv2.imread(str(f.mask_path), cv2.IMREAD_GRAYSCALE)
+            if m is None:
+                problem = problem or f"unreadable anonymization mask {Path(f.mask_path).name}"
+            valid = None if m is None else m >= 128
+        elif mask_stream is not None:
+            m = mask_stream.get(k)
+            if m is None:
+                problem = problem or f"no frame {k} in {paths.iphone_mask_video.name}"
+            valid = None if m is None else m >= 128
+        if valid is not None and valid.shape != (f.camera.height, f.camera.width):
+            valid = cv2.resize(valid.astype(np.uint8), (f.camera.width, f.camera.height),
+                               interpolation=cv2.INTER_NEAREST).astype(bool)
+        d = None
+        if dform == "png":
+            d = cv2.imread(str(paths.iphone_depth(f.frame_id)), cv2.IMREAD_UNCHANGED)
+            if d is not None and d.dtype != np.uint16:
+                d = None
+        elif depth_stream is not None:
+            d = depth_stream.get(k)
+        yield FrameData(f, img, problem, valid, d)

@@ -24,6 +24,7 @@ from .camera import Camera
 from .geometry import cam_to_world_to_colmap, look_at, scannetpp_nerfstudio_from_c2w
 from .scannetpp import ScenePaths, split_path
 from .seeds import derive_rng
+from .streams import DEPTH_H, DEPTH_W
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,19 @@ class SynthConfig:
     """translation of the whole scene (to test float32 precision far from the origin)"""
     depth_noise: float = 0.005
     """relative std of the iPhone sensor depth noise"""
+    release_form: bool = True
+    """write the iPhone stream as the release ships it (rgb.mkv, rgb_mask.mkv, depth.bin);
+    False: extracted rgb/*.jpg, rgb_masks/*.png, depth/*.png"""
+    depth_encoding: str = "lz4-u16"
+    """depth.bin encoding (release form): deflate-f32, lz4-u16 or deflate-f32-frames"""
+    anonymize_every: int = 7
+    """every k-th iPhone frame (and DSLR image) gets an anonymized rectangle in its mask
+    (0 = no masks written)"""
+    stamp_frames: bool = False
+    """draw each iPhone frame's number as a 12-bit block code at the top of its RGB (tests
+    read it back to check which video frame landed where)"""
+    colmap_unregistered_every: int = 10
+    """iphone/colmap registers every frame but every k-th (0 = no iphone/colmap)"""
 
 
 @dataclass
@@ -374,12 +388,60 @@ def render_depth(caster, camera: Camera, pose) -> np.ndarray:
     return z.reshape(camera.height, camera.width)
 
 
+STAMP_BITS = 12
+
+
+def stamp_blocks(width: int, height: int) -> list[tuple[int, int, int, int]]:
+    """The (x0, y0, x1, y1) block of each stamp bit, most significant first."""
+    bw, bh = max(2, width // (STAMP_BITS + 4)), max(4, height // 12)
+    return [(bw * (k + 2), 0, bw * (k + 3), bh) for k in range(STAMP_BITS)]
+
+
+def stamp_number(img: np.ndarray, n: int) -> np.ndarray:
+    """Draw ``n`` as white (1) / black (0) blocks along the top of a (H, W, 3) image."""
+    out = img.copy()
+    for k, (x0, y0, x1, y1) in enumerate(stamp_blocks(img.shape[1], img.shape[0])):
+        out[y0:y1, x0:x1] = 255 if (n >> (STAMP_BITS - 1 - k)) & 1 else 0
+    return out
+
+
+def read_stamp(img: np.ndarray) -> int:
+    """The number :func:`stamp_number` drew (block centres thresholded at 128)."""
+    n = 0
+    for x0, y0, x1, y1 in stamp_blocks(img.shape[1], img.shape[0]):
+        cy, cx = (y0 + y1) // 2, (x0 + x1) // 2
+        n = (n << 1) | int(img[cy, cx].mean() >= 128)
+    return n
+
+
+def anon_mask(width: int, height: int, k: int, every: int) -> np.ndarray:
+    """(H, W) uint8 mask, 255 = valid; every ``every``-th frame has a 0 rectangle ("a face")."""
+    m = np.full((height, width), 255, np.uint8)
+    if every and k % every == every // 2:
+        m[height // 3: height // 3 + height // 4, width // 2: width // 2 + width // 5] = 0
+    return m
+
+
+def colmap_points2d(vertices: np.ndarray, camera: Camera, T: np.ndarray, rng,
+                    n: int = 6) -> str:
+    """A POINTS2D line: ``x y point3d_id`` of a few mesh vertices in front of the camera."""
+    idx = rng.choice(len(vertices), size=min(len(vertices), 64), replace=False)
+    R, t = T[:3, :3], T[:3, 3]
+    pc = (vertices[idx] - t) @ R
+    front = pc[:, 2] > 0.1
+    uv = camera.project(pc[front])
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & \
+        (uv[:, 1] < camera.height)
+    ids = idx[front][inside][:n]
+    return " ".join(f"{x:.2f} {y:.2f} {int(i)}" for (x, y), i in zip(uv[inside][:n], ids))
+
+
 def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
                 objects: list[tuple[int, str]] | None = None) -> dict:
     """Write one synthetic scene under ``root/data/scene_id``; returns a summary dict."""
     import cv2
 
-    from .raster.casters import EmbreeCaster
+    from .raster.casters import EmbreeCaster, fastest_caster
     from .raster.frame import render_colours
 
     rng = derive_rng(seed, scene_id, "synth")
@@ -395,7 +457,8 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
                                 "sceneId": scene_id, "segIndices": seg.tolist()})
     _dump_json(paths.segments_anno, {"sceneId": f"scannetpp.{scene_id}", "appId": "instrack.synth",
                                      "annId": 0, "segGroups": groups}, indent=1)
-    caster = EmbreeCaster(vertices, faces)
+    caster = EmbreeCaster(vertices, faces)  # barycentrics for the colours
+    depth_caster = fastest_caster(vertices, faces)
     v = vertices[faces]
     normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -405,29 +468,15 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
     # iPhone
     cam = Camera("PINHOLE", cfg.width, cfg.height,
                  (0.78 * cfg.width, 0.78 * cfg.width, cfg.width / 2, cfg.height / 2))
-    dw, dh = max(8, round(cfg.width * 256 / 1920)), max(6, round(cfg.height * 192 / 1440))
-    dcam = cam.scaled(dw, dh)
+    # the LiDAR map is 256x192 whatever the RGB size; rendered at half that and upsampled
+    # (nearest), which halves the cost of long synthetic videos and looks like the real
+    # sensor's coarse edges
+    dcam = cam.scaled(DEPTH_W // 2, DEPTH_H // 2)
     poses = iphone_trajectory(rng, room, cfg)
-    unaligned = np.eye(4)
-    unaligned[:3, 3] = rng.normal(0, 1, 3)
-    meta, noise_rng = {}, derive_rng(seed, scene_id, "depth-noise")
-    for i, T in enumerate(poses):
-        fid = f"frame_{i:06d}"
-        meta[fid] = {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
-                     "intrinsic": cam.K.tolist(),
-                     "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
-                     "aligned_pose": T.tolist()}
-        if i % cfg.image_stride:
-            continue
-        rgb = render_colours(caster, cam, T, faces, colf, normals)
-        paths.iphone_rgb_dir.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(paths.iphone_rgb(fid)), rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])
-        z = render_depth(caster, dcam, T)
-        z = z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape).astype(np.float32))
-        mm = np.clip(np.round(z * 1000), 0, 65535).astype(np.uint16)
-        paths.iphone_depth_dir.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(paths.iphone_depth(fid)), mm)
-    _dump_json(paths.iphone_poses, meta)
+    points_rng = derive_rng(seed, scene_id, "points2d")
+    _write_iphone(paths, cfg, cam, dcam, poses, (caster, depth_caster), faces, colf, normals,
+                  vertices, rng,
+                  derive_rng(seed, scene_id, "depth-noise"), points_rng)
 
     # DSLR (fisheye)
     if cfg.dslr_frames:
@@ -436,24 +485,22 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
                                                -0.02, 0.003, -0.0005, 0.00005))
         dposes = dslr_trajectory(rng, room, cfg)
         paths.dslr_images_dir.mkdir(parents=True, exist_ok=True)
-        lines, frames, test_frames = [], [], []
+        images, frames, test_frames = [], [], []
         for k, T in enumerate(dposes):
             name = f"DSC{k + 1:05d}.JPG"
             rgb = render_colours(caster, fcam, T, faces, colf, normals)
             cv2.imwrite(str(paths.dslr_images_dir / name), rgb[:, :, ::-1],
                         [cv2.IMWRITE_JPEG_QUALITY, 92])
-            q, t = cam_to_world_to_colmap(T)
-            lines.append(f"{k + 1} {' '.join(f'{x:.17g}' for x in q)} "
-                         f"{' '.join(f'{x:.17g}' for x in t)} 1 {name}\n\n")
+            if cfg.anonymize_every:
+                paths.dslr_mask_dir.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(paths.dslr_mask_dir / name.replace(".JPG", ".png")),
+                            anon_mask(w, h, k, cfg.anonymize_every))
+            images.append((name, T))
             rec = {"file_path": name, "transform_matrix": scannetpp_nerfstudio_from_c2w(T).tolist(),
                    "mask_path": name.replace(".JPG", ".png"), "is_bad": bool(k % 11 == 5)}
             (test_frames if k % 10 == 9 else frames).append(rec)
-        (paths.dslr_colmap).mkdir(parents=True, exist_ok=True)
-        (paths.dslr_colmap / "cameras.txt").write_text(
-            "# Camera list with one line of data per camera:\n"
-            f"1 OPENCV_FISHEYE {w} {h} {' '.join(f'{p:.17g}' for p in fcam.params)}\n")
-        (paths.dslr_colmap / "images.txt").write_text(
-            "# Image list with two lines of data per image:\n" + "".join(lines))
+        _write_colmap(paths.dslr_colmap, "OPENCV_FISHEYE", fcam, tuple(fcam.params), images,
+                      vertices, points_rng)
         fx, fy, cx, cy, k1, k2, k3, k4 = fcam.params
         _dump_json(paths.dslr_transforms, {
             "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k1, "k2": k2,
@@ -463,6 +510,88 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
             "objects": len(groups), "frames": len(poses)}
 
 
+def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, vertices, rng,
+                  noise_rng, points_rng) -> None:
+    """pose_intrinsic_imu.json, the RGB / mask / depth streams (release or extracted form) and
+    iphone/colmap. ``casters``: (embreex caster for the colours, fastest caster for depth)."""
+    caster, depth_caster = casters
+    import cv2
+
+    from .raster.frame import render_colours
+    from .streams import VideoWriter, write_depth_bin
+
+    d = paths.iphone_dir
+    d.mkdir(parents=True, exist_ok=True)
+    unaligned = np.eye(4)
+    unaligned[:3, 3] = rng.normal(0, 1, 3)
+    rgb_video = VideoWriter(paths.iphone_dir / "rgb.mkv") if cfg.release_form else None
+    mask_video = (VideoWriter(paths.iphone_dir / "rgb_mask.mkv", gray=True)
+                  if cfg.release_form and cfg.anonymize_every else None)
+    meta, depth_frames = {}, []
+    for i, T in enumerate(poses):
+        fid = f"frame_{i:06d}"
+        meta[fid] = {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
+                     "intrinsic": cam.K.tolist(),
+                     "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
+                     "aligned_pose": T.tolist()}
+        if not cfg.release_form and i % cfg.image_stride:
+            continue  # extracted form: only every k-th frame was extracted
+        bgr = render_colours(caster, cam, T, faces, colf, normals)[:, :, ::-1]
+        if cfg.stamp_frames:
+            bgr = stamp_number(bgr, i)
+        mask = anon_mask(cam.width, cam.height, i, cfg.anonymize_every)
+        z = np.repeat(np.repeat(render_depth(depth_caster, dcam, T), 2, axis=0), 2, axis=1)
+        z = z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape, np.float32))
+        mm = np.clip(np.round(z * 1000), 0, 65535).astype(np.uint16)
+        if cfg.release_form:
+            rgb_video.write(bgr)
+            if mask_video:
+                mask_video.write(mask)
+            depth_frames.append(mm)
+            continue
+        paths.iphone_rgb_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(paths.iphone_rgb(fid)), bgr, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        paths.iphone_depth_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(paths.iphone_depth(fid)), mm)
+        if cfg.anonymize_every:
+            paths.iphone_mask_dir.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(paths.iphone_mask(fid)), mask)
+    if rgb_video:
+        rgb_video.close()
+    if mask_video:
+        mask_video.close()
+    if cfg.release_form:
+        write_depth_bin(paths.iphone_depth_bin, depth_frames, cfg.depth_encoding)
+    _dump_json(paths.iphone_poses, meta)
+    if cfg.colmap_unregistered_every:
+        _write_colmap(paths.iphone_colmap, "OPENCV", cam, tuple(cam.params) + (0, 0, 0, 0),
+                      [(f"frame_{i:06d}.jpg", T) for i, T in enumerate(poses)
+                       if i % cfg.colmap_unregistered_every != cfg.colmap_unregistered_every - 3],
+                      vertices, points_rng)
+
+
+def _write_colmap(directory: Path, model: str, cam: Camera, params: tuple, images, vertices,
+                  rng) -> None:
+    """cameras.txt (one camera) and images.txt (pose line + POINTS2D line per image), with
+    the header comments COLMAP writes."""
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "cameras.txt").write_text(
+        "# Camera list with one line of data per camera:\n"
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n"
+        f"1 {model} {cam.width} {cam.height} {' '.join(f'{p:.17g}' for p in params)}\n")
+    lines = []
+    for k, (name, T) in enumerate(images):
+        q, t = cam_to_world_to_colmap(T)
+        lines.append(f"{k + 1} {' '.join(f'{x:.17g}' for x in q)} "
+                     f"{' '.join(f'{x:.17g}' for x in t)} 1 {name}\n"
+                     f"{colmap_points2d(vertices, cam, T, rng)}\n")
+    (directory / "images.txt").write_text(
+        "# Image list with two lines of data per image:\n"
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+        f"# Number of images: {len(images)}, mean observations per image: 6\n" + "".join(lines))
+
+
 def load_spec(path: Path) -> list[dict]:
     """A spec: ``{"scenes": [{"scene_id", "split"?, "objects": [{"id", "label"}], "frames"?,
     "image_stride"?}]}``; object ids and labels are used verbatim."""
@@ -470,10 +599,15 @@ def load_spec(path: Path) -> list[dict]:
     return d["scenes"] if isinstance(d, dict) else d
 
 
+def _write_scene_job(args) -> dict:
+    return write_scene(*args)
+
+
 def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = SynthConfig(),
                spec: list[dict] | None = None, val_fraction: float = 0.25,
-               progress=None) -> list[dict]:
-    """Write a whole synthetic ScanNet++ root (scenes + split files + metadata)."""
+               progress=None, workers: int = 1) -> list[dict]:
+    """Write a whole synthetic ScanNet++ root (scenes + split files + metadata); ``workers``
+    processes write scenes in parallel."""
     from dataclasses import replace
 
     root = Path(root)
@@ -482,8 +616,9 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = 
         n_val = max(1, int(round(n_scenes * val_fraction))) if n_scenes > 1 else 0
         spec = [{"scene_id": s, "split": "nvs_sem_val" if k < n_val else "nvs_sem_train"}
                 for k, s in enumerate(ids)]
-    out, splits = [], {"nvs_sem_train": [], "nvs_sem_val": []}
-    for k, sc in enumerate(spec):
+    splits = {"nvs_sem_train": [], "nvs_sem_val": []}
+    jobs = []
+    for sc in spec:
         c = cfg
         for key in ("frames", "image_stride", "faces", "n_objects"):
             if key in sc:
@@ -491,10 +626,23 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = 
         objs = None
         if sc.get("objects"):
             objs = [(int(o["id"]), str(o["label"])) for o in sc["objects"]]
-        out.append(write_scene(root, sc["scene_id"], seed, c, objs))
+        jobs.append((root, sc["scene_id"], seed, c, objs))
         splits.setdefault(sc.get("split", "nvs_sem_train"), []).append(sc["scene_id"])
-        if progress:
-            progress(k + 1, len(spec), sc["scene_id"])
+    out = []
+    if workers > 1 and len(jobs) > 1:  # scenes are independent: same bytes in any order
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            for k, summary in enumerate(pool.map(_write_scene_job, jobs)):
+                out.append(summary)
+                if progress:
+                    progress(k + 1, len(jobs), summary["scene_id"])
+    else:
+        for k, job in enumerate(jobs):
+            out.append(write_scene(*job))
+            if progress:
+                progress(k + 1, len(jobs), job[1])
     for name, ids in splits.items():
         p = split_path(root, name)
         p.parent.mkdir(parents=True, exist_ok=True)

@@ -38,6 +38,8 @@ class TextRecord:
     targets: object ids whose union is the ground truth.
     anchors: other object ids named (L3DD entities), for reference.
     frames_used: iPhone frame POSITIONS the annotator saw (L3DD), else empty.
+    entity_labels: ``(object_id, label)`` of every object the record names with its label
+    (L3DD entities ``"<id>_<label>"``), to check against the local annotation.
     """
 
     source: str
@@ -50,6 +52,14 @@ class TextRecord:
     frames_used: tuple = ()
     ann_id: int | None = None
     extra: dict = field(default_factory=dict, compare=False)
+    entity_labels: tuple = ()
+
+
+def same_label(a: str, b: str) -> bool:
+    """Labels compare case-insensitively, with underscores as spaces and runs of spaces as one
+    (L3DD entities spell ``"42_coffee_machine"`` where segments_anno says "coffee machine")."""
+    norm = lambda t: " ".join(str(t).replace("_", " ").lower().split())  # noqa: E731
+    return norm(a) == norm(b)
 
 
 @dataclass(frozen=True)
@@ -111,10 +121,13 @@ def parse_l3dd(records: list, file_tag: str = "l3dd") -> tuple[list[TextRecord],
             target = _int(r["object_id"]) if "object_id" in r else None
             if target is None:
                 raise ValueError("no object_id")
-            anchors = []
+            anchors, named = [], {}
             for ent in r.get("entities") or []:
                 for name in (ent[1] if isinstance(ent, (list, tuple)) and len(ent) > 1 else []):
-                    oid = _int(str(name).split("_", 1)[0])
+                    head, _, label = str(name).partition("_")
+                    oid = _int(head)
+                    if label:
+                        named.setdefault(oid, label)
                     if oid != target and oid not in anchors:
                         anchors.append(oid)
             frames_used = tuple(_int(x) for x in (r.get("frames_used") or []))
@@ -122,7 +135,8 @@ def parse_l3dd(records: list, file_tag: str = "l3dd") -> tuple[list[TextRecord],
             ok.append(TextRecord("l3dd", key, scene, (target,), text.strip(),
                                  SOURCES["l3dd"]["category"], tuple(anchors), frames_used,
                                  None if ann is None else _int(ann),
-                                 {kk: v for kk, v in r.items() if kk not in known}))
+                                 {kk: v for kk, v in r.items() if kk not in known},
+                                 tuple(sorted(named.items()))))
         except (ValueError, KeyError, TypeError) as exc:
             bad.append(Reject("l3dd", key, r.get("scene_id") if isinstance(r, dict) else None,
                               f"malformed record: {exc}"))

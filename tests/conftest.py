@@ -24,6 +24,17 @@ def tiny_root(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def tiny_extracted_root(tmp_path_factory):
+    """The same 3 scenes with the iPhone stream extracted (rgb/*.jpg, depth/*.png,
+    rgb_masks/*.png) instead of the release form (rgb.mkv, depth.bin, rgb_mask.mkv)."""
+    from dataclasses import replace
+
+    root = tmp_path_factory.mktemp("scannetpp_extracted")
+    summaries = synthesize(root, n_scenes=3, seed=7, cfg=replace(TINY, release_form=False))
+    return root, summaries
+
+
+@pytest.fixture(scope="session")
 def pipeline_out(tiny_root, tmp_path_factory):
     """The default pipeline's per-scene stages run once over the tiny root (seed 0)."""
     from instrack.cli import main

@@ -173,12 +173,12 @@ def test_stage_alone_and_force(tiny_root, tmp_path):
     assert m2["config_hash"] != m1["config_hash"]
 
 
-def test_removing_an_image_redoes_the_scene(tiny_root, reference_run, tmp_path):
-    root, summaries = tiny_root
+def test_removing_an_image_redoes_the_scene(tiny_extracted_root, tmp_path):
+    root, summaries = tiny_extracted_root
     dst = tmp_path / "root"
     shutil.copytree(root, dst)
     out = tmp_path / "o"
-    shutil.copytree(reference_run, out)
+    assert run_cli(dst, out) == 0
     sid = summaries[0]["scene_id"]
     (dst / "data" / sid / "iphone" / "rgb" / "frame_000003.jpg").unlink()
     assert run_cli(dst, out) == 0

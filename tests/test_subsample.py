@@ -82,8 +82,8 @@ def test_selection_is_deterministic_and_ordered(dense):
         assert np.array_equal(a, b) and np.all(np.diff(a) > 0)
 
 
-def test_unusable_frames_dropped_with_reasons(tiny_root, tmp_path):
-    root, summaries = tiny_root
+def test_unusable_frames_dropped_with_reasons(tiny_extracted_root, tmp_path):
+    root, summaries = tiny_extracted_root
     sid = summaries[0]["scene_id"]
     dst = tmp_path / "root"
     shutil.copytree(root / "data" / sid, dst / "data" / sid)
@@ -107,10 +107,10 @@ def test_unusable_frames_dropped_with_reasons(tiny_root, tmp_path):
     assert not {k["frame_id"] for k in rec["kept"]} & {r["frame_id"] for r in rec["dropped"]}
 
 
-def test_blur_filter_drops_flat_frames(tiny_root, tmp_path):
+def test_blur_filter_drops_flat_frames(tiny_extracted_root, tmp_path):
     import cv2
 
-    root, summaries = tiny_root
+    root, summaries = tiny_extracted_root
     sid = summaries[0]["scene_id"]
     dst = tmp_path / "root"
     shutil.copytree(root / "data" / sid, dst / "data" / sid)
@@ -122,7 +122,7 @@ def test_blur_filter_drops_flat_frames(tiny_root, tmp_path):
     from instrack.stages.subsample import usable_frames
 
     frames = Scene(dst, sid).frames()
-    usable, dropped = usable_frames(frames, sid, blur_threshold=1.0)
+    usable, dropped = usable_frames(frames, sid, blur_threshold=1.0, paths=paths)
     assert [f.frame_id for f, _ in dropped] == ["frame_000002", "frame_000009"]
     assert all(r.startswith("blurry") for _, r in dropped)
     assert len(usable_frames(frames, sid, blur_threshold=None)[0]) == len(frames)

@@ -37,7 +37,8 @@ def l3dd_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("l3dd_root")
     out = tmp_path_factory.mktemp("l3dd_out")
     spec = spec_from_l3dd(L3DD)
-    synthesize(root, spec=spec, cfg=SynthConfig(faces=4000, width=48, height=36, dslr_frames=0))
+    synthesize(root, spec=spec, cfg=SynthConfig(faces=4000, width=48, height=36, dslr_frames=0,
+                                                release_form=False))
     assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", "--workers",
                  "2", "--l3dd", str(L3DD)]) == 0
     return root, out

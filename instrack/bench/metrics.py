@@ -24,7 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def frame_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+def frame_iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """IoU of two (H, W) bool masks over the ``valid`` pixels (all when None); both empty = 1."""
+    if valid is not None:
+        pred, gt = pred & valid, gt & valid
     g = np.count_nonzero(gt)
     if g == 0:
         return 1.0 if np.count_nonzero(pred) == 0 else 0.0
@@ -32,12 +35,14 @@ def frame_iou(pred: np.ndarray, gt: np.ndarray) -> float:
     return inter / (np.count_nonzero(pred) + g - inter)
 
 
-def prompt_scores(preds: list, gts: list, ref_frame: int, exclude_reference: bool = False):
+def prompt_scores(preds: list, gts: list, ref_frame: int, exclude_reference: bool = False,
+                  valid: list | None = None):
     """(S-mIoU in [0, 1], S-SR in {0, 1}, frame IoUs) for one prompt, or None when no frame
-    is left to score."""
+    is left to score. ``valid``: per frame, the pixels that count (anonymized ones do not)."""
     if len(preds) != len(gts):
         raise ValueError(f"{len(preds)} predicted frames for {len(gts)} ground-truth frames")
-    ious = [frame_iou(p, g) for k, (p, g) in enumerate(zip(preds, gts))
+    valid = valid if valid is not None else [None] * len(gts)
+    ious = [frame_iou(p, g, v) for k, (p, g, v) in enumerate(zip(preds, gts, valid))
             if not (exclude_reference and k == ref_frame)]
     if not ious:
         return None

@@ -118,7 +118,8 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
             missing.append(item.prompt["prompt_id"])
             rows.append({"type": item.prompt["type"], "s_miou": 0.0, "s_sr": 0.0})
             continue
-        sc = prompt_scores(preds, item.gt_masks, item.prompt["ref_frame"], exclude_reference)
+        sc = prompt_scores(preds, item.gt_masks, item.prompt["ref_frame"], exclude_reference,
+                           item.sample.valid)
         if sc is None:
             skipped += 1
             continue

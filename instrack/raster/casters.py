@@ -262,6 +262,21 @@ class EmbreePacketCaster(Caster):
         return Hits(face, t)
 
 
+def packets_available() -> bool:
+    """Whether the compiled packet kernel is there (and loads)."""
+    try:
+        _load_packets()
+        return True
+    except (OSError, ImportError):
+        return False
+
+
+def fastest_caster(vertices, faces, threads: int | None = None) -> Caster:
+    """The packet kernel when it is built, else embreex (same ids, see the tests)."""
+    return make_caster(vertices, faces, "embree-packets" if packets_available() else "embree",
+                       threads)
+
+
 BACKENDS = {"embree": EmbreeCaster, "open3d": Open3dCaster, "embree-packets": EmbreePacketCaster}
 
 

@@ -94,16 +94,21 @@ def choose_objects(frames_doc: dict, cfg: PromptsConfig, rng: np.random.Generato
     return cands, sorted(cands[i] for i in pick)
 
 
-def visual_prompt(mask: np.ndarray, cfg: PromptsConfig, rng: np.random.Generator) -> dict:
-    """Points, centre, box, RLE and flags for one reference mask (>= min_mask_px pixels)."""
-    eroded = masks.erode(mask, cfg.erosion_px)
+def visual_prompt(mask: np.ndarray, cfg: PromptsConfig, rng: np.random.Generator,
+                  valid: np.ndarray | None = None) -> dict:
+    """Points, centre, box, RLE and flags for one reference mask (>= min_mask_px pixels).
+
+    valid: (H, W) bool usable pixels; clicks and the centre point never fall on an invalid
+    (anonymized) pixel. The caller makes sure ``mask & valid`` has ``n_points`` pixels."""
+    clickable = mask if valid is None else mask & valid
+    eroded = masks.erode(mask, cfg.erosion_px) & clickable
     fallback = int(np.count_nonzero(eroded)) < cfg.n_points
-    source = mask if fallback else eroded
+    source = clickable if fallback else eroded
     h, w = mask.shape
     box = masks.tight_box(mask)
     return {
         "points": masks.sample_points(source, cfg.n_points, rng),
-        "centre_point": masks.centre_point(mask),
+        "centre_point": masks.centre_point(clickable),
         "box": box,
         "mask": masks.encode_rle(mask),
         "area_px": int(np.count_nonzero(mask)),
@@ -114,9 +119,10 @@ def visual_prompt(mask: np.ndarray, cfg: PromptsConfig, rng: np.random.Generator
 
 
 def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsConfig,
-                  rng_for) -> dict:
+                  rng_for, load_valid=None) -> dict:
     """The stage's pure core. ``load_instance(frame_index) -> (H, W) uint16``;
-    ``rng_for(*keys) -> Generator`` (seeded by scene, object, clip)."""
+    ``rng_for(*keys) -> Generator`` (seeded by scene, object, clip); ``load_valid(frame_index)
+    -> (H, W) bool`` usable pixels (None: all)."""
     frames = frames_doc["frames"]
     clips = make_clips(len(frames), cfg.clip_frames, cfg.clip_stride)
     cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"))
@@ -133,12 +139,15 @@ def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsCo
             rng = rng_for("object", oid, "clip", c)
             ref = int(fr[int(rng.integers(len(fr)))])
             if ref not in cache:
-                cache = {ref: load_instance(ref)}
-            mask = cache[ref] == oid
-            if np.count_nonzero(mask) < cfg.min_mask_px:
+                cache = {ref: (load_instance(ref), load_valid(ref) if load_valid else None)}
+            inst, valid = cache[ref]
+            mask = inst == oid
+            usable = mask if valid is None else mask & valid
+            if np.count_nonzero(mask) < cfg.min_mask_px or \
+                    np.count_nonzero(usable) < cfg.n_points:
                 counts["too_small"] += 1
                 continue
-            vp = visual_prompt(mask, cfg, rng)
+            vp = visual_prompt(mask, cfg, rng, valid)
             counts["pairs"] += 1
             counts["erosion_fallback"] += vp["erosion_fallback"]
             base = {"clip": c, "object_ids": [oid], "ref_frame": ref - a,
@@ -193,7 +202,11 @@ def run(ctx, out_dir: Path) -> dict:
                             scene=ctx.scene_id, path=p)
         return img
 
-    rec = build_prompts(ctx.scene_id, doc, load_instance, ctx.config, ctx.rng)
+    def load_valid(k: int) -> np.ndarray:
+        p = raster_dir / "maps" / f"{doc['frames'][k]['frame_id']}.valid.png"
+        return read_png16(p) >= 128
+
+    rec = build_prompts(ctx.scene_id, doc, load_instance, ctx.config, ctx.rng, load_valid)
     (out_dir / PROMPTS_FILE).write_text(json.dumps(rec, sort_keys=True) + "\n")
     return rec["stats"]
 

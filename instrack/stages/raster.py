@@ -69,7 +69,14 @@ class RasterConfig:
     write_pix2face: bool = True
     """write the pixel-to-face maps (the largest output)"""
     jpeg_quality: int = 92
-    """quality of re-encoded RGB (only when resized or undistorted)"""
+    """quality of re-encoded RGB (frames decoded from the video, resized or undistorted)"""
+    min_fit: float | None = None
+    """drop iPhone frames whose pose fit (share of pixels where rendered and LiDAR depth agree
+    within max(5 cm, 5%)) is below this; None = measure and report only"""
+    fit_tolerance_m: float = 0.05
+    """pose fit: absolute agreement tolerance in metres (or ``fit_tolerance_rel``, the larger)"""
+    fit_tolerance_rel: float = 0.05
+    """pose fit: relative agreement tolerance (share of the sensor depth)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,10 +196,14 @@ def output_camera(camera: Camera, cfg: RasterConfig) -> Camera:
     return cam.scaled_to_max_side(cfg.max_side)
 
 
-def transform_rgb(img: np.ndarray, src: Camera, dst: Camera, undistort: bool) -> np.ndarray:
-    """Resample a source RGB image into ``dst`` (undistorting when asked), cv2 pixel maps."""
+def transform_rgb(img: np.ndarray, src: Camera, dst: Camera, undistort: bool,
+                  nearest: bool = False) -> np.ndarray:
+    """Resample a source RGB image into ``dst`` (undistorting when asked), cv2 pixel maps;
+    ``nearest`` for masks (no blending across the mask's edge)."""
     import cv2
 
+    interp_remap = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    interp_resize = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
     if undistort and not src.is_pinhole:
         K = src.K.copy()
         K[:2, 2] -= 0.5  # cv2 maps put pixel centres at integers
@@ -205,17 +216,36 @@ def transform_rgb(img: np.ndarray, src: Camera, dst: Camera, undistort: bool) ->
         else:
             m1, m2 = cv2.initUndistortRectifyMap(K, src.distortion, np.eye(3), Kn, size,
                                                  cv2.CV_32FC1)
-        return cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return cv2.remap(img, m1, m2, interp_remap, borderMode=cv2.BORDER_CONSTANT)
     if (src.width, src.height) != (dst.width, dst.height):
-        return cv2.resize(img, (dst.width, dst.height), interpolation=cv2.INTER_AREA)
+        return cv2.resize(img, (dst.width, dst.height), interpolation=interp_resize)
     return img
+
+
+def pose_fit(rendered_m: np.ndarray, sensor_mm: np.ndarray, tol_m: float = 0.05,
+             tol_rel: float = 0.05) -> dict:
+    """How well a pose fits the mesh, from depth rendered at the sensor's resolution.
+
+    rendered_m: (h, w) float32 metres, 0 = no hit; sensor_mm: (h, w) uint16 mm, 0 = invalid.
+    Returns ``agree`` (share of pixels valid in both with |rendered - sensor| <=
+    max(tol_m, tol_rel * sensor); None when no pixel is valid in both), ``median_abs_m`` and
+    ``valid_px``.
+    """
+    sensor = sensor_mm.astype(np.float32) / 1000.0
+    both = (rendered_m > 0) & (sensor > 0)
+    n = int(np.count_nonzero(both))
+    if n == 0:
+        return {"agree": None, "median_abs_m": None, "valid_px": 0}
+    diff = np.abs(rendered_m[both] - sensor[both])
+    ok = diff <= np.maximum(tol_m, tol_rel * sensor[both])
+    return {"agree": round(float(np.count_nonzero(ok)) / n, 6),
+            "median_abs_m": round(float(np.median(diff)), 6), "valid_px": n}
 
 
 # ---------------------------------------------------------------------------------------------
 # the unit
 def inputs(ctx) -> dict:
-    p = ctx.scene.paths
-    return {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
+    return ctx.scene.input_files(ctx.run.camera)
 
 
 class SceneRasterizer:
@@ -243,7 +273,7 @@ class SceneRasterizer:
         self.records = []
         self.hit_share = []
 
-    def _finish(self, fid, maps, rgb, rec):
+    def _finish(self, fid, maps, rgb, valid, rec):
         """Writer thread: per-object visibility into the record, then encode and write."""
         import cv2
 
@@ -256,38 +286,52 @@ class SceneRasterizer:
             encode_png16(maps.instance, cfg.png_level, cfg.inst_png_filter, cfg.inst_png_rle))
         (m / f"{fid}.depth.png").write_bytes(
             encode_png16(depth_to_mm(maps.depth), cfg.png_level, cfg.depth_png_filter))
+        (m / f"{fid}.valid.png").write_bytes(encode_png16(valid, cfg.png_level, "up", True))
         if rgb is not None:
             ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
             (self.out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
 
-    def _rgb(self, f, cam):
-        import cv2
-
-        if cam == f.camera:
+    def _rgb(self, fd, cam):
+        """The RGB to write (None: pack the source file as it is) and its record path."""
+        f = fd.frame
+        if cam == f.camera and f.video is None:
             return None, "source:" + str(Path(f.image_path).relative_to(self.root))
-        src = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
-        if src is None:
-            raise DataError("cannot read image", scene=self.scene_id, path=f.image_path)
-        if src.shape[:2] != (f.camera.height, f.camera.width):
-            raise DataError(f"image is {src.shape[1]}x{src.shape[0]}, camera says "
-                            f"{f.camera.width}x{f.camera.height}", scene=self.scene_id,
-                            path=f.image_path)
         (self.out_dir / "rgb").mkdir(exist_ok=True)
-        return transform_rgb(src, f.camera, cam, self.cfg.undistort), f"rgb/{f.frame_id}.jpg"
+        return (transform_rgb(fd.rgb, f.camera, cam, self.cfg.undistort),
+                f"rgb/{f.frame_id}.jpg")
 
-    def process(self, f) -> dict:
-        """Rasterize frame ``f``; its record's ``visibility`` is filled in by the writer (read
-        the records after :meth:`close`)."""
-        cfg = self.cfg
+    def _valid(self, fd, cam) -> np.ndarray:
+        """(H, W) uint8 255 = usable pixel, 0 = anonymized or outside the source image."""
+        f = fd.frame
+        src = (np.full((f.camera.height, f.camera.width), 255, np.uint8) if fd.valid is None
+               else np.where(fd.valid, 255, 0).astype(np.uint8))
+        return transform_rgb(src, f.camera, cam, self.cfg.undistort, nearest=True)
+
+    def fit(self, fd) -> dict | None:
+        """Pose fit of an iPhone frame against its LiDAR depth (None without depth)."""
+        if fd.depth_mm is None:
+            return None
+        h, w = fd.depth_mm.shape
+        maps = rasterize(self.caster, fd.frame.camera.scaled(w, h), fd.frame.cam_to_world,
+                         self.lookup, self.cfg.near_m, self.cfg.far_m)
+        return pose_fit(maps.depth, fd.depth_mm, self.cfg.fit_tolerance_m,
+                        self.cfg.fit_tolerance_rel)
+
+    def process(self, fd, fit: dict | None = None) -> dict:
+        """Rasterize the frame of ``fd`` (a :class:`~instrack.scannetpp.FrameData` with its
+        decoded RGB); its record's ``visibility`` is filled in by the writer (read the records
+        after :meth:`close`)."""
+        cfg, f = self.cfg, fd.frame
         cam = output_camera(f.camera, cfg)
         maps = rasterize(self.caster, cam, f.cam_to_world, self.lookup, cfg.near_m, cfg.far_m)
-        rgb, rgb_path = self._rgb(f, cam)
+        rgb, rgb_path = self._rgb(fd, cam)
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
-               "visibility": None}
+               "visibility": None, "pose_fit": fit, "anonymized": fd.valid is not None}
+        valid = self._valid(fd, cam)
         while self._pending:  # at most one frame being written behind the cast
             self._pending.pop(0).result()
-        self._pending.append(self._pool.submit(self._finish, f.frame_id, maps, rgb, rec))
+        self._pending.append(self._pool.submit(self._finish, f.frame_id, maps, rgb, valid, rec))
         self.hit_share.append(float(np.count_nonzero(maps.face_id >= 0)) / maps.face_id.size)
         self.records.append(rec)
         return rec
@@ -303,33 +347,67 @@ class SceneRasterizer:
 
 
 def run(ctx, out_dir: Path) -> dict:
+    from ..scannetpp import depth_form, iphone_rgb_form, iter_frame_data, mask_form
     from .subsample import read_selection
 
     cfg: RasterConfig = ctx.config
     sel = read_selection(ctx.upstream("subsample"))
     frames = {f.frame_id: f for f in ctx.scene.frames(ctx.run.camera)}
+    kept = []
+    for k in sel["kept"]:
+        f = frames.get(k["frame_id"])
+        if f is None:
+            raise DataError(f"kept frame {k['frame_id']} is no longer in the scene's frame "
+                            "list", scene=ctx.scene_id)
+        kept.append(f)
     mesh = ctx.scene.mesh()
     anno = ctx.scene.annotation()
+    paths, camera = ctx.scene.paths, ctx.run.camera
     r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
+    dropped = []
     try:
-        for k in sel["kept"]:
-            f = frames.get(k["frame_id"])
-            if f is None:
-                raise DataError(f"kept frame {k['frame_id']} is no longer in the scene's frame "
-                                "list", scene=ctx.scene_id)
-            r.process(f)
+        for fd in iter_frame_data(paths, kept, camera):
+            if fd.rgb is None:
+                dropped.append({"frame_id": fd.frame.frame_id, "position": fd.frame.position,
+                                "reason": fd.problem})
+                continue
+            fit = r.fit(fd)
+            if cfg.min_fit is not None and fit is not None and (fit["agree"] or 0) < cfg.min_fit:
+                dropped.append({"frame_id": fd.frame.frame_id, "position": fd.frame.position,
+                                "reason": f"pose fit {fit['agree']} < {cfg.min_fit}",
+                                "pose_fit": fit})
+                continue
+            r.process(fd, fit)
     finally:
         records = r.close()
+    if not records:
+        raise DataError(f"no kept frame could be rasterized ({len(dropped)} dropped, first: "
+                        f"{dropped[0]['reason'] if dropped else 'none kept'})",
+                        scene=ctx.scene_id, path=paths.scene_dir / camera)
+    records.sort(key=lambda rec: rec["position"])
+    dropped.sort(key=lambda d: d["position"])
     objects = [{"object_id": g.id, "label": g.label,
                 "vertices": int(r.vertex_counts[g.id]) if g.id < len(r.vertex_counts) else 0}
                for g in anno.groups]
-    doc = {"scene_id": ctx.scene_id, "camera": ctx.run.camera,
+    video = camera == "iphone" and iphone_rgb_form(paths, ctx.run.rgb_source) == "video"
+    sources = {"rgb": ("video:" + paths.iphone_video.name) if video else "extracted",
+               "rgb_jpeg_quality": cfg.jpeg_quality if video or any(
+                   not rec["rgb"].startswith("source:") for rec in records) else None,
+               "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
+                   depth_form(paths) if camera == "iphone" else None],
+               "anon_masks": mask_form(paths, camera),
+               "poses": ctx.run.pose_source if camera == "iphone" else "colmap"}
+    doc = {"scene_id": ctx.scene_id, "camera": camera,
            "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
-           "objects": objects, "frames": records}
+           "skipped_groups": list(anno.skipped_groups),
+           "sources": sources, "objects": objects, "frames": records, "dropped": dropped}
     (out_dir / FRAMES_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
     hs = r.hit_share
-    return {"frames": len(records), "faces": mesh.n_faces,
-            "mean_hit_share": round(float(np.mean(hs)) if hs else 0.0, 6)}
+    fits = [rec["pose_fit"]["agree"] for rec in records
+            if rec["pose_fit"] and rec["pose_fit"]["agree"] is not None]
+    return {"frames": len(records), "faces": mesh.n_faces, "dropped": len(dropped),
+            "mean_hit_share": round(float(np.mean(hs)) if hs else 0.0, 6),
+            "median_pose_fit": round(float(np.median(fits)), 6) if fits else None}
 
 
 def read_frames_doc(unit_dir: Path) -> dict:

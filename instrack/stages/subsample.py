@@ -190,29 +190,45 @@ def select(poses: np.ndarray, visible: list[np.ndarray], areas: np.ndarray,
 
 # ---------------------------------------------------------------------------------------------
 # inputs
-def usable_frames(frames, scene_id: str, blur_threshold: float | None = None):
-    """Split frames into usable ones and [(frame, reason)] dropped, in source order."""
+def usable_frames(frames, scene_id: str, blur_threshold: float | None = None, paths=None,
+                  camera: str = "iphone"):
+    """Split frames into usable ones and [(frame, reason)] dropped, in source order.
+
+    Needs no pixels unless ``blur_threshold`` is set; then the candidates are decoded once
+    (``paths``, the scene's :class:`ScenePaths`, is needed for video frames)."""
     usable, dropped = [], []
     for f in frames:
         if f.is_bad:
             dropped.append((f, "is_bad flag"))
-        elif not Path(f.image_path).is_file():
-            dropped.append((f, "missing image"))
+        elif f.image_problem:
+            dropped.append((f, f.image_problem))
         elif f.pose_problem:
             dropped.append((f, f"invalid pose: {f.pose_problem}"))
-        elif blur_threshold is not None and blur_score(f.image_path) < blur_threshold:
-            dropped.append((f, f"blurry (variance of Laplacian < {blur_threshold})"))
         else:
             usable.append(f)
-    return usable, dropped
+    if blur_threshold is None or not usable:
+        return usable, dropped
+    from ..scannetpp import iter_frame_data
+
+    sharp = []
+    for fd in iter_frame_data(paths, usable, camera, masks=False, depth=False):
+        if fd.rgb is None:
+            dropped.append((fd.frame, fd.problem))
+        elif blur_score(fd.rgb) < blur_threshold:
+            dropped.append((fd.frame, f"blurry (variance of Laplacian < {blur_threshold})"))
+        else:
+            sharp.append(fd.frame)
+    sharp.sort(key=lambda f: f.position)
+    dropped.sort(key=lambda fr: fr[0].position)
+    return sharp, dropped
 
 
-def blur_score(path) -> float:
+def blur_score(img: np.ndarray) -> float:
+    """Variance of the Laplacian of a BGR (or gray) image."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        return 0.0
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     return float(cv2.Laplacian(img, cv2.CV_64F).var())
 
 
@@ -240,7 +256,8 @@ def run(ctx, out_dir: Path) -> dict:
 
     cfg: SubsampleConfig = ctx.config
     frames = ctx.scene.frames(ctx.run.camera)
-    usable, dropped = usable_frames(frames, ctx.scene_id, cfg.blur_threshold)
+    usable, dropped = usable_frames(frames, ctx.scene_id, cfg.blur_threshold,
+                                    ctx.scene.paths, ctx.run.camera)
     if not usable:
         from collections import Counter
 

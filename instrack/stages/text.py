@@ -16,9 +16,13 @@ image, in at least ``min(min_frames, clip length)`` of its frames. Each prompt c
 oracle reference frame (the frame of the clip where the target is most visible), used by
 weight-free reference models for text rows.
 
-Rejects, counted per reason: ``object id not in segments_anno``, ``target never visible in a
-kept frame``, ``no clip with enough visibility`` (here), and ``scene not in the run`` and
-``malformed record`` (in the split-level report, which sees every record).
+Rejects, counted per reason: ``object id not in segments_anno``, ``label differs from the
+annotation`` (an L3DD entity ``"<id>_<label>"`` names an object the local segments_anno.json
+calls something else: the annotation was revised after the record was written, as ScanNet++
+v2 did), ``frames_used outside the pose list`` (a position past the end of
+pose_intrinsic_imu.json), ``target never visible in a kept frame``, ``no clip with enough
+visibility`` (here), and ``scene not in the run`` and ``malformed record`` (in the split-level
+report, which sees every record).
 """
 
 from __future__ import annotations
@@ -29,10 +33,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from ..textsources import SOURCES, TextRecord, read_sources
+from ..textsources import SOURCES, TextRecord, read_sources, same_label
 
 TEXT_FILE = "text.json"
 REASONS = ("scene not in the run", "object id not in segments_anno",
+           "label differs from the annotation", "frames_used outside the pose list",
            "target never visible in a kept frame", "no clip with enough visibility",
            "malformed record")
 
@@ -65,13 +70,16 @@ def safe_id(text: str) -> str:
 
 
 def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, frames_doc: dict,
-                 cfg: TextConfig, use_frames_used: bool = True) -> tuple[list[dict], list[dict]]:
+                 cfg: TextConfig, use_frames_used: bool = True,
+                 n_poses: int | None = None) -> tuple[list[dict], list[dict]]:
     """The stage's pure core: (text prompts, rejects) for one scene's records.
 
     ``use_frames_used``: L3DD's ``frames_used`` are iPhone positions, meaningful only when the
     clips are iPhone frames; otherwise L3DD records go to the clip where the target is most
-    visible, like SURPRISE3D's."""
+    visible, like SURPRISE3D's. ``n_poses``: length of the iPhone pose list (positions at or
+    past it are a reject)."""
     known = {o["object_id"] for o in frames_doc["objects"]}
+    local_label = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     positions = {f["frame_id"]: f["position"] for f in frames_doc["frames"]}
     sizes = {f["frame_id"]: f["camera"]["width"] * f["camera"]["height"]
              for f in frames_doc["frames"]}
@@ -82,6 +90,22 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
         if missing:
             rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
                             "reason": "object id not in segments_anno"})
+            continue
+        drift = [(i, lab) for i, lab in r.entity_labels
+                 if i in local_label and not same_label(lab, local_label[i])]
+        if drift:
+            i, lab = drift[0]
+            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
+                            "reason": "label differs from the annotation",
+                            "detail": f"record says {i}_{lab}, segments_anno says "
+                                      f"{local_label[i]!r}"})
+            continue
+        if use_frames_used and n_poses is not None and r.frames_used and \
+                (max(r.frames_used) >= n_poses or min(r.frames_used) < 0):
+            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
+                            "reason": "frames_used outside the pose list",
+                            "detail": f"positions {min(r.frames_used)}..{max(r.frames_used)}, "
+                                      f"the pose list has {n_poses}"})
             continue
         stats = []  # (clip index, visible frames, total pixels, overlap, px per frame)
         ever = False
@@ -134,15 +158,18 @@ def inputs(ctx) -> dict:
 def run(ctx, out_dir: Path) -> dict:
     from .prompts import read_prompts
     from .raster import read_frames_doc
+    from .subsample import read_selection
 
     cfg: TextConfig = ctx.config
     records, _ = read_sources(cfg.l3dd, cfg.surprise3d)
     mine = [r for r in records if r.scene_id == ctx.scene_id]
     prompts_doc = read_prompts(ctx.upstream("prompts"))
     frames_doc = read_frames_doc(ctx.upstream("raster"))
+    n_poses = read_selection(ctx.upstream("subsample"))["stats"]["frames_in"]
     prompts, rejects = join_records(ctx.scene_id, mine, prompts_doc, frames_doc, cfg,
-                                    use_frames_used=ctx.run.camera == "iphone")
-    by_reason = {k: sum(r["reason"] == k for r in rejects) for k in REASONS[1:4]}
+                                    use_frames_used=ctx.run.camera == "iphone",
+                                    n_poses=n_poses)
+    by_reason = {k: sum(r["reason"] == k for r in rejects) for k in REASONS[1:-1]}
     report = {"read": len(mine), "joined": len(prompts), "rejected": by_reason,
               "by_source": {s: sum(p["source"] == s for p in prompts) for s in SOURCES}}
     doc = {"scene_id": ctx.scene_id, "prompts": prompts, "rejects": rejects, "report": report,

@@ -1,0 +1,280 @@
+"""``instrack doctor``: what a ScanNet++-layout root holds, per scene, before a long run.
+
+Per scene: which streams exist and in which form (iPhone RGB as video / extracted / both, the
+LiDAR depth as depth.bin with its encoding or PNGs, anonymization masks, DSLR, iPhone colmap),
+the frame counts of pose_intrinsic_imu.json and of the video, whether the annotation is there,
+the mesh size, the release version the scene looks like (v1: rgb.mp4; v2: rgb.mkv) and an
+estimate of what ``instrack run`` will cost. A scene that cannot run says why.
+
+The cost model is calibrated on this machine at the start of each doctor run, on the first
+scene that can run: the time to read its mesh and build the caster (per face), the per-frame
+cost of the subsampling visibility pass, the per-pixel cost of a kept frame through the
+raster stage (cast, maps, encoding) and the per-pixel cost of decoding video frames. Each
+scene's estimate is then ``mesh + frames_in * visibility + kept * raster + decoded * decode``,
+with ``kept = target_keep * usable frames``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SceneReport:
+    """What one scene holds. ``problems``: reasons it cannot run (empty = it can)."""
+
+    scene_id: str
+    release: str = "?"
+    rgb: str = "none"
+    video_frames: int | None = None
+    video_codec: str | None = None
+    json_frames: int | None = None
+    depth: str = "none"
+    depth_frames: int | None = None
+    masks: str = "none"
+    dslr_images: int = 0
+    iphone_colmap: bool = False
+    annotation: bool = False
+    objects: int | None = None
+    faces: int | None = None
+    width: int | None = None
+    height: int | None = None
+    estimate_s: float | None = None
+    notes: list = field(default_factory=list)
+    problems: list = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def inspect_scene(root: Path, scene_id: str) -> SceneReport:
+    """Look at one scene's files (headers, counts; no full decode but depth.bin's stream)."""
+    from . import streams
+    from .scannetpp import ScenePaths, _ply_header_counts, depth_form, frame_number
+
+    p = ScenePaths(Path(root), scene_id)
+    r = SceneReport(scene_id)
+
+    def problem(msg, path):
+        r.problems.append(f"{msg} ({path})")
+
+    if not p.scene_dir.is_dir():
+        problem("scene directory not found", p.scene_dir)
+        return r
+    try:
+        counts = _ply_header_counts(p.mesh, scene_id) if p.mesh.is_file() else None
+        if counts is None:
+            problem("mesh not found", p.mesh)
+        else:
+            r.faces = counts.get("face")
+    except DataError as exc:
+        problem(exc.detail, p.mesh)
+    if not p.segments.is_file():
+        problem("segments.json not found", p.segments)
+    r.annotation = p.segments_anno.is_file()
+    if not r.annotation:
+        problem("no segments_anno.json (a test scene, or an incomplete download)",
+                p.segments_anno)
+    else:
+        try:
+            doc = json.loads(p.segments_anno.read_text())
+            r.objects = len(doc.get("segGroups", []))
+            if not r.objects:
+                r.notes.append("segments_anno.json has no segGroups")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+            problem(f"segments_anno.json is not valid JSON ({exc})", p.segments_anno)
+    keys = []
+    if p.iphone_poses.is_file():
+        try:
+            keys = list(json.loads(p.iphone_poses.read_text()))
+            r.json_frames = len(keys)
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
+            problem(f"pose_intrinsic_imu.json is not valid JSON ({exc})", p.iphone_poses)
+    else:
+        problem("pose_intrinsic_imu.json not found", p.iphone_poses)
+    has_video = p.iphone_video.is_file()
+    n_jpg = len(list(p.iphone_rgb_dir.glob("*.jpg"))) if p.iphone_rgb_dir.is_dir() else 0
+    r.rgb = {(True, True): "both", (True, False): "video", (False, True): "extracted",
+             (False, False): "none"}[(has_video, n_jpg > 0)]
+    r.release = ("v1 (rgb.mp4)" if p.iphone_video.suffix == ".mp4" and has_video else
+                 "v2 (rgb.mkv)" if has_video else "extracted only" if n_jpg else "?")
+    if has_video:
+        try:
+            info = streams.video_info(p.iphone_video, scene_id)
+            r.video_frames, r.video_codec = info.frames, info.codec
+            r.width, r.height = info.width, info.height
+        except DataError as exc:
+            problem(exc.detail, p.iphone_video)
+    elif n_jpg:
+        from .scannetpp import _image_size
+
+        size = next((s for s in (_image_size(q) for q in sorted(p.iphone_rgb_dir.glob(
+            "*.jpg"))[:3]) if s), None)
+        if size:
+            r.width, r.height = size
+    else:
+        problem("no iPhone RGB: neither rgb.mkv / rgb.mp4 nor rgb/*.jpg", p.iphone_dir)
+    if r.video_frames is not None and keys:
+        last = max((frame_number(k) or 0) for k in keys)
+        past = sum(1 for k in keys if (frame_number(k) or 0) >= r.video_frames)
+        if past:
+            r.notes.append(f"{past} posed frames past the end of the video (dropped)")
+        if r.video_frames > last + 1:
+            r.notes.append(f"{r.video_frames - last - 1} video frames without a pose (ignored)")
+    form = depth_form(p)
+    if form == "bin":
+        try:
+            enc, n = streams.count_depth_bin(p.iphone_depth_bin, scene_id)
+            r.depth, r.depth_frames = f"depth.bin ({enc})", n
+        except DataError as exc:
+            problem(exc.detail, p.iphone_depth_bin)
+            r.depth = "depth.bin (broken)"
+    elif form == "png":
+        r.depth = "depth/*.png"
+        r.depth_frames = len(list(p.iphone_depth_dir.glob("*.png")))
+    else:
+        r.notes.append("no LiDAR depth: no pose fit")
+    r.masks = ("rgb_masks/*.png" if p.iphone_mask_dir.is_dir() else
+               p.iphone_mask_video.name if p.iphone_mask_video.is_file() else "none")
+    if p.dslr_images_dir.is_dir():
+        r.dslr_images = len(list(p.dslr_images_dir.iterdir()))
+    r.iphone_colmap = (p.iphone_colmap / "images.txt").is_file()
+    return r
+
+
+# ---------------------------------------------------------------------------------------------
+# cost
+@dataclass(frozen=True)
+class CostModel:
+    """Seconds per unit of work on this machine (see the module docstring)."""
+
+    mesh_per_face: float
+    visibility_per_frame: float
+    raster_per_pixel: float
+    decode_per_pixel: float
+    target_keep: float = 0.2
+
+    def estimate(self, r: SceneReport) -> float | None:
+        if not r.ok or not r.faces or not r.json_frames or not r.width:
+            return None
+        n_in = r.json_frames if r.video_frames is None else min(r.json_frames, r.video_frames)
+        kept = max(1, round(self.target_keep * n_in))
+        px = r.width * r.height
+        decoded = n_in if r.rgb == "video" else 0
+        return (self.mesh_per_face * r.faces + self.visibility_per_frame * n_in +
+                self.raster_per_pixel * px * kept + self.decode_per_pixel * px * decoded)
+
+
+def calibrate(root: Path, scene_id: str, n_frames: int = 4) -> CostModel:
+    """Time the pieces of a run on one scene (a few frames each)."""
+    import tempfile
+
+    from .scannetpp import Scene, iter_frame_data
+    from .stages.raster import RasterConfig, SceneRasterizer
+    from .stages.subsample import SubsampleConfig, visibility_pass
+
+    scene = Scene(Path(root), scene_id)
+    t0 = time.perf_counter()
+    mesh, anno = scene.mesh(), scene.annotation()
+    frames = [f for f in scene.frames("iphone") if not f.pose_problem and not f.image_problem]
+    if not frames:
+        raise DataError("no usable frame to calibrate on", scene=scene_id)
+    pick = frames[:: max(1, len(frames) // n_frames)][:n_frames]
+    with tempfile.TemporaryDirectory() as tmp:
+        r = SceneRasterizer(mesh, anno, RasterConfig(), Path(tmp), Path(root), scene_id)
+        t_mesh = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        visibility_pass(r.caster, pick, SubsampleConfig().visibility_max_side)
+        t_vis = (time.perf_counter() - t1) / len(pick)
+        data = list(iter_frame_data(scene.paths, pick, "iphone"))
+        t2 = time.perf_counter()
+        for fd in data:
+            if fd.rgb is not None:
+                r.process(fd, r.fit(fd))
+        r.close()
+        t_raster = (time.perf_counter() - t2) / len(data)
+    px = pick[0].camera.width * pick[0].camera.height
+    t_decode = 0.0
+    if pick[0].video is not None:
+        from .streams import iter_video_frames
+
+        t3 = time.perf_counter()
+        n = sum(1 for _ in iter_video_frames(pick[0].video, range(min(30, len(frames))),
+                                             scene_id))
+        t_decode = (time.perf_counter() - t3) / max(1, n)
+    return CostModel(t_mesh / max(1, mesh.n_faces), t_vis, t_raster / px, t_decode / px)
+
+
+# ---------------------------------------------------------------------------------------------
+# the command
+def add_commands(sub) -> None:
+    c = sub.add_parser("doctor", help="what each scene of a root holds, whether it can run, "
+                                      "and what a run will cost")
+    c.add_argument("root", type=Path, help="ScanNet++ dataset root (holds data/)")
+    c.add_argument("--scenes", default=None, help="comma-separated ids (default: all)")
+    c.add_argument("--json", type=Path, default=None, metavar="FILE",
+                   help="also write the reports as JSON")
+    c.add_argument("--no-estimate", action="store_true",
+                   help="skip the calibration and the cost estimate")
+    c.set_defaults(func=cmd_doctor)
+
+
+def _cell(v) -> str:
+    return "-" if v is None else str(v)
+
+
+def cmd_doctor(a) -> int:
+    from .scannetpp import list_scenes
+
+    ids = a.scenes.split(",") if a.scenes else list_scenes(a.root)
+    if not ids:
+        print(f"error: no scenes under {Path(a.root) / 'data'}", file=sys.stderr)
+        return 2
+    reports = [inspect_scene(a.root, s) for s in ids]
+    model = None
+    if not a.no_estimate:
+        for r in reports:
+            if r.ok:
+                try:
+                    model = calibrate(a.root, r.scene_id)
+                    break
+                except DataError as exc:
+                    r.problems.append(str(exc))
+    for r in reports:
+        r.estimate_s = round(model.estimate(r), 2) if model and model.estimate(r) else None
+    cols = ["scene", "release", "rgb", "video", "json", "depth", "masks", "dslr", "colmap",
+            "objects", "faces", "est. s", "status"]
+    rows = [[r.scene_id, r.release, r.rgb, _cell(r.video_frames), _cell(r.json_frames),
+             r.depth, r.masks, str(r.dslr_images), "yes" if r.iphone_colmap else "no",
+             _cell(r.objects), _cell(r.faces), _cell(r.estimate_s),
+             "ok" if r.ok else "CANNOT RUN"] for r in reports]
+    widths = [max(len(c), *(len(row[k]) for row in rows)) for k, c in enumerate(cols)]
+    print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
+    for row in rows:
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
+    for r in reports:
+        for msg in r.problems:
+            print(f"{r.scene_id}: cannot run: {msg}")
+        for msg in r.notes:
+            print(f"{r.scene_id}: note: {msg}")
+    total = sum(r.estimate_s or 0 for r in reports)
+    if model:
+        print(f"estimated `instrack run` time on this machine: {total / 3600:.2f} h "
+              f"({total:.0f} s) for {sum(r.ok for r in reports)} scenes")
+    if a.json:
+        doc = {"scenes": [dict(asdict(r), ok=r.ok) for r in reports],
+               "cost_model": asdict(model) if model else None, "estimate_total_s": total}
+        a.json.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return 0 if all(r.ok for r in reports) else 1

@@ -1,0 +1,321 @@
+"""The iPhone streams as ScanNet++ ships them: ``rgb.mkv`` / ``rgb_mask.mkv`` and ``depth.bin``.
+
+Conventions (from the toolkit's extraction, ``docs/scannetpp-release.md``):
+
+* Video frame ``frame_%06d`` is the n-th DECODED frame of the stream counting from 0 (the
+  toolkit extracts with ``ffmpeg -start_number 0`` and selects ``eq(n, K)``). Decoding is
+  sequential: :func:`iter_video_frames` walks the stream once and converts only the frames
+  asked for (a frame that is not asked for is decoded, as its successors may depend on it,
+  but never converted to RGB).
+* ``rgb_mask.mkv``: anonymization masks, 255 = valid, 0 = anonymized; decoded to gray and
+  thresholded at 128 (the stream is lossy).
+* ``depth.bin``: 256x192 LiDAR depth per frame, 0 = invalid, in one of three encodings, tried
+  in this order: ``deflate-f32`` (the whole file one raw-deflate stream of float32 metres,
+  (N, 192, 256)), else per frame a 4-byte little-endian size and that many bytes, either
+  ``lz4-u16`` (an lz4 block of uint16 millimetres) or ``deflate-f32-frames`` (a raw-deflate
+  stream of float32 metres). Every reader returns uint16 millimetres.
+
+Video decoding uses PyAV (FFmpeg's libraries): it counts frames exactly by demuxing packets
+without decoding (OpenCV's ``CAP_PROP_FRAME_COUNT`` is container metadata, an estimate in
+Matroska), decodes H.264 and HEVC, and lets the decoder use both cores.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from .errors import DataError
+
+DEPTH_W, DEPTH_H = 256, 192
+DEPTH_ENCODINGS = ("deflate-f32", "lz4-u16", "deflate-f32-frames")
+
+
+def _av():
+    try:
+        import av
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise ImportError("reading rgb.mkv needs PyAV: pip install av") from exc
+    return av
+
+
+# ---------------------------------------------------------------------------------------------
+# video
+@dataclass(frozen=True)
+class VideoInfo:
+    """What a video file holds: ``frames`` decoded-frame count (packets with data), size, codec."""
+
+    path: Path
+    frames: int
+    width: int
+    height: int
+    codec: str
+
+
+def video_info(path: Path, scene: str | None = None) -> VideoInfo:
+    """Frame count (by demuxing, no decoding), size and codec of a video file."""
+    av = _av()
+    path = Path(path)
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                raise DataError("no video stream", scene=scene, path=path)
+            st = c.streams.video[0]
+            n = sum(1 for p in c.demux(st) if p.size)
+            return VideoInfo(path, n, st.codec_context.width, st.codec_context.height,
+                             st.codec_context.name)
+    except DataError:
+        raise
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise DataError(f"cannot read video ({exc})", scene=scene, path=path)
+
+
+def iter_video_frames(path: Path, indices: Iterable[int], scene: str | None = None,
+                      gray: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(index, image)`` for the wanted frame indices, in increasing order, in ONE pass.
+
+    image: (H, W, 3) uint8 BGR, or (H, W) uint8 with ``gray``. Indices past the end of the
+    stream are not yielded (the caller reports them); a decoding error raises DataError.
+    """
+    av = _av()
+    want = sorted(set(int(i) for i in indices))
+    if not want:
+        return
+    path = Path(path)
+    k, last = 0, want[-1]
+    try:
+        with av.open(str(path)) as c:
+            st = c.streams.video[0]
+            st.thread_type = "AUTO"
+            n = 0
+            for frame in c.decode(st):
+                if n == want[k]:
+                    img = frame.to_ndarray(format="gray" if gray else "bgr24")
+                    yield n, img
+                    k += 1
+                    if k == len(want):
+                        return
+                n += 1
+                if n > last:
+                    return
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise DataError(f"cannot decode video frame {want[min(k, len(want) - 1)]} ({exc})",
+                        scene=scene, path=path)
+
+
+# ---------------------------------------------------------------------------------------------
+# depth.bin
+FRAME_BYTES_U16 = DEPTH_W * DEPTH_H * 2
+FRAME_BYTES_F32 = DEPTH_W * DEPTH_H * 4
+
+
+def _m_to_mm(d: np.ndarray) -> np.ndarray:
+    d = np.nan_to_num(d.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def detect_depth_encoding(path: Path, scene: str | None = None) -> str:
+    """Which of :data:`DEPTH_ENCODINGS` a depth.bin uses.
+
+    The per-frame forms are checked first, as their test is exact (the first frame decodes to
+    exactly one 256x192 frame); raw deflate has no header, so garbage can decode for a few
+    bytes and the whole-stream test only looks at the first 64 KiB.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("file not found", scene=scene, path=path)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if len(head) < 4:
+        raise DataError(f"depth.bin is {len(head)} bytes long", scene=scene, path=path)
+    size = struct.unpack("<I", head[:4])[0]
+    payload = b""
+    if size <= 4 * FRAME_BYTES_F32:  # a frame never compresses to more than its raw size
+        with open(path, "rb") as f:
+            payload = f.read(4 + size)[4:]
+    try:
+        import lz4.block
+
+        if len(lz4.block.decompress(payload, uncompressed_size=FRAME_BYTES_U16)) == \
+                FRAME_BYTES_U16:
+            return "lz4-u16"
+    except Exception:  # lz4 raises LZ4BlockError, a plain Exception subclass
+        pass
+    try:
+        if len(zlib.decompress(payload, -15)) == FRAME_BYTES_F32:
+            return "deflate-f32-frames"
+    except zlib.error:
+        pass
+    d = zlib.decompressobj(-15)
+    try:
+        out = d.decompress(head, FRAME_BYTES_F32)
+        if len(out) >= min(FRAME_BYTES_F32, 4096) or (d.eof and out):
+            return "deflate-f32"
+    except zlib.error:
+        pass
+    raise DataError("depth.bin is in none of the three known encodings (raw-deflate float32 "
+                    "stream, per-frame lz4 uint16, per-frame raw-deflate float32)",
+                    scene=scene, path=path)
+
+
+def _iter_sized(path: Path, scene) -> Iterator[tuple[int, bytes]]:
+    with open(path, "rb") as f:
+        n = 0
+        while True:
+            head = f.read(4)
+            if not head:
+                return
+            if len(head) < 4:
+                raise DataError(f"depth.bin is truncated inside the size of frame {n}",
+                                scene=scene, path=path)
+            size = struct.unpack("<I", head)[0]
+            payload = f.read(size)
+            if len(payload) < size:
+                raise DataError(f"depth.bin is truncated inside frame {n} ({len(payload)} of "
+                                f"{size} bytes)", scene=scene, path=path)
+            yield n, payload
+            n += 1
+
+
+def iter_depth_bin(path: Path, indices: Iterable[int] | None = None, scene: str | None = None,
+                   encoding: str | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(index, (192, 256) uint16 mm)`` for the wanted frames (all when None), streaming.
+
+    A truncated or corrupt file raises DataError naming the frame; indices past the end are
+    not yielded.
+    """
+    path = Path(path)
+    enc = encoding or detect_depth_encoding(path, scene)
+    want = None if indices is None else sorted(set(int(i) for i in indices))
+    if want is not None and not want:
+        return
+    wset = None if want is None else set(want)
+    last = None if want is None else want[-1]
+    if enc == "deflate-f32":
+        yield from _iter_deflate_stream(path, wset, last, scene)
+        return
+    import lz4.block
+
+    for n, payload in _iter_sized(path, scene):
+        if last is not None and n > last:
+            return
+        if wset is not None and n not in wset:
+            continue
+        try:
+            if enc == "lz4-u16":
+                raw = lz4.block.decompress(payload, uncompressed_size=FRAME_BYTES_U16)
+                img = np.frombuffer(raw, "<u2").reshape(DEPTH_H, DEPTH_W).astype(np.uint16)
+            else:
+                raw = zlib.decompress(payload, -15)
+                img = _m_to_mm(np.frombuffer(raw, "<f4").reshape(DEPTH_H, DEPTH_W))
+        except Exception as exc:  # zlib.error, LZ4BlockError, ValueError (wrong size)
+            raise DataError(f"depth.bin frame {n} does not decode ({exc})", scene=scene,
+                            path=path)
+        yield n, img
+
+
+def _iter_deflate_stream(path: Path, wset, last, scene):
+    d = zlib.decompressobj(-15)
+    buf, n = bytearray(), 0
+    with open(path, "rb") as f:
+        while True:
+            chunk = f.read(1 << 20)
+            try:
+                buf += d.decompress(chunk) if chunk else d.flush()
+            except zlib.error as exc:
+                raise DataError(f"depth.bin does not decode near frame {n} ({exc})",
+                                scene=scene, path=path)
+            while len(buf) >= FRAME_BYTES_F32:
+                if wset is None or n in wset:
+                    img = np.frombuffer(bytes(buf[:FRAME_BYTES_F32]), "<f4")
+                    yield n, _m_to_mm(img.reshape(DEPTH_H, DEPTH_W))
+                del buf[:FRAME_BYTES_F32]
+                n += 1
+                if last is not None and n > last:
+                    return
+            if not chunk:
+                break
+    if not d.eof:
+        raise DataError(f"depth.bin is truncated (the deflate stream ends inside frame {n})",
+                        scene=scene, path=path)
+    if buf:
+        raise DataError(f"depth.bin ends with {len(buf)} bytes of a partial frame {n}",
+                        scene=scene, path=path)
+
+
+def count_depth_bin(path: Path, scene: str | None = None) -> tuple[str, int]:
+    """(encoding, number of frames) of a depth.bin, streaming through it once (nothing kept)."""
+    path = Path(path)
+    enc = detect_depth_encoding(path, scene)
+    if enc != "deflate-f32":
+        return enc, sum(1 for _ in _iter_sized(path, scene))
+    d, total = zlib.decompressobj(-15), 0
+    with open(path, "rb") as f:
+        try:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                total += len(d.decompress(chunk))
+        except zlib.error as exc:
+            raise DataError(f"depth.bin does not decode ({exc})", scene=scene, path=path)
+    if not d.eof or total % FRAME_BYTES_F32:
+        raise DataError("depth.bin is truncated", scene=scene, path=path)
+    return enc, total // FRAME_BYTES_F32
+
+
+def write_depth_bin(path: Path, frames_mm: list[np.ndarray], encoding: str = "lz4-u16") -> None:
+    """Write (192, 256) uint16 mm frames as a depth.bin in one of the release encodings."""
+    import lz4.block
+
+    parts = []
+    if encoding == "deflate-f32":
+        c = zlib.compressobj(6, zlib.DEFLATED, -15)
+        for m in frames_mm:
+            parts.append(c.compress((m.astype("<f4") / np.float32(1000)).tobytes()))
+        parts.append(c.flush())
+    else:
+        for m in frames_mm:
+            if encoding == "lz4-u16":
+                payload = lz4.block.compress(m.astype("<u2").tobytes(), store_size=False)
+            elif encoding == "deflate-f32-frames":
+                c = zlib.compressobj(6, zlib.DEFLATED, -15)
+                payload = c.compress((m.astype("<f4") / np.float32(1000)).tobytes()) + c.flush()
+            else:
+                raise ValueError(f"unknown depth.bin encoding {encoding!r}")
+            parts.append(struct.pack("<I", len(payload)) + payload)
+    Path(path).write_bytes(b"".join(parts))
+
+
+class VideoWriter:
+    """Encode BGR (or gray) uint8 frames one at a time as H.264 (``crf``; yuv420p, or gray for
+    masks) with PyAV: the release's ``rgb.mkv`` / ``rgb_mask.mkv`` form, for synthetic scenes."""
+
+    def __init__(self, path: Path, fps: int = 60, gray: bool = False, crf: int = 17):
+        self.path, self.fps, self.gray, self.crf = Path(path), fps, gray, crf
+        self._c = self._st = None
+
+    def write(self, img: np.ndarray) -> None:
+        av = _av()
+        if self._c is None:
+            # bitexact: no random segment UID or date in the Matroska header, so the same
+            # frames give the same bytes
+            self._c = av.open(str(self.path), "w", format="matroska",
+                              container_options={"fflags": "+bitexact"})
+            st = self._st = self._c.add_stream("libx264", rate=self.fps)
+            st.height, st.width = img.shape[:2]
+            st.pix_fmt = "gray" if self.gray else "yuv420p"
+            st.options = {"crf": str(self.crf), "preset": "veryfast"}
+        fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img),
+                                        format="gray" if self.gray else "bgr24")
+        for p in self._st.encode(fr):
+            self._c.mux(p)
+
+    def close(self) -> None:
+        if self._c is not None:
+            for p in self._st.encode():
+                self._c.mux(p)
+            self._c.close()
+            self._c = None
