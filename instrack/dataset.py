@@ -142,6 +142,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
               "text": 0, "subsample": {}}
+        st["pose_fit"] = {s: pose_fit_summary(run, s) for s in complete}
         for s in complete:
             sub = read_marker(run.unit_dir("subsample", s))["stats"]
             pr = read_marker(run.unit_dir("prompts", s))["stats"]
@@ -160,6 +161,29 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
         stats[sp]["join"] = joins[sp]
     stats["(not in the run)"] = {"join": joins["(not in the run)"]}
     return stats
+
+
+#: a frame whose pose fit is below this is listed as poorly fitting in the card
+FIT_FLAG = 0.9
+
+
+def pose_fit_summary(run: RunContext, scene_id: str) -> dict:
+    """Per scene: how the kept frames' poses fit the mesh (from the raster unit's frames.json).
+
+    ``frames``: kept frames with a fit; ``median`` / ``min`` agreement; ``below``: frames under
+    :data:`FIT_FLAG`; ``dropped``: frames ``--min-fit`` dropped; ``depth``: the depth source
+    (None: no depth stream, e.g. DSLR)."""
+    doc = json.loads((run.unit_dir("raster", scene_id) / "frames.json").read_text())
+    fits = [f["pose_fit"] for f in doc["frames"] if f.get("pose_fit")]
+    agree = [x["agree"] for x in fits if x["agree"] is not None]
+    med_abs = [x["median_abs_m"] for x in fits if x["median_abs_m"] is not None]
+    dropped = sum(1 for d in doc.get("dropped", []) if d["reason"].startswith("pose fit"))
+    return {"depth": doc.get("sources", {}).get("depth"), "frames": len(agree),
+            "median": round(float(np.median(agree)), 4) if agree else None,
+            "min": round(float(np.min(agree)), 4) if agree else None,
+            "below": sum(a < FIT_FLAG for a in agree), "dropped": dropped,
+            "median_abs_m": round(float(np.median(med_abs)), 4) if med_abs else None,
+            "agree": [round(a, 4) for a in agree]}
 
 
 def paper_key(split: str) -> str | None:
@@ -194,7 +218,24 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
             lines.append(f"| {sp} | {sid} | {sub['frames_in']} | {sub['usable']} | "
                          f"{sub['kept']} | {sub['keep_ratio']:.3f} | {sub['coverage']:.4f} |")
     lines += ["", "Coverage: area of mesh faces seen by the kept frames / area seen by all "
-              "usable frames (low-resolution visibility pass).", "",
+              "usable frames (low-resolution visibility pass).", "", "## Pose fit", "",
+              "Per kept iPhone frame, the mesh's depth rendered at the LiDAR's 256x192 against "
+              "the LiDAR depth: the share of pixels valid in both that agree within max(5 cm, "
+              f"5%). Frames below {FIT_FLAG} are counted; `--min-fit F` drops frames below F.",
+              "",
+              "| split | scene | depth | frames | median fit | min fit | "
+              f"< {FIT_FLAG} | dropped | median abs. diff (m) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for sp, st in stats.items():
+        for sid, pf in sorted(st.get("pose_fit", {}).items()):
+            if not pf["depth"]:
+                lines.append(f"| {sp} | {sid} | none: no depth stream ({run.camera}), "
+                             "no fit | - | - | - | - | - | - |")
+                continue
+            lines.append(f"| {sp} | {sid} | {pf['depth']} | {pf['frames']} | {pf['median']} | "
+                         f"{pf['min']} | {pf['below']} | {pf['dropped']} | "
+                         f"{pf['median_abs_m']} |")
+    lines += ["",
               "## Text join report", "",
               "| split | read | joined | " + " | ".join(REASONS) + " |",
               "|---|---|---|" + "---|" * len(REASONS)]

@@ -32,6 +32,11 @@ def run_shards(run, splits: dict, summary, quiet: bool = False) -> dict:
     out = Path(run.out_root)
     write_json_atomic(out / "stats.json", stats)
     write_card(run, stats, out / "README.md")
+    from .show import link_plots_in_card, pose_fit_figures
+
+    figs = pose_fit_figures(run, stats, out / "plots")
+    if figs:
+        link_plots_in_card(out / "README.md", figs, "Pose fit pictures")
     return stats
 
 

@@ -252,16 +252,112 @@ def cmd_show(a) -> int:
     return 0
 
 
-def link_plots_in_card(card: Path, plots: list[Path]) -> None:
-    """Append (once) links to the plots to a dataset card."""
+def link_plots_in_card(card: Path, plots: list[Path], title: str = "Plots") -> None:
+    """Append (once) links to the plots to a dataset card, under ``## <title>``."""
     text = card.read_text()
-    if "## Plots" in text:
+    if f"## {title}\n" in text:
         return
     base = card.parent.resolve()
-    rel = [p.relative_to(base) if p.is_relative_to(base) else p for p in plots]
-    text += "\n## Plots\n\n" + "\n".join(f"![{p.stem}]({p})" for p in rel) + "\n"
+    rel = [p.resolve().relative_to(base) if p.resolve().is_relative_to(base) else p
+           for p in plots]
+    text += f"\n## {title}\n\n" + "\n".join(f"![{p.stem}]({p})" for p in rel) + "\n"
     tmp = card.with_name(f".{card.name}.tmp")
     tmp.write_text(text)
     tmp.replace(card)
 
 
+
+
+# ---------------------------------------------------------------------------------------------
+# pose fit
+def colour_depth(depth_m: np.ndarray, far_m: float = 8.0) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8 RGB (turbo colour map), black where 0 (invalid)."""
+    import cv2
+
+    d = np.clip(depth_m / far_m, 0, 1)
+    img = cv2.applyColorMap((255 * d).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1]
+    img[depth_m <= 0] = 0
+    return img
+
+
+def instance_colours(inst: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 ids -> (H, W, 3) uint8 RGB, a fixed hash colour per id, black = 0."""
+    ids = inst.astype(np.uint32)
+    rgb = np.stack([(ids * 67 + 40) % 256, (ids * 151 + 90) % 256, (ids * 233 + 150) % 256],
+                   axis=-1).astype(np.uint8)
+    rgb[inst == 0] = 0
+    return rgb
+
+
+def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
+    """``pose_fit.png`` (the distribution of the fit per scene) and ``pose_fit_worst.jpg`` (the
+    worst frames: image | rendered depth | sensor depth | instance overlay), or [] when no
+    scene has a depth stream."""
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .scannetpp import iter_frame_data
+
+    per_scene = {sid: pf for st in stats.values() for sid, pf in st.get("pose_fit", {}).items()
+                 if pf["depth"] and pf["agree"]}
+    if not per_scene:
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(per_scene) + 2), 3), dpi=100)
+    names = sorted(per_scene)
+    ax.boxplot([per_scene[s]["agree"] for s in names], showfliers=True)
+    ax.set_xticks(range(1, len(names) + 1), [s[:6] for s in names], rotation=45, fontsize=7)
+    ax.set_ylabel("pose fit (share agreeing)")
+    ax.set_ylim(0, 1.02)
+    ax.set_title("rendered vs LiDAR depth per kept frame")
+    fig.tight_layout()
+    plot = out / "pose_fit.png"
+    fig.savefig(plot)
+    plt.close(fig)
+    rows = []
+    for sid in names:
+        d = run.unit_dir("raster", sid)
+        doc = __import__("json").loads((d / "frames.json").read_text())
+        for fr in doc["frames"]:
+            if fr.get("pose_fit") and fr["pose_fit"]["agree"] is not None:
+                rows.append((fr["pose_fit"]["agree"], sid, fr))
+    rows.sort(key=lambda r: (r[0], r[1], r[2]["position"]))
+    tiles = []
+    for agree, sid, fr in rows[:worst]:
+        scene = run.scene(sid)
+        frame = next(f for f in scene.frames(run.camera) if f.frame_id == fr["frame_id"])
+        fd = next(iter_frame_data(scene.paths, [frame], run.camera, masks=False))
+        unit = run.unit_dir("raster", sid)
+        rgb_ref = fr["rgb"]
+        src = (Path(run.dataset_root) / rgb_ref[len("source:"):] if rgb_ref.startswith("source:")
+               else unit / rgb_ref)
+        img = cv2.imread(str(src), cv2.IMREAD_COLOR)[:, :, ::-1]
+        h, w = img.shape[:2]
+        scale = 320 / w
+        size = (320, max(1, round(h * scale)))
+        rendered = cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.depth.png"),
+                              cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        sensor = (np.zeros((h, w), np.float32) if fd.depth_mm is None else
+                  cv2.resize(fd.depth_mm.astype(np.float32) / 1000, (w, h),
+                             interpolation=cv2.INTER_NEAREST))
+        inst = cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.inst.png"), cv2.IMREAD_UNCHANGED)
+        blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
+        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
+        row = np.concatenate([cv2.resize(x, size, interpolation=interp) for x in
+                              (img, colour_depth(rendered), colour_depth(sensor), blend)], axis=1)
+        caption = np.zeros((20, row.shape[1], 3), np.uint8)
+        _text(caption, f"{sid} {fr['frame_id']}: fit {agree:.3f}, median |diff| "
+                       f"{fr['pose_fit']['median_abs_m']:.3f} m   (image | rendered depth | "
+                       "LiDAR depth | instances)", (4, 14))
+        tiles.append(np.concatenate([caption, row]))
+    width = max(t.shape[1] for t in tiles)
+    sheet = np.concatenate([np.pad(t, ((0, 2), (0, width - t.shape[1]), (0, 0))) for t in tiles])
+    jpg = out / "pose_fit_worst.jpg"
+    ok, buf = cv2.imencode(".jpg", sheet[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    tmp = jpg.with_name(f".{jpg.name}.tmp")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(jpg)
+    return [plot, jpg]

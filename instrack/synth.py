@@ -468,10 +468,7 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
     # iPhone
     cam = Camera("PINHOLE", cfg.width, cfg.height,
                  (0.78 * cfg.width, 0.78 * cfg.width, cfg.width / 2, cfg.height / 2))
-    # the LiDAR map is 256x192 whatever the RGB size; rendered at half that and upsampled
-    # (nearest), which halves the cost of long synthetic videos and looks like the real
-    # sensor's coarse edges
-    dcam = cam.scaled(DEPTH_W // 2, DEPTH_H // 2)
+    dcam = cam.scaled(DEPTH_W, DEPTH_H)  # the LiDAR map is 256x192 whatever the RGB size
     poses = iphone_trajectory(rng, room, cfg)
     points_rng = derive_rng(seed, scene_id, "points2d")
     _write_iphone(paths, cfg, cam, dcam, poses, (caster, depth_caster), faces, colf, normals,
@@ -540,7 +537,7 @@ def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, v
         if cfg.stamp_frames:
             bgr = stamp_number(bgr, i)
         mask = anon_mask(cam.width, cam.height, i, cfg.anonymize_every)
-        z = np.repeat(np.repeat(render_depth(depth_caster, dcam, T), 2, axis=0), 2, axis=1)
+        z = render_depth(depth_caster, dcam, T)
         z = z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape, np.float32))
         mm = np.clip(np.round(z * 1000), 0, 65535).astype(np.uint16)
         if cfg.release_form:
