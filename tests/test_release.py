@@ -1,0 +1,511 @@
+"""The ScanNet++ release as downloaded: rgb.mkv, depth.bin, rgb_mask.mkv, colmap, pose fit.
+
+Readers are tested on small real-format fixtures written by hand here (struct, zlib, lz4 and
+PyAV called directly, numbers written out), and the whole pipeline on synthetic release-form
+scenes against their extracted-form twins.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+import zlib
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from conftest import TINY
+from instrack.cli import main
+from instrack.errors import DataError
+from instrack.scannetpp import (ScenePaths, iter_frame_data, read_colmap_images,
+                                read_dslr_frames, read_iphone_frames)
+from instrack.streams import count_depth_bin, iter_depth_bin
+from instrack.synth import read_stamp, synthesize
+
+
+# ---------------------------------------------------------------------------------------------
+# depth.bin, written byte by byte
+def _depth_frames(n=5, seed=0):
+    rng = np.random.default_rng(seed)
+    frames = []
+    for k in range(n):
+        d = rng.integers(300, 9000, size=(192, 256)).astype(np.uint16)
+        d[:7, :] = 0  # invalid rows
+        d[50 + k, 60:90] = 0
+        frames.append(d)
+    return frames
+
+
+def _raw_deflate(data: bytes) -> bytes:
+    c = zlib.compressobj(6, zlib.DEFLATED, -15)
+    return c.compress(data) + c.flush()
+
+
+def _write_by_hand(path, frames, encoding):
+    if encoding == "deflate-f32":  # the whole file: one raw deflate stream of float32 metres
+        path.write_bytes(_raw_deflate(b"".join((f.astype("<f4") / 1000).tobytes()
+                                               for f in frames)))
+        return
+    import lz4.block
+
+    out = b""
+    for f in frames:
+        if encoding == "lz4-u16":
+            payload = lz4.block.compress(f.astype("<u2").tobytes(), store_size=False)
+        else:
+            payload = _raw_deflate((f.astype("<f4") / 1000).tobytes())
+        out += struct.pack("<I", len(payload)) + payload
+    path.write_bytes(out)
+
+
+@pytest.mark.parametrize("encoding", ["deflate-f32", "lz4-u16", "deflate-f32-frames"])
+def test_depth_bin_each_encoding_reads_to_the_same_mm(tmp_path, encoding):
+    frames = _depth_frames()
+    p = tmp_path / "depth.bin"
+    _write_by_hand(p, frames, encoding)
+    assert count_depth_bin(p) == (encoding, len(frames))
+    got = dict(iter_depth_bin(p, [4, 1, 9]))
+    assert sorted(got) == [1, 4]  # 9 is past the end: not yielded
+    for k, img in got.items():
+        assert img.dtype == np.uint16 and img.shape == (192, 256)
+        assert np.array_equal(img, frames[k])
+    every = [img for _, img in iter_depth_bin(p)]
+    assert len(every) == len(frames) and all(np.array_equal(a, b) for a, b in zip(every, frames))
+
+
+@pytest.mark.parametrize("encoding", ["deflate-f32", "lz4-u16", "deflate-f32-frames"])
+def test_truncated_depth_bin_names_the_file(tmp_path, encoding):
+    p = tmp_path / "depth.bin"
+    _write_by_hand(p, _depth_frames(), encoding)
+    p.write_bytes(p.read_bytes()[: len(p.read_bytes()) * 2 // 3])
+    with pytest.raises(DataError) as e:
+        list(iter_depth_bin(p, scene="s0"))
+    assert "s0" in str(e.value) and str(p) in str(e.value) and "truncated" in str(e.value)
+
+
+def test_garbage_depth_bin_is_a_data_error(tmp_path):
+    p = tmp_path / "depth.bin"
+    p.write_bytes(np.random.default_rng(1).bytes(5000))
+    with pytest.raises(DataError) as e:
+        count_depth_bin(p, scene="s0")
+    assert str(p) in str(e.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# colmap and transforms.json, numbers written out
+IMAGES_TXT = """# Image list with two lines of data per image:
+#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME
+#   POINTS2D[] as (X, Y, POINT3D_ID)
+# Number of images: 2, mean observations per image: 2.5
+1 0.70710678118654757 0 0 0.70710678118654746 1 2 3 1 dslr/DSC00002.JPG
+100.5 200.25 17 300.0 20.0 -1 12.5 13.5 4
+2 1 0 0 0 0.5 0 0 1 video/DSC00001.JPG
+
+"""
+
+CAMERAS_TXT = """# Camera list with one line of data per camera:
+#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]
+# Number of cameras: 1
+1 OPENCV_FISHEYE 1752 1168 800.5 801.5 876.0 584.0 -0.02 0.003 -0.0005 0.00005
+"""
+
+
+def test_colmap_images_with_points2d_and_prefixes(tmp_path):
+    p = tmp_path / "images.txt"
+    p.write_text(IMAGES_TXT)
+    (name1, cam1, T1, prob1), (name2, _, T2, _) = read_colmap_images(p)
+    assert (name1, cam1, prob1) == ("dslr/DSC00002.JPG", 1, None)
+    # q = 90 degrees about z, t = (1, 2, 3): camera-to-world = [R^T | -R^T t]
+    expect1 = np.array([[0, 1, 0, -2], [-1, 0, 0, 1], [0, 0, 1, -3], [0, 0, 0, 1]], float)
+    assert np.allclose(T1, expect1, atol=1e-12)
+    assert np.allclose(T2, [[1, 0, 0, -0.5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    assert name2 == "video/DSC00001.JPG"
+
+
+def _dslr_scene(tmp_path, transform_matrix):
+    paths = ScenePaths(tmp_path, "0123456789")
+    (paths.dslr_colmap).mkdir(parents=True)
+    (paths.dslr_colmap / "images.txt").write_text(IMAGES_TXT)
+    (paths.dslr_colmap / "cameras.txt").write_text(CAMERAS_TXT)
+    paths.dslr_images_dir.mkdir(parents=True)
+    for n in ("DSC00001.JPG", "DSC00002.JPG"):
+        (paths.dslr_images_dir / n).write_bytes(b"")
+    paths.dslr_transforms.parent.mkdir(parents=True)
+    paths.dslr_transforms.write_text(json.dumps({
+        "fl_x": 800.5, "fl_y": 801.5, "cx": 876.0, "cy": 584.0, "w": 1752, "h": 1168,
+        "k1": -0.02, "k2": 0.003, "k3": -0.0005, "k4": 0.00005, "camera_model": "OPENCV_FISHEYE",
+        "frames": [{"file_path": "dslr/DSC00002.JPG", "transform_matrix": transform_matrix,
+                    "mask_path": "DSC00002.png", "is_bad": True}], "test_frames": []}))
+    return paths
+
+
+def test_dslr_prefixed_names_resolve_and_transforms_match(tmp_path):
+    # the toolkit's transform of camera-to-world [I | (-1, -2, -3)], written out: columns 1, 2
+    # negated, rows 0 and 1 swapped, row 2 negated
+    tm = [[0, -1, 0, -2], [1, 0, 0, -1], [0, 0, 1, 3], [0, 0, 0, 1]]
+    paths = _dslr_scene(tmp_path, tm)
+    frames = read_dslr_frames(paths)
+    assert [f.frame_id for f in frames] == ["DSC00001", "DSC00002"]
+    assert all(f.image_problem is None for f in frames)  # prefixes stripped: files found
+    assert frames[1].is_bad and not frames[0].is_bad
+    ns = read_dslr_frames(paths, source="nerfstudio")
+    assert len(ns) == 1 and ns[0].frame_id == "DSC00002"
+    assert np.allclose(ns[0].cam_to_world, [[1, 0, 0, -1], [0, 1, 0, -2], [0, 0, 1, -3],
+                                            [0, 0, 0, 1]], atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# an iPhone stream written by hand: 6 video frames; poses for frames 0-4, 6 and 7 (6 and 7 are
+# past the end of the video; video frame 5 has no pose and is never listed)
+def _iphone_by_hand(tmp_path, n_video=6, posed=(0, 1, 2, 3, 4, 6, 7)):
+    import av
+
+    paths = ScenePaths(tmp_path, "abcdef0123")
+    paths.iphone_dir.mkdir(parents=True)
+    with av.open(str(paths.iphone_dir / "rgb.mkv"), "w") as c:
+        st = c.add_stream("libx264", rate=60)
+        st.width, st.height, st.pix_fmt = 64, 48, "yuv420p"
+        for n in range(n_video):  # frame n is a flat grey of level 30 n + 20
+            img = np.full((48, 64, 3), 30 * n + 20, np.uint8)
+            for pkt in st.encode(av.VideoFrame.from_ndarray(img, format="bgr24")):
+                c.mux(pkt)
+        for pkt in st.encode():
+            c.mux(pkt)
+    K = [[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]]
+    poses = {f"frame_{n:06d}": {"timestamp": n / 60, "intrinsic": K,
+                                "aligned_pose": np.eye(4).tolist()} for n in posed}
+    paths.iphone_poses.write_text(json.dumps(poses))
+    return paths
+
+
+def test_video_frames_are_the_nth_decoded_frame(tmp_path):
+    paths = _iphone_by_hand(tmp_path)
+    frames = read_iphone_frames(paths)
+    assert [f.frame_id for f in frames] == ["frame_000000", "frame_000001", "frame_000002",
+                                            "frame_000003", "frame_000004", "frame_000006",
+                                            "frame_000007"]
+    assert (frames[0].camera.width, frames[0].camera.height) == (64, 48)
+    past = [f.frame_id for f in frames if f.image_problem]
+    assert past == ["frame_000006", "frame_000007"]
+    assert "past the end of rgb.mkv (6 frames)" in frames[-1].image_problem
+    usable = [f for f in frames if not f.image_problem]
+    got = {fd.frame.frame_id: fd.rgb for fd in iter_frame_data(paths, usable[::-1], "iphone")}
+    for f in usable:
+        n = int(f.frame_id[6:])
+        assert abs(float(got[f.frame_id].mean()) - (30 * n + 20)) < 4, f.frame_id
+
+
+def test_subsample_drops_frames_past_the_video_with_the_reason(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    dst = tmp_path / "root"
+    shutil.copytree(root / "data" / sid, dst / "data" / sid)
+    paths = ScenePaths(dst, sid)
+    d = json.loads(paths.iphone_poses.read_text())
+    last = list(d)[-1]
+    for k in range(1, 4):  # three posed frames the video does not have
+        d[f"frame_{int(last[6:]) + k:06d}"] = d[last]
+    paths.iphone_poses.write_text(json.dumps(d))
+    out = tmp_path / "out"
+    assert main(["subsample", "--scannetpp", str(dst), "--out", str(out), "--quiet"]) == 0
+    rec = json.loads((out / "scenes" / sid / "subsample" / "subsample.json").read_text())
+    past = [r for r in rec["dropped"] if "past the end of rgb.mkv" in r["reason"]]
+    assert len(past) == 3 and rec["stats"]["frames_in"] == TINY.frames + 3
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole pipeline on the release form
+@pytest.fixture(scope="module")
+def stamped_roots(tmp_path_factory):
+    """Two scenes, release form with every frame's number stamped into its pixels, and the
+    same scenes in the extracted form; the pipeline run over both."""
+    base = tmp_path_factory.mktemp("stamped")
+    cfg = replace(TINY, stamp_frames=True, dslr_frames=0)
+    synthesize(base / "release", 2, 11, cfg)
+    synthesize(base / "extracted", 2, 11, replace(cfg, release_form=False))
+    for form in ("release", "extracted"):
+        assert main(["run", "--scannetpp", str(base / form), "--out", str(base / f"out-{form}"),
+                     "--quiet"]) == 0
+    return base
+
+
+def test_every_shard_frame_is_the_video_frame_of_its_pose(stamped_roots):
+    from instrack.data import InsTrack
+
+    n = 0
+    for sp in ("nvs_sem_train", "nvs_sem_val"):
+        for s in InsTrack(stamped_roots / "out-release", sp).samples():
+            for fr, img in zip(s.meta["frames"], s.rgb):
+                assert read_stamp(img[:, :, ::-1]) == int(fr["frame_id"][6:]), fr["frame_id"]
+                n += 1
+    assert n > 30
+
+
+def test_release_form_maps_equal_the_extracted_form(stamped_roots):
+    rel, ext = stamped_roots / "out-release", stamped_roots / "out-extracted"
+    scenes = sorted(p.name for p in (rel / "scenes").iterdir())
+    assert scenes == sorted(p.name for p in (ext / "scenes").iterdir()) and len(scenes) == 2
+    n = 0
+    for sid in scenes:
+        a, b = rel / "scenes" / sid / "raster", ext / "scenes" / sid / "raster"
+        fa, fb = json.loads((a / "frames.json").read_text()), json.loads(
+            (b / "frames.json").read_text())
+        assert [f["frame_id"] for f in fa["frames"]] == [f["frame_id"] for f in fb["frames"]]
+        assert fa["sources"]["rgb"] == "video:rgb.mkv" and fb["sources"]["rgb"] == "extracted"
+        assert fa["sources"]["rgb_jpeg_quality"] == 92 and fb["sources"]["rgb_jpeg_quality"] is None
+        assert (fa["sources"]["depth"], fb["sources"]["depth"]) == ("depth.bin", "depth/*.png")
+        for f in fa["frames"]:
+            for suffix in ("inst.png", "depth.png", "p2f.zrle"):
+                name = f"{f['frame_id']}.{suffix}"
+                assert (a / "maps" / name).read_bytes() == (b / "maps" / name).read_bytes()
+                n += 1
+        # the pose fit reads the same LiDAR depth from depth.bin as from the PNGs
+        assert [f["pose_fit"] for f in fa["frames"]] == [f["pose_fit"] for f in fb["frames"]]
+    assert n > 60
+
+
+def test_anonymized_pixels_travel_into_the_shards(stamped_roots):
+    from instrack.data import InsTrack
+    from instrack.synth import anon_mask
+
+    seen_invalid = 0
+    for form in ("release", "extracted"):
+        for sp in ("nvs_sem_train", "nvs_sem_val"):
+            for s in InsTrack(stamped_roots / f"out-{form}", sp).samples():
+                for fr, valid in zip(s.meta["frames"], s.valid):
+                    expect = anon_mask(valid.shape[1], valid.shape[0],
+                                       int(fr["frame_id"][6:]), TINY.anonymize_every) > 0
+                    # lossy mask video: at most the rectangle's edge may differ
+                    assert np.count_nonzero(valid != expect) <= 2 * (valid.shape[0] +
+                                                                     valid.shape[1])
+                    seen_invalid += np.count_nonzero(~valid)
+                for p in s.meta["prompts"]:
+                    if p["type"] == "point":
+                        v = s.valid[p["ref_frame"]]
+                        for x, y in p["points"] + [p["centre_point"]]:
+                            assert v[int(y), int(x)], (p["prompt_id"], x, y)
+    assert seen_invalid > 0
+
+
+def test_scoring_ignores_invalid_pixels():
+    from instrack.bench.metrics import frame_iou
+
+    gt = np.zeros((10, 10), bool)
+    gt[2:6, 2:6] = True
+    pred = gt.copy()
+    pred[7:9, 7:9] = True  # a false positive, on anonymized pixels only
+    valid = np.ones_like(gt)
+    valid[7:, 7:] = False
+    assert frame_iou(pred, gt) < 1.0
+    assert frame_iou(pred, gt, valid) == 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# pose fit
+def _rotate_poses(poses_path, frame_ids, deg=2.0):
+    d = json.loads(poses_path.read_text())
+    a = np.deg2rad(deg)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    for k in frame_ids:
+        T = np.array(d[k]["aligned_pose"])
+        T[:3, :3] = T[:3, :3] @ Ry
+        d[k]["aligned_pose"] = T.tolist()
+    poses_path.write_text(json.dumps(d))
+
+
+def test_perturbed_poses_are_exactly_the_frames_flagged(tiny_root, tmp_path):
+    root, _ = tiny_root
+    dst = tmp_path / "root"
+    shutil.copytree(root, dst)
+    scenes = sorted(p.name for p in (dst / "data").iterdir())
+    # uniform selection keeps the same frames whatever the poses; rotate some of them by 2 deg
+    perturbed = {}
+    for sid in scenes:
+        ids = [f"frame_{k:06d}" for k in range(10, TINY.frames, 25)]
+        _rotate_poses(ScenePaths(dst, sid).iphone_poses, ids)
+        perturbed[sid] = set(ids)
+    args = ["run", "--scannetpp", str(dst), "--quiet", "--mode", "uniform", "--stages",
+            "subsample,raster"]
+    assert main(args + ["--out", str(tmp_path / "report")]) == 0
+    # the synthetic LiDAR is exact up to 0.5% noise, so a correct pose agrees on every pixel;
+    # a 2 degree yaw facing a flat wall moves depth by less than the 5 cm / 5% tolerance on
+    # most pixels (one such frame here agrees on 99.4%), so the threshold sits just below 1
+    assert main(args + ["--out", str(tmp_path / "drop"), "--min-fit", "0.999"]) == 0
+    for sid in scenes:
+        doc = json.loads((tmp_path / "report" / "scenes" / sid / "raster" /
+                          "frames.json").read_text())
+        kept = {f["frame_id"] for f in doc["frames"]}
+        assert perturbed[sid] <= kept
+        flagged = {f["frame_id"] for f in doc["frames"] if f["pose_fit"]["agree"] < 0.999}
+        assert flagged == perturbed[sid]
+        good = [f["pose_fit"]["median_abs_m"] for f in doc["frames"]
+                if f["frame_id"] not in perturbed[sid]]
+        bad = [f["pose_fit"]["median_abs_m"] for f in doc["frames"]
+               if f["frame_id"] in perturbed[sid]]
+        assert min(bad) > 2 * max(good)  # the median difference tells them apart too
+        assert all(f["pose_fit"]["valid_px"] > 0.9 * 256 * 192 for f in doc["frames"])
+        drop = json.loads((tmp_path / "drop" / "scenes" / sid / "raster" /
+                           "frames.json").read_text())
+        assert {f["frame_id"] for f in drop["frames"]} == kept - perturbed[sid]
+        assert {d["frame_id"] for d in drop["dropped"]} == perturbed[sid]
+        assert all(d["reason"].startswith("pose fit") and d["reason"].endswith("< 0.999")
+                   for d in drop["dropped"])
+
+
+def test_dslr_frames_have_no_fit_and_the_card_says_so(tiny_root, tmp_path):
+    root, _ = tiny_root
+    out = tmp_path / "o"
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", "--camera",
+                 "dslr"]) == 0
+    for d in (out / "scenes").iterdir():
+        doc = json.loads((d / "raster" / "frames.json").read_text())
+        assert all(f["pose_fit"] is None for f in doc["frames"])
+        assert doc["sources"]["depth"] is None
+    card = (out / "README.md").read_text()
+    assert "none: no depth stream (dslr)" in card
+
+
+def test_card_has_pose_fit_pictures(pipeline_out, tiny_root):
+    card = (pipeline_out / "README.md").read_text()
+    assert "## Pose fit" in card and "plots/pose_fit_worst.jpg" in card
+    import cv2
+
+    sheet = cv2.imread(str(pipeline_out / "plots" / "pose_fit_worst.jpg"))
+    assert sheet is not None and sheet.shape[1] == 4 * 320
+
+
+# ---------------------------------------------------------------------------------------------
+# pose source
+def test_colmap_pose_source_drops_unregistered_frames(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    out = tmp_path / "o"
+    assert main(["subsample", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--scenes", sid, "--pose-source", "colmap"]) == 0
+    rec = json.loads((out / "scenes" / sid / "subsample" / "subsample.json").read_text())
+    unreg = [r for r in rec["dropped"] if "not registered by iphone/colmap" in r["reason"]]
+    assert len(unreg) == TINY.frames // TINY.colmap_unregistered_every
+    marker = json.loads((out / "scenes" / sid / "subsample" / "_SUCCESS.json").read_text())
+    assert marker["policies"]["pose_source"] == "colmap"
+    assert "colmap_images" in marker["inputs"]
+
+
+# ---------------------------------------------------------------------------------------------
+# annotation drift
+def test_label_drift_and_frames_used_past_the_pose_list_are_rejects(pipeline_out):
+    from instrack.stages.text import TextConfig, join_records
+    from instrack.textsources import TextRecord
+
+    sd = sorted((pipeline_out / "scenes").iterdir())[0]
+    frames_doc = json.loads((sd / "raster" / "frames.json").read_text())
+    prompts_doc = json.loads((sd / "prompts" / "prompts.json").read_text())
+    vis = {}
+    for f in frames_doc["frames"]:
+        for v in f["visibility"]:
+            vis[v["object_id"]] = vis.get(v["object_id"], 0) + v["pixels"]
+    oid = max(vis, key=vis.get)  # the most visible object: a clean record joins
+    label = next(o["label"] for o in frames_doc["objects"] if o["object_id"] == oid)
+    spelled = label.replace(" ", "_").upper()  # L3DD spells labels with underscores
+
+    def rec(key, labels, frames_used=()):
+        return TextRecord("l3dd", key, sd.name, (oid,), "the thing", "referring", (),
+                          frames_used, None, {}, labels)
+
+    records = [rec("ok", ((oid, spelled),), (0, 5)), rec("drift", ((oid, "refrigerator"),)),
+               rec("past", ((oid, label),), (3, TINY.frames + 40))]
+    prompts, rejects = join_records(sd.name, records, prompts_doc, frames_doc, TextConfig(),
+                                    n_poses=TINY.frames)
+    assert [p["source_key"] for p in prompts] == ["ok"]
+    why = {r["key"]: r for r in rejects}
+    assert why["drift"]["reason"] == "label differs from the annotation"
+    assert "refrigerator" in why["drift"]["detail"] and label in why["drift"]["detail"]
+    assert why["past"]["reason"] == "frames_used outside the pose list"
+
+
+def test_l3dd_entity_labels_are_parsed():
+    from instrack.textsources import parse_l3dd
+
+    ok, bad = parse_l3dd([{"object_id": 1, "object_name": "board", "description": "x y",
+                           "scene_id": "s", "entities": [[[0], ["1_bill_board"]],
+                                                         [[1], ["42_coffee machine"]]]}])
+    assert not bad and ok[0].entity_labels == ((1, "bill_board"), (42, "coffee machine"))
+
+
+def test_seg_group_with_id_zero_is_skipped_with_a_reason(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    dst = tmp_path / "root"
+    shutil.copytree(root / "data" / sid, dst / "data" / sid)
+    paths = ScenePaths(dst, sid)
+    anno = json.loads(paths.segments_anno.read_text())
+    anno["segGroups"].append({"id": 0, "objectId": 0, "label": "ghost",
+                              "segments": anno["segGroups"][0]["segments"]})
+    paths.segments_anno.write_text(json.dumps(anno))
+    out = tmp_path / "out"
+    assert main(["run", "--scannetpp", str(dst), "--out", str(out), "--quiet", "--stages",
+                 "subsample,raster"]) == 0
+    doc = json.loads((out / "scenes" / sid / "raster" / "frames.json").read_text())
+    assert doc["skipped_groups"] == [{"id": 0, "label": "ghost",
+                                      "reason": f"segGroup #{len(anno['segGroups']) - 1} has id "
+                                                "0 <= 0 (0 is background)"}]
+    assert all(o["object_id"] > 0 for o in doc["objects"])
+
+
+# ---------------------------------------------------------------------------------------------
+# instrack doctor
+def test_doctor_reports_each_broken_scene(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    good = summaries[0]["scene_id"]
+    dst = tmp_path / "root"
+    breakers = {
+        "a0000000a1": ("mesh not found", lambda p: p.mesh.unlink()),
+        "a0000000a2": ("no segments_anno.json", lambda p: p.segments_anno.unlink()),
+        "a0000000a3": ("no iPhone RGB", lambda p: p.iphone_video.unlink()),
+        "a0000000a4": ("truncated", lambda p: p.iphone_depth_bin.write_bytes(
+            p.iphone_depth_bin.read_bytes()[:300000])),
+        "a0000000a5": ("cannot read video", lambda p: p.iphone_video.write_bytes(
+            np.random.default_rng(0).bytes(4096))),
+        "a0000000a6": ("pose_intrinsic_imu.json not found", lambda p: p.iphone_poses.unlink()),
+    }
+    shutil.copytree(root / "data" / good, dst / "data" / good)
+    for sid, (_, brk) in breakers.items():
+        shutil.copytree(root / "data" / good, dst / "data" / sid)
+        brk(ScenePaths(dst, sid))
+    report = tmp_path / "doctor.json"
+    assert main(["doctor", str(dst), "--json", str(report), "--no-estimate"]) == 1
+    doc = {s["scene_id"]: s for s in json.loads(report.read_text())["scenes"]}
+    assert doc[good]["ok"] and doc[good]["rgb"] == "video"
+    assert doc[good]["release"] == "v2 (rgb.mkv)" and doc[good]["depth"] == "depth.bin (lz4-u16)"
+    assert doc[good]["video_frames"] == doc[good]["json_frames"] == TINY.frames
+    for sid, (what, _) in breakers.items():
+        assert not doc[sid]["ok"], sid
+        assert any(what in p and sid in p for p in doc[sid]["problems"]), doc[sid]["problems"]
+
+
+def test_doctor_estimates_the_cost(tiny_root, tmp_path, capsys):
+    root, summaries = tiny_root
+    report = tmp_path / "doctor.json"
+    assert main(["doctor", str(root), "--json", str(report)]) == 0
+    doc = json.loads(report.read_text())
+    assert all(s["estimate_s"] > 0 for s in doc["scenes"])
+    assert doc["estimate_total_s"] == pytest.approx(sum(s["estimate_s"] for s in doc["scenes"]))
+    assert "estimated `instrack run` time" in capsys.readouterr().out
+
+
+def test_truncated_depth_bin_skips_only_that_scene(tiny_root, tmp_path):
+    root, summaries = tiny_root
+    dst = tmp_path / "root"
+    shutil.copytree(root, dst)
+    bad = summaries[1]["scene_id"]
+    p = ScenePaths(dst, bad).iphone_depth_bin
+    p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 3])
+    out = tmp_path / "out"
+    main(["run", "--scannetpp", str(dst), "--out", str(out), "--quiet"])
+    rep = json.loads((out / "run_report.json").read_text())
+    assert list(rep["failed"]) == [bad]
+    assert str(p) in rep["failed"][bad] and "truncated" in rep["failed"][bad]
+    stats = json.loads((out / "stats.json").read_text())
+    done = {s for st in stats.values() for s in st.get("pose_fit", {})}
+    assert done == {s["scene_id"] for s in summaries} - {bad}
