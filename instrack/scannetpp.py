@@ -1,12 +1,15 @@
 """Reader for scenes in the ScanNet++ layout. Every path convention of the dataset lives here.
 
-Layout (see ``shared/docs/scannetpp.md``)::
+Layout (see ``docs/scannetpp-release.md``)::
 
     ROOT/data/<scene_id>/scans/mesh_aligned_0.05.ply, segments.json, segments_anno.json
-    ROOT/data/<scene_id>/iphone/rgb/frame_%06d.jpg, depth/frame_%06d.png, pose_intrinsic_imu.json
+    ROOT/data/<scene_id>/iphone/pose_intrinsic_imu.json
+    ROOT/data/<scene_id>/iphone/rgb.mkv (v1: rgb.mp4), rgb_mask.mkv, depth.bin   (as released)
+    ROOT/data/<scene_id>/iphone/rgb/frame_%06d.jpg, depth/frame_%06d.png,
+                                rgb_masks/frame_%06d.png                  (as extracted)
     ROOT/data/<scene_id>/iphone/colmap/{cameras,images}.txt            (optional)
-    ROOT/data/<scene_id>/dslr/resized_images/*.JPG, colmap/{cameras,images}.txt,
-                              nerfstudio/transforms.json
+    ROOT/data/<scene_id>/dslr/resized_images/*.JPG, resized_anon_masks/*.png,
+                              colmap/{cameras,images}.txt, nerfstudio/transforms.json
     ROOT/splits/<name>.txt                                              (one scene id per line)
 
 Policies, recorded in every output's metadata:
