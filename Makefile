@@ -27,7 +27,7 @@ $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	touch $@
 
 demo: setup
-	$(BIN)/instrack synth $(DEMO)/scannetpp --scenes $(SCENES) --seed $(SEED) \
+	$(BIN)/instrack synth $(DEMO)/scannetpp --scenes $(SCENES) --seed $(SEED) --workers 2 \
 	    --l3dd fixtures/l3dd_demo.json
 	$(BIN)/instrack run --scannetpp $(DEMO)/scannetpp --out $(DEMO)/instrack --seed $(SEED) \
 	    --workers 2 --l3dd fixtures/l3dd_demo.json

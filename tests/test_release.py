@@ -509,3 +509,20 @@ def test_truncated_depth_bin_skips_only_that_scene(tiny_root, tmp_path):
     stats = json.loads((out / "stats.json").read_text())
     done = {s for st in stats.values() for s in st.get("pose_fit", {})}
     assert done == {s["scene_id"] for s in summaries} - {bad}
+
+
+def test_benchmark_sensor_depth_is_the_lidar_of_depth_bin(pipeline_out, tiny_root):
+    from instrack.bench.models import _upsample, sample_depths
+    from instrack.data import InsTrack
+
+    root, _ = tiny_root
+    s = next(iter(InsTrack(pipeline_out, "nvs_sem_val").samples()))
+    got = sample_depths(s, root)
+    stand_in = sample_depths(s, None)
+    paths = ScenePaths(root, s.meta["scene_id"])
+    idx = [int(f["frame_id"][6:]) for f in s.meta["frames"]]
+    lidar = dict(iter_depth_bin(paths.iphone_depth_bin, idx))
+    for k, fr in enumerate(s.meta["frames"]):
+        expect = _upsample(lidar[idx[k]].astype(np.float32) / 1000, fr["width"], fr["height"])
+        assert np.array_equal(got[k], expect)
+        assert not np.array_equal(got[k], stand_in[k])

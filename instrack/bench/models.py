@@ -41,19 +41,21 @@ MODELS = ("copy", "flow", "lift")
 
 # ---------------------------------------------------------------------------------------------
 # sensor depth
-def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0) -> np.ndarray:
-    """(H, W) float32 metres, 0 = invalid, at the frame's image size."""
+def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0,
+                 lidar: dict | None = None) -> np.ndarray:
+    """(H, W) float32 metres, 0 = invalid, at the frame's image size.
+
+    iPhone frames with the dataset root at hand: the scene's LiDAR depth (``lidar``, frame id
+    -> uint16 mm, read by :func:`sample_depths`; depth.bin or depth/*.png), upsampled. Else a
+    stand-in: the ground truth averaged down to the LiDAR's resolution with 1% noise."""
     import cv2
 
     fr = sample.meta["frames"][k]
     w, h = fr["width"], fr["height"]
-    if dataset_root is not None and sample.meta["camera"] == "iphone":
-        p = Path(dataset_root) / "data" / sample.meta["scene_id"] / "iphone" / "depth" / \
-            f"{fr['frame_id']}.png"
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is not None:
-            d = img.astype(np.float32) / 1000.0
-            return _upsample(d, w, h)
+    if lidar is None and dataset_root is not None and sample.meta["camera"] == "iphone":
+        lidar = _lidar(sample, dataset_root)
+    if lidar and fr["frame_id"] in lidar:
+        return _upsample(lidar[fr["frame_id"]].astype(np.float32) / 1000.0, w, h)
     gt = sample.depth_m[k]
     dw, dh = max(4, round(w * 2 / 15)), max(3, round(h * 2 / 15))
     valid = (gt > 0).astype(np.float32)
@@ -63,6 +65,13 @@ def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0) -> np
     rng = derive_rng(seed, sample.key, k, "sensor-noise")
     low *= (1 + 0.01 * rng.standard_normal(low.shape)).astype(np.float32)
     return _upsample(low, w, h)
+
+
+def _lidar(sample, dataset_root) -> dict:
+    from ..scannetpp import ScenePaths, read_lidar_depth
+
+    paths = ScenePaths(Path(dataset_root), sample.meta["scene_id"])
+    return read_lidar_depth(paths, [f["frame_id"] for f in sample.meta["frames"]])
 
 
 def _upsample(d: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -249,7 +258,9 @@ TRACKERS = {"copy": track_copy, "flow": track_flow, "lift": track_lift}
 
 def sample_depths(sample, dataset_root=None, seed: int = 0) -> list:
     """The sensor depth of every frame of a sample (shared by all of its prompts)."""
-    return [sensor_depth(sample, k, dataset_root, seed) for k in range(sample.n_frames)]
+    lidar = (_lidar(sample, dataset_root) if dataset_root is not None and
+             sample.meta["camera"] == "iphone" else None)
+    return [sensor_depth(sample, k, dataset_root, seed, lidar) for k in range(sample.n_frames)]
 
 
 def predict(model: str, item, dataset_root=None, shuffle_seed: int | None = None, seed: int = 0,
