@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -122,22 +123,39 @@ def build_parser() -> argparse.ArgumentParser:
                         "--scenes of its scenes; a quarter go to nvs_sem_val)")
     s.set_defaults(func=cmd_synth)
 
-    r = sub.add_parser("run", help="run the pipeline's stages over scenes")
+    r = sub.add_parser("run", help="run the pipeline's stages over scenes", epilog=EXIT_CODES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_options(r)
     r.set_defaults(func=cmd_run, only_stage=None)
     from .stages import STAGES
 
     for name in STAGES:
-        sp = sub.add_parser(name, help=f"run the {name} stage alone")
+        sp = sub.add_parser(name, help=f"run the {name} stage alone", epilog=EXIT_CODES,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
         add_run_options(sp, stage=name)
         sp.set_defaults(func=cmd_run, only_stage=name)
     v = sub.add_parser("verify", help="check every shard's size and sha256 against the manifest")
     v.add_argument("--dataset", type=Path, required=True, help="output root of a run")
     v.add_argument("--split", action="append", default=None,
                    help="split(s) to check (default: every manifest under shards/)")
+    v.add_argument("--deep", action="store_true",
+                   help="also decode every member of every sample and count the samples")
     v.set_defaults(func=cmd_verify)
     _add_extra_commands(sub)
     return ap
+
+
+def deep_check(dataset: Path, split: str) -> list[str]:
+    """Decode every member of every sample (and count samples against the manifest)."""
+    from .data import InsTrack
+    from .errors import DataError
+
+    try:
+        for s in InsTrack(dataset, split).samples():
+            s.decode_all()
+    except DataError as exc:
+        return [str(exc)]
+    return []
 
 
 def cmd_verify(a) -> int:
@@ -149,6 +167,8 @@ def cmd_verify(a) -> int:
     for sp in splits:
         try:
             problems = verify_split(a.dataset, sp)
+            if a.deep and not problems:
+                problems = deep_check(a.dataset, sp)
         except DataError as exc:
             problems = [str(exc)]
         for p in problems:
@@ -277,14 +297,61 @@ def configure(a):
     return pl, run
 
 
+#: exit codes of ``instrack run`` (and each stage alone)
+EXIT_CODES = """exit status:
+  0  every scene was done (or already complete) and packed
+  1  some scenes were skipped (listed on stderr, in run_report.json and the dataset card)
+  2  the run could not start or had to stop: bad arguments or run-level inputs (split,
+     pipeline or text source files), OUT not a writable directory, another run holding OUT's
+     lock, disk full, permission denied, read-only file system"""
+
+
+def check_out_dir(out: Path) -> None:
+    """OUT (and OUT/shards) must be writable directories: EnvironmentProblem if not."""
+    from .errors import EnvironmentProblem, environment_problem
+
+    for p in (out, out / "shards"):
+        if p.exists() and not p.is_dir():
+            raise EnvironmentProblem("exists and is not a directory", p)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise environment_problem(exc, out) or EnvironmentProblem(str(exc), out)
+
+
+def validate_run_inputs(run) -> None:
+    """Run-level inputs, before any scene is touched: every text source file must parse as a
+    list of records (DataError naming the file otherwise)."""
+    from .errors import DataError
+    from .textsources import read_source
+
+    text = run.configs.get("text")
+    for src in ("l3dd", "surprise3d"):
+        for f in getattr(text, src, ()) if text is not None else ():
+            p = Path(f)
+            if not p.is_file():
+                raise DataError(f"{src} file not found", path=p)
+            try:
+                read_source(src, p)
+            except (ValueError, OSError) as exc:
+                raise DataError(f"not a usable {src} file: {exc}", path=p)
+
+
 def cmd_run(a) -> int:
-    from .runner import StopRun, make_executor, run_stages, write_json_atomic
+    from .errors import EnvironmentProblem
+    from .final import FINAL_STEPS
+    from .runner import RunLock, StopRun, make_executor, run_stages, write_json_atomic
     from .stages import STAGES
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
-    pl, run = configure(a)
-    from .final import FINAL_STEPS
-
+    try:
+        pl, run = configure(a)
+    except (ValueError, FileNotFoundError, TypeError) as exc:
+        print(f"error: pipeline: {exc}", file=sys.stderr)
+        return 2
     if a.only_stage:
         names, finals = [a.only_stage], []
     elif a.stages:
@@ -297,8 +364,16 @@ def cmd_run(a) -> int:
         print(f"error: unknown stages {unknown} (known: {list(STAGES) + list(FINAL_STEPS)})",
               file=sys.stderr)
         return 2
-    stages = [STAGES[n] for n in names]
-    a.out.mkdir(parents=True, exist_ok=True)
+    validate_run_inputs(run)  # a DataError reaches main(): exit 2, nothing written
+    check_out_dir(a.out)  # an EnvironmentProblem reaches main(): exit 2
+    with RunLock(a.out):
+        return _run_locked(a, run, [STAGES[n] for n in names], names, finals, splits,
+                           scene_ids, pl)
+
+
+def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
+    from .runner import StopRun, make_executor, run_stages, write_json_atomic
+
     try:
         ex = make_executor(a.executor, a.workers, **({"address": a.ray_address}
                                                       if a.executor == "ray" else {}))
@@ -324,7 +399,7 @@ def cmd_run(a) -> int:
     except StopRun as stop:
         summary = stop.summary
         print(f"error: {stop.result.reason}", file=sys.stderr)
-        status = 1
+        status = 2 if stop.environment else 1
     finally:
         ex.close()
     write_json_atomic(a.out / "run_report.json", summary.to_json())
@@ -332,7 +407,14 @@ def cmd_run(a) -> int:
     if status == 0 and finals:
         from .final import run_final
 
-        status = run_final(finals, run, splits, summary, a)
+        from .stages import STAGES
+
+        status = run_final(finals, run, splits, summary, a, [STAGES[n] for n in pl.stages])
+    failed = summary.failed_scenes()
+    if status == 0 and failed:
+        print(f"{len(failed)} scene(s) skipped: {', '.join(sorted(failed))} (reasons above and "
+              f"in {a.out / 'run_report.json'})", file=sys.stderr)
+        status = 1
     return status
 
 
@@ -341,11 +423,14 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    from .errors import DataError
+    from .errors import DataError, EnvironmentProblem
 
     try:
         return a.func(a)
     except DataError as exc:  # bad input: one line naming scene and file, exit 2
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except EnvironmentProblem as exc:  # the machine, not the data
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

@@ -27,6 +27,21 @@ from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard
                      verify_split)
 
 
+def decode_png16(data: bytes) -> np.ndarray:
+    """A 2-D uint16 PNG (instance ids, depth mm); anything else is a ValueError."""
+    img = decode_png(data)
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise ValueError(f"expected a 2-D uint16 PNG, got {img.dtype} {img.shape}")
+    return img
+
+
+def decode_png8(data: bytes) -> np.ndarray:
+    img = decode_png(data)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f"expected a 2-D uint8 PNG, got {img.dtype} {img.shape}")
+    return img
+
+
 @dataclass
 class Sample:
     """One clip. ``meta`` is the sample's json; frames decode on first access.
@@ -40,39 +55,60 @@ class Sample:
     key: str
     meta: dict
     members: dict
+    shard: Path | None = None
+    """the shard the sample was read from (named in every decode error)"""
 
     @property
     def n_frames(self) -> int:
         return len(self.meta["frames"])
 
-    def _member(self, i: int, suffix: str) -> bytes:
+    def _decode(self, i: int, suffix: str, fn):
+        """Decode member ``fNNN.<suffix>``; a missing or undecodable member is a DataError
+        naming the shard, the sample and the member."""
         name = f"f{i:03d}.{suffix}"
         if name not in self.members:
-            raise DataError(f"sample {self.key} has no member {name}")
-        return self.members[name]
+            raise DataError(f"sample {self.key} has no member {name}", path=self.shard)
+        try:
+            return fn(self.members[name])
+        except (ValueError, OSError) as exc:
+            raise DataError(f"sample {self.key}: member {name} does not decode ({exc})",
+                            path=self.shard)
 
     @cached_property
     def rgb(self) -> list:
-        return [decode_jpg(self._member(i, "jpg")) for i in range(self.n_frames)]
+        return [self._decode(i, "jpg", decode_jpg) for i in range(self.n_frames)]
 
     @cached_property
     def depth_m(self) -> list:
-        return [decode_png(self._member(i, "depth.png")).astype(np.float32) / 1000.0
+        return [self._decode(i, "depth.png", decode_png16).astype(np.float32) / 1000.0
                 for i in range(self.n_frames)]
 
     @cached_property
     def instance(self) -> list:
-        return [decode_png(self._member(i, "inst.png")) for i in range(self.n_frames)]
+        return [self._decode(i, "inst.png", decode_png16) for i in range(self.n_frames)]
 
     @cached_property
     def valid(self) -> list:
-        return [decode_png(self._member(i, "valid.png")) >= 128 for i in range(self.n_frames)]
+        return [self._decode(i, "valid.png", decode_png8) >= 128 for i in range(self.n_frames)]
 
     @cached_property
     def pix2face(self):
         if f"f{0:03d}.p2f.npy" not in self.members:
             return None
-        return [decode_npy(self._member(i, "p2f.npy")) for i in range(self.n_frames)]
+        return [self._decode(i, "p2f.npy", decode_npy) for i in range(self.n_frames)]
+
+    def decode_all(self) -> None:
+        """Decode every member once (``instrack verify --deep``); DataError on the first bad."""
+        for attr in ("rgb", "depth_m", "instance", "valid", "pix2face"):
+            getattr(self, attr)
+        for k, fr in enumerate(self.meta["frames"]):
+            want = (fr["height"], fr["width"])
+            for name, arr in (("jpg", self.rgb[k]), ("depth.png", self.depth_m[k]),
+                              ("inst.png", self.instance[k]), ("valid.png", self.valid[k])):
+                if arr.shape[:2] != want:
+                    raise DataError(f"sample {self.key}: member f{k:03d}.{name} is "
+                                    f"{arr.shape[1]}x{arr.shape[0]}, the frame is "
+                                    f"{want[1]}x{want[0]}", path=self.shard)
 
     def gt_masks(self, object_ids) -> list:
         """Per frame, the (H, W) bool union of ``inst == id`` over ``object_ids``."""
@@ -145,10 +181,12 @@ class InsTrack:
         world = self.world_size if world is None else world
         paths, stride = self._plan(epoch, rank, world)
         rng = np.random.default_rng([self.seed, epoch, rank, 1])
+        expected = {p: s["nsamples"] for p, s in self.shards}
         index = 0
         for path in paths:
-            batch = []
+            batch, n_read = [], 0
             for key, members in iter_tar_samples(path):
+                n_read += 1
                 take = stride is None or index % stride[1] == stride[0]
                 index += 1
                 if not take:
@@ -159,7 +197,11 @@ class InsTrack:
                     meta = json.loads(members["json"])
                 except json.JSONDecodeError as exc:
                     raise DataError(f"sample {key}: json member is not valid ({exc})", path=path)
-                batch.append(Sample(key, meta, members))
+                batch.append(Sample(key, meta, members, path))
+            if n_read != expected[path]:  # e.g. a shard cut exactly at a sample boundary
+                raise DataError(f"shard holds {n_read} samples, the manifest says "
+                                f"{expected[path]} (truncated or replaced: instrack verify)",
+                                path=path)
             if self.shuffle:
                 rng.shuffle(batch)
             yield from batch

@@ -22,12 +22,32 @@ PAPER = {"train": {"scenes": 856, "text": 99666, "visual": 77007, "point": 64213
          "val": {"scenes": 50, "text": 3784, "visual": 2018, "point": 1270, "box": 748}}
 
 
+PACKED_STAGES = ("subsample", "raster", "prompts", "text")
+
+
 def scene_units(run: RunContext, scene_id: str) -> dict | None:
-    """{stage: unit dir} when the scene's raster, prompts and text units are complete."""
-    dirs = {s: run.unit_dir(s, scene_id) for s in ("subsample", "raster", "prompts", "text")}
+    """{stage: unit dir} when the scene's units have markers (see :func:`why_not_packable`
+    for whether they are current)."""
+    dirs = {s: run.unit_dir(s, scene_id) for s in PACKED_STAGES}
     if any(read_marker(d) is None for d in dirs.values()):
         return None
     return dirs
+
+
+def why_not_packable(run: RunContext, scene_id: str, stages, failed: dict) -> str | None:
+    """None when every unit of the scene is complete for THIS run's inputs and config and the
+    scene did not fail in this run; else the reason it is left out of the shards."""
+    if scene_id in failed:
+        return failed[scene_id]
+    from .runner import unit_status
+
+    for st in stages:
+        why = unit_status(st, run, scene_id)
+        if why is not None:
+            return why
+    if scene_units(run, scene_id) is None:
+        return "not complete"
+    return None
 
 
 def _frame_json(fr: dict) -> dict:
@@ -114,7 +134,7 @@ def provenance_for(run: RunContext, scene_ids: list[str]) -> dict:
 
 
 def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
-                 progress=None) -> dict:
+                 progress=None, stages=()) -> dict:
     """Write every split's shards; returns per-split statistics (and what was skipped).
 
     ``progress(split, n_done, n_total)`` is called as scenes are packed."""
@@ -123,8 +143,13 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
     stats = {}
     text_docs = {}
     failed = summary.failed_scenes()
+    if not stages:
+        from .stages import STAGES
+
+        stages = [STAGES[s] for s in PACKED_STAGES]
     for sp, ids in splits.items():
-        complete = [s for s in sorted(ids) if scene_units(run, s)]
+        why = {s: why_not_packable(run, s, stages, failed) for s in sorted(ids)}
+        complete = [s for s, w in why.items() if w is None]
         for s in complete:
             text_docs[s] = json.loads((run.unit_dir("text", s) / "text.json").read_text())
         prov = provenance_for(run, complete)
@@ -137,8 +162,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
 
         manifest = write_split(Path(run.out_root), sp, samples(), cfg)
         st = {"scenes": len(complete), "scenes_listed": len(ids),
-              "skipped": {s: failed.get(s, "not complete")
-                          for s in ids if s not in complete},
+              "skipped": {s: why[s] for s in sorted(ids) if s not in complete},
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
               "text": 0, "subsample": {}}

@@ -45,3 +45,27 @@ def require(module: str, hint: str):
         return importlib.import_module(module)
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise MissingDependency(f"{module} is needed here: {hint} ({exc})") from exc
+
+
+#: OSError numbers that are the machine's problem, not the scene's
+ENVIRONMENT_ERRNOS = frozenset({28, 13, 30, 122, 1})  # ENOSPC, EACCES, EROFS, EDQUOT, EPERM
+
+
+class EnvironmentProblem(Exception):
+    """The machine, not the data: disk full, permission denied, read-only file system, a lock
+    held by another run. A batch run stops on it (exit 2) instead of skipping scenes."""
+
+    def __init__(self, message: str, path: object = None):
+        self.path = None if path is None else str(path)
+        super().__init__(message if path is None else f"{path}: {message}")
+
+    def __reduce__(self):
+        return (EnvironmentProblem, (str(self), None))
+
+
+def environment_problem(exc: OSError, fallback_path=None) -> EnvironmentProblem | None:
+    """An :class:`EnvironmentProblem` for an OSError that is one, else None."""
+    if exc.errno not in ENVIRONMENT_ERRNOS:
+        return None
+    path = exc.filename or fallback_path
+    return EnvironmentProblem(exc.strerror or str(exc), path)

@@ -11,7 +11,7 @@ from .shards import ShardsConfig
 log = logging.getLogger(__name__)
 
 
-def run_shards(run, splits: dict, summary, quiet: bool = False) -> dict:
+def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> dict:
     from tqdm import tqdm
 
     from .dataset import build_splits, write_card
@@ -28,7 +28,7 @@ def run_shards(run, splits: dict, summary, quiet: bool = False) -> dict:
         if k == n:
             bars[sp].close()
 
-    stats = build_splits(run, splits, run.configs["shards"], summary, progress)
+    stats = build_splits(run, splits, run.configs["shards"], summary, progress, stages)
     out = Path(run.out_root)
     write_json_atomic(out / "stats.json", stats)
     write_card(run, stats, out / "README.md")
@@ -44,11 +44,13 @@ def run_shards(run, splits: dict, summary, quiet: bool = False) -> dict:
 FINAL_STEPS: dict = {"shards": (ShardsConfig, run_shards)}
 
 
-def run_final(names, run, splits: dict, summary, args) -> int:
-    """Run the split-level steps ``names`` (after the per-scene stages)."""
+def run_final(names, run, splits: dict, summary, args, stages=()) -> int:
+    """Run the split-level steps ``names`` (after the per-scene stages); ``stages``: the
+    pipeline's per-scene stages, every one of which a scene must have complete and current
+    for this run to be packed."""
     for name in names:
         _, fn = FINAL_STEPS[name]
-        stats = fn(run, splits, summary, getattr(args, "quiet", False))
+        stats = fn(run, splits, summary, getattr(args, "quiet", False), stages)
         if name == "shards":
             for sp, st in stats.items():
                 if "samples" in st:

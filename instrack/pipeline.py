@@ -7,7 +7,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-PIPELINE_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+from .resources import data_dir
+
+PIPELINE_DIR = data_dir("pipelines")
 
 
 @dataclass(frozen=True)

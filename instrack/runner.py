@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Literal
 
 from . import __version__
-from .errors import DataError
+from .errors import DataError, EnvironmentProblem, environment_problem
 from .scannetpp import Scene
 from .seeds import derive_rng
 
@@ -212,7 +212,8 @@ class StageDef:
 class UnitResult:
     stage: str
     scene_id: str
-    status: Literal["done", "complete", "failed", "blocked"]
+    status: Literal["done", "complete", "failed", "blocked", "environment"]
+    """``environment``: the machine failed (disk full, permissions): the run stops"""
     reason: str = ""
     seconds: float = 0.0
     stats: dict = field(default_factory=dict)
@@ -240,16 +241,38 @@ def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
     return sums
 
 
+def expected_marker(stage: StageDef, run: RunContext, scene_id: str) -> dict:
+    """What a complete, current marker of this unit must record (raises DataError when an
+    input is missing)."""
+    cfg = run.configs.get(stage.name)
+    return {"config_hash": config_hash(cfg), "seed": run.seed,
+            "inputs": unit_inputs(stage, run, scene_id), "package_version": __version__,
+            "camera": run.camera, "policies": run.policies()}
+
+
+def unit_status(stage: StageDef, run: RunContext, scene_id: str) -> str | None:
+    """None when the unit is complete for this run's inputs and config, else why not."""
+    old = read_marker(run.unit_dir(stage.name, scene_id))
+    if old is None:
+        return f"{stage.name} is not complete"
+    try:
+        expect = expected_marker(stage, run, scene_id)
+    except DataError as exc:
+        return f"{stage.name}: {exc}"
+    stale = sorted(k for k, v in expect.items() if old.get(k) != v)
+    if stale:
+        return (f"{stage.name} output is stale (its {', '.join(stale)} changed since it was "
+                "made): rerun the stages")
+    return None
+
+
 def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = False) -> UnitResult:
     """Run one unit unless complete; never raises for bad input (returns a failed result)."""
     t0 = time.perf_counter()
     final = run.unit_dir(stage.name, scene_id)
     cfg = run.configs.get(stage.name)
     try:
-        inputs = unit_inputs(stage, run, scene_id)
-        expect = {"config_hash": config_hash(cfg), "seed": run.seed, "inputs": inputs,
-                  "package_version": __version__, "camera": run.camera,
-                  "policies": run.policies()}
+        expect = expected_marker(stage, run, scene_id)
         old = read_marker(final)
         if not force and old is not None and all(old.get(k) == v for k, v in expect.items()):
             return UnitResult(stage.name, scene_id, "complete", stats=old.get("stats", {}))
@@ -279,6 +302,18 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
                           stats=stats)
     except DataError as exc:
         return UnitResult(stage.name, scene_id, "failed", str(exc), time.perf_counter() - t0)
+    except EnvironmentProblem as exc:
+        return UnitResult(stage.name, scene_id, "environment", str(exc),
+                          time.perf_counter() - t0)
+    except OSError as exc:
+        env = environment_problem(exc, final)
+        if env is not None:
+            return UnitResult(stage.name, scene_id, "environment", str(env),
+                              time.perf_counter() - t0)
+        log.debug("unit %s/%s crashed:\n%s", stage.name, scene_id, traceback.format_exc())
+        return UnitResult(stage.name, scene_id, "failed",
+                          f"scene {scene_id}: {type(exc).__name__}: {exc}",
+                          time.perf_counter() - t0)
     except Exception as exc:  # a bug or an unexpected library error: report, keep the batch
         log.debug("unit %s/%s crashed:\n%s", stage.name, scene_id, traceback.format_exc())
         return UnitResult(stage.name, scene_id, "failed",
@@ -417,7 +452,7 @@ class Summary:
         """scene id -> first failure reason (over all stages)."""
         out = {}
         for r in sorted(self.results, key=lambda r: r.scene_id):
-            if r.status in ("failed", "blocked") and r.scene_id not in out:
+            if r.status in ("failed", "blocked", "environment") and r.scene_id not in out:
                 out[r.scene_id] = f"{r.stage}: {r.reason}"
         return out
 
@@ -438,10 +473,12 @@ class Summary:
 
 
 class StopRun(Exception):
-    """Raised under ``on_error='stop'`` after the first failed unit."""
+    """Raised under ``on_error='stop'`` after the first failed unit, and always after a unit
+    that met an environment problem (``environment`` is then True)."""
 
     def __init__(self, result: UnitResult, summary: Summary):
         self.result, self.summary = result, summary
+        self.environment = result.status == "environment"
         super().__init__(result.reason)
 
 
@@ -465,6 +502,8 @@ def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
             summary.add(res)
             if progress:
                 progress(stage.name, k, len(tasks), res)
+            if res.status == "environment":
+                raise StopRun(res, summary)
             if res.status == "failed":
                 failed.add(res.scene_id)
                 log.warning("%s failed: %s", stage.name, res.reason)
@@ -475,3 +514,43 @@ def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
                 summary.add(UnitResult(later.name, s, "blocked", f"{stage.name} failed"))
         alive = [s for s in alive if s not in failed]
     return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# one run per output directory
+class RunLock:
+    """An exclusive lock on an output directory (``OUT/.instrack.lock``, ``flock``), held for
+    a whole run: a second run on the same OUT stops at once, naming the first one's pid, and
+    never deletes the first one's temporary directories. The lock goes with the process, so
+    a killed run leaves nothing to clean up."""
+
+    NAME = ".instrack.lock"
+
+    def __init__(self, out_root: Path):
+        self.path = Path(out_root) / self.NAME
+        self._fh = None
+
+    def __enter__(self):
+        import fcntl
+
+        fh = open(self.path, "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise EnvironmentProblem(f"another instrack run holds this output directory "
+                                     f"(pid {holder}); wait for it or use another --out",
+                                     self.path)
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def __exit__(self, *exc):
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None

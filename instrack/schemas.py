@@ -6,7 +6,9 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+from .resources import data_dir
+
+SCHEMA_DIR = data_dir("schemas")
 
 
 @lru_cache(maxsize=None)

@@ -138,7 +138,8 @@ def _broken_root(tiny_root, tmp_path, case="missing mesh"):
 @pytest.mark.parametrize("case", sorted(CORRUPTIONS))
 def test_skip_goes_on_and_reports(tiny_root, tmp_path, capsys, case):
     root, bad, good, rel, camera = _broken_root(tiny_root, tmp_path, case)
-    assert run_cli(root, tmp_path / "o", "--on-error", "skip", "--camera", camera) == 0
+    # exit 1: the run finished but skipped a scene (0 would read as a complete dataset)
+    assert run_cli(root, tmp_path / "o", "--on-error", "skip", "--camera", camera) == 1
     printed = capsys.readouterr().out
     line = next(ln for ln in printed.splitlines() if ln.startswith(f"skipped {bad}"))
     assert Path(rel).name in line  # one line naming the scene and the file

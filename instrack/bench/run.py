@@ -52,8 +52,8 @@ def write_prediction(pred_dir: Path, item, masks, depths=None) -> None:
     (pred_dir / "masks").mkdir(parents=True, exist_ok=True)
     doc = {"prompt_id": item.prompt["prompt_id"], "sample": item.sample.key,
            "masks": [encode_rle(m) for m in masks]}
-    (pred_dir / "masks" / f"{item.prompt['prompt_id']}.json").write_text(
-        json.dumps(doc, sort_keys=True))
+    _write_atomic(pred_dir / "masks" / f"{item.prompt['prompt_id']}.json",
+                  json.dumps(doc, sort_keys=True).encode())
     if depths is not None:
         import cv2
 
@@ -62,7 +62,15 @@ def write_prediction(pred_dir: Path, item, masks, depths=None) -> None:
             p = pred_dir / "depth" / f"{item.sample.key}.f{k:03d}.png"
             if not p.exists():
                 mm = np.clip(np.round(d * 1000), 0, 65535).astype(np.uint16)
-                cv2.imwrite(str(p), mm)
+                ok, buf = cv2.imencode(".png", mm)
+                _write_atomic(p, buf.tobytes())
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """A killed run never leaves a half-written prediction that reads as complete."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
 
 
 def load_prediction(pred_dir: Path, item) -> list | None:
@@ -79,8 +87,11 @@ def load_prediction(pred_dir: Path, item) -> list | None:
     if not p.is_file():
         return None
     try:
-        doc = json.loads(p.read_text())
+        doc = json.loads(p.read_bytes().decode("utf-8"))
         validate("prediction", doc)
+    except UnicodeDecodeError as exc:
+        raise DataError(f"prediction is not UTF-8 text ({exc.reason} at byte {exc.start})",
+                        path=p)
     except (json.JSONDecodeError, ValidationError) as exc:
         raise DataError(f"prediction is malformed ({getattr(exc, 'message', exc)})", path=p)
     if doc["prompt_id"] != pid:
@@ -144,13 +155,57 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
     return out
 
 
+RUN_FILE = "run.json"
+
+
+def _manifest_sha(dataset: Path, split: str) -> str:
+    import hashlib
+
+    return hashlib.sha256((Path(dataset) / "shards" / f"{split}.json").read_bytes()).hexdigest()
+
+
+def _start_or_resume(pred_dir: Path, params: dict) -> None:
+    """Keep the predictions of a stopped run with the same model, split, seed and shards;
+    clear them otherwise (so nothing from another configuration is scored)."""
+    import shutil
+
+    pred_dir = Path(pred_dir)
+    run_file = pred_dir / RUN_FILE
+    old = None
+    if run_file.is_file():
+        try:
+            old = json.loads(run_file.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            old = None
+    if old != params:
+        for sub in ("masks", "depth"):
+            shutil.rmtree(pred_dir / sub, ignore_errors=True)
+    pred_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(run_file, (json.dumps(params, sort_keys=True, indent=1) + "\n").encode())
+
+
+def _already_predicted(pred_dir: Path, item) -> bool:
+    try:
+        return load_prediction(pred_dir, item) is not None
+    except DataError:
+        return False
+
+
 def run_model(model: str, dataset: Path, split: str, pred_dir: Path, dataset_root=None,
               shuffle: bool = False, seed: int = 0, progress=None) -> None:
     from .models import predict, sample_depths
 
     split = resolve_split(dataset, split)
+    _start_or_resume(pred_dir, {"model": model, "split": split, "seed": seed,
+                                "shuffle": shuffle, "manifest_sha256": _manifest_sha(dataset,
+                                                                                     split),
+                                "dataset_root": str(dataset_root) if dataset_root else None})
     key, depths = None, None
     for k, item in enumerate(InsTrack(dataset, split).prompts()):
+        if _already_predicted(pred_dir, item):  # resume: a stopped run keeps what it wrote
+            if progress:
+                progress(k)
+            continue
         if item.sample.key != key:  # prompts come sample by sample: one depth pass each
             key, depths = item.sample.key, sample_depths(item.sample, dataset_root, seed)
         masks, depths = predict(model, item, dataset_root, seed if shuffle else None, seed,

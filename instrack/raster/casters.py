@@ -187,7 +187,15 @@ class Open3dCaster(Caster):
         return Hits(face, t, u, v)
 
 
-PACKETS_LIB = Path(__file__).with_name("_packets.so")
+def _packets_lib() -> Path:
+    """The compiled kernel: ``_packets.so`` (make build) or the ``_packets.<abi>.so`` that
+    ``pip install`` builds."""
+    here = Path(__file__).parent
+    found = sorted(here.glob("_packets*.so"))
+    return found[0] if found else here / "_packets.so"
+
+
+PACKETS_LIB = _packets_lib()
 
 
 def _load_packets():

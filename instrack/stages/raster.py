@@ -363,6 +363,9 @@ def run(ctx, out_dir: Path) -> dict:
     mesh = ctx.scene.mesh()
     anno = ctx.scene.annotation()
     paths, camera = ctx.scene.paths, ctx.run.camera
+    if not anno.groups:  # nothing to prompt or track: skipped, not packed as an empty scene
+        raise DataError("no annotated objects (no segGroup with an id > 0): nothing to track",
+                        scene=ctx.scene_id, path=paths.segments_anno)
     r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
     dropped = []
     try:
