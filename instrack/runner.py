@@ -452,7 +452,7 @@ class Summary:
         """scene id -> first failure reason (over all stages)."""
         out = {}
         for r in sorted(self.results, key=lambda r: r.scene_id):
-            if r.status in ("failed", "blocked", "environment") and r.scene_id not in out:
+            if r.status in ("failed", "blocked") and r.scene_id not in out:
                 out[r.scene_id] = f"{r.stage}: {r.reason}"
         return out
 
@@ -466,10 +466,15 @@ class Summary:
             lines.append(f"skipped {sid}: {why}")
         return "\n".join(lines)
 
+    def stopped(self) -> str | None:
+        """Why the run stopped on an environment problem (disk full, permissions), or None."""
+        env = [r for r in self.results if r.status == "environment"]
+        return env[0].reason if env else None
+
     def to_json(self) -> dict:
         return {"results": [dataclasses.asdict(r) for r in
                             sorted(self.results, key=lambda r: (r.stage, r.scene_id))],
-                "failed": self.failed_scenes()}
+                "failed": self.failed_scenes(), "stopped": self.stopped()}
 
 
 class StopRun(Exception):
