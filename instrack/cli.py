@@ -411,7 +411,7 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
 
         status = run_final(finals, run, splits, summary, a, [STAGES[n] for n in pl.stages])
     failed = summary.failed_scenes()
-    if status == 0 and failed:
+    if status in (0, 1) and failed:
         print(f"{len(failed)} scene(s) skipped: {', '.join(sorted(failed))} (reasons above and "
               f"in {a.out / 'run_report.json'})", file=sys.stderr)
         status = 1

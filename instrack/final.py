@@ -48,10 +48,17 @@ def run_final(names, run, splits: dict, summary, args, stages=()) -> int:
     """Run the split-level steps ``names`` (after the per-scene stages); ``stages``: the
     pipeline's per-scene stages, every one of which a scene must have complete and current
     for this run to be packed."""
+    status = 0
     for name in names:
         _, fn = FINAL_STEPS[name]
         stats = fn(run, splits, summary, getattr(args, "quiet", False), stages)
         if name == "shards":
+            failed = summary.failed_scenes()
+            left_out = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()
+                        if s not in failed}
+            for s, why in sorted(left_out.items()):  # reported by no stage of this run
+                print(f"not packed {s}: {why}", file=sys.stderr)
+            status = 1 if left_out else status
             for sp, st in stats.items():
                 if "samples" in st:
                     print(f"{sp}: {st['scenes']} scenes, {st['samples']} samples, "
@@ -61,4 +68,4 @@ def run_final(names, run, splits: dict, summary, args, stages=()) -> int:
             table = next((c for c in card if c.startswith("Statistics")), "")
             print("\n## " + table.strip())
             print(f"\ndataset card: {Path(run.out_root) / 'README.md'}", file=sys.stdout)
-    return 0
+    return status

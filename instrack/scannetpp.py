@@ -172,6 +172,17 @@ def list_scenes(root: Path) -> list[str]:
     return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.is_dir() else []
 
 
+def _read_text(path: Path, scene) -> str:
+    """A text file's content; missing or not UTF-8 text is a DataError naming it."""
+    if not Path(path).is_file():
+        raise DataError("file not found", scene=scene, path=path)
+    try:
+        return Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataError(f"not UTF-8 text ({exc.reason} at byte {exc.start})", scene=scene,
+                        path=path)
+
+
 def _load_json(path: Path, scene: str):
     if not path.is_file():
         raise DataError("file not found", scene=scene, path=path)
@@ -260,21 +271,27 @@ def _ply_header_counts(path: Path, scene) -> dict:
              "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
              "float": 4, "float32": 4, "double": 8, "float64": 8}
     fixed, current, has_list = {}, None, {}
-    for line in head[:end].decode("ascii", "replace").splitlines():
+    for n, line in enumerate(head[:end].decode("ascii", "replace").splitlines(), 1):
         tok = line.split()
         if not tok:
             continue
-        if tok[0] == "format":
-            fmt = tok[1]
-        elif tok[0] == "element":
-            current = tok[1]
-            counts[current] = int(tok[2])
-            fixed[current], has_list[current] = 0, False
-        elif tok[0] == "property" and current is not None:
-            if tok[1] == "list":
-                has_list[current] = True
-            else:
-                fixed[current] += sizes.get(tok[1], 0)
+        try:
+            if tok[0] == "format":
+                fmt = tok[1]
+            elif tok[0] == "element":
+                current = tok[1]
+                counts[current] = int(tok[2])
+                if counts[current] < 0:
+                    raise ValueError("negative count")
+                fixed[current], has_list[current] = 0, False
+            elif tok[0] == "property" and current is not None:
+                if tok[1] == "list":
+                    has_list[current] = True
+                else:
+                    fixed[current] += sizes.get(tok[1], 0)
+        except (IndexError, ValueError) as exc:
+            raise DataError(f"PLY header line {n} is malformed ({line.strip()[:60]!r}: {exc})",
+                            scene=scene, path=path)
     if fmt.startswith("binary") and not any(has_list.values()):
         need = sum(fixed[k] * counts[k] for k in counts)
         body = path.stat().st_size - (end + len(b"end_header\n"))
@@ -474,10 +491,8 @@ class Frame:
 def read_colmap_cameras(path: Path, scene=None) -> dict[int, Camera]:
     """COLMAP ``cameras.txt`` -> {camera_id: Camera}. Unknown models raise DataError."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError("file not found", scene=scene, path=path)
     cams = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(_read_text(path, scene).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -502,9 +517,7 @@ def read_colmap_images(path: Path, scene=None) -> list[tuple[str, int, np.ndarra
     Each image takes two lines (the pose line, then its 2D points, possibly empty).
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError("file not found", scene=scene, path=path)
-    lines = path.read_text().splitlines()
+    lines = _read_text(path, scene).splitlines()
     out, k = [], 0
     while k < len(lines):
         line = lines[k].strip()
@@ -705,18 +718,18 @@ def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] 
     """
     scene = paths.scene_id
     ns = _load_json(paths.dslr_transforms, scene) if paths.dslr_transforms.is_file() else None
-    ns_frames = {}
-    if ns is not None:
-        for key in ("frames", "test_frames") if include_test else ("frames",):
-            for fr in ns.get(key, []):
-                ns_frames[Path(strip_image_prefix(fr["file_path"])).name] = fr
+    ns_frames = _nerfstudio_frames(ns, include_test, scene, paths.dslr_transforms)
     if source == "nerfstudio":
         if ns is None:
             raise DataError("file not found", scene=scene, path=paths.dslr_transforms)
         cam = _nerfstudio_camera(ns, scene, paths.dslr_transforms)
         items = []
         for name, fr in ns_frames.items():
-            T = scannetpp_nerfstudio_to_c2w(fr["transform_matrix"])
+            M = _matrix(fr.get("transform_matrix"), (4, 4))
+            if M is None:
+                items.append((name, cam, np.full((4, 4), np.nan), "no valid 4x4 transform_matrix"))
+                continue
+            T = scannetpp_nerfstudio_to_c2w(M)
             items.append((name, cam, T, pose_problem(T)))
     else:
         cams = read_colmap_cameras(paths.dslr_colmap / "cameras.txt", scene)
@@ -730,7 +743,7 @@ def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] 
     frames = []
     has_masks = paths.dslr_mask_dir.is_dir()
     for i, (name, cam, T, problem) in enumerate(items):
-        is_bad = bool(ns_frames.get(name, {}).get("is_bad", False))
+        is_bad = ns_frames.get(name, {}).get("is_bad", False) is True
         img = paths.dslr_images_dir / name
         mask = paths.dslr_mask_dir / f"{Path(name).stem}.png" if has_masks else None
         frames.append(Frame(Path(name).stem, i, img, cam, T, problem, is_bad,
@@ -739,20 +752,41 @@ def read_dslr_frames(paths: ScenePaths, source: Literal["colmap", "nerfstudio"] 
     return frames
 
 
+def _nerfstudio_frames(ns, include_test: bool, scene, path) -> dict:
+    """image name -> frame record of a transforms.json (validated: DataError naming the file)."""
+    if ns is None:
+        return {}
+    if not isinstance(ns, dict):
+        raise DataError("transforms.json is not a JSON object", scene=scene, path=path)
+    out = {}
+    for key in ("frames", "test_frames") if include_test else ("frames",):
+        recs = ns.get(key, [])
+        if not isinstance(recs, list):
+            raise DataError(f"transforms.json {key!r} is not a list", scene=scene, path=path)
+        for k, fr in enumerate(recs):
+            if not isinstance(fr, dict) or not isinstance(fr.get("file_path"), str):
+                raise DataError(f"transforms.json {key}[{k}] has no file_path", scene=scene,
+                                path=path)
+            out[Path(strip_image_prefix(fr["file_path"])).name] = fr
+    return out
+
+
 def _nerfstudio_camera(ns: dict, scene, path) -> Camera:
     model = ns.get("camera_model", "OPENCV_FISHEYE")
     try:
-        base = (ns["fl_x"], ns["fl_y"], ns["cx"], ns["cy"])
+        base = tuple(float(ns[k]) for k in ("fl_x", "fl_y", "cx", "cy"))
         w, h = int(ns["w"]), int(ns["h"])
-        if model == "OPENCV_FISHEYE":
-            params = base + tuple(ns.get(k, 0.0) for k in ("k1", "k2", "k3", "k4"))
-        elif model == "OPENCV":
-            params = base + tuple(ns.get(k, 0.0) for k in ("k1", "k2", "p1", "p2"))
-        else:
-            params = base
+        extra = {"OPENCV_FISHEYE": ("k1", "k2", "k3", "k4"),
+                 "OPENCV": ("k1", "k2", "p1", "p2")}.get(model, ())
+        params = base + tuple(float(ns.get(k, 0.0)) for k in extra)
     except KeyError as exc:
         raise DataError(f"transforms.json lacks {exc}", scene=scene, path=path)
-    return Camera(model if model != "PINHOLE" else "PINHOLE", w, h, params)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise DataError(f"transforms.json camera is malformed ({exc})", scene=scene, path=path)
+    try:
+        return Camera(str(model), w, h, params)
+    except DataError as exc:
+        raise DataError(exc.detail, scene=scene, path=path)
 
 
 def read_frames(paths: ScenePaths, camera: Stream, pose_source: PoseSource = "aligned",

@@ -21,7 +21,8 @@ from hypothesis import strategies as st
 
 from instrack.errors import DataError
 
-FUZZ = settings(max_examples=60, deadline=None,
+FUZZ = settings(max_examples=int(os.environ.get("INSTRACK_FUZZ_EXAMPLES", "60")), deadline=None,
+                derandomize=os.environ.get("CI") == "true",
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 json_values = st.recursive(
@@ -54,18 +55,25 @@ def only_data_error(fn, *args):
         pass
 
 
+class Files(dict):
+    """The valid files to mutate (a short repr keeps hypothesis' failure reports readable)."""
+
+    def __repr__(self):
+        return f"Files({sorted(self)})"
+
+
 @pytest.fixture(scope="module")
 def valid_files(tiny_extracted_root):
     root, summaries = tiny_extracted_root
     d = root / "data" / summaries[0]["scene_id"]
-    return {"ply": (d / "scans" / "mesh_aligned_0.05.ply").read_bytes()[:4000],
+    return Files({"ply": (d / "scans" / "mesh_aligned_0.05.ply").read_bytes()[:4000],
             "segments": (d / "scans" / "segments.json").read_bytes(),
             "anno": (d / "scans" / "segments_anno.json").read_bytes(),
             "poses": (d / "iphone" / "pose_intrinsic_imu.json").read_bytes()[:3000],
             "cameras": (d / "dslr" / "colmap" / "cameras.txt").read_bytes(),
             "images": (d / "dslr" / "colmap" / "images.txt").read_bytes()[:3000],
             "transforms": (d / "dslr" / "nerfstudio" / "transforms.json").read_bytes()[:3000],
-            "jpg": next((d / "iphone" / "rgb").glob("*.jpg")).read_bytes()}
+            "jpg": next((d / "iphone" / "rgb").glob("*.jpg")).read_bytes()})
 
 
 def _tmpfile(data: bytes, name: str) -> Path:
