@@ -423,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    from .errors import DataError, EnvironmentProblem
+    from .errors import DataError, EnvironmentProblem, environment_problem
 
     try:
         return a.func(a)
@@ -432,6 +432,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except EnvironmentProblem as exc:  # the machine, not the data
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # disk full or permissions outside a unit (shards, reports)
+        env = environment_problem(exc)
+        if env is None:
+            raise
+        print(f"error: {env}", file=sys.stderr)
         return 2
 
 

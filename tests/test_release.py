@@ -526,3 +526,32 @@ def test_benchmark_sensor_depth_is_the_lidar_of_depth_bin(pipeline_out, tiny_roo
         expect = _upsample(lidar[idx[k]].astype(np.float32) / 1000, fr["width"], fr["height"])
         assert np.array_equal(got[k], expect)
         assert not np.array_equal(got[k], stand_in[k])
+
+
+def test_both_forms_present_frames_json_says_which(tiny_root, tiny_extracted_root, tmp_path):
+    root, summaries = tiny_root
+    ext_root, _ = tiny_extracted_root
+    sid = summaries[0]["scene_id"]
+    dst = tmp_path / "root"
+    shutil.copytree(root / "data" / sid, dst / "data" / sid)
+    shutil.copytree(ext_root / "data" / sid / "iphone" / "rgb",
+                    dst / "data" / sid / "iphone" / "rgb")
+    for form, expect in (("auto", "extracted"), ("video", "video:rgb.mkv"),
+                         ("extracted", "extracted")):
+        out = tmp_path / form
+        assert main(["run", "--scannetpp", str(dst), "--out", str(out), "--quiet", "--stages",
+                     "subsample,raster", "--rgb-source", form]) == 0
+        doc = json.loads((out / "scenes" / sid / "raster" / "frames.json").read_text())
+        assert doc["sources"]["rgb"] == expect
+        src = [f["rgb"].startswith("source:") for f in doc["frames"]]
+        assert all(src) if expect == "extracted" else not any(src)
+
+
+def test_bad_pipeline_file_is_exit_2_before_anything(tiny_root, tmp_path, capsys):
+    root, _ = tiny_root
+    bad = tmp_path / "p.toml"
+    bad.write_text('stages = ["subsample"]\n[subsample]\nno_such_key = 1\n')
+    out = tmp_path / "o"
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--pipeline",
+                 str(bad)]) == 2
+    assert "no_such_key" in capsys.readouterr().err and not out.exists()
