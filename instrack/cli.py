@@ -78,7 +78,7 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                         "rendered and LiDAR depth agree within max(5 cm, 5%%)) is below F "
                         "(default: measure and report only)")
     g.add_argument("--with-pix2face", action="store_true", default=False,
-                   help="shards: add fNNN.p2f.npy members")
+                   help="shards: add fNNN.p2f.zrle members (int32 pixel-to-face, P2F1 runs + zlib)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -27,6 +27,44 @@ from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard
                      verify_split)
 
 
+def decode_p2f(data: bytes) -> np.ndarray:
+    """``fNNN.p2f.zrle`` -> (H, W) int32 pixel-to-face, -1 = no face."""
+    from .stages.raster import decode_p2f as _decode
+
+    try:
+        return _decode(data)
+    except Exception as exc:  # zlib.error, struct sizes
+        raise ValueError(f"not a P2F1 pixel-to-face payload ({exc})")
+
+
+def wds_decoders(depth: str = "mm") -> list:
+    """webdataset decode handlers for instrack's members, to put before a stock image spec::
+
+        webdataset.WebDataset(urls).decode(*wds_decoders(), "rgb8")
+
+    ``fNNN.inst.png`` -> (H, W) uint16 object ids; ``fNNN.depth.png`` -> (H, W) uint16 mm, or
+    float32 metres with ``depth="m"``; ``fNNN.valid.png`` -> (H, W) bool; ``fNNN.p2f.zrle`` ->
+    (H, W) int32 pixel-to-face. Stock specs ("rgb8", "pil", "l", "torch") turn the 16-bit maps
+    into 8-bit or 0-1 floats: object ids above 255 come out wrong without these handlers.
+    """
+    if depth not in ("mm", "m"):
+        raise ValueError(f"depth must be 'mm' or 'm', not {depth!r}")
+
+    def handler(key: str, data: bytes):
+        if key.endswith(".inst.png"):
+            return decode_png16(data)
+        if key.endswith(".depth.png"):
+            d = decode_png16(data)
+            return d if depth == "mm" else d.astype(np.float32) / 1000.0
+        if key.endswith(".valid.png"):
+            return decode_png8(data) >= 128
+        if key.endswith(".p2f.zrle"):
+            return decode_p2f(data)
+        return None
+
+    return [handler]
+
+
 def decode_png16(data: bytes) -> np.ndarray:
     """A 2-D uint16 PNG (instance ids, depth mm); anything else is a ValueError."""
     img = decode_png(data)
@@ -93,9 +131,11 @@ class Sample:
 
     @cached_property
     def pix2face(self):
-        if f"f{0:03d}.p2f.npy" not in self.members:
-            return None
-        return [self._decode(i, "p2f.npy", decode_npy) for i in range(self.n_frames)]
+        if "f000.p2f.zrle" in self.members:
+            return [self._decode(i, "p2f.zrle", decode_p2f) for i in range(self.n_frames)]
+        if "f000.p2f.npy" in self.members:  # shards written before instrack 0.2
+            return [self._decode(i, "p2f.npy", decode_npy) for i in range(self.n_frames)]
+        return None
 
     def decode_all(self) -> None:
         """Decode every member once (``instrack verify --deep``); DataError on the first bad."""

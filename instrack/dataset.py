@@ -76,8 +76,6 @@ def _prompt_json(p: dict) -> dict:
 def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
                   provenance: dict):
     """Yield ``(key, members)`` per clip of a complete scene."""
-    from .stages.raster import read_p2f
-
     dirs = scene_units(run, scene_id)
     frames_doc = json.loads((dirs["raster"] / "frames.json").read_text())
     prompts_doc = json.loads((dirs["prompts"] / "prompts.json").read_text())
@@ -108,13 +106,9 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             members[f"f{i:03d}.depth.png"] = (dirs["raster"] / "maps" / f"{fid}.depth.png").read_bytes()
             members[f"f{i:03d}.inst.png"] = (dirs["raster"] / "maps" / f"{fid}.inst.png").read_bytes()
             members[f"f{i:03d}.valid.png"] = (dirs["raster"] / "maps" / f"{fid}.valid.png").read_bytes()
-            if cfg.with_pix2face:
-                import io
-
-                buf = io.BytesIO()
-                np.save(buf, read_p2f(dirs["raster"] / "maps" / f"{fid}.p2f.zrle"),
-                        allow_pickle=False)
-                members[f"f{i:03d}.p2f.npy"] = buf.getvalue()
+            if cfg.with_pix2face:  # the raster unit's bytes as they are (P2F1 runs + zlib)
+                members[f"f{i:03d}.p2f.zrle"] = (dirs["raster"] / "maps" /
+                                                 f"{fid}.p2f.zrle").read_bytes()
         yield key, members
 
 
@@ -186,6 +180,25 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
     stats["(not in the run)"] = {"join": joins["(not in the run)"]}
     return stats
 
+
+#: the dataset card's "Reading the shards" section (the README has the same, with recipes)
+READING_THE_SHARDS = [
+    "| member | decodes to | note |", "|---|---|---|",
+    "| `json` | dict | frames (K, distortion, cam_to_world, pose_fit), objects, prompts, "
+    "provenance |",
+    "| `fNNN.jpg` | (H, W, 3) uint8 RGB | |",
+    "| `fNNN.inst.png` | (H, W) **uint16** object id, 0 = background | 16-bit PNG |",
+    "| `fNNN.depth.png` | (H, W) **uint16** mm, 0 = invalid | 16-bit PNG |",
+    "| `fNNN.valid.png` | (H, W) uint8, 255 = usable, 0 = anonymized | |",
+    "| `fNNN.p2f.zrle` (`--with-pix2face`) | (H, W) int32 face id, -1 = none | P2F1 runs + zlib |",
+    "",
+    "Object ids go above 255: stock 8-bit image decoders (webdataset's `\"rgb8\"`, `\"pil\"`, "
+    "`\"l\"`, `\"torch\"`) silently corrupt `inst.png` and `depth.png`. Use "
+    "`instrack.data.InsTrack`, or put `instrack.data.wds_decoders()` before the stock spec: "
+    "`WebDataset(urls).decode(*wds_decoders(), \"rgb8\")`; `np.array(PIL.Image.open(...))`, "
+    "wids and Hugging Face `datasets` images decode the 16-bit maps right; "
+    "`instrack.data.decode_p2f(bytes)` reads pixel-to-face members.",
+]
 
 #: a frame whose pose fit is below this is listed as poorly fitting in the card
 FIT_FLAG = 0.9
@@ -279,9 +292,9 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
         lines.append(f"- {v['name']}: {v['license']}")
     lines += ["", "## Files", "",
               "- `shards/<split>/instrack-<split>-NNNNNN.tar`: WebDataset shards, one sample per "
-              "clip (`<scene>_<clip>`): `json`, `fNNN.jpg`, `fNNN.depth.png` (uint16 mm), "
-              "`fNNN.inst.png` (uint16 objectId)", "- `shards/<split>.json`: wids manifest "
-              "(url, nsamples, filesize, sha256)", "- `stats.json`: these tables as data", ""]
+              "clip (`<scene>_<clip>`), members below", "- `shards/<split>.json`: wids manifest "
+              "(url, nsamples, filesize, sha256)", "- `stats.json`: these tables as data", "",
+              "## Reading the shards", "", *READING_THE_SHARDS, ""]
     text = "\n".join(lines)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)

@@ -6,8 +6,9 @@ Layout: ``OUT/shards/<split>/instrack-<split>-%06d.tar`` and the manifest
 "filesize", "sha256"}]}``, urls relative to the manifest). One sample per clip, key
 ``<scene_id>_<clip:04d>`` (no dots); members ``<key>.json`` and per frame i
 ``<key>.fNNN.jpg`` (RGB), ``<key>.fNNN.depth.png`` (uint16 mm, 0 invalid), ``<key>.fNNN.inst.png``
-(uint16 objectId, 0 background) and, with ``with_pix2face``, ``<key>.fNNN.p2f.npy`` (int32,
--1 = none). Members are sorted within a sample, samples by key; mtime, uid, gid, names and mode
+(uint16 objectId, 0 background), ``<key>.fNNN.valid.png`` (uint8, 255 = usable pixel) and,
+with ``with_pix2face``, ``<key>.fNNN.p2f.zrle`` (int32 pixel-to-face, -1 = none, in the raster
+stage's ``P2F1`` runs + zlib format: :func:`instrack.stages.raster.decode_p2f`). Members are sorted within a sample, samples by key; mtime, uid, gid, names and mode
 are fixed, so the same inputs give byte-identical tars. Shards roll at ``max_count`` samples or
 ``max_bytes``. A split's shards are written into a temporary directory and swapped in; the
 manifest is written last (a split without its manifest is not complete).
@@ -42,7 +43,8 @@ class ShardsConfig:
     max_bytes: int = 768 * 1024 ** 2
     """bytes per shard at most (a sample larger than this gets a shard of its own)"""
     with_pix2face: bool = False
-    """add ``fNNN.p2f.npy`` members (int32 pixel-to-face; large)"""
+    """add ``fNNN.p2f.zrle`` members (int32 pixel-to-face as P2F1 runs + zlib, ~0.7 MB per
+    1920x1440 frame at 2M faces)"""
 
 
 # ---------------------------------------------------------------------------------------------
