@@ -196,7 +196,9 @@ READING_THE_SHARDS = [
     "`\"l\"`, `\"torch\"`) silently corrupt `inst.png` and `depth.png`. Use "
     "`instrack.data.InsTrack`, or put `instrack.data.wds_decoders()` before the stock spec: "
     "`WebDataset(urls).decode(*wds_decoders(), \"rgb8\")`; `np.array(PIL.Image.open(...))`, "
-    "wids and Hugging Face `datasets` images decode the 16-bit maps right; "
+    "wids and Hugging Face `datasets` images decode the 16-bit maps right (its webdataset "
+    "builder needs every clip of a split to have the same length; otherwise build it with "
+    "`Dataset.from_generator` over `InsTrack`, as the instrack README shows); "
     "`instrack.data.decode_p2f(bytes)` reads pixel-to-face members.",
 ]
 

@@ -115,3 +115,39 @@ def test_pix2face_members_are_the_compressed_raster_files(big_ids):
     assert p2f and len(p2f) == len(inst)
     h, w = _truth(out)["p2f"].shape
     assert all(m.size < 4 * h * w / 4 for m in p2f)  # well under the raw int32 map
+
+
+@pytest.fixture(scope="module")
+def mixed_lengths(tmp_path_factory):
+    """A split whose two clips have different lengths (12 and 24 kept frames)."""
+    base = tmp_path_factory.mktemp("mixed")
+    spec = [{"scene_id": "c0000000c1", "split": "nvs_sem_val", "frames": 60,
+             "objects": [{"id": i, "label": f"object {i}"} for i in IDS]},
+            {"scene_id": "c0000000c2", "split": "nvs_sem_val", "frames": 120}]
+    synthesize(base / "root", spec=spec, cfg=replace(TINY, dslr_frames=0))
+    out = base / "out"
+    assert main(["run", "--scannetpp", str(base / "root"), "--out", str(out), "--quiet",
+                 "--with-pix2face"]) == 0
+    return out, base
+
+
+def test_huggingface_webdataset_refuses_mixed_clip_lengths(mixed_lengths):
+    from datasets import load_dataset
+
+    out, base = mixed_lengths
+    files = [str(p) for p in sorted((out / "shards" / "nvs_sem_val").glob("*.tar"))]
+    with pytest.raises(ValueError, match="same prefix or the same types"):
+        load_dataset("webdataset", data_files={"x": files}, split="x",
+                     cache_dir=str(base / "hf-refused"))
+
+
+@pytest.mark.parametrize("fixture", ["big_ids", "mixed_lengths"])
+def test_huggingface_generator_recipe(request, fixture):
+    out, base = request.getfixturevalue(fixture)
+    ns = _run("huggingface-generator", out, base / f"cache-gen-{fixture}")
+    t = _truth(out)
+    for key in ("inst", "depth_mm", "valid", "p2f"):
+        got = np.asarray(ns[key])
+        assert got.dtype == t[key].dtype and np.array_equal(got, t[key]), key
+    assert len(ns["ds"]) == len(list(__import__("instrack.data", fromlist=["InsTrack"])
+                                     .InsTrack(out, "nvs_sem_val").samples()))
