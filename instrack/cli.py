@@ -70,9 +70,10 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                         "--max-side)")
     g.add_argument("--undistort", action="store_true", default=None,
                    help="raster: rasterize into the undistorted pinhole camera")
-    g.add_argument("--backend", choices=["embree", "embree-packets", "open3d"], default=None,
-                   help="raster: ray caster (default: embree, i.e. embreex single rays; "
-                        "embree-packets: compiled 16-ray packets, ~5x faster casts)")
+    g.add_argument("--backend", choices=["auto", "embree", "embree-packets", "open3d"],
+                   default=None,
+                   help="raster: ray caster (default: auto = embree-packets, the compiled "
+                        "16-ray packet kernel, when it was built, else embree = embreex)")
     g.add_argument("--min-fit", type=float, default=None, metavar="F",
                    help="raster: drop iPhone frames whose pose fit (share of pixels where "
                         "rendered and LiDAR depth agree within max(5 cm, 5%%)) is below F "

@@ -349,7 +349,7 @@ def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
         row = np.concatenate([cv2.resize(x, size, interpolation=interp) for x in
                               (img, colour_depth(rendered), colour_depth(sensor), blend)], axis=1)
         caption = np.zeros((20, row.shape[1], 3), np.uint8)
-        _text(caption, f"{sid} {fr['frame_id']}: fit {agree:.3f}, median |diff| "
+        _text(caption, f"{sid} {fr['frame_id']}: fit {agree:.4f}, median |diff| "
                        f"{fr['pose_fit']['median_abs_m']:.3f} m   (image | rendered depth | "
                        "LiDAR depth | instances)", (4, 14))
         tiles.append(np.concatenate([caption, row]))

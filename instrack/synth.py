@@ -441,7 +441,7 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
     """Write one synthetic scene under ``root/data/scene_id``; returns a summary dict."""
     import cv2
 
-    from .raster.casters import EmbreeCaster, fastest_caster
+    from .raster.casters import EmbreeCaster, make_caster
     from .raster.frame import render_colours
 
     rng = derive_rng(seed, scene_id, "synth")
@@ -458,7 +458,7 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
     _dump_json(paths.segments_anno, {"sceneId": f"scannetpp.{scene_id}", "appId": "instrack.synth",
                                      "annId": 0, "segGroups": groups}, indent=1)
     caster = EmbreeCaster(vertices, faces)  # barycentrics for the colours
-    depth_caster = fastest_caster(vertices, faces)
+    depth_caster = make_caster(vertices, faces, "auto")
     v = vertices[faces]
     normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)

@@ -555,3 +555,12 @@ def test_bad_pipeline_file_is_exit_2_before_anything(tiny_root, tmp_path, capsys
     assert main(["run", "--scannetpp", str(root), "--out", str(out), "--pipeline",
                  str(bad)]) == 2
     assert "no_such_key" in capsys.readouterr().err and not out.exists()
+
+
+def test_backend_auto_is_the_default_and_is_recorded(pipeline_out):
+    from instrack.raster.casters import packets_available
+
+    expect = "embree-packets" if packets_available() else "embree"
+    for d in (pipeline_out / "scenes").iterdir():
+        doc = json.loads((d / "raster" / "frames.json").read_text())
+        assert doc["sources"]["backend"] == expect

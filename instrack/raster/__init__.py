@@ -4,7 +4,10 @@ A caster is built once per scene mesh and answers ``cast(origin, directions)`` f
 ``face_id : (N,) int32`` (-1 = no hit) and ``t : (N,) float32`` (ray parameter along the given
 directions; inf on a miss), optionally barycentrics ``(u, v)``. Backends:
 
-* ``embree`` (default): embreex, rays cast in chunks from a thread pool (embreex releases the GIL).
+* ``auto`` (default): ``embree-packets`` when its compiled kernel is there, else ``embree``.
+* ``embree``: embreex, rays cast in chunks from a thread pool (embreex releases the GIL).
+* ``embree-packets``: Embree 3 with 16-ray coherent packets through a small compiled kernel
+  (``_packets.cpp``, plain C ABI over ctypes; built by ``pip install`` and ``make build``).
 * ``open3d``: open3d's ``RaycastingScene``, an independent implementation used as a cross-check
   and as the peer in ``benchmarks/raster.py``.
 

@@ -279,18 +279,23 @@ def packets_available() -> bool:
         return False
 
 
-def fastest_caster(vertices, faces, threads: int | None = None) -> Caster:
-    """The packet kernel when it is built, else embreex (same ids, see the tests)."""
-    return make_caster(vertices, faces, "embree-packets" if packets_available() else "embree",
-                       threads)
-
-
 BACKENDS = {"embree": EmbreeCaster, "open3d": Open3dCaster, "embree-packets": EmbreePacketCaster}
 
 
-def make_caster(vertices, faces, backend: str = "embree", threads: int | None = None) -> Caster:
+def resolve_backend(backend: str) -> str:
+    """``auto``: the packet kernel when it is built, else embreex; any other name as it is."""
+    if backend == "auto":
+        return "embree-packets" if packets_available() else "embree"
+    return backend
+
+
+def make_caster(vertices, faces, backend: str = "auto", threads: int | None = None) -> Caster:
+    """A caster of ``backend`` (``auto``, ``embree``, ``embree-packets``, ``open3d``); all give
+    the same face ids on the test scenes."""
+    backend = resolve_backend(backend)
     try:
         cls = BACKENDS[backend]
     except KeyError:
-        raise ValueError(f"unknown raster backend {backend!r} (known: {sorted(BACKENDS)})")
+        raise ValueError(f"unknown raster backend {backend!r} (known: auto, "
+                         f"{', '.join(sorted(BACKENDS))})")
     return cls(vertices, faces, threads=threads)

@@ -41,10 +41,11 @@ FRAMES_FILE = "frames.json"
 class RasterConfig:
     """Rasterization settings."""
 
-    backend: Literal["embree", "embree-packets", "open3d"] = "embree"
-    """ray caster: embreex single rays (default); embree-packets, 16-ray coherent packets
-    through a compiled kernel (``make build``; ~5x faster casts, same ids); open3d, the
-    independent cross-check"""
+    backend: Literal["auto", "embree", "embree-packets", "open3d"] = "auto"
+    """ray caster: auto (default) = embree-packets when its kernel was built (pip install or
+    make build compile it), else embree; embree = embreex single rays; embree-packets = 16-ray
+    coherent packets through the compiled kernel (3.5x faster casts, same ids); open3d = the
+    independent cross-check. The backend used is recorded in frames.json"""
     max_side: int | None = None
     """longer side of the maps in pixels (None = the source image size); RGB resized to match"""
     image_scale: float | None = None
@@ -258,12 +259,13 @@ class SceneRasterizer:
 
     def __init__(self, mesh, anno, cfg: RasterConfig, out_dir: Path, dataset_root: Path,
                  scene_id: str = ""):
-        from ..raster.casters import make_caster
+        from ..raster.casters import make_caster, resolve_backend
 
         self.cfg, self.out_dir, self.root, self.scene_id = cfg, Path(out_dir), dataset_root, scene_id
+        self.backend = resolve_backend(cfg.backend)
         self.faces = mesh.faces
         self.anno = anno
-        self.caster = make_caster(mesh.vertices, mesh.faces, cfg.backend)
+        self.caster = make_caster(mesh.vertices, mesh.faces, self.backend)
         self.lookup = face_object_lookup(anno.face_object)
         n_ids = int(max(anno.vertex_object.max(), 0)) + 1
         self.vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
@@ -399,7 +401,8 @@ def run(ctx, out_dir: Path) -> dict:
                "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
                    depth_form(paths) if camera == "iphone" else None],
                "anon_masks": mask_form(paths, camera),
-               "poses": ctx.run.pose_source if camera == "iphone" else "colmap"}
+               "poses": ctx.run.pose_source if camera == "iphone" else "colmap",
+               "backend": r.backend}
     doc = {"scene_id": ctx.scene_id, "camera": camera,
            "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
            "skipped_groups": list(anno.skipped_groups),
