@@ -66,7 +66,7 @@ def check_scene(scene, camera: str = "iphone", n_frames: int = 8, max_side: int 
     if not frames:
         raise ValueError(f"scene {scene.scene_id}: no usable {camera} frame to check")
     pick = [frames[int(k)] for k in np.linspace(0, len(frames) - 1, min(n_frames, len(frames)))]
-    caster = make_caster(mesh.vertices, mesh.faces)
+    caster = make_caster(mesh.vertices, mesh.faces, "embree")  # barycentrics for the colours
     colours = mesh.colors.astype(np.float32)
     per = {c: [] for c in CONVENTIONS}
     pictures = []

@@ -159,13 +159,14 @@ def test_dslr_prefixed_names_resolve_and_transforms_match(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # an iPhone stream written by hand: 6 video frames; poses for frames 0-4, 6 and 7 (6 and 7 are
 # past the end of the video; video frame 5 has no pose and is never listed)
-def _iphone_by_hand(tmp_path, n_video=6, posed=(0, 1, 2, 3, 4, 6, 7)):
+def _iphone_by_hand(tmp_path, n_video=6, posed=(0, 1, 2, 3, 4, 6, 7), name="rgb.mkv",
+                    codec="libx264"):
     import av
 
     paths = ScenePaths(tmp_path, "abcdef0123")
     paths.iphone_dir.mkdir(parents=True)
-    with av.open(str(paths.iphone_dir / "rgb.mkv"), "w") as c:
-        st = c.add_stream("libx264", rate=60)
+    with av.open(str(paths.iphone_dir / name), "w") as c:
+        st = c.add_stream(codec, rate=60)
         st.width, st.height, st.pix_fmt = 64, 48, "yuv420p"
         for n in range(n_video):  # frame n is a flat grey of level 30 n + 20
             img = np.full((48, 64, 3), 30 * n + 20, np.uint8)
@@ -195,6 +196,19 @@ def test_video_frames_are_the_nth_decoded_frame(tmp_path):
     for f in usable:
         n = int(f.frame_id[6:])
         assert abs(float(got[f.frame_id].mean()) - (30 * n + 20)) < 4, f.frame_id
+
+
+@pytest.mark.parametrize("name,codec", [("rgb.mp4", "libx264"), ("rgb.mkv", "libx265"),
+                                        ("rgb.mp4", "libx265")])
+def test_v1_mp4_and_hevc_streams_read_the_same_way(tmp_path, name, codec):
+    """The release's iPhone video is HEVC in v2's rgb.mkv and v1's rgb.mp4."""
+    paths = _iphone_by_hand(tmp_path, name=name, codec=codec)
+    assert paths.iphone_video.name == name
+    frames = [f for f in read_iphone_frames(paths) if not f.image_problem]
+    assert [f.video_index for f in frames] == [0, 1, 2, 3, 4]
+    for fd in iter_frame_data(paths, frames, "iphone"):
+        n = fd.frame.video_index
+        assert abs(float(fd.rgb.mean()) - (30 * n + 20)) < 4, (name, codec, n)
 
 
 def test_subsample_drops_frames_past_the_video_with_the_reason(tiny_root, tmp_path):
