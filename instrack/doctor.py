@@ -253,7 +253,8 @@ def cmd_doctor(a) -> int:
                 except DataError as exc:
                     r.problems.append(str(exc))
     for r in reports:
-        r.estimate_s = round(model.estimate(r), 2) if model and model.estimate(r) else None
+        est = model.estimate(r) if model else None
+        r.estimate_s = round(est, 2) if est else None
     cols = ["scene", "release", "rgb", "video", "json", "depth", "masks", "dslr", "colmap",
             "objects", "faces", "est. s", "status"]
     rows = [[r.scene_id, r.release, r.rgb, _cell(r.video_frames), _cell(r.json_frames),
