@@ -6,7 +6,7 @@ DEMO   ?= out/demo
 SCENES ?= 4
 SEED   ?= 0
 
-.PHONY: setup build demo test test-slow bench clean
+.PHONY: setup build demo test bench clean
 
 PACKETS := instrack/raster/_packets.so
 
@@ -41,13 +41,11 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -q
 
-test-slow: setup
-	$(BIN)/python -m pytest -q -m slow
-
 bench: setup
 	$(BIN)/python benchmarks/raster.py
 	$(BIN)/python benchmarks/subsample.py
 	$(BIN)/python benchmarks/scale.py
+	$(BIN)/python benchmarks/release.py
 
 clean:
-	rm -rf out .pytest_cache $(PACKETS)
+	rm -rf out .pytest_cache build instrack/raster/_packets*.so

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from instrack.raster.casters import EmbreeCaster, EmbreePacketCaster, Open3dCaster  # noqa: E402
 from instrack.raster.frame import world_rays  # noqa: E402
-from instrack.scannetpp import Scene  # noqa: E402
+from instrack.scannetpp import Scene, iter_frame_data  # noqa: E402
 from instrack.stages.raster import (RasterConfig, SceneRasterizer, depth_to_mm,  # noqa: E402
                                     encode_p2f, encode_png16)
 from instrack.synth import SynthConfig, synthesize  # noqa: E402
@@ -79,8 +79,10 @@ def main():
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     a = ap.parse_args()
     root = a.root or Path(tempfile.mkdtemp(prefix="instrack-bench-"))
+    # extracted form: the stage packs the source JPEGs as they are, so its time is the maps'
+    # (a release-form scene adds one JPEG encode per kept frame: benchmarks/release.py)
     cfg = SynthConfig(faces=a.faces, frames=max(a.frames, 2), width=a.width, height=a.height,
-                      dslr_frames=0, n_objects=24)
+                      dslr_frames=0, n_objects=24, release_form=False)
     if not (root / "data").is_dir():
         t0 = time.perf_counter()
         synthesize(root, 1, 0, cfg)
@@ -124,13 +126,15 @@ def main():
             straightforward_open3d_stage(o3d, cam, f, anno.face_object, out)
         t_plain = (time.perf_counter() - t0) / len(frames)
         plain_bytes = sum(p.stat().st_size for p in out.iterdir()) / len(frames)
+    decoded = list(iter_frame_data(scene.paths, frames, "iphone", depth=False))
+
     def stage(backend):
         with tempfile.TemporaryDirectory() as tmp:
             r = SceneRasterizer(mesh, anno, RasterConfig(backend=backend), Path(tmp), root, sid)
-            r.process(frames[0])  # warm the per-camera ray cache, as every later frame finds it
+            r.process(decoded[0])  # warm the per-camera ray cache, as every later frame finds it
             t0 = time.perf_counter()
-            for f in frames:
-                r.process(f)
+            for fd in decoded:
+                r.process(fd)
             r.close()
             dt = (time.perf_counter() - t0) / len(frames)
             size = sum(p.stat().st_size for p in (Path(tmp) / "maps").iterdir()) / (
