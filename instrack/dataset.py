@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from pathlib import Path
@@ -10,6 +11,7 @@ import numpy as np
 
 from . import __version__
 from .camera import Camera
+from .errors import DataError
 from .runner import RunContext, read_marker
 from .shards import ShardsConfig, write_split
 from .stages.text import REASONS
@@ -47,6 +49,25 @@ def why_not_packable(run: RunContext, scene_id: str, stages, failed: dict) -> st
             return why
     if scene_units(run, scene_id) is None:
         return "not complete"
+    return changed_source_image(run, scene_id)
+
+
+def changed_source_image(run: RunContext, scene_id: str) -> str | None:
+    """Why a source image the raster stage decoded would not be packed as decoded (changed or
+    gone since; the unit's input listing sees names and sizes only), or None."""
+    doc = json.loads((run.unit_dir("raster", scene_id) / "frames.json").read_text())
+    root = Path(run.dataset_root)
+    for f in doc["frames"]:
+        if not f["rgb"].startswith("source:") or not f.get("rgb_sha256"):
+            continue
+        p = root / f["rgb"][len("source:"):]
+        try:
+            same = hashlib.sha256(p.read_bytes()).hexdigest() == f["rgb_sha256"]
+        except OSError:
+            same = False
+        if not same:
+            return (f"scene {scene_id}: {p}: image changed since the raster stage decoded it: "
+                    "rerun with --force")
     return None
 
 
@@ -102,7 +123,11 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             fid = f["frame_id"]
             rgb = f["rgb"]
             src = root / rgb[len("source:"):] if rgb.startswith("source:") else dirs["raster"] / rgb
-            members[f"f{i:03d}.jpg"] = src.read_bytes()
+            data = src.read_bytes()
+            if f.get("rgb_sha256") and hashlib.sha256(data).hexdigest() != f["rgb_sha256"]:
+                raise DataError("image changed since the raster stage decoded it: rerun the "
+                                "stages", scene=scene_id, path=src)
+            members[f"f{i:03d}.jpg"] = data
             members[f"f{i:03d}.depth.png"] = (dirs["raster"] / "maps" / f"{fid}.depth.png").read_bytes()
             members[f"f{i:03d}.inst.png"] = (dirs["raster"] / "maps" / f"{fid}.inst.png").read_bytes()
             members[f"f{i:03d}.valid.png"] = (dirs["raster"] / "maps" / f"{fid}.valid.png").read_bytes()

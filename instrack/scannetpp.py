@@ -888,6 +888,8 @@ class FrameData:
     problem: str | None = None
     valid: np.ndarray | None = None
     depth_mm: np.ndarray | None = None
+    rgb_sha256: str | None = None
+    """sha256 of the extracted image's bytes (None for video frames): what was decoded"""
 
 
 def depth_form(paths: ScenePaths) -> str | None:
@@ -947,16 +949,24 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
     depth_stream = (_Lockstep(streams.iter_depth_bin(paths.iphone_depth_bin, key, scene))
                     if dform == "bin" else None)
     for f, k in zip(frames, key):
-        img, problem = None, f.image_problem
+        img, problem, sha = None, f.image_problem, None
         if rgb and problem is None:
             if rgb_stream is not None:
                 img = rgb_stream.get(k)
                 if img is None:
                     problem = f"not decoded from {video.name}"
             else:
-                img = cv2.imread(str(f.image_path), cv2.IMREAD_COLOR)
+                try:
+                    raw = Path(f.image_path).read_bytes()
+                except OSError:
+                    raw = b""
+                img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
                 if img is None:
                     problem = f"unreadable image {f.image_path.name}"
+                else:
+                    import hashlib
+
+                    sha = hashlib.sha256(raw).hexdigest()
             if img is not None and img.shape[:2] != (f.camera.height, f.camera.width):
                 problem = (f"image is {img.shape[1]}x{img.shape[0]}, the camera says "
                            f"{f.camera.width}x{f.camera.height}")
@@ -982,7 +992,7 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
                 d = None
         elif depth_stream is not None:
             d = depth_stream.get(k)
-        yield FrameData(f, img, problem, valid, d)
+        yield FrameData(f, img, problem, valid, d, sha if img is not None else None)
 
 
 def read_lidar_depth(paths: ScenePaths, frame_ids) -> dict:

@@ -334,3 +334,24 @@ def test_exit_codes_are_in_the_help(capsys):
         main(["run", "--help"])
     out = capsys.readouterr().out
     assert "exit status" in out and "1  some scenes were skipped" in out
+
+
+def test_image_changed_in_place_after_raster_is_not_packed(clean, tmp_path):
+    """Same name, same size, other bytes: the unit's listing cannot see it, the packer does."""
+    root, scenes, ref = clean
+    dst = copy_root(root, tmp_path)
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    sid = scenes[0]
+    kept = json.loads((ref / "scenes" / sid / "subsample" / "subsample.json").read_text())["kept"]
+    jpg = dst / "data" / sid / "iphone" / "rgb" / f"{kept[2]['frame_id']}.jpg"
+    data = bytearray(jpg.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    jpg.write_bytes(bytes(data))
+    assert run(dst, out) == 1
+    stats = json.loads((out / "stats.json").read_text())
+    skipped = {s: w for st in stats.values() for s, w in st.get("skipped", {}).items()}
+    assert str(jpg) in skipped[sid] and "changed" in skipped[sid]
+    assert sid not in samples_of(out)
+    assert run(dst, out, "--force") == 0  # redone from the new bytes, packed again
+    assert sid in samples_of(out)

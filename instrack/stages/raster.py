@@ -330,6 +330,8 @@ class SceneRasterizer:
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
                "visibility": None, "pose_fit": fit, "anonymized": fd.valid is not None}
+        if rgb is None:  # the source file is packed as it is: the packer checks it is unchanged
+            rec["rgb_sha256"] = fd.rgb_sha256
         valid = self._valid(fd, cam)
         while self._pending:  # at most one frame being written behind the cast
             self._pending.pop(0).result()
