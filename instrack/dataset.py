@@ -11,7 +11,6 @@ import numpy as np
 
 from . import __version__
 from .camera import Camera
-from .errors import DataError
 from .runner import RunContext, read_marker
 from .shards import ShardsConfig, write_split
 from .stages.text import REASONS
@@ -123,11 +122,7 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             fid = f["frame_id"]
             rgb = f["rgb"]
             src = root / rgb[len("source:"):] if rgb.startswith("source:") else dirs["raster"] / rgb
-            data = src.read_bytes()
-            if f.get("rgb_sha256") and hashlib.sha256(data).hexdigest() != f["rgb_sha256"]:
-                raise DataError("image changed since the raster stage decoded it: rerun the "
-                                "stages", scene=scene_id, path=src)
-            members[f"f{i:03d}.jpg"] = data
+            members[f"f{i:03d}.jpg"] = src.read_bytes()  # checked by changed_source_image
             members[f"f{i:03d}.depth.png"] = (dirs["raster"] / "maps" / f"{fid}.depth.png").read_bytes()
             members[f"f{i:03d}.inst.png"] = (dirs["raster"] / "maps" / f"{fid}.inst.png").read_bytes()
             members[f"f{i:03d}.valid.png"] = (dirs["raster"] / "maps" / f"{fid}.valid.png").read_bytes()
