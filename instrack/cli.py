@@ -342,9 +342,8 @@ def validate_run_inputs(run) -> None:
 
 
 def cmd_run(a) -> int:
-    from .errors import EnvironmentProblem
     from .final import FINAL_STEPS
-    from .runner import RunLock, StopRun, make_executor, run_stages, write_json_atomic
+    from .runner import RunLock
     from .stages import STAGES
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2

@@ -23,8 +23,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from .errors import DataError
 
 log = logging.getLogger(__name__)
@@ -62,7 +60,8 @@ class SceneReport:
 def inspect_scene(root: Path, scene_id: str) -> SceneReport:
     """Look at one scene's files (headers, counts; no full decode but depth.bin's stream)."""
     from . import streams
-    from .scannetpp import ScenePaths, _ply_header_counts, depth_form, frame_number
+    from .scannetpp import (ScenePaths, _ply_header_counts, depth_form, first_image_size,
+                            frame_number)
 
     p = ScenePaths(Path(root), scene_id)
     r = SceneReport(scene_id)
@@ -118,10 +117,7 @@ def inspect_scene(root: Path, scene_id: str) -> SceneReport:
         except DataError as exc:
             problem(exc.detail, p.iphone_video)
     elif n_jpg:
-        from .scannetpp import _image_size
-
-        size = next((s for s in (_image_size(q) for q in sorted(p.iphone_rgb_dir.glob(
-            "*.jpg"))[:3]) if s), None)
+        size = first_image_size(sorted(p.iphone_rgb_dir.glob("*.jpg"))[:3])
         if size:
             r.width, r.height = size
     else:

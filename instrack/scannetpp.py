@@ -25,6 +25,7 @@ Policies, recorded in every output's metadata:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 from dataclasses import dataclass, field
@@ -544,6 +545,15 @@ def read_colmap_images(path: Path, scene=None) -> list[tuple[str, int, np.ndarra
     return out
 
 
+def first_image_size(candidates) -> tuple[int, int] | None:
+    """(width, height) of the first readable image among ``candidates`` (paths), else None."""
+    for p in candidates:
+        size = _image_size(p) if Path(p).is_file() else None
+        if size:
+            return size
+    return None
+
+
 def _image_size(path: Path) -> tuple[int, int] | None:
     try:
         from PIL import Image
@@ -607,13 +617,7 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
         info = video_info(paths.iphone_video, scene)
         video, n_video, size = paths.iphone_video, info.frames, (info.width, info.height)
     else:
-        size = None
-        for key in keys:
-            p = paths.iphone_rgb(key)
-            if p.is_file():
-                size = _image_size(p)
-                if size:
-                    break
+        size = first_image_size(paths.iphone_rgb(k) for k in keys)
         if size is None:
             raise DataError("no readable RGB frame in iphone/rgb", scene=scene,
                             path=paths.iphone_rgb_dir)
@@ -964,8 +968,6 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
                 if img is None:
                     problem = f"unreadable image {f.image_path.name}"
                 else:
-                    import hashlib
-
                     sha = hashlib.sha256(raw).hexdigest()
             if img is not None and img.shape[:2] != (f.camera.height, f.camera.width):
                 problem = (f"image is {img.shape[1]}x{img.shape[0]}, the camera says "

@@ -114,9 +114,15 @@ FRAME_BYTES_U16 = DEPTH_W * DEPTH_H * 2
 FRAME_BYTES_F32 = DEPTH_W * DEPTH_H * 4
 
 
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Depth in metres -> uint16 millimetres (the on-disk convention; 0 = invalid), clipped to
+    0..65535. The one place this conversion lives."""
+    return np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+
+
 def _m_to_mm(d: np.ndarray) -> np.ndarray:
-    d = np.nan_to_num(d.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    return np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
+    """A sensor's float32 metres (NaN / inf = invalid) -> uint16 mm."""
+    return depth_to_mm(np.nan_to_num(d.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0))
 
 
 def detect_depth_encoding(path: Path, scene: str | None = None) -> str:

@@ -24,7 +24,7 @@ from .camera import Camera
 from .geometry import cam_to_world_to_colmap, look_at, scannetpp_nerfstudio_from_c2w
 from .scannetpp import ScenePaths, split_path
 from .seeds import derive_rng
-from .streams import DEPTH_H, DEPTH_W
+from .streams import DEPTH_H, DEPTH_W, depth_to_mm
 
 log = logging.getLogger(__name__)
 
@@ -539,7 +539,7 @@ def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, v
         mask = anon_mask(cam.width, cam.height, i, cfg.anonymize_every)
         z = render_depth(depth_caster, dcam, T)
         z = z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape, np.float32))
-        mm = np.clip(np.round(z * 1000), 0, 65535).astype(np.uint16)
+        mm = depth_to_mm(z)
         if cfg.release_form:
             rgb_video.write(bgr)
             if mask_video:

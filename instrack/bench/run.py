@@ -57,11 +57,13 @@ def write_prediction(pred_dir: Path, item, masks, depths=None) -> None:
     if depths is not None:
         import cv2
 
+        from ..streams import depth_to_mm
+
         (pred_dir / "depth").mkdir(exist_ok=True)
         for k, d in enumerate(depths):
             p = pred_dir / "depth" / f"{item.sample.key}.f{k:03d}.png"
             if not p.exists():
-                mm = np.clip(np.round(d * 1000), 0, 65535).astype(np.uint16)
+                mm = depth_to_mm(d)
                 ok, buf = cv2.imencode(".png", mm)
                 _write_atomic(p, buf.tobytes())
 

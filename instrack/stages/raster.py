@@ -33,6 +33,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import DataError
 from ..raster.frame import RasterMaps, face_object_lookup, rasterize
+from ..streams import depth_to_mm
 
 FRAMES_FILE = "frames.json"
 
@@ -149,10 +150,6 @@ def read_png16(path: Path) -> np.ndarray:
     if img is None:
         raise DataError("cannot read PNG", path=path)
     return img
-
-
-def depth_to_mm(depth: np.ndarray) -> np.ndarray:
-    return np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -351,7 +348,7 @@ class SceneRasterizer:
 
 
 def run(ctx, out_dir: Path) -> dict:
-    from ..scannetpp import depth_form, iphone_rgb_form, iter_frame_data, mask_form
+    from ..scannetpp import depth_form, iter_frame_data, mask_form
     from .subsample import read_selection
 
     cfg: RasterConfig = ctx.config
@@ -396,7 +393,7 @@ def run(ctx, out_dir: Path) -> dict:
     objects = [{"object_id": g.id, "label": g.label,
                 "vertices": int(r.vertex_counts[g.id]) if g.id < len(r.vertex_counts) else 0}
                for g in anno.groups]
-    video = camera == "iphone" and iphone_rgb_form(paths, ctx.run.rgb_source) == "video"
+    video = any(f.video is not None for f in kept)
     sources = {"rgb": ("video:" + paths.iphone_video.name) if video else "extracted",
                "rgb_jpeg_quality": cfg.jpeg_quality if video or any(
                    not rec["rgb"].startswith("source:") for rec in records) else None,
