@@ -78,6 +78,10 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                    help="raster: drop iPhone frames whose pose fit (share of pixels where "
                         "rendered and LiDAR depth agree within max(5 cm, 5%%)) is below F "
                         "(default: measure and report only)")
+    g.add_argument("--prompt-scope", choices=["scene", "clip"], default=None,
+                   help="scene: one reference frame per object, five one-click point prompts, "
+                        "a box and a mask (the paper's counts; the pipeline's default); clip: "
+                        "a reference frame per (object, clip), one 5-click point prompt")
     g.add_argument("--with-pix2face", action="store_true", default=False,
                    help="shards: add fNNN.p2f.zrle members (int32 pixel-to-face, P2F1 runs + zlib)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -284,9 +288,8 @@ def configure(a):
     cfgs["subsample"] = override(cfgs["subsample"], mode=a.mode, target_keep=a.target_keep)
     cfgs["raster"] = override(cfgs["raster"], max_side=a.max_side, undistort=a.undistort,
                               backend=a.backend, image_scale=a.image_scale, min_fit=a.min_fit)
-    extra = getattr(a, "_config_hooks", [])
-    for hook in extra:
-        hook(a, cfgs)
+    if "prompts" in cfgs:
+        cfgs["prompts"] = override(cfgs["prompts"], scope=getattr(a, "prompt_scope", None))
     if "text" in cfgs and (a.l3dd or a.surprise3d):
         cfgs["text"] = dataclasses.replace(
             cfgs["text"], l3dd=tuple(str(p.resolve()) for p in a.l3dd),

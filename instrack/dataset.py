@@ -18,9 +18,50 @@ from .textsources import SOURCES
 
 log = logging.getLogger(__name__)
 
-#: the G2TAM paper's InsTrack figures (shared/docs/text-sources.md)
-PAPER = {"train": {"scenes": 856, "text": 99666, "visual": 77007, "point": 64213, "box": 12794},
-         "val": {"scenes": 50, "text": 3784, "visual": 2018, "point": 1270, "box": 748}}
+#: the G2TAM paper's InsTrack figures (docs/paper-counts.md); ``l3dd``: records of the L3DD
+#: ScanNet++ file for those scenes (the validation file holds 3,774; train's is not public)
+PAPER = {"train": {"scenes": 856, "text": 99666, "visual": 77007, "point": 64213, "box": 12794,
+                   "l3dd": None},
+         "val": {"scenes": 50, "text": 3784, "visual": 2018, "point": 1270, "box": 748,
+                 "l3dd": 3774}}
+
+
+def _ratio(a, b, nd=2):
+    return "-" if not b or a is None else f"{a / b:.{nd}f}"
+
+
+def prompt_ratios(st: dict) -> dict:
+    """The counts the paper's figures imply, for one split's statistics."""
+    j = st["join"]
+    return {"boxes_per_scene": _ratio(st["box"], st["scenes"], 1),
+            "points_per_box": _ratio(st["point"], st["box"]),
+            "text_per_scene": _ratio(st["text"], st["scenes"], 1),
+            "text_joined": (f"{100 * j['joined'] / j['read']:.1f}%" if j["read"] else "-")}
+
+
+def _ratio_lines(stats: dict) -> list[str]:
+    lines = ["## Prompts against the paper", "",
+             "| split | boxes per scene | points per box | text prompts per scene | text records "
+             "joined | paper: boxes / points per box / text per scene / text joined |",
+             "|---|---|---|---|---|---|"]
+    for sp, st in stats.items():
+        if "scenes" not in st:
+            continue
+        r = prompt_ratios(st)
+        pk = PAPER.get(paper_key(sp) or "")
+        ref = "-"
+        if pk:
+            joined = (f"{100 * pk['text'] / pk['l3dd']:.1f}% of L3DD" if pk["l3dd"] else "-")
+            ref = (f"{pk['box'] / pk['scenes']:.1f} / {pk['point'] / pk['box']:.2f} / "
+                   f"{pk['text'] / pk['scenes']:.1f} / {joined}")
+        lines.append(f"| {sp} | {r['boxes_per_scene']} | {r['points_per_box']} | "
+                     f"{r['text_per_scene']} | {r['text_joined']} | {ref} |")
+    lines += ["", "A point prompt is one click (the paper's N_p = 1): the scene scope gives each "
+              "object five, and one box. The paper's validation split has 1.70 points per box "
+              "(1,270 / 748) against 5.02 in train; text joined: records joined / records read "
+              "for the split's scenes (the reasons for the rest are in the join report below).",
+              ""]
+    return lines
 
 
 PACKED_STAGES = ("subsample", "raster", "prompts", "text")
@@ -84,6 +125,9 @@ def _prompt_json(p: dict) -> dict:
     if p["type"] == "text":
         out.update(text=p["text"], source=p["source"], category=p["category"],
                    anchor_ids=p["anchor_ids"], source_key=p["source_key"])
+        for k in ("visible_frames", "visible_px"):
+            if k in p:
+                out[k] = p[k]
     else:
         out.update(source="instrack", category=p["type"], label=p["label"],
                    touches_border=p["touches_border"], components=p["components"])
@@ -268,8 +312,9 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
                      f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
                      f"{st['mask']} | {st['text']} | {ref} |")
     lines += ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 val "
-              "scenes); a synthetic run only shows the pipeline works.", "",
-              "## Frame subsampling", "",
+              "scenes); a synthetic run only shows the pipeline works.", ""]
+    lines += _ratio_lines(stats)
+    lines += ["## Frame subsampling", "",
               "| split | scene | frames in | usable | kept | keep ratio (of usable) | coverage |",
               "|---|---|---|---|---|---|---|"]
     for sp, st in stats.items():

@@ -14,46 +14,92 @@ def _scene_dirs(out):
     return sorted(p for p in (out / "scenes").iterdir() if p.is_dir())
 
 
-def test_prompt_properties(pipeline_out):
-    n_prompts = 0
+def _check_visual(p, gt, n_clicks):
+    if p["type"] == "mask":
+        rle = dict(p["mask"], counts=p["mask"]["counts"].encode())
+        dec = mask_utils.decode(rle).astype(bool)  # pycocotools itself
+        assert np.array_equal(dec, gt)
+    elif p["type"] == "box":
+        ys, xs = np.nonzero(gt)
+        assert p["box"] == [xs.min(), ys.min(), xs.max(), ys.max()]
+    else:
+        pts = p["points"]
+        assert len(pts) == n_clicks and len({tuple(q) for q in pts}) == n_clicks
+        for x, y in pts + ([p["centre_point"]] if "centre_point" in p else []):
+            assert x % 1 == 0.5 and y % 1 == 0.5
+            assert gt[int(y), int(x)]
+        if not p["erosion_fallback"]:
+            er = masks.erode(gt, 2)
+            assert all(er[int(y), int(x)] for x, y in pts)
+
+
+def _visible(frames, oid):
+    return [k for k, f in enumerate(frames)
+            if any(v["object_id"] == oid and v["pixels"] >= max(1, 0.001 * f["camera"]["width"]
+                                                                * f["camera"]["height"])
+                   for v in f["visibility"])]
+
+
+def test_prompts_counted_as_the_paper_counts_them(pipeline_out):
+    """The default (scene scope): per object one reference frame, five one-click point
+    prompts inside the mask, one box, one mask; at most 20 objects; exactly 5 points per box."""
+    n_box = 0
     for sd in _scene_dirs(pipeline_out):
         rec = json.loads((sd / "prompts" / "prompts.json").read_text())
         frames = json.loads((sd / "raster" / "frames.json").read_text())["frames"]
-        fidx = {f["frame_id"]: k for k, f in enumerate(frames)}
+        assert rec["config"]["scope"] == "scene"
         assert len(rec["chosen"]) <= 20
-        # every chosen object is visible in >= 5 kept frames
-        for oid in rec["chosen"]:
-            n = sum(any(v["object_id"] == oid and v["pixels"] >= max(1, 0.001 * f["camera"]["width"] * f["camera"]["height"])
-                        for v in f["visibility"]) for f in frames)
-            assert n >= 5
+        by_obj = {}
+        for p in rec["prompts"]:
+            by_obj.setdefault(p["object_ids"][0], []).append(p)
+        boxes = [p for p in rec["prompts"] if p["type"] == "box"]
+        points = [p for p in rec["prompts"] if p["type"] == "point"]
+        assert len(boxes) <= 20 and len(points) == 5 * len(boxes)
+        assert rec["stats"]["point_prompts"] == len(points) == rec["stats"]["clicks"]
+        n_box += len(boxes)
+        for oid, ps in by_obj.items():
+            assert oid in rec["chosen"] and len(_visible(frames, oid)) >= 5
+            assert sorted(p["type"] for p in ps) == ["box", "mask"] + ["point"] * 5
+            assert len({(p["clip"], p["ref_frame"]) for p in ps}) == 1  # one reference frame
+            p0 = ps[0]
+            clip = rec["clips"][p0["clip"]]
+            assert clip["frame_ids"][p0["ref_frame"]] == p0["ref_frame_id"]
+            # visible in >= min(5, clip length) frames of the clip holding the reference
+            px = clip["objects"][str(oid)]
+            assert sum(v >= 1 for v in px) >= min(5, len(clip["frame_ids"]))
+            inst = read_png16(sd / "raster" / "maps" / f"{p0['ref_frame_id']}.inst.png")
+            for p in ps:
+                _check_visual(p, inst == oid, 1)
+            clicks = [tuple(p["points"][0]) for p in ps if p["type"] == "point"]
+            assert len(set(clicks)) == 5
+    assert n_box >= 10
+
+
+def test_clip_scope_prompts(tiny_root, tmp_path):
+    """--prompt-scope clip: a reference frame per (object, clip), one 5-click point prompt
+    with the centre point."""
+    root, _ = tiny_root
+    assert main(["run", "--scannetpp", str(root), "--out", str(tmp_path), "--quiet",
+                 "--prompt-scope", "clip", "--stages", "subsample,raster,prompts"]) == 0
+    n_prompts = 0
+    for sd in _scene_dirs(tmp_path):
+        rec = json.loads((sd / "prompts" / "prompts.json").read_text())
+        frames = json.loads((sd / "raster" / "frames.json").read_text())["frames"]
+        assert rec["config"]["scope"] == "clip"
+        fidx = {f["frame_id"]: k for k, f in enumerate(frames)}
         for p in rec["prompts"]:
             n_prompts += 1
             oid = p["object_ids"][0]
-            assert oid in rec["chosen"]
+            assert oid in rec["chosen"] and len(_visible(frames, oid)) >= 5
             clip = rec["clips"][p["clip"]]
             assert clip["frame_ids"][p["ref_frame"]] == p["ref_frame_id"]
             inst = read_png16(sd / "raster" / "maps" / f"{p['ref_frame_id']}.inst.png")
-            gt = inst == oid
-            if p["type"] == "mask":
-                rle = dict(p["mask"], counts=p["mask"]["counts"].encode())
-                dec = mask_utils.decode(rle).astype(bool)  # pycocotools itself
-                assert np.array_equal(dec, gt)
-            elif p["type"] == "box":
-                ys, xs = np.nonzero(gt)
-                assert p["box"] == [xs.min(), ys.min(), xs.max(), ys.max()]
-            else:
-                pts = p["points"]
-                assert len(pts) == 5 and len({tuple(q) for q in pts}) == 5
-                for x, y in pts + [p["centre_point"]]:
-                    assert x % 1 == 0.5 and y % 1 == 0.5
-                    assert gt[int(y), int(x)]
-                if not p["erosion_fallback"]:
-                    er = masks.erode(gt, 2)
-                    assert all(er[int(y), int(x)] for x, y in pts)
-            # the object is visible in at least min(5, clip length) frames of its clip
+            _check_visual(p, inst == oid, 5)
             px = clip["objects"][str(oid)]
             assert sum(v >= 1 for v in px) >= min(5, len(clip["frame_ids"]))
             assert all(k in fidx for k in clip["frame_ids"])
+        n_pt = sum(p["type"] == "point" for p in rec["prompts"])
+        assert n_pt == sum(p["type"] == "box" for p in rec["prompts"])
     assert n_prompts > 30
 
 

@@ -60,29 +60,23 @@ def test_every_l3dd_record_joined_or_rejected_for_visibility(l3dd_run):
                        if v["object_id"] in targets) >= thr
 
         by_id = {f["frame_id"]: f for f in frames}
-        for rj in text["rejects"]:
+        for rj in text["rejects"]:  # the default joins a target visible in one kept frame
             t = set(rj["object_ids"])
-            assert rj["reason"] in ("target never visible in a kept frame",
-                                    "no clip with enough visibility")
-            seen = [visible_in(f, t) for f in frames]
-            if rj["reason"] == "target never visible in a kept frame":
-                assert not any(seen)
-            else:
-                assert any(seen)
-                for c in clips:
-                    n = sum(visible_in(by_id[f], t) for f in c["frame_ids"])
-                    assert n < min(5, len(c["frame_ids"]))
+            assert rj["reason"] == "target never visible in a kept frame"
+            assert not any(visible_in(f, t) for f in frames)
         for p in text["prompts"]:
             c = clips[p["clip"]]
             n = sum(visible_in(by_id[f], set(p["object_ids"])) for f in c["frame_ids"])
-            assert n >= min(5, len(c["frame_ids"]))
+            assert n >= 1 and p["visible_frames"] == n
+            gt = [visible_in(by_id[c["frame_ids"][p["ref_frame"]]], set(p["object_ids"]))]
+            assert gt == [True]  # the oracle view shows the target
             assert p["source"] == "l3dd" and p["category"] == "referring"
             assert "." not in p["prompt_id"]
         n_joined += len(text["prompts"])
         n_rej += len(text["rejects"])
         assert "Llama" in text["licenses"]["l3dd"]
     assert n_joined + n_rej == 3774
-    assert n_joined > 0.6 * 3774
+    assert n_joined > 0.9 * 3774
 
 
 def test_l3dd_split_report_counts(l3dd_run):
@@ -133,7 +127,7 @@ def test_surprise3d_records_joined_or_rejected():
     assert ok[0].extra == {"shiny_new_field": [1, 2]} and ok[0].category == "common sense"
     assert ok[1].targets == (1, 2)
     mine = [r for r in ok if r.scene_id == "s"]
-    prompts, rejects = join_records("s", mine, {"clips": clips}, fd, TextConfig())
+    prompts, rejects = join_records("s", mine, {"clips": clips}, fd, TextConfig(min_frames=5))
     by_key = {p["source_key"]: p for p in prompts}
     assert sorted(by_key) == ["t:0", "t:1"]
     assert by_key["t:0"]["object_ids"] == [2] and by_key["t:0"]["clip"] == 1
@@ -143,3 +137,11 @@ def test_surprise3d_records_joined_or_rejected():
     assert sorted(r["reason"] for r in rejects) == [
         "no clip with enough visibility", "object id not in segments_anno",
         "target never visible in a kept frame"]
+    # the default (min_frames = 1): a target seen in one kept frame joins, its visibility
+    # recorded so a trainer can filter
+    prompts, rejects = join_records("s", mine, {"clips": clips}, fd, TextConfig())
+    once = next(p for p in prompts if p["source_key"] == "t:4")
+    assert once["clip"] == 1 and once["visible_frames"] == 1 and once["visible_px"] == 4
+    assert once["ref_frame"] == 5
+    assert sorted(r["reason"] for r in rejects) == [
+        "object id not in segments_anno", "target never visible in a kept frame"]

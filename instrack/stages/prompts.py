@@ -1,4 +1,4 @@
-"""Stage 3: samples (clips) and visual prompts (mask, 5 points + centre point, box) per object.
+"""Stage 3: samples (clips) and visual prompts (point, box, mask) per object.
 
 * A *clip* is up to ``clip_frames`` consecutive kept frames (the raster stage's order, which
   is source order); clips start every ``clip_stride`` frames (overlapping when the stride is
@@ -6,15 +6,23 @@
 * An object is *visible* in a frame with at least ``min_visible_share`` of the image's pixels;
   *candidates* are visible in at least ``min_frames`` kept frames. Up to ``max_objects`` are
   chosen at random with the scene's seed (labels in ``exclude_labels`` never).
-* A chosen object gets prompts in each clip where it is visible in at least
-  ``min(min_frames, clip length)`` frames: a reference frame drawn among those, its mask there
-  (mask prompt, COCO RLE), ``n_points`` distinct pixels drawn uniformly inside the mask eroded
-  by ``erosion_px`` (point prompt; the un-eroded mask when erosion leaves too few pixels,
-  flagged ``erosion_fallback``) plus the distance-transform centre, and the tight inclusive xyxy
-  box (box prompt; it spans every part of a split mask). A reference mask with fewer than
-  ``min_mask_px`` pixels skips the (object, clip), counted.
-* Every draw is seeded by (seed, scene, object, clip): one scene's inputs change no other
-  scene's prompts, and one object's clip changes no other clip.
+* Scene scope (the default, as the G2TAM paper counts its prompts: 5.02 point prompts per box
+  prompt, at most 20 objects per scene): a candidate must also be visible in at least
+  ``min(min_frames, clip length)`` frames of one clip (it *qualifies* there). Each chosen
+  object gets ONE reference frame, drawn among its visible frames in qualifying clips; the
+  prompts' clip is the qualifying clip holding that frame where the object is most visible.
+  There: its mask (mask prompt, COCO RLE), ``n_points`` distinct pixels drawn uniformly inside
+  the mask eroded by ``erosion_px`` (the un-eroded mask when erosion leaves too few pixels,
+  flagged ``erosion_fallback``), each its own one-click point prompt, and the tight inclusive
+  xyxy box (box prompt; it spans every part of a split mask).
+* Clip scope: a reference frame per (chosen object, qualifying clip), one point prompt holding
+  the ``n_points`` clicks plus the distance-transform centre, a box and a mask prompt.
+* Clicks and centre points never fall on an invalid (anonymized) pixel. A reference mask with
+  fewer than ``min_mask_px`` pixels (or fewer usable pixels than clicks) is passed over: scene
+  scope draws the next visible frame, clip scope skips the (object, clip); counted when
+  nothing is left.
+* Every draw is seeded by (seed, scene, object[, clip]): one scene's inputs change no other
+  scene's prompts, and one object's draws change no other object's.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -35,6 +44,10 @@ PROMPTS_FILE = "prompts.json"
 class PromptsConfig:
     """Clip and visual prompt settings."""
 
+    scope: Literal["scene", "clip"] = "scene"
+    """scene: one reference frame per object, 5 one-click point prompts, a box and a mask
+    prompt (the paper's counts); clip: a reference frame per (object, clip), one point prompt
+    of n_points clicks + the centre point (more training prompts)"""
     clip_frames: int = 24
     """kept frames per clip"""
     clip_stride: int = 24
@@ -49,7 +62,8 @@ class PromptsConfig:
     exclude_labels: tuple = ()
     """labels never chosen (exact match, case-insensitive)"""
     n_points: int = 5
-    """clicks per point prompt"""
+    """clicks per reference frame (scene scope: one point prompt each; clip scope: one point
+    prompt holding them all)"""
     erosion_px: int = 2
     """erosion before drawing the clicks (keeps them off the mask's edge)"""
     min_mask_px: int = 5
@@ -80,14 +94,17 @@ def visible_frames(frames_doc: dict, cfg: PromptsConfig) -> dict[int, list[int]]
     return out
 
 
-def choose_objects(frames_doc: dict, cfg: PromptsConfig, rng: np.random.Generator):
-    """(candidates, chosen): object ids visible in >= min_frames frames, and up to
-    max_objects of them drawn at random (both sorted)."""
+def choose_objects(frames_doc: dict, cfg: PromptsConfig, rng: np.random.Generator,
+                   eligible: set | None = None):
+    """(candidates, chosen): object ids visible in >= min_frames frames (and in ``eligible``
+    when given: the scene scope's objects with a qualifying clip), and up to max_objects of
+    them drawn at random (both sorted)."""
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     excluded = {x.lower() for x in cfg.exclude_labels}
     vis = visible_frames(frames_doc, cfg)
     cands = sorted(oid for oid, fr in vis.items()
-                   if len(fr) >= cfg.min_frames and labels.get(oid, "").lower() not in excluded)
+                   if len(fr) >= cfg.min_frames and labels.get(oid, "").lower() not in excluded
+                   and (eligible is None or oid in eligible))
     if len(cands) <= cfg.max_objects:
         return cands, cands
     pick = rng.choice(len(cands), size=cfg.max_objects, replace=False)
@@ -118,6 +135,134 @@ def visual_prompt(mask: np.ndarray, cfg: PromptsConfig, rng: np.random.Generator
     }
 
 
+def _qualifying(vis: dict, clips, cfg: PromptsConfig) -> dict[int, list[int]]:
+    """object id -> indices of the clips where it is visible in ``min(min_frames, clip
+    length)`` frames or more."""
+    out: dict[int, list[int]] = {}
+    for oid, fr in vis.items():
+        for c, (a, b) in enumerate(clips):
+            if sum(a <= k < b for k in fr) >= min(cfg.min_frames, b - a):
+                out.setdefault(oid, []).append(c)
+    return out
+
+
+class _RefFrames:
+    """Instance map and valid pixels of one reference frame at a time (prompts come object by
+    object, so a one-entry cache is all a reference frame needs)."""
+
+    def __init__(self, load_instance, load_valid):
+        self.load_instance, self.load_valid, self.key, self.value = load_instance, load_valid, \
+            None, None
+
+    def __call__(self, k: int):
+        if k != self.key:
+            self.key = k
+            self.value = (self.load_instance(k), self.load_valid(k) if self.load_valid else None)
+        return self.value
+
+
+def _usable(mask: np.ndarray, valid, cfg: PromptsConfig, clicks: int) -> bool:
+    usable = mask if valid is None else mask & valid
+    return np.count_nonzero(mask) >= cfg.min_mask_px and np.count_nonzero(usable) >= clicks
+
+
+def _visual_prompts(pid: str, base: dict, vp: dict, scope: str) -> list[dict]:
+    """The point, box and mask prompts of one (object, reference frame). Scene scope: one
+    point prompt per click (a point prompt is one click, as the paper counts them); clip
+    scope: one point prompt holding every click and the centre point."""
+    if scope == "scene":
+        points = [dict(base, prompt_id=f"{pid}_point{j}", type="point", points=[q],
+                       erosion_fallback=vp["erosion_fallback"])
+                  for j, q in enumerate(vp["points"])]
+    else:
+        points = [dict(base, prompt_id=f"{pid}_point", type="point", points=vp["points"],
+                       centre_point=vp["centre_point"], erosion_fallback=vp["erosion_fallback"])]
+    return points + [dict(base, prompt_id=f"{pid}_box", type="box", box=vp["box"]),
+                     dict(base, prompt_id=f"{pid}_mask", type="mask", mask=vp["mask"])]
+
+
+def _prompt_set(scene_id, frames, labels, oid, c, a, ref, mask, valid, cfg, rng) -> list[dict]:
+    vp = visual_prompt(mask, cfg, rng, valid)
+    base = {"clip": c, "object_ids": [oid], "ref_frame": ref - a,
+            "ref_frame_id": frames[ref]["frame_id"], "label": labels.get(oid, ""),
+            "touches_border": vp["touches_border"], "components": vp["components"],
+            "area_px": vp["area_px"]}
+    return _visual_prompts(f"{scene_id}_{c:04d}_o{oid}", base, vp, cfg.scope)
+
+
+def _scene_scope(scene_id, frames, clips, chosen, vis, qual, labels, refs, cfg, rng_for):
+    """One reference frame per chosen object, drawn among its visible frames in the clips
+    that qualify (in a seeded order, the first whose mask is usable); the prompts' clip is the qualifying clip holding that frame where the
+    object is most visible (the earlier one on ties)."""
+    prompts, too_small = [], 0
+    for oid in chosen:
+        spans = [clips[c] for c in qual.get(oid, [])]
+        pool = sorted({k for k in vis[oid] if any(a <= k < b for a, b in spans)})
+        if not pool:
+            continue
+        rng = rng_for("object", oid, "scene")
+        ref = next((int(pool[i]) for i in rng.permutation(len(pool))
+                    if _usable(refs(int(pool[i]))[0] == oid, refs(int(pool[i]))[1], cfg,
+                               cfg.n_points)), None)
+        if ref is None:  # every visible frame's mask is too small
+            too_small += 1
+            continue
+        holding = [c for c in qual[oid] if clips[c][0] <= ref < clips[c][1]]
+        c = max(holding, key=lambda c: (sum(clips[c][0] <= k < clips[c][1]
+                                            for k in vis[oid]), -c))
+        inst, valid = refs(ref)
+        mask = inst == oid
+        prompts += _prompt_set(scene_id, frames, labels, oid, c, clips[c][0], ref, mask, valid,
+                               cfg, rng)
+    return prompts, too_small
+
+
+def _clip_scope(scene_id, frames, clips, chosen, vis, qual, labels, refs, cfg, rng_for):
+    """A reference frame per (chosen object, qualifying clip)."""
+    prompts, too_small = [], 0
+    for c, (a, b) in enumerate(clips):
+        for oid in chosen:
+            if c not in qual.get(oid, []):
+                continue
+            fr = [k for k in vis[oid] if a <= k < b]
+            rng = rng_for("object", oid, "clip", c)
+            ref = int(fr[int(rng.integers(len(fr)))])
+            inst, valid = refs(ref)
+            mask = inst == oid
+            if not _usable(mask, valid, cfg, cfg.n_points):
+                too_small += 1
+                continue
+            prompts += _prompt_set(scene_id, frames, labels, oid, c, a, ref, mask, valid, cfg,
+                                   rng)
+    return prompts, too_small
+
+
+def clip_docs(frames: list, clips) -> list[dict]:
+    """Per clip: its frame ids and the visible pixels of every object per frame."""
+    out = []
+    for c, (a, b) in enumerate(clips):
+        objs: dict[int, list[int]] = {}
+        for k in range(a, b):
+            for v in frames[k]["visibility"]:
+                objs.setdefault(int(v["object_id"]), [0] * (b - a))[k - a] = int(v["pixels"])
+        out.append({"clip": c, "frame_ids": [frames[k]["frame_id"] for k in range(a, b)],
+                    "objects": {str(o): px for o, px in sorted(objs.items())}})
+    return out
+
+
+def _stats(frames, clips, cands, chosen, prompts, too_small) -> dict:
+    n_type = {t: sum(p["type"] == t for p in prompts) for t in ("point", "box", "mask")}
+    return {"kept_frames": len(frames), "clips": len(clips), "candidates": len(cands),
+            "chosen": len(chosen),
+            "prompted_objects": len({p["object_ids"][0] for p in prompts}),
+            "point_prompts": n_type["point"], "box_prompts": n_type["box"],
+            "mask_prompts": n_type["mask"],
+            "clicks": sum(len(p["points"]) for p in prompts if p["type"] == "point"),
+            "skipped_too_small": too_small,
+            "erosion_fallbacks": len({(p["object_ids"][0], p["clip"]) for p in prompts
+                                      if p["type"] == "point" and p["erosion_fallback"]})}
+
+
 def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsConfig,
                   rng_for, load_valid=None) -> dict:
     """The stage's pure core. ``load_instance(frame_index) -> (H, W) uint16``;
@@ -125,60 +270,19 @@ def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsCo
     -> (H, W) bool`` usable pixels (None: all)."""
     frames = frames_doc["frames"]
     clips = make_clips(len(frames), cfg.clip_frames, cfg.clip_stride)
-    cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"))
     vis = visible_frames(frames_doc, cfg)
+    qual = _qualifying(vis, clips, cfg)
+    cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"),
+                                   set(qual) if cfg.scope == "scene" else None)
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
-    prompts, counts = [], {"too_small": 0, "erosion_fallback": 0, "pairs": 0}
-    cache: dict[int, np.ndarray] = {}
-    for c, (a, b) in enumerate(clips):
-        need = min(cfg.min_frames, b - a)
-        for oid in chosen:
-            fr = [k for k in vis.get(oid, []) if a <= k < b]
-            if len(fr) < need:
-                continue
-            rng = rng_for("object", oid, "clip", c)
-            ref = int(fr[int(rng.integers(len(fr)))])
-            if ref not in cache:
-                cache = {ref: (load_instance(ref), load_valid(ref) if load_valid else None)}
-            inst, valid = cache[ref]
-            mask = inst == oid
-            usable = mask if valid is None else mask & valid
-            if np.count_nonzero(mask) < cfg.min_mask_px or \
-                    np.count_nonzero(usable) < cfg.n_points:
-                counts["too_small"] += 1
-                continue
-            vp = visual_prompt(mask, cfg, rng, valid)
-            counts["pairs"] += 1
-            counts["erosion_fallback"] += vp["erosion_fallback"]
-            base = {"clip": c, "object_ids": [oid], "ref_frame": ref - a,
-                    "ref_frame_id": frames[ref]["frame_id"], "label": labels.get(oid, ""),
-                    "touches_border": vp["touches_border"], "components": vp["components"],
-                    "area_px": vp["area_px"]}
-            pid = f"{scene_id}_{c:04d}_o{oid}"
-            prompts.append(dict(base, prompt_id=f"{pid}_point", type="point",
-                                points=vp["points"], centre_point=vp["centre_point"],
-                                erosion_fallback=vp["erosion_fallback"]))
-            prompts.append(dict(base, prompt_id=f"{pid}_box", type="box", box=vp["box"]))
-            prompts.append(dict(base, prompt_id=f"{pid}_mask", type="mask", mask=vp["mask"]))
-    clip_docs = []
-    for c, (a, b) in enumerate(clips):
-        objs = {}
-        for k in range(a, b):
-            for v in frames[k]["visibility"]:
-                objs.setdefault(int(v["object_id"]), [0] * (b - a))[k - a] = int(v["pixels"])
-        clip_docs.append({"clip": c, "frame_ids": [frames[k]["frame_id"] for k in range(a, b)],
-                          "objects": {str(o): px for o, px in sorted(objs.items())}})
-    n_type = {t: sum(p["type"] == t for p in prompts) for t in ("point", "box", "mask")}
-    stats = {"kept_frames": len(frames), "clips": len(clips), "candidates": len(cands),
-             "chosen": len(chosen),
-             "prompted_objects": len({p["object_ids"][0] for p in prompts}),
-             "point_prompts": n_type["point"], "box_prompts": n_type["box"],
-             "mask_prompts": n_type["mask"], "skipped_too_small": counts["too_small"],
-             "erosion_fallbacks": counts["erosion_fallback"]}
+    make = _scene_scope if cfg.scope == "scene" else _clip_scope
+    prompts, too_small = make(scene_id, frames, clips, chosen, vis, qual, labels,
+                              _RefFrames(load_instance, load_valid), cfg, rng_for)
     return {"scene_id": scene_id, "config": {"clip_frames": cfg.clip_frames,
-                                             "clip_stride": cfg.clip_stride},
-            "candidates": cands, "chosen": chosen, "clips": clip_docs, "prompts": prompts,
-            "stats": stats}
+                                             "clip_stride": cfg.clip_stride, "scope": cfg.scope},
+            "candidates": cands, "chosen": chosen, "clips": clip_docs(frames, clips),
+            "prompts": prompts, "stats": _stats(frames, clips, cands, chosen, prompts,
+                                                too_small)}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -12,7 +12,10 @@ to the clip that fits it best:
 * SURPRISE3D: the clip where the target is most visible (sum of its visible pixels).
 
 A clip qualifies when the target (union) is visible, with at least ``min_visible_share`` of the
-image, in at least ``min(min_frames, clip length)`` of its frames. Each prompt carries an
+image, in at least ``min(min_frames, clip length)`` of its frames (``min_frames`` = 1 by
+default: every record whose target is visible in one kept frame joins). Each prompt records
+the target's visibility in its clip (``visible_frames``, ``visible_px``) so a trainer can
+filter. Each prompt carries an
 oracle reference frame (the frame of the clip where the target is most visible), used by
 weight-free reference models for text rows.
 
@@ -53,8 +56,10 @@ class TextConfig:
     """SURPRISE3D json files (absolute paths)"""
     min_visible_share: float = 0.001
     """the target is visible in a frame with at least this share of the image's pixels"""
-    min_frames: int = 5
-    """frames of a clip the target must be visible in (capped at the clip's length)"""
+    min_frames: int = 1
+    """frames of a clip the target must be visible in (capped at the clip's length); 1: every
+    record whose target is visible in a kept frame joins, as the paper's validation counts
+    imply (3,784 text prompts for 3,774 L3DD records)"""
 
 
 def _pixels_by_frame(clip: dict, targets, n: int) -> list[int]:
@@ -133,7 +138,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
             best = max(stats, key=lambda s: (s[3], s[2], -s[0]))
         else:
             best = max(stats, key=lambda s: (s[2], -s[0]))
-        clip_i, _, _, overlap, px = best
+        clip_i, n_vis, total_px, overlap, px = best
         ref = max(range(len(px)), key=lambda k: (px[k], -k))
         prompts.append({
             "prompt_id": f"{scene_id}_{clip_i:04d}_{r.source}_{safe_id(r.key)}",
@@ -143,6 +148,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
             "ann_id": r.ann_id, "ref_frame": ref,
             "ref_frame_id": clips[clip_i]["frame_ids"][ref],
             "frames_used_overlap": overlap if r.source == "l3dd" else None,
+            "visible_frames": n_vis, "visible_px": total_px,
         })
     prompts.sort(key=lambda p: p["prompt_id"])
     return prompts, rejects
