@@ -121,3 +121,82 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     inter = np.count_nonzero(a & b)
     union = np.count_nonzero(a | b)
     return 1.0 if union == 0 else inter / union
+
+
+# ---------------------------------------------------------------------------------------------
+# RLE without full frames: the benchmark's masks live in crops of 1920x1440 frames
+def _compress(counts: list[int], h: int, w: int) -> dict:
+    """Uncompressed column-major run lengths -> COCO RLE with a string ``counts`` (C code)."""
+    from pycocotools import mask as mask_utils
+
+    rle = mask_utils.frPyObjects({"size": [h, w], "counts": counts}, h, w)
+    return {"size": [h, w], "counts": rle["counts"].decode("utf-8")}
+
+
+def _runs_to_counts(starts: np.ndarray, ends: np.ndarray, total: int) -> list[int]:
+    """Foreground runs [start, end) in column-major order (sorted, merged) -> counts."""
+    if starts.size == 0:
+        return [total]
+    edges = np.empty(2 * starts.size + 2, np.int64)
+    edges[0], edges[-1] = 0, total
+    edges[1:-1:2], edges[2:-1:2] = starts, ends
+    counts = np.diff(edges).tolist()
+    return counts[:-1] if counts[-1] == 0 else counts  # pycocotools ends on the last run
+
+
+def encode_rle_crop(crop: np.ndarray, y0: int, x0: int, shape) -> dict:
+    """The COCO RLE of an (H, W) mask that is ``crop`` at (y0, x0) and False elsewhere: the
+    same string :func:`encode_rle` gives for the full mask, without making it."""
+    h, w = int(shape[0]), int(shape[1])
+    col = np.zeros((crop.shape[1], crop.shape[0] + 2), np.int8)
+    col[:, 1:-1] = crop.T
+    d = np.diff(col, axis=1)
+    sx, sy = np.nonzero(d == 1)     # row-major over the transposed crop = column-major order
+    ex, ey = np.nonzero(d == -1)
+    starts = (sx + x0).astype(np.int64) * h + sy + y0
+    ends = (ex + x0).astype(np.int64) * h + ey + y0
+    if starts.size > 1:  # a run ending at a column's foot and the next starting at the top
+        keep = np.ones(starts.size, bool)
+        touch = ends[:-1] == starts[1:]
+        keep[1:] = ~touch
+        starts, ends = starts[keep], ends[np.append(~touch, True)]
+    return _compress(_runs_to_counts(starts, ends, h * w), h, w)
+
+
+class LabelRuns:
+    """The column-major runs of an (H, W) label image, for the RLE of any union of labels."""
+
+    def __init__(self, labels: np.ndarray):
+        self.h, self.w = labels.shape
+        flat = np.ascontiguousarray(labels.T).ravel()
+        change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        self.starts = np.concatenate([[0], change]).astype(np.int64)
+        self.ends = np.append(change, flat.size).astype(np.int64)
+        self.values = flat[self.starts]
+
+    def rle(self, ids) -> dict:
+        sel = np.isin(self.values, np.asarray(list(ids), dtype=self.values.dtype))
+        starts, ends = self.starts[sel], self.ends[sel]
+        if starts.size > 1:  # adjacent runs of two ids of the union are one run
+            touch = ends[:-1] == starts[1:]
+            starts = starts[np.insert(~touch, 0, True)]
+            ends = ends[np.append(~touch, True)]
+        return _compress(_runs_to_counts(starts, ends, self.h * self.w), self.h, self.w)
+
+
+def _coco(rle: dict) -> dict:
+    c = rle["counts"]
+    return {"size": list(rle["size"]), "counts": c.encode("utf-8") if isinstance(c, str) else c}
+
+
+def rle_area(rle: dict) -> int:
+    from pycocotools import mask as mask_utils
+
+    return int(mask_utils.area(_coco(rle)))
+
+
+def rle_intersect(a: dict, b: dict) -> dict:
+    """a & b on RLEs (pycocotools' merge), in the bytes form."""
+    from pycocotools import mask as mask_utils
+
+    return mask_utils.merge([_coco(a), _coco(b)], intersect=True)

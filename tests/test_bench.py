@@ -148,9 +148,69 @@ def test_lift_on_fisheye_frames(tiny_root, tmp_path):
     root, _ = tiny_root
     out = tmp_path / "dslr"
     assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", "--camera",
-                 "dslr", "--target-keep", "0.6", "--split", "nvs_sem_val"]) == 0
+                 "dslr", "--target-keep", "0.6", "--split", "nvs_sem_val",
+                 "--prompt-scope", "clip"]) == 0  # a mask prompt per (object, clip)
     assert main(["bench", "run", "--model", "copy,lift", "--dataset", str(out), "--split",
                  "val", "--report", str(tmp_path / "rep")]) == 0
     r = json.loads((tmp_path / "rep" / "results.json").read_text())
     assert r["lift"]["visual"]["n"] > 0
     assert r["lift"]["mask"]["s_miou"] > r["copy"]["mask"]["s_miou"] + 10
+
+
+def test_fast_path_matches_the_slow_reference_path(pipeline_out, bench_report):
+    """Every prediction of copy and lift equals the slow full-frame path's; flow's are equal
+    here too (the tolerance the issue allows is 0.5 S-mIoU); the scores of the RLE scorer equal
+    the decoding scorer's."""
+    from instrack.bench import reference
+    from instrack.bench.run import load_prediction
+    from instrack.data import InsTrack
+
+    slow = {m: {} for m in ("copy", "flow", "lift")}
+    n = 0
+    for item in InsTrack(pipeline_out, "nvs_sem_val").prompts():
+        for m in slow:
+            masks, depths = reference.predict(m, item)
+            fast = load_prediction(bench_report / "predictions" / m, item)
+            if m != "flow":
+                assert all(np.array_equal(a, b) for a, b in zip(masks, fast)), (m, item.prompt)
+            slow[m][item.prompt["prompt_id"]] = (masks, depths)
+        n += 1
+    assert n > 20
+    r = json.loads((bench_report / "results.json").read_text())
+    for m in slow:
+        ref = reference.score(pipeline_out, "nvs_sem_val", slow[m])
+        for g in ("text", "visual", "overall", "mask", "point", "box"):
+            if m == "flow":
+                assert abs((ref[g]["s_miou"] or 0) - (r[m][g]["s_miou"] or 0)) <= 0.5
+            else:
+                assert ref[g] == r[m][g], (m, g)
+        assert ref["depth"] == r[m]["depth"]
+
+
+def test_workers_give_the_same_predictions_and_scores(pipeline_out, bench_report, tmp_path):
+    assert main(["bench", "run", "--dataset", str(pipeline_out), "--split", "val",
+                 "--report", str(tmp_path), "--workers", "2"]) == 0
+    assert json.loads((tmp_path / "results.json").read_text()) == \
+        json.loads((bench_report / "results.json").read_text())
+    for m in ("copy", "flow", "lift"):
+        a = sorted((bench_report / "predictions" / m / "masks").glob("*.json"))
+        b = sorted((tmp_path / "predictions" / m / "masks").glob("*.json"))
+        assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
+
+
+def test_bootstrap_intervals_over_scenes():
+    from instrack.bench.metrics import bootstrap_intervals
+
+    rows = [{"type": t, "s_miou": v, "s_sr": float(v > 0.5), "scene": s}
+            for s, vals in (("a", [0.9, 0.8]), ("b", [0.2, 0.3, 0.1]), ("c", [0.5]))
+            for v in vals for t in ("point", "text")]
+    ci = bootstrap_intervals(rows)
+    agg = aggregate(rows)
+    for g in ("point", "text", "visual", "overall"):
+        lo, hi = ci[g]["s_miou"]
+        assert lo < agg[g]["s_miou"] < hi and ci[g]["scenes"] == 3
+        assert 15 <= lo and hi <= 85 + 1e-9  # within the scene means' range
+    assert ci["box"] is None and ci["mask"] is None
+    assert bootstrap_intervals(rows) == ci  # seeded
+    one = bootstrap_intervals([r for r in rows if r["scene"] == "a"])
+    assert one["point"]["s_miou"][0] == one["point"]["s_miou"][1] == pytest.approx(85.0)

@@ -24,6 +24,8 @@ def add_commands(sub) -> None:
     r.add_argument("--exclude-reference", action="store_true",
                    help="do not score the prompted frame (semi-supervised protocol)")
     r.add_argument("--seed", type=int, default=0, help=f"seed of shuffling and noise {d}")
+    r.add_argument("--workers", type=int, default=1,
+                   help=f"processes the samples are spread over {d}")
     r.set_defaults(func=cmd_run)
     s = bs.add_parser("score", help="score a predictions directory")
     s.add_argument("--dataset", type=Path, required=True)
@@ -34,6 +36,8 @@ def add_commands(sub) -> None:
                    help="score prompts without a prediction as 0 and say how many")
     s.add_argument("--exclude-reference", action="store_true")
     s.add_argument("--report", type=Path, default=None, help="also write the tables here")
+    s.add_argument("--workers", type=int, default=1,
+                   help=f"processes the samples are spread over {d}")
     s.set_defaults(func=cmd_score)
 
 
@@ -54,7 +58,7 @@ def cmd_run(a) -> int:
 
     from ..data import InsTrack
     from .models import MODELS
-    from .run import resolve_split, run_model, score
+    from .run import resolve_split, run_models
 
     models = [m for m in a.model.split(",") if m]
     bad = [m for m in models if m not in MODELS]
@@ -63,14 +67,11 @@ def cmd_run(a) -> int:
         return 2
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
     n = sum(len(s.meta["prompts"]) for s in InsTrack(a.dataset, split).samples())
-    results = {}
-    for m in models:
-        pred = a.report / "predictions" / m
-        bar = tqdm(total=n, desc=m, file=sys.stderr, leave=False)
-        run_model(m, a.dataset, split, pred, a.scannetpp, a.shuffle, a.seed,
-                  progress=lambda k: bar.update(1))
-        bar.close()
-        results[m] = score(a.dataset, split, pred, a.exclude_reference)
+    bar = tqdm(total=n, desc="+".join(models), unit="prompt", file=sys.stderr, leave=False)
+    results = run_models({m: a.report / "predictions" / m for m in models}, a.dataset, split,
+                         a.scannetpp, a.shuffle, a.seed, a.workers, a.exclude_reference,
+                         progress=bar.update)
+    bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
     return 0
 
@@ -78,7 +79,8 @@ def cmd_run(a) -> int:
 def cmd_score(a) -> int:
     from .run import score
 
-    r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing)
+    r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing,
+              a.workers)
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)
     name = a.name or a.predictions.name

@@ -10,8 +10,10 @@ Conventions, pinned down and tested:
   ``exclude_reference=True`` drops it (the semi-supervised protocol). A one-frame clip with the
   reference excluded has no frame to score and is left out, counted.
 * Aggregates, each with its prompt count: Text (text prompts), Visual (point and box), Mask
-  (mask prompts, reported on its own), Overall (mean over all text, point and box prompts).
-  Means are over prompts (every prompt weighs the same), reported in percent.
+  (mask prompts, reported on its own), Overall (mean over all text, point and box prompts),
+  and Point and Box alone. Means are over prompts (every prompt weighs the same, so groups are
+  weighted by prompt count as the paper's are), reported in percent, each with a 95%
+  bootstrap interval over scenes (:func:`bootstrap_intervals`).
 * Depth: per frame, the prediction is scaled by median(gt) / median(pred) over valid pixels
   (gt > 0 and pred > 0); Abs Rel = mean |s*pred - gt| / gt and delta < 1.03 = share of pixels
   with max(s*pred/gt, gt/(s*pred)) < 1.03, both averaged over all valid pixels of the split.
@@ -50,17 +52,51 @@ def prompt_scores(preds: list, gts: list, ref_frame: int, exclude_reference: boo
 
 
 GROUPS = {"text": ("text",), "visual": ("point", "box"), "mask": ("mask",),
-          "overall": ("text", "point", "box")}
+          "overall": ("text", "point", "box"), "point": ("point",), "box": ("box",)}
 
 
 def aggregate(rows: list[dict]) -> dict:
-    """rows: {"type", "s_miou", "s_sr"} per prompt -> {group: {s_miou, s_sr, n}} in percent."""
+    """rows: {"type", "s_miou", "s_sr"} per prompt -> {group: {s_miou, s_sr, n}} in percent.
+    Groups: the paper's Text / Visual / Overall (means over their prompts, so weighted by
+    prompt count as the paper's are), Mask, and each prompt type alone."""
     out = {}
     for g, types in GROUPS.items():
         sel = [r for r in rows if r["type"] in types]
         out[g] = {"s_miou": 100 * float(np.mean([r["s_miou"] for r in sel])) if sel else None,
                   "s_sr": 100 * float(np.mean([r["s_sr"] for r in sel])) if sel else None,
                   "n": len(sel)}
+    return out
+
+
+def bootstrap_intervals(rows: list[dict], n_boot: int = 1000, seed: int = 0) -> dict:
+    """95% percentile bootstrap intervals over scenes: {group: {"s_miou": [lo, hi], "s_sr":
+    [lo, hi], "scenes": n}} in percent. Each replicate draws the scenes with replacement and
+    pools their prompts (a scene drawn twice counts twice). One scene gives a zero-width
+    interval: there is nothing to resample."""
+    rng = np.random.default_rng(seed)
+    scenes = sorted({r["scene"] for r in rows})
+    out = {}
+    for g, types in GROUPS.items():
+        sel = [r for r in rows if r["type"] in types]
+        if not sel:
+            out[g] = None
+            continue
+        idx = {s: i for i, s in enumerate(scenes)}
+        n = np.zeros(len(scenes))
+        sums = np.zeros((2, len(scenes)))
+        for r in sel:
+            i = idx[r["scene"]]
+            n[i] += 1
+            sums[0, i] += r["s_miou"]
+            sums[1, i] += r["s_sr"]
+        draws = rng.integers(0, len(scenes), size=(n_boot, len(scenes)))
+        counts = np.stack([np.bincount(d, minlength=len(scenes)) for d in draws])
+        tot = counts @ n
+        ok = tot > 0
+        est = (counts @ sums.T)[ok] / tot[ok, None]
+        lo, hi = np.percentile(100 * est, [2.5, 97.5], axis=0)
+        out[g] = {"s_miou": [float(lo[0]), float(hi[0])], "s_sr": [float(lo[1]), float(hi[1])],
+                  "scenes": len({r["scene"] for r in sel})}
     return out
 
 
@@ -74,14 +110,23 @@ class DepthAccumulator:
     threshold: float = 1.03
 
     def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        self.add_parts(*self.parts(pred, gt, self.threshold))
+
+    @staticmethod
+    def parts(pred: np.ndarray, gt: np.ndarray, threshold: float = 1.03) -> tuple:
+        """One frame's (abs rel sum, delta hits, valid pixels)."""
         valid = (gt > 0) & (pred > 0) & np.isfinite(pred)
         if not valid.any():
-            return
+            return 0.0, 0, 0
         p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
         p = p * (np.median(g) / np.median(p))
-        self.abs_rel_sum += float(np.sum(np.abs(p - g) / g))
-        self.delta_hits += int(np.count_nonzero(np.maximum(p / g, g / p) < self.threshold))
-        self.pixels += int(valid.sum())
+        return (float(np.sum(np.abs(p - g) / g)),
+                int(np.count_nonzero(np.maximum(p / g, g / p) < threshold)), int(valid.sum()))
+
+    def add_parts(self, abs_rel_sum: float, hits: int, pixels: int) -> None:
+        self.abs_rel_sum += abs_rel_sum
+        self.delta_hits += hits
+        self.pixels += pixels
 
     def result(self) -> dict:
         if not self.pixels:

@@ -4,10 +4,12 @@ poses and intrinsics, and the prompt; never the ground-truth maps of other frame
 Reference-frame mask from the prompt:
 
 * mask prompt: the mask itself;
-* box prompt: OpenCV GrabCut initialised with the box (5 iterations);
-* point prompt: GrabCut initialised from the clicks (each click and a small disk around it
-  foreground, a rectangle around the clicks grown by half its size probable foreground,
-  the rest background), keeping the components that hold a click;
+* box prompt: OpenCV GrabCut initialised with the box (5 iterations), on a crop around the box
+  scaled to at most 256 px (``GRABCUT_SIDE``);
+* point prompt: GrabCut from the clicks (one click for a scene-scope point prompt; the clicks
+  and the centre point of a clip-scope one): each click foreground with a disk of probable
+  foreground, a window around the clicks probable background, a ring beyond it background, on
+  a crop at most 256 px; the components that hold a click;
 * text prompt: ORACLE grounding: the target's ground-truth mask in the prompt's reference frame
   (the frame of the clip where the target is most visible). Text rows measure tracking, not
   language.
@@ -16,7 +18,8 @@ Trackers:
 
 * ``copy``: the reference mask pasted into every frame (the floor);
 * ``flow``: the mask warped frame to frame, outward from the reference in the order given, with
-  OpenCV Farneback dense optical flow (appearance only, as 2D trackers work);
+  OpenCV Farneback dense optical flow computed at 480 px (``FLOW_SIDE``) and upsampled
+  (appearance only, as 2D trackers work);
 * ``lift``: the reference mask lifted to 3D with the sensor depth and pose, reprojected into
   every frame with a depth test against that frame's sensor depth, splats closed and holes
   filled (geometry as memory).
@@ -37,6 +40,8 @@ from ..masks import decode_rle
 from ..seeds import derive_rng
 
 MODELS = ("copy", "flow", "lift")
+VERSION = 2
+"""bumped when a model's predictions change (a resumed run redoes older predictions)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,26 +89,65 @@ def _upsample(d: np.ndarray, w: int, h: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# reference masks
-def grabcut_box(rgb: np.ndarray, box) -> np.ndarray:
+# reference masks: GrabCut on a crop around the prompt, at a bounded resolution
+GRABCUT_SIDE = 256
+"""GrabCut runs on a crop around the prompt scaled so that its longer side is at most this"""
+
+
+def _grabcut_crop(rgb, window, labels, rect=None, scale_points=()):
+    """GrabCut on ``rgb[window]`` scaled to at most GRABCUT_SIDE: ``labels`` (crop-sized
+    GC_* uint8, or None with ``rect`` in crop pixels); returns the crop-sized foreground."""
     import cv2
 
-    x0, y0, x1, y1 = box
+    x0, y0, x1, y1 = window
+    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1, ::-1])
+    ch, cw = crop.shape[:2]
+    s = min(1.0, GRABCUT_SIDE / max(ch, cw))
+    size = (max(1, round(cw * s)), max(1, round(ch * s)))
+    small = cv2.resize(crop, size, interpolation=cv2.INTER_AREA) if s < 1 else crop
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(0)
+    if labels is None:
+        mask = np.zeros(small.shape[:2], np.uint8)
+        r = [int(rect[0] * s), int(rect[1] * s), max(1, round(rect[2] * s)),
+             max(1, round(rect[3] * s))]
+        cv2.grabCut(small, mask, tuple(r), bgd, fgd, 5, cv2.GC_INIT_WITH_RECT)
+    else:
+        mask = (cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST) if s < 1
+                else labels.copy())
+        for x, y in scale_points:  # a click survives the scaling
+            mask[min(size[1] - 1, int(y * s)), min(size[0] - 1, int(x * s))] = cv2.GC_FGD
+        try:
+            cv2.grabCut(small, mask, None, bgd, fgd, 5, cv2.GC_INIT_WITH_MASK)
+        except cv2.error:
+            pass  # degenerate colour models: keep the initial labelling
+    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
+    return cv2.resize(fg, (cw, ch), interpolation=cv2.INTER_NEAREST).astype(bool)
+
+
+def _window(x0, y0, x1, y1, margin, w, h):
+    return max(0, x0 - margin), max(0, y0 - margin), min(w, x1 + margin + 1), \
+        min(h, y1 + margin + 1)
+
+
+def grabcut_box(rgb: np.ndarray, box) -> np.ndarray:
+    """The box's foreground: GrabCut initialised with the box, on the box grown by a quarter
+    of its size (at least 8 px) for the background model."""
+    import cv2
+
+    x0, y0, x1, y1 = (int(v) for v in box)
     h, w = rgb.shape[:2]
     if x1 - x0 < 2 or y1 - y0 < 2:
-        m = np.zeros((h, w), bool)
-        m[y0:y1 + 1, x0:x1 + 1] = True
-        return m
-    cv2.setRNGSeed(0)
-    mask = np.zeros((h, w), np.uint8)
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        return _box_mask(box, h, w)
+    win = _window(x0, y0, x1, y1, max(8, (max(x1 - x0, y1 - y0) + 1) // 4), w, h)
     try:
-        cv2.grabCut(np.ascontiguousarray(rgb[:, :, ::-1]), mask,
-                    (int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)), bgd, fgd, 5,
-                    cv2.GC_INIT_WITH_RECT)
+        fg = _grabcut_crop(rgb, win, None, rect=(x0 - win[0], y0 - win[1], x1 - x0 + 1,
+                                                 y1 - y0 + 1))
     except cv2.error:  # the box leaves no background to learn from: the box itself
         return _box_mask(box, h, w)
-    out = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+    out = np.zeros((h, w), bool)
+    out[win[1]:win[3], win[0]:win[2]] = fg
+    out &= _box_mask(box, h, w)
     return out if out.any() else _box_mask(box, h, w)
 
 
@@ -114,75 +158,129 @@ def _box_mask(box, h, w):
 
 
 def grabcut_points(rgb: np.ndarray, points) -> np.ndarray:
+    """Foreground from clicks: each click definite foreground with a disk of probable
+    foreground around it, a window around the clicks (grown by half their extent, at least an
+    eighth of the image's shorter side) probable background, a ring around that background;
+    the components holding a click."""
     import cv2
 
     h, w = rgb.shape[:2]
-    pts = np.array([[int(x), int(y)] for x, y in points])
+    pts = np.array([[min(w - 1, int(x)), min(h - 1, int(y))] for x, y in points])
     x0, y0 = pts.min(0)
     x1, y1 = pts.max(0)
-    gx, gy = max(4, (x1 - x0) // 2), max(4, (y1 - y0) // 2)
-    mask = np.full((h, w), cv2.GC_BGD, np.uint8)
-    mask[max(0, y0 - gy):min(h, y1 + gy + 1), max(0, x0 - gx):min(w, x1 + gx + 1)] = cv2.GC_PR_BGD
-    r = max(2, int(0.15 * max(x1 - x0, y1 - y0)))
-    for x, y in pts:
-        cv2.circle(mask, (int(x), int(y)), r, int(cv2.GC_PR_FGD), -1)
-    for x, y in pts:
-        mask[max(0, y - 1):y + 2, max(0, x - 1):x + 2] = cv2.GC_FGD
-    cv2.setRNGSeed(0)
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    try:
-        cv2.grabCut(np.ascontiguousarray(rgb[:, :, ::-1]), mask, None, bgd, fgd, 5,
-                    cv2.GC_INIT_WITH_MASK)
-    except cv2.error:
-        pass  # degenerate colour models: keep the initial labelling
-    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
+    ext = int(max(x1 - x0, y1 - y0))
+    grow = max(ext // 2, min(h, w) // 8, 4)
+    inner = _window(x0, y0, x1, y1, grow, w, h)
+    win = _window(inner[0], inner[1], inner[2] - 1, inner[3] - 1, max(8, grow // 2), w, h)
+    labels = np.full((win[3] - win[1], win[2] - win[0]), cv2.GC_BGD, np.uint8)
+    labels[inner[1] - win[1]:inner[3] - win[1], inner[0] - win[0]:inner[2] - win[0]] = \
+        cv2.GC_PR_BGD
+    r = max(2, int(0.15 * ext), min(h, w) // 50)
+    local = pts - np.array([win[0], win[1]])
+    for x, y in local:
+        cv2.circle(labels, (int(x), int(y)), r, int(cv2.GC_PR_FGD), -1)
+    for x, y in local:
+        labels[max(0, y - 1):y + 2, max(0, x - 1):x + 2] = cv2.GC_FGD
+    fg = _grabcut_crop(rgb, win, labels, scale_points=local).astype(np.uint8)
     n, lab = cv2.connectedComponents(fg, connectivity=8)
-    keep = {int(lab[y, x]) for x, y in pts} - {0}
-    return np.isin(lab, list(keep)) if keep else fg.astype(bool)
+    keep = {int(lab[y, x]) for x, y in local} - {0}
+    out = np.zeros((h, w), bool)
+    out[win[1]:win[3], win[0]:win[2]] = np.isin(lab, list(keep)) if keep else fg.astype(bool)
+    return out
 
 
 def reference_mask(item, rgb_ref: np.ndarray) -> np.ndarray:
+    """The prompt's mask in its reference frame, as the reference models see it."""
     p = item.prompt
     if p["type"] == "mask":
         return decode_rle(p["mask"])
     if p["type"] == "box":
         return grabcut_box(rgb_ref, p["box"])
     if p["type"] == "point":
-        return grabcut_points(rgb_ref, p["points"] + [p["centre_point"]])
+        return grabcut_points(rgb_ref, p["points"] + ([p["centre_point"]]
+                                                      if "centre_point" in p else []))
     return item.gt_masks[p["ref_frame"]]  # text: oracle grounding of the reference view
 
 
 # ---------------------------------------------------------------------------------------------
-# trackers
+# trackers (full frames: the reference path; instrack/bench/engine.py has the crop forms)
 def track_copy(ref_mask, ref, n, **_):
     return [ref_mask.copy() for _ in range(n)]
 
 
-def _gray(rgb):
+FLOW_SIDE = 480
+"""Farneback runs on the frames scaled so that their longer side is at most this; the flow is
+upsampled bilinearly to the frame and the binary mask warped at full resolution"""
+
+
+def flow_gray(rgb: np.ndarray) -> np.ndarray:
+    """The frame as the flow sees it: grey, scaled to FLOW_SIDE."""
     import cv2
 
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    h, w = g.shape
+    s = min(1.0, FLOW_SIDE / max(h, w))
+    if s >= 1:
+        return g
+    return cv2.resize(g, (max(1, round(w * s)), max(1, round(h * s))),
+                      interpolation=cv2.INTER_AREA)
+
+
+def farneback(cur_gray: np.ndarray, prev_gray: np.ndarray) -> np.ndarray:
+    """Low-resolution flow from ``cur`` to ``prev`` (where each pixel of cur comes from)."""
+    import cv2
+
+    return cv2.calcOpticalFlowFarneback(cur_gray, prev_gray, None, 0.5, 3, 15, 3, 5, 1.2, 0)
+
+
+def flow_up(flow: np.ndarray, shape, region) -> tuple[np.ndarray, np.ndarray]:
+    """Source coordinates (map_x, map_y) for the frame pixels in ``region`` = (y0, y1, x0,
+    x1): the pixel plus the low-resolution flow sampled bilinearly at its position and scaled
+    to the frame (every pixel computed alone: any region gives the same values)."""
+    import cv2
+
+    h, w = shape
+    fh, fw = flow.shape[:2]
+    sx, sy = fw / w, fh / h
+    y0, y1, x0, x1 = region
+    xs = np.arange(x0, x1, dtype=np.float32)
+    ys = np.arange(y0, y1, dtype=np.float32)
+    mx = np.broadcast_to(((xs + 0.5) * sx - 0.5)[None, :], (y1 - y0, x1 - x0))
+    my = np.broadcast_to(((ys + 0.5) * sy - 0.5)[:, None], (y1 - y0, x1 - x0))
+    f = cv2.remap(flow, np.ascontiguousarray(mx), np.ascontiguousarray(my), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE)
+    gx = xs[None, :] + f[..., 0] / np.float32(sx)
+    gy = ys[:, None] + f[..., 1] / np.float32(sy)
+    return gx.astype(np.float32), gy.astype(np.float32)
+
+
+def warp(prev: np.ndarray, off, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    """prev (a mask whose top-left pixel is frame pixel ``off`` = (y, x)) sampled at the
+    frame coordinates of the maps; > 0.5 after bilinear interpolation."""
+    import cv2
+
+    w = cv2.remap(prev.astype(np.float32), map_x - np.float32(off[1]),
+                  map_y - np.float32(off[0]), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return w > 0.5
 
 
 def track_flow(ref_mask, ref, n, rgbs, order, **_):
     """Warp along ``order`` (frame indices as the model sees them) outward from ``ref``."""
-    import cv2
-
     pos = order.index(ref)
     out = {ref: ref_mask}
     h, w = ref_mask.shape
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    grays = {}
     for direction in (1, -1):
         prev = ref
         k = pos + direction
         while 0 <= k < n:
             cur = order[k]
-            flow = cv2.calcOpticalFlowFarneback(_gray(rgbs[cur]), _gray(rgbs[prev]), None,
-                                                0.5, 3, 15, 3, 5, 1.2, 0)
-            warped = cv2.remap(out[prev].astype(np.float32), gx + flow[..., 0],
-                               gy + flow[..., 1], cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            out[cur] = warped > 0.5
+            for j in (cur, prev):
+                if j not in grays:
+                    grays[j] = flow_gray(rgbs[j])
+            mx, my = flow_up(farneback(grays[cur], grays[prev]), (h, w), (0, h, 0, w))
+            out[cur] = warp(out[prev], (0, 0), mx, my)
             prev = cur
             k += direction
     return [out[k] for k in range(n)]
@@ -200,45 +298,63 @@ def frame_camera(fr: dict):
     return Camera(model, fr["width"], fr["height"], params[:4] if model == "PINHOLE" else params)
 
 
-def track_lift(ref_mask, ref, n, depths, frames, **_):
-    """Lift with the frames' own camera models (fisheye frames stay fisheye)."""
-    import cv2
-
+def lift_world(ref_mask, ref, depths, frames):
+    """(world points, their depths in the reference camera) of the mask's pixels with sensor
+    depth, or None when there are none."""
     cam = frame_camera(frames[ref])
     ys, xs = np.nonzero(ref_mask & (depths[ref] > 0))
     if ys.size == 0:
-        return [np.zeros_like(ref_mask) for _ in range(n)]
+        return None
     z = depths[ref][ys, xs].astype(np.float64)
     d = cam.unproject(np.stack([xs + 0.5, ys + 0.5], 1))
     pc = d / d[:, 2:3] * z[:, None]  # depth is camera z
     T = np.asarray(frames[ref]["cam_to_world"])
-    pw = pc @ T[:3, :3].T + T[:3, 3]
+    return pc @ T[:3, :3].T + T[:3, 3], z
+
+
+def lift_project(pw, z, frame: dict, depth: np.ndarray):
+    """(rows, cols, splat radius) of the lifted points that pass the depth test in a frame."""
+    h, w = depth.shape
+    ck = frame_camera(frame)
+    w2c = np.linalg.inv(np.asarray(frame["cam_to_world"]))
+    p = pw @ w2c[:3, :3].T + w2c[:3, 3]
+    p = p[p[:, 2] > 0.05]
+    uv = ck.project(p)
+    good = np.all(np.isfinite(uv), axis=1)
+    iu, iv = np.floor(uv[good, 0]).astype(int), np.floor(uv[good, 1]).astype(int)
+    zz = p[good, 2]
+    inside = (iu >= 0) & (iv >= 0) & (iu < w) & (iv < h)
+    iu, iv, zz = iu[inside], iv[inside], zz[inside]
+    dk = depth[iv, iu]
+    vis = (dk <= 0) | (zz <= dk * 1.05 + 0.05)  # depth test; holes in the sensor pass
+    ratio = float(np.median(z) / max(np.median(zz), 1e-6)) if zz.size else 1.0
+    r = int(np.clip(np.ceil(1.5 / max(ratio, 1e-3)), 1, 7))
+    return iv[vis], iu[vis], r
+
+
+def splat(iv, iu, r, m: np.ndarray, off=(0, 0)) -> np.ndarray:
+    """The reprojected pixels into ``m`` (zeros; its top-left is frame pixel ``off``), the
+    gaps between them closed with a disk of radius r, then holes filled."""
+    import cv2
+
+    m[iv - off[0], iu - off[1]] = 1
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(
+        cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return _fill_holes(m.astype(bool))
+
+
+def track_lift(ref_mask, ref, n, depths, frames, **_):
+    """Lift with the frames' own camera models (fisheye frames stay fisheye)."""
+    lifted = lift_world(ref_mask, ref, depths, frames)
+    if lifted is None:
+        return [np.zeros_like(ref_mask) for _ in range(n)]
     out = []
-    h, w = ref_mask.shape
     for k in range(n):
         if k == ref:
             out.append(ref_mask.copy())
             continue
-        ck = frame_camera(frames[k])
-        w2c = np.linalg.inv(np.asarray(frames[k]["cam_to_world"]))
-        p = pw @ w2c[:3, :3].T + w2c[:3, 3]
-        p = p[p[:, 2] > 0.05]
-        uv = ck.project(p)
-        good = np.all(np.isfinite(uv), axis=1)
-        iu, iv = np.floor(uv[good, 0]).astype(int), np.floor(uv[good, 1]).astype(int)
-        zz = p[good, 2]
-        inside = (iu >= 0) & (iv >= 0) & (iu < w) & (iv < h)
-        iu, iv, zz = iu[inside], iv[inside], zz[inside]
-        dk = depths[k][iv, iu]
-        vis = (dk <= 0) | (zz <= dk * 1.05 + 0.05)  # depth test; holes in the sensor pass
-        m = np.zeros((h, w), np.uint8)
-        m[iv[vis], iu[vis]] = 1
-        # splats: close the gaps between reprojected pixels, then fill holes
-        ratio = float(np.median(z) / max(np.median(zz), 1e-6)) if zz.size else 1.0
-        r = int(np.clip(np.ceil(1.5 / max(ratio, 1e-3)), 1, 7))
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(
-            cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-        out.append(_fill_holes(m.astype(bool)))
+        iv, iu, r = lift_project(*lifted, frames[k], depths[k])
+        out.append(splat(iv, iu, r, np.zeros(ref_mask.shape, np.uint8)))
     return out
 
 
@@ -261,22 +377,3 @@ def sample_depths(sample, dataset_root=None, seed: int = 0) -> list:
     lidar = (_lidar(sample, dataset_root) if dataset_root is not None and
              sample.meta["camera"] == "iphone" else None)
     return [sensor_depth(sample, k, dataset_root, seed, lidar) for k in range(sample.n_frames)]
-
-
-def predict(model: str, item, dataset_root=None, shuffle_seed: int | None = None, seed: int = 0,
-            depths: list | None = None):
-    """Masks per frame (clip order) and the depth per frame the model outputs. ``depths``: the
-    sample's sensor depths when the caller already has them (:func:`sample_depths`)."""
-    sample = item.sample
-    n = sample.n_frames
-    order = list(range(n))
-    if shuffle_seed is not None:
-        rng = derive_rng(shuffle_seed, sample.key, "shuffle")
-        rng.shuffle(order)
-    if depths is None:
-        depths = sample_depths(sample, dataset_root, seed)
-    ref = item.prompt["ref_frame"]
-    ref_mask = reference_mask(item, sample.rgb[ref])
-    masks = TRACKERS[model](ref_mask, ref, n, rgbs=sample.rgb, order=order, depths=depths,
-                            frames=sample.meta["frames"])
-    return masks, depths

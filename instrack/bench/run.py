@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ import numpy as np
 from ..data import InsTrack
 from ..errors import DataError
 from ..masks import decode_rle, encode_rle
-from .metrics import DepthAccumulator, aggregate, prompt_scores
+from .metrics import DepthAccumulator, aggregate, bootstrap_intervals
 
 log = logging.getLogger(__name__)
 
@@ -48,24 +49,32 @@ def resolve_split(root: Path, split: str) -> str:
 
 
 def write_prediction(pred_dir: Path, item, masks, depths=None) -> None:
+    """One prompt's predicted masks ((H, W) bool per frame) and, optionally, depths."""
+    write_prediction_rles(pred_dir, item, [encode_rle(m) for m in masks])
+    if depths is not None:
+        write_depths(pred_dir, item.sample, depths)
+
+
+def write_prediction_rles(pred_dir: Path, item, rles: list) -> None:
     pred_dir = Path(pred_dir)
     (pred_dir / "masks").mkdir(parents=True, exist_ok=True)
-    doc = {"prompt_id": item.prompt["prompt_id"], "sample": item.sample.key,
-           "masks": [encode_rle(m) for m in masks]}
+    doc = {"prompt_id": item.prompt["prompt_id"], "sample": item.sample.key, "masks": rles}
     _write_atomic(pred_dir / "masks" / f"{item.prompt['prompt_id']}.json",
                   json.dumps(doc, sort_keys=True).encode())
-    if depths is not None:
-        import cv2
 
-        from ..streams import depth_to_mm
 
-        (pred_dir / "depth").mkdir(exist_ok=True)
-        for k, d in enumerate(depths):
-            p = pred_dir / "depth" / f"{item.sample.key}.f{k:03d}.png"
-            if not p.exists():
-                mm = depth_to_mm(d)
-                ok, buf = cv2.imencode(".png", mm)
-                _write_atomic(p, buf.tobytes())
+def write_depths(pred_dir: Path, sample, depths) -> None:
+    """The sample's predicted depth per frame (uint16 mm PNG), unless already written."""
+    import cv2
+
+    from ..streams import depth_to_mm
+
+    (Path(pred_dir) / "depth").mkdir(parents=True, exist_ok=True)
+    for k, d in enumerate(depths):
+        p = Path(pred_dir) / "depth" / f"{sample.key}.f{k:03d}.png"
+        if not p.exists():
+            ok, buf = cv2.imencode(".png", depth_to_mm(d))
+            _write_atomic(p, buf.tobytes())
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -75,13 +84,15 @@ def _write_atomic(path: Path, data: bytes) -> None:
     tmp.replace(path)
 
 
-def load_prediction(pred_dir: Path, item) -> list | None:
-    """The predicted masks of one prompt, or None when the file is missing.
+def load_prediction_rles(pred_dir: Path, item) -> list | None:
+    """The predicted masks of one prompt as checked COCO RLEs (not decoded), or None when the
+    file is missing.
 
     Malformed files, wrong frame counts, wrong sizes and bad RLE raise DataError naming the
     file."""
     from jsonschema import ValidationError
 
+    from ..masks import _check_total
     from ..schemas import validate
 
     pid = item.prompt["prompt_id"]
@@ -101,60 +112,209 @@ def load_prediction(pred_dir: Path, item) -> list | None:
     n = item.sample.n_frames
     if len(doc["masks"]) != n:
         raise DataError(f"{len(doc['masks'])} masks for a clip of {n} frames", path=p)
-    out = []
     for k, (rle, fr) in enumerate(zip(doc["masks"], item.sample.meta["frames"])):
         if list(rle["size"]) != [fr["height"], fr["width"]]:
             raise DataError(f"frame {k}: mask is {rle['size'][1]}x{rle['size'][0]}, the frame "
                             f"is {fr['width']}x{fr['height']}", path=p)
+        counts = rle["counts"]
+        if isinstance(counts, list):
+            rle = doc["masks"][k] = _compressed(rle)
+            counts = rle["counts"]
         try:
-            out.append(decode_rle(rle))
+            _check_total(counts.encode("utf-8"), rle["size"])
         except ValueError as exc:
             raise DataError(f"frame {k}: malformed RLE ({exc})", path=p)
+    return doc["masks"]
+
+
+def _compressed(rle: dict) -> dict:
+    from pycocotools import mask as mask_utils
+
+    h, w = rle["size"]
+    c = mask_utils.frPyObjects({"size": [h, w], "counts": rle["counts"]}, h, w)["counts"]
+    return {"size": [h, w], "counts": c.decode("utf-8")}
+
+
+def load_prediction(pred_dir: Path, item) -> list | None:
+    """The predicted masks of one prompt ((H, W) bool per frame), or None when missing."""
+    rles = load_prediction_rles(pred_dir, item)
+    return None if rles is None else [decode_rle(r) for r in rles]
+
+
+# ---------------------------------------------------------------------------------------------
+# predicting and scoring, sample by sample (in worker processes with --workers)
+@dataclass(frozen=True)
+class Job:
+    """What to do with each sample: the models to run (their predictions written to and read
+    back from ``dirs``), the predictions directories to score."""
+
+    compute: tuple = ()
+    dirs: tuple = ()
+    """((name, directory), ...): every directory scored; computed models' are written first"""
+    dataset_root: str | None = None
+    seed: int = 0
+    shuffle: bool = False
+    exclude_reference: bool = False
+    allow_missing: bool = False
+
+
+def _existing(pred_dir, item):
+    try:
+        return load_prediction_rles(pred_dir, item)
+    except DataError:  # half-written by a stopped run, or foreign: computed again
+        return None
+
+
+def _predict_sample(sample, job: Job, work, items, dirs) -> dict:
+    from .engine import predict_all
+
+    preds = {m: {} for m in job.compute}
+    for it in items:
+        pid = it.prompt["prompt_id"]
+        todo = []
+        for m in job.compute:
+            r = _existing(dirs[m], it)  # resume: a stopped run keeps what it wrote
+            if r is None:
+                todo.append(m)
+            else:
+                preds[m][pid] = r
+        if todo:
+            out = predict_all(todo, it, work)
+            for m in todo:
+                write_prediction_rles(dirs[m], it, out[m])
+                preds[m][pid] = out[m]
+    for m in job.compute:
+        write_depths(dirs[m], sample, work.depths)
+    return preds
+
+
+def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
+    """Per frame with a depth prediction, its (abs rel sum, delta hits, pixels); predictions
+    with the same bytes are scored once."""
+    import hashlib
+
+    import cv2
+
+    parts = []
+    for k in range(sample.n_frames):
+        p = Path(pred_dir) / "depth" / f"{sample.key}.f{k:03d}.png"
+        if not p.is_file():
+            continue
+        data = p.read_bytes()
+        key = (k, hashlib.sha256(data).digest())
+        if key not in cache:
+            d = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            if d is None or d.shape != sample.depth_m[k].shape:
+                raise DataError("depth prediction is unreadable or of the wrong size", path=p)
+            cache[key] = DepthAccumulator.parts(d.astype(np.float32) / 1000.0,
+                                                sample.depth_m[k])
+        parts.append(cache[key])
+    return parts
+
+
+def process_sample(sample, job: Job) -> dict:
+    """Predict (``job.compute``) what is not predicted yet, then score every directory."""
+    from ..data import PromptItem
+    from .engine import SampleWork, frame_order, sample_depths, score_rles
+
+    dirs = {name: Path(d) for name, d in job.dirs}
+    work = SampleWork(sample, lambda: sample_depths(sample, job.dataset_root, job.seed),
+                      frame_order(sample, job.seed, job.shuffle))
+    items = [PromptItem(sample, p) for p in sample.meta["prompts"]]
+    preds = _predict_sample(sample, job, work, items, dirs)
+    results, depth_cache = {}, {}
+    for name, d in dirs.items():
+        rows, missing, skipped = [], [], 0
+        for it in items:
+            pid = it.prompt["prompt_id"]
+            r = preds[name][pid] if name in preds else load_prediction_rles(d, it)
+            if r is None:
+                if not job.allow_missing:
+                    raise DataError(f"no prediction for prompt {pid} (--allow-missing scores "
+                                    "it 0)", path=d / "masks")
+                missing.append(pid)
+                rows.append({"type": it.prompt["type"], "s_miou": 0.0, "s_sr": 0.0,
+                             "scene": sample.meta["scene_id"]})
+                continue
+            sc = score_rles(r, work, it.prompt, job.exclude_reference)
+            if sc is None:
+                skipped += 1
+                continue
+            rows.append({"type": it.prompt["type"], "s_miou": sc[0], "s_sr": sc[1],
+                         "scene": sample.meta["scene_id"]})
+        results[name] = {"rows": rows, "missing": missing, "skipped": skipped,
+                         "depth": _depth_parts(d, sample, depth_cache)}
+    return {"key": sample.key, "prompts": len(items), "results": results}
+
+
+def _init_worker() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # the processes are the parallelism
+
+
+def run_samples(dataset: Path, split: str, job: Job, workers: int = 1, progress=None) -> list:
+    """:func:`process_sample` over the split's samples, in ``workers`` processes; the results
+    in sample order (so any worker count gives the same scores)."""
+    samples = InsTrack(dataset, split).samples()
+    if workers <= 1:
+        out = []
+        for s in samples:
+            out.append(process_sample(s, job))
+            if progress:
+                progress(out[-1]["prompts"])
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    done, pending = {}, {}
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                             initializer=_init_worker) as pool:
+        for i, s in enumerate(samples):  # at most 2 samples per worker in flight (memory)
+            pending[pool.submit(process_sample, s, job)] = i
+            while len(pending) >= 2 * workers:
+                _collect(pending, done, progress, wait, FIRST_COMPLETED)
+        while pending:
+            _collect(pending, done, progress, wait, FIRST_COMPLETED)
+    return [done[i] for i in sorted(done)]
+
+
+def _collect(pending, done, progress, wait, first) -> None:
+    finished, _ = wait(list(pending), return_when=first)
+    for f in finished:
+        i = pending.pop(f)
+        done[i] = f.result()  # a DataError in a worker surfaces here, with its fields
+        if progress:
+            progress(done[i]["prompts"])
+
+
+def summarize(results: list, name: str, split: str, exclude_reference: bool) -> dict:
+    """The table row of one predictions directory: groups, prompt types, 95% bootstrap
+    intervals over scenes, depth."""
+    rows = [r for res in results for r in res["results"][name]["rows"]]
+    depth = DepthAccumulator()
+    for res in results:
+        for part in res["results"][name]["depth"]:
+            depth.add_parts(*part)
+    out = aggregate(rows)
+    out["intervals"] = bootstrap_intervals(rows)
+    out["depth"] = depth.result()
+    out["missing"] = sum(len(res["results"][name]["missing"]) for res in results)
+    out["unscored_one_frame_clips"] = sum(res["results"][name]["skipped"] for res in results)
+    out["scenes"] = len({r["scene"] for r in rows})
+    out["split"] = split
+    out["exclude_reference"] = exclude_reference
     return out
 
 
 def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = False,
-          allow_missing: bool = False) -> dict:
+          allow_missing: bool = False, workers: int = 1) -> dict:
     """Score a predictions directory on a split; returns the aggregate table row."""
-    import cv2
-
     split = resolve_split(dataset, split)
-    rows, missing, skipped = [], [], 0
-    depth = DepthAccumulator()
-    seen_samples = set()
-    for item in InsTrack(dataset, split).prompts():
-        preds = load_prediction(pred_dir, item)
-        if preds is None:
-            if not allow_missing:
-                raise DataError(f"no prediction for prompt {item.prompt['prompt_id']} "
-                                "(--allow-missing scores it 0)", path=Path(pred_dir) / "masks")
-            missing.append(item.prompt["prompt_id"])
-            rows.append({"type": item.prompt["type"], "s_miou": 0.0, "s_sr": 0.0})
-            continue
-        sc = prompt_scores(preds, item.gt_masks, item.prompt["ref_frame"], exclude_reference,
-                           item.sample.valid)
-        if sc is None:
-            skipped += 1
-            continue
-        rows.append({"type": item.prompt["type"], "s_miou": sc[0], "s_sr": sc[1]})
-        key = item.sample.key
-        if key not in seen_samples:
-            seen_samples.add(key)
-            for k in range(item.sample.n_frames):
-                p = Path(pred_dir) / "depth" / f"{key}.f{k:03d}.png"
-                if p.is_file():
-                    d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-                    if d is None or d.shape != item.sample.depth_m[k].shape:
-                        raise DataError("depth prediction is unreadable or of the wrong size",
-                                        path=p)
-                    depth.add(d.astype(np.float32) / 1000.0, item.sample.depth_m[k])
-    out = aggregate(rows)
-    out["depth"] = depth.result()
-    out["missing"] = len(missing)
-    out["unscored_one_frame_clips"] = skipped
-    out["split"] = split
-    out["exclude_reference"] = exclude_reference
-    return out
+    job = Job(dirs=(("pred", str(pred_dir)),), exclude_reference=exclude_reference,
+              allow_missing=allow_missing)
+    return summarize(run_samples(dataset, split, job, workers), "pred", split,
+                     exclude_reference)
 
 
 RUN_FILE = "run.json"
@@ -167,7 +327,7 @@ def _manifest_sha(dataset: Path, split: str) -> str:
 
 
 def _start_or_resume(pred_dir: Path, params: dict) -> None:
-    """Keep the predictions of a stopped run with the same model, split, seed and shards;
+    """Keep the predictions of a stopped run with the same model, split, seed and shuffling;
     clear them otherwise (so nothing from another configuration is scored)."""
     import shutil
 
@@ -186,54 +346,61 @@ def _start_or_resume(pred_dir: Path, params: dict) -> None:
     _write_atomic(run_file, (json.dumps(params, sort_keys=True, indent=1) + "\n").encode())
 
 
-def _already_predicted(pred_dir: Path, item) -> bool:
-    try:
-        return load_prediction(pred_dir, item) is not None
-    except DataError:
-        return False
+def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
+               shuffle: bool = False, seed: int = 0, workers: int = 1,
+               exclude_reference: bool = False, progress=None) -> dict:
+    """Run the reference models ``{model: predictions directory}`` (resuming a stopped run
+    with the same settings) and score them: {model: table row}."""
+    from .models import VERSION
+
+    split = resolve_split(dataset, split)
+    for m, d in pred_dirs.items():
+        _start_or_resume(d, {"model": m, "model_version": VERSION, "split": split,
+                             "seed": seed, "shuffle": shuffle,
+                             "manifest_sha256": _manifest_sha(dataset, split),
+                             "dataset_root": str(dataset_root) if dataset_root else None})
+    job = Job(compute=tuple(pred_dirs), dirs=tuple((m, str(d)) for m, d in pred_dirs.items()),
+              dataset_root=str(dataset_root) if dataset_root else None, seed=seed,
+              shuffle=shuffle, exclude_reference=exclude_reference)
+    results = run_samples(dataset, split, job, workers, progress)
+    return {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
 
 
 def run_model(model: str, dataset: Path, split: str, pred_dir: Path, dataset_root=None,
-              shuffle: bool = False, seed: int = 0, progress=None) -> None:
-    from .models import predict, sample_depths
-
-    split = resolve_split(dataset, split)
-    _start_or_resume(pred_dir, {"model": model, "split": split, "seed": seed,
-                                "shuffle": shuffle, "manifest_sha256": _manifest_sha(dataset,
-                                                                                     split),
-                                "dataset_root": str(dataset_root) if dataset_root else None})
-    key, depths = None, None
-    for k, item in enumerate(InsTrack(dataset, split).prompts()):
-        if _already_predicted(pred_dir, item):  # resume: a stopped run keeps what it wrote
-            if progress:
-                progress(k)
-            continue
-        if item.sample.key != key:  # prompts come sample by sample: one depth pass each
-            key, depths = item.sample.key, sample_depths(item.sample, dataset_root, seed)
-        masks, depths = predict(model, item, dataset_root, seed if shuffle else None, seed,
-                                depths)
-        write_prediction(pred_dir, item, masks, depths)
-        if progress:
-            progress(k)
+              shuffle: bool = False, seed: int = 0, progress=None, workers: int = 1) -> dict:
+    """One model into ``pred_dir`` (see :func:`run_models`); its table row."""
+    return run_models({model: Path(pred_dir)}, dataset, split, dataset_root, shuffle, seed,
+                      workers, progress=progress)[model]
 
 
 def fmt(x, nd=1):
     return "-" if x is None else f"{x:.{nd}f}"
 
 
+def _cell(r: dict, g: str) -> str:
+    """``S-mIoU [lo, hi] / S-SR [lo, hi]`` of one group, or -."""
+    x = r[g]
+    if x["s_miou"] is None:
+        return "-"
+    ci = (r.get("intervals") or {}).get(g)
+    if not ci:
+        return f"{fmt(x['s_miou'])} / {fmt(x['s_sr'])}"
+    return (f"{fmt(x['s_miou'])} [{fmt(ci['s_miou'][0])}, {fmt(ci['s_miou'][1])}] / "
+            f"{fmt(x['s_sr'])} [{fmt(ci['s_sr'][0])}, {fmt(ci['s_sr'][1])}]")
+
+
 def report_markdown(results: dict, title: str) -> str:
+    groups = ("text", "visual", "overall", "point", "box", "mask")
     lines = [f"# {title}", "",
-             "| model | Text S-mIoU | Text S-SR | Visual S-mIoU | Visual S-SR | Overall S-mIoU "
-             "| Overall S-SR | Mask S-mIoU | Abs Rel | delta<1.03 | prompts (T/V/M) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| model | " + " | ".join(f"{g.capitalize()} S-mIoU / S-SR" for g in groups) +
+             " | Abs Rel | delta<1.03 | prompts (T/P/B/M) | scenes |",
+             "|---|" + "---|" * (len(groups) + 4)]
     for name, r in results.items():
         lines.append(
-            f"| {name} | {fmt(r['text']['s_miou'])} | {fmt(r['text']['s_sr'])} | "
-            f"{fmt(r['visual']['s_miou'])} | {fmt(r['visual']['s_sr'])} | "
-            f"{fmt(r['overall']['s_miou'])} | {fmt(r['overall']['s_sr'])} | "
-            f"{fmt(r['mask']['s_miou'])} | {fmt(r['depth']['abs_rel'], 2)} | "
-            f"{fmt(r['depth']['delta_1_03'], 2)} | "
-            f"{r['text']['n']}/{r['visual']['n']}/{r['mask']['n']} |")
+            f"| {name} | " + " | ".join(_cell(r, g) for g in groups) +
+            f" | {fmt(r['depth']['abs_rel'], 2)} | {fmt(r['depth']['delta_1_03'], 2)} | "
+            f"{r['text']['n']}/{r['point']['n']}/{r['box']['n']}/{r['mask']['n']} | "
+            f"{r.get('scenes', '-')} |")
     lines += ["", "Published rows, measured on REAL ScanNet++ by the G2TAM paper (not comparable "
               "to a synthetic split):", "",
               "| model | Text | Visual | Overall | depth (Abs Rel / delta<1.03) |",
@@ -242,10 +409,12 @@ def report_markdown(results: dict, title: str) -> str:
         cell = lambda k: " / ".join(str(v) for v in r[k]) if k in r else "-"  # noqa: E731
         lines.append(f"| {name} | {cell('text')} | {cell('visual')} | {cell('overall')} | "
                      f"{cell('depth')} |")
-    lines += ["", "S-mIoU / S-SR in percent over prompts; Visual = point + box prompts; Overall "
-              "= text + point + box; Mask prompts on their own. Text rows of the reference "
-              "models use oracle grounding of the reference view. The reference frame counts "
-              "unless --exclude-reference."]
+    lines += ["", "S-mIoU / S-SR in percent over prompts, [95% bootstrap interval over scenes]; "
+              "Visual = point + box prompts; Overall = text + point + box (means over prompts: "
+              "weighted by prompt count, as the paper's); Point, Box and Mask alone. Text rows "
+              "of the reference models use oracle grounding of the reference view. The "
+              "reference frame counts unless --exclude-reference. With one scene the interval "
+              "has zero width: there is nothing to resample."]
     return "\n".join(lines) + "\n"
 
 

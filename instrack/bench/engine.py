@@ -1,0 +1,245 @@
+"""The fast path of ``instrack bench run``: every model on a sample's prompts at once.
+
+What the models of :mod:`instrack.bench.models` compute, computed once where it is shared:
+
+* a sample's frames are decoded once, its sensor depths computed once (the LiDAR stream read
+  forward, scene by scene), for every prompt and model;
+* a prompt's reference mask (GrabCut for points and boxes) is computed once for every model;
+* the flow fields of a sample are computed once (per ordered frame pair) for all its prompts;
+* ``lift`` splats and closes on a crop around the reprojected points, ``flow`` warps on a
+  crop around the mask grown by the largest flow in the frame, and both write the RLE from the
+  crop: no full-frame pass per prompt and frame. The crops are exact (see
+  :func:`lift_rles`, :func:`flow_rles`): ``copy`` and ``lift`` predictions are identical to
+  the full-frame reference path (:mod:`instrack.bench.reference`), ``flow`` identical up to
+  rounding of the crop offset in the interpolation (``tests/test_bench.py`` measures both);
+* scoring works on RLEs (pycocotools' merge and area): no mask is decoded;
+* ``--workers N`` spreads samples over N processes.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..masks import LabelRuns, encode_rle, encode_rle_crop
+from . import models as M
+
+
+def _bbox(m: np.ndarray):
+    ys = np.flatnonzero(m.any(axis=1))
+    if ys.size == 0:
+        return None
+    xs = np.flatnonzero(m.any(axis=0))
+    return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+
+
+class LidarStreams:
+    """Per process: the LiDAR depth of each scene read forward from depth.bin (or the PNGs),
+    so that consecutive samples of a scene do not read the stream from its start."""
+
+    def __init__(self, dataset_root):
+        self.root = Path(dataset_root) if dataset_root is not None else None
+        self.scene, self.it, self.pos = None, None, -1
+
+    def frames(self, sample) -> dict | None:
+        from ..scannetpp import ScenePaths, depth_form, frame_number, read_lidar_depth
+
+        if self.root is None or sample.meta["camera"] != "iphone":
+            return None
+        sid = sample.meta["scene_id"]
+        paths = ScenePaths(self.root, sid)
+        ids = [f["frame_id"] for f in sample.meta["frames"]]
+        nums = {frame_number(f): f for f in ids}
+        if depth_form(paths) != "bin" or None in nums:
+            return read_lidar_depth(paths, ids)
+        if sid != self.scene or min(nums) <= self.pos:
+            from ..streams import iter_depth_bin
+
+            self.scene, self.pos = sid, -1
+            self.it = iter_depth_bin(paths.iphone_depth_bin, None, sid)
+        out = {}
+        for n, d in self.it:
+            self.pos = n
+            if n in nums:
+                out[nums[n]] = d
+            if n >= max(nums):
+                break
+        return out
+
+
+class SampleWork:
+    """What every prompt of one sample shares."""
+
+    def __init__(self, sample, depths, order: list):
+        """``depths``: the sample's sensor depths, or a function making them (called once,
+        when a model first needs them)."""
+        self.sample, self._depths, self.order = sample, depths, order
+        self.frames = sample.meta["frames"]
+        self.n = sample.n_frames
+        self._gray: dict = {}
+        self._flow: dict = {}
+        self._runs: dict = {}
+
+    @property
+    def depths(self) -> list:
+        if callable(self._depths):
+            self._depths = self._depths()
+        return self._depths
+
+    def flow(self, cur: int, prev: int):
+        """(low-resolution flow cur -> prev, its largest component in frame pixels)."""
+        key = (cur, prev)
+        if key not in self._flow:
+            for j in key:
+                if j not in self._gray:
+                    self._gray[j] = M.flow_gray(self.sample.rgb[j])
+            f = M.farneback(self._gray[cur], self._gray[prev])
+            h, w = self.sample.rgb[cur].shape[:2]
+            scale = max(w / f.shape[1], h / f.shape[0])
+            self._flow[key] = (f, float(np.abs(f).max()) * scale if f.size else 0.0)
+        return self._flow[key]
+
+    def runs(self, k: int) -> LabelRuns:
+        if k not in self._runs:
+            self._runs[k] = LabelRuns(self.sample.instance[k])
+        return self._runs[k]
+
+    def valid_rle(self, k: int) -> dict | None:
+        """The frame's valid pixels as an RLE, None when every pixel is valid."""
+        key = ("valid", k)
+        if key not in self._runs:
+            v = self.sample.valid[k]
+            self._runs[key] = None if v.all() else LabelRuns(v.astype(np.uint8)).rle([1])
+        return self._runs[key]
+
+
+def lift_rles(ref_mask, ref_rle, ref: int, work: SampleWork) -> list[dict]:
+    """``lift`` as :func:`instrack.bench.models.track_lift`, on crops. The crop is the
+    reprojected points' box grown by 2r + 1 (r the splat radius): the closing's dilation
+    reaches r, so every pixel within r of the crop's edge is background both in the crop and in
+    the full frame, and so is its erosion; background touching the crop's edge is connected to
+    the frame's outside either way, so the hole filling agrees too."""
+    shape = ref_mask.shape
+    lifted = M.lift_world(ref_mask, ref, work.depths, work.frames)
+    empty = encode_rle_crop(np.zeros((0, 0), bool), 0, 0, shape)
+    out = []
+    for k in range(work.n):
+        if k == ref:
+            out.append(ref_rle)
+            continue
+        if lifted is None:
+            out.append(empty)
+            continue
+        iv, iu, r = M.lift_project(*lifted, work.frames[k], work.depths[k])
+        if iv.size == 0:
+            out.append(empty)
+            continue
+        g = 2 * r + 1
+        y0, y1 = max(0, int(iv.min()) - g), min(shape[0], int(iv.max()) + g + 1)
+        x0, x1 = max(0, int(iu.min()) - g), min(shape[1], int(iu.max()) + g + 1)
+        m = M.splat(iv, iu, r, np.zeros((y1 - y0, x1 - x0), np.uint8), (y0, x0))
+        out.append(encode_rle_crop(m, y0, x0, shape))
+    return out
+
+
+def flow_rles(ref_mask, ref: int, work: SampleWork) -> list[dict]:
+    """``flow`` as :func:`instrack.bench.models.track_flow`, on crops. A frame pixel takes the
+    previous mask at its position plus the upsampled flow, which is never longer than the
+    largest low-resolution flow vector times the scale; the crop is the previous mask's box
+    grown by that plus 2 px, so every pixel outside samples background."""
+    shape = ref_mask.shape
+    h, w = shape
+    box = _bbox(ref_mask)
+    masks = {ref: (ref_mask[box[0]:box[1], box[2]:box[3]], (box[0], box[2])) if box else None}
+    pos = work.order.index(ref)
+    for direction in (1, -1):
+        prev, k = ref, pos + direction
+        while 0 <= k < work.n:
+            cur = work.order[k]
+            masks[cur] = None
+            if masks[prev] is not None:
+                crop, off = masks[prev]
+                flow, reach = work.flow(cur, prev)
+                g = int(math.ceil(reach)) + 2
+                region = (max(0, off[0] - g), min(h, off[0] + crop.shape[0] + g),
+                          max(0, off[1] - g), min(w, off[1] + crop.shape[1] + g))
+                mx, my = M.flow_up(flow, shape, region)
+                m = M.warp(crop, off, mx, my)
+                b = _bbox(m)
+                if b:
+                    masks[cur] = (m[b[0]:b[1], b[2]:b[3]], (region[0] + b[0], region[2] + b[2]))
+            prev, k = cur, k + direction
+    empty = encode_rle_crop(np.zeros((0, 0), bool), 0, 0, shape)
+    return [encode_rle_crop(masks[k][0], *masks[k][1], shape) if masks[k] is not None
+            else empty for k in range(work.n)]
+
+
+def predict_all(models, item, work: SampleWork) -> dict:
+    """{model: [COCO RLE per frame]} for one prompt: the reference mask computed once."""
+    ref = item.prompt["ref_frame"]
+    ref_mask = M.reference_mask(item, work.sample.rgb[ref])
+    ref_rle = encode_rle(ref_mask)
+    out = {}
+    for m in models:
+        if m == "copy":
+            out[m] = [ref_rle] * work.n
+        elif m == "lift":
+            out[m] = lift_rles(ref_mask, ref_rle, ref, work)
+        elif m == "flow":
+            out[m] = flow_rles(ref_mask, ref, work)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# one sample: predict what is not predicted yet, then score
+_LIDAR: dict = {}
+
+
+def _lidar_for(dataset_root) -> LidarStreams:
+    key = str(dataset_root)
+    if key not in _LIDAR:
+        _LIDAR.clear()
+        _LIDAR[key] = LidarStreams(dataset_root)
+    return _LIDAR[key]
+
+
+def sample_depths(sample, dataset_root, seed: int) -> list:
+    lidar = _lidar_for(dataset_root).frames(sample)
+    return [M.sensor_depth(sample, k, dataset_root, seed, lidar or {})
+            for k in range(sample.n_frames)]
+
+
+def frame_order(sample, seed: int, shuffle: bool) -> list:
+    from ..seeds import derive_rng
+
+    order = list(range(sample.n_frames))
+    if shuffle:
+        derive_rng(seed, sample.key, "shuffle").shuffle(order)
+    return order
+
+
+def score_rles(preds: list, work: SampleWork, prompt: dict, exclude_reference: bool):
+    """(S-mIoU, S-SR) of one prompt from RLEs, as :func:`instrack.bench.metrics.prompt_scores`
+    computes them from masks (IoU over valid pixels; an empty target scores 1 when the
+    prediction is empty too), or None when no frame is left."""
+    from ..masks import rle_area, rle_intersect
+
+    ious = []
+    for k in range(work.n):
+        if exclude_reference and k == prompt["ref_frame"]:
+            continue
+        p, g = preds[k], work.runs(k).rle(prompt["object_ids"])
+        v = work.valid_rle(k)
+        if v is not None:
+            p, g = rle_intersect(p, v), rle_intersect(g, v)
+        ga, pa = rle_area(g), rle_area(p)
+        if ga == 0:
+            ious.append(1.0 if pa == 0 else 0.0)
+            continue
+        inter = rle_area(rle_intersect(p, g))
+        ious.append(inter / (pa + ga - inter))
+    if not ious:
+        return None
+    return float(np.mean(ious)), float(all(i > 0.5 for i in ious))

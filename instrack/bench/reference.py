@@ -1,0 +1,63 @@
+"""The slow reference path of the benchmark: each model and prompt computed on its own, on
+full frames, and scored by decoding every mask, as the reference models were first written.
+
+It is kept to check the fast path (:mod:`instrack.bench.engine`) against: the tests and
+``benchmarks/bench.py`` run both on the same prompts and compare every prediction and score.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..data import InsTrack
+from ..seeds import derive_rng
+from . import models as M
+from .metrics import DepthAccumulator, aggregate, prompt_scores
+
+
+def predict(model: str, item, dataset_root=None, seed: int = 0, shuffle: bool = False):
+    """Masks per frame (clip order) and the depth per frame, from scratch: the sensor depth
+    read, the reference mask made and the model run for this prompt alone."""
+    sample = item.sample
+    n = sample.n_frames
+    order = list(range(n))
+    if shuffle:
+        derive_rng(seed, sample.key, "shuffle").shuffle(order)
+    depths = M.sample_depths(sample, dataset_root, seed)
+    ref = item.prompt["ref_frame"]
+    ref_mask = M.reference_mask(item, sample.rgb[ref])
+    masks = M.TRACKERS[model](ref_mask, ref, n, rgbs=sample.rgb, order=order, depths=depths,
+                              frames=sample.meta["frames"])
+    return masks, depths
+
+
+def score(dataset: Path, split: str, predictions: dict, exclude_reference: bool = False) -> dict:
+    """{prompt id: masks} scored by decoding: the aggregate rows and the depth of the
+    predictions' own depths ({prompt id: (masks, depths)})."""
+    rows = []
+    depth = DepthAccumulator()
+    seen = set()
+    for item in InsTrack(dataset, split).prompts():
+        pid = item.prompt["prompt_id"]
+        if pid not in predictions:
+            continue
+        masks, depths = predictions[pid]
+        sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], exclude_reference,
+                           item.sample.valid)
+        if sc is not None:
+            rows.append({"type": item.prompt["type"], "s_miou": sc[0], "s_sr": sc[1],
+                         "scene": item.sample.meta["scene_id"]})
+        if item.sample.key not in seen and depths is not None:
+            seen.add(item.sample.key)
+            import cv2
+            import numpy as np
+
+            from ..streams import depth_to_mm
+
+            for k, d in enumerate(depths):  # as written to and read back from a PNG
+                mm = cv2.imdecode(cv2.imencode(".png", depth_to_mm(d))[1],
+                                  cv2.IMREAD_UNCHANGED)
+                depth.add(mm.astype(np.float32) / 1000.0, item.sample.depth_m[k])
+    out = aggregate(rows)
+    out["depth"] = depth.result()
+    return out
