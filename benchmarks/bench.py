@@ -64,6 +64,66 @@ def build(work: Path, root: Path, l3dd: Path) -> Path:
     return out
 
 
+def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int | None):
+    import numpy as np
+
+    from instrack.bench import reference
+    from instrack.bench.metrics import aggregate, prompt_scores
+    from instrack.bench.run import load_prediction, run_models
+    from instrack.data import InsTrack
+
+    models = ("copy", "flow", "lift")
+    samples = list(InsTrack(out, "nvs_sem_val").samples())
+    n = sum(len(s.meta["prompts"]) for s in samples)
+    fr = samples[0].meta["frames"][0]
+    print(f"validation split: {len(samples)} samples, {n} prompts "
+          f"({n / len(samples):.1f} per sample), {fr['width']}x{fr['height']}, "
+          f"{np.mean([s.n_frames for s in samples]):.1f} frames per sample")
+    shutil.rmtree(report, ignore_errors=True)
+    dirs = {m: report / "predictions" / m for m in models}
+    t = time.perf_counter()
+    fast = run_models(dirs, out, "nvs_sem_val", root, workers=workers)
+    t_fast = time.perf_counter() - t
+    t = time.perf_counter()
+    run_models(dirs, out, "nvs_sem_val", root, workers=workers)  # everything predicted: scoring
+    t_score = time.perf_counter() - t
+    rows = {m: {"slow": [], "fast": []} for m in models}
+    same = {m: 0 for m in models}
+    k, t_slow = 0, 0.0
+    for item in InsTrack(out, "nvs_sem_val").prompts():
+        if slow_prompts is not None and k >= slow_prompts:
+            break
+        k += 1
+        for m in models:
+            t = time.perf_counter()
+            masks, _ = reference.predict(m, item, root)
+            sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], False,
+                               item.sample.valid)
+            t_slow += time.perf_counter() - t
+            pred = load_prediction(dirs[m], item)
+            same[m] += all(np.array_equal(a, b) for a, b in zip(masks, pred))
+            fs = prompt_scores(pred, item.gt_masks, item.prompt["ref_frame"], False,
+                               item.sample.valid)
+            for key, v in (("slow", sc), ("fast", fs)):
+                rows[m][key].append({"type": item.prompt["type"], "s_miou": v[0],
+                                     "s_sr": v[1]})
+    print(f"| path | prompts | seconds | seconds per prompt (copy + flow + lift) |")
+    print("|---|---|---|---|")
+    print(f"| fast, --workers {workers} (predict + score) | {n} | {t_fast:.1f} | "
+          f"{t_fast / n:.3f} |")
+    print(f"| fast, scoring alone (predictions there) | {n} | {t_score:.1f} | "
+          f"{t_score / n:.3f} |")
+    print(f"| slow reference path, 1 process | {k} | {t_slow:.1f} | {t_slow / k:.3f} |")
+    print(f"speed-up per prompt: {t_slow / k / (t_fast / n):.1f}x (target: fast <= 0.2 s)")
+    print("| model | identical predictions | S-mIoU slow | S-mIoU fast | overall S-mIoU (all "
+          "prompts) |")
+    print("|---|---|---|---|---|")
+    for m in models:
+        a, b = aggregate(rows[m]["slow"])["overall"], aggregate(rows[m]["fast"])["overall"]
+        print(f"| {m} | {same[m]} / {k} | {a['s_miou']:.2f} | {b['s_miou']:.2f} | "
+              f"{fast[m]['overall']['s_miou']:.2f} |")
+
+
 def main_bench() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=900)
@@ -84,8 +144,6 @@ def main_bench() -> None:
     print(f"dataset ready in {time.perf_counter() - t:.0f} s: {out}")
     if a.prepare_only:
         return
-    from instrack.bench.speed import compare
-
     compare(out, root, work / "report", a.workers, a.slow_prompts)
     if a.keep is None:
         shutil.rmtree(work, ignore_errors=True)

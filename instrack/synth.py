@@ -649,4 +649,10 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = 
     labels = sorted({g for lab, _ in FURNITURE for g in [lab]} | set(SURFACE_LABELS) | {"drawer"})
     (meta / "instance_classes.txt").write_text("".join(f"{x}\n" for x in labels))
     (meta / "semantic_classes.txt").write_text("".join(f"{x}\n" for x in labels))
+    from dataclasses import asdict
+
+    # the marker tools read to know the data is synthetic (its LiDAR exact, for one)
+    (root / "instrack-synth.json").write_text(json.dumps(
+        {"generator": "instrack synth", "seed": seed, "config": asdict(cfg),
+         "scenes": [sc["scene_id"] for sc in spec]}, indent=1, sort_keys=True, default=str) + "\n")
     return out

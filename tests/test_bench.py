@@ -169,7 +169,7 @@ def test_fast_path_matches_the_slow_reference_path(pipeline_out, bench_report):
     n = 0
     for item in InsTrack(pipeline_out, "nvs_sem_val").prompts():
         for m in slow:
-            masks, depths = reference.predict(m, item)
+            masks, depths = reference.predict(m, item, faults=True)  # simulated depth
             fast = load_prediction(bench_report / "predictions" / m, item)
             if m != "flow":
                 assert all(np.array_equal(a, b) for a, b in zip(masks, fast)), (m, item.prompt)

@@ -13,7 +13,7 @@ def add_commands(sub) -> None:
     d = "(default: %(default)s)"
     r = bs.add_parser("run", help="run reference models, write predictions, score, report")
     r.add_argument("--model", default="copy,flow,lift",
-                   help=f"comma-separated models (copy, flow, lift) {d}")
+                   help=f"comma-separated models (copy, flow, lift, learned) {d}")
     r.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     r.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     r.add_argument("--report", type=Path, required=True, help="report directory")
@@ -26,7 +26,32 @@ def add_commands(sub) -> None:
     r.add_argument("--seed", type=int, default=0, help=f"seed of shuffling and noise {d}")
     r.add_argument("--workers", type=int, default=1,
                    help=f"processes the samples are spread over {d}")
+    r.add_argument("--sensor-faults", choices=["auto", "on", "off"], default="auto",
+                   help="LiDAR faults on the sensor depth (noise growing with distance, holes on "
+                        "dark and thin surfaces, depth-RGB pose jitter); auto: on for roots "
+                        f"instrack synth wrote and for simulated depth, off for real LiDAR {d}")
+    r.add_argument("--checkpoint", type=Path, default=None,
+                   help="the learned model's checkpoint (instrack bench train)")
     r.set_defaults(func=cmd_run)
+    t = bs.add_parser("train", help="train the learned reference model on a split's shards")
+    t.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
+    t.add_argument("--split", default="train", help=f"split (train = nvs_sem_train) {d}")
+    t.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
+    t.add_argument("--scannetpp", type=Path, default=None,
+                   help="dataset root, for the real iPhone sensor depth (default: simulated)")
+    from .learned import TrainConfig
+
+    c = TrainConfig()
+    t.add_argument("--epochs", type=int, default=c.epochs, help=f"passes over the split {d}")
+    t.add_argument("--workers", type=int, default=0, help=f"DataLoader workers {d}")
+    t.add_argument("--seed", type=int, default=c.seed, help=f"seed {d}")
+    t.add_argument("--resolution", type=int, default=c.resolution,
+                   help=f"longer side of the training frames, px {d}")
+    t.add_argument("--batch", type=int, default=c.batch, help=f"prompts per step {d}")
+    t.add_argument("--lr", type=float, default=c.lr, help=f"Adam learning rate {d}")
+    t.add_argument("--sensor-faults", choices=["auto", "on", "off"], default="auto",
+                   help=f"as for bench run {d}")
+    t.set_defaults(func=cmd_train)
     s = bs.add_parser("score", help="score a predictions directory")
     s.add_argument("--dataset", type=Path, required=True)
     s.add_argument("--split", default="val")
@@ -68,11 +93,31 @@ def cmd_run(a) -> int:
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
     n = sum(len(s.meta["prompts"]) for s in InsTrack(a.dataset, split).samples())
     bar = tqdm(total=n, desc="+".join(models), unit="prompt", file=sys.stderr, leave=False)
+    if "learned" in models and a.checkpoint is None:
+        print("error: --model learned needs --checkpoint CKPT (instrack bench train)",
+              file=sys.stderr)
+        return 2
+    faults = {"auto": None, "on": True, "off": False}[a.sensor_faults]
     results = run_models({m: a.report / "predictions" / m for m in models}, a.dataset, split,
                          a.scannetpp, a.shuffle, a.seed, a.workers, a.exclude_reference,
-                         progress=bar.update)
+                         progress=bar.update, faults=faults, checkpoint=a.checkpoint)
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
+    return 0
+
+
+def cmd_train(a) -> int:
+    from .learned import TrainConfig, train
+    from .models import faults_default
+
+    faults = {"auto": faults_default(a.scannetpp), "on": True, "off": False}[a.sensor_faults]
+    cfg = TrainConfig(epochs=a.epochs, resolution=a.resolution, batch=a.batch, lr=a.lr,
+                      seed=a.seed, faults=faults)
+    r = train(a.dataset, a.split, a.out, cfg, a.workers, a.scannetpp)
+    print(f"trained {r['parameters']} parameters: {r['steps']} steps, {r['prompts']} prompts "
+          f"in {r['seconds']:.1f} s ({r['prompts'] / r['seconds']:.1f} prompts/s); loss "
+          f"{r['first_loss']:.3f} -> {r['last_loss']:.3f}")
+    print(f"checkpoint: {a.out}; loss curve: {a.out.with_suffix('.loss.png')}")
     return 0
 
 

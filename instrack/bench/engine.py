@@ -78,6 +78,7 @@ class SampleWork:
         self.sample, self._depths, self.order = sample, depths, order
         self.frames = sample.meta["frames"]
         self.n = sample.n_frames
+        self.checkpoint = None  # the learned model's, when it runs
         self._gray: dict = {}
         self._flow: dict = {}
         self._runs: dict = {}
@@ -189,6 +190,10 @@ def predict_all(models, item, work: SampleWork) -> dict:
             out[m] = lift_rles(ref_mask, ref_rle, ref, work)
         elif m == "flow":
             out[m] = flow_rles(ref_mask, ref, work)
+        elif m == "learned":
+            from .learned import predict_rles
+
+            out[m] = predict_rles(work.checkpoint, item, ref_mask, work.depths)
     return out
 
 
@@ -205,9 +210,9 @@ def _lidar_for(dataset_root) -> LidarStreams:
     return _LIDAR[key]
 
 
-def sample_depths(sample, dataset_root, seed: int) -> list:
+def sample_depths(sample, dataset_root, seed: int, faults: bool = False) -> list:
     lidar = _lidar_for(dataset_root).frames(sample)
-    return [M.sensor_depth(sample, k, dataset_root, seed, lidar or {})
+    return [M.sensor_depth(sample, k, dataset_root, seed, lidar or {}, faults)
             for k in range(sample.n_frames)]
 
 

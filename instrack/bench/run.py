@@ -156,6 +156,10 @@ class Job:
     shuffle: bool = False
     exclude_reference: bool = False
     allow_missing: bool = False
+    faults: bool = False
+    """LiDAR faults on the sensor depth (:func:`instrack.bench.models.lidar_faults`)"""
+    checkpoint: str | None = None
+    """the learned model's checkpoint"""
 
 
 def _existing(pred_dir, item):
@@ -218,8 +222,10 @@ def process_sample(sample, job: Job) -> dict:
     from .engine import SampleWork, frame_order, sample_depths, score_rles
 
     dirs = {name: Path(d) for name, d in job.dirs}
-    work = SampleWork(sample, lambda: sample_depths(sample, job.dataset_root, job.seed),
+    work = SampleWork(sample, lambda: sample_depths(sample, job.dataset_root, job.seed,
+                                                     job.faults),
                       frame_order(sample, job.seed, job.shuffle))
+    work.checkpoint = job.checkpoint
     items = [PromptItem(sample, p) for p in sample.meta["prompts"]]
     preds = _predict_sample(sample, job, work, items, dirs)
     results, depth_cache = {}, {}
@@ -320,6 +326,12 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
 RUN_FILE = "run.json"
 
 
+def _file_sha(path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def _manifest_sha(dataset: Path, split: str) -> str:
     import hashlib
 
@@ -348,20 +360,26 @@ def _start_or_resume(pred_dir: Path, params: dict) -> None:
 
 def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
                shuffle: bool = False, seed: int = 0, workers: int = 1,
-               exclude_reference: bool = False, progress=None) -> dict:
+               exclude_reference: bool = False, progress=None, faults: bool | None = None,
+               checkpoint=None) -> dict:
     """Run the reference models ``{model: predictions directory}`` (resuming a stopped run
-    with the same settings) and score them: {model: table row}."""
-    from .models import VERSION
+    with the same settings) and score them: {model: table row}. ``faults``: None = on for
+    synthetic roots and simulated depth (:func:`instrack.bench.models.faults_default`)."""
+    from .models import VERSION, faults_default
 
     split = resolve_split(dataset, split)
+    faults = faults_default(dataset_root) if faults is None else faults
+    ck = _file_sha(checkpoint) if checkpoint else None
     for m, d in pred_dirs.items():
         _start_or_resume(d, {"model": m, "model_version": VERSION, "split": split,
-                             "seed": seed, "shuffle": shuffle,
+                             "seed": seed, "shuffle": shuffle, "sensor_faults": faults,
                              "manifest_sha256": _manifest_sha(dataset, split),
+                             "checkpoint_sha256": ck if m == "learned" else None,
                              "dataset_root": str(dataset_root) if dataset_root else None})
     job = Job(compute=tuple(pred_dirs), dirs=tuple((m, str(d)) for m, d in pred_dirs.items()),
               dataset_root=str(dataset_root) if dataset_root else None, seed=seed,
-              shuffle=shuffle, exclude_reference=exclude_reference)
+              shuffle=shuffle, exclude_reference=exclude_reference, faults=faults,
+              checkpoint=str(checkpoint) if checkpoint else None)
     results = run_samples(dataset, split, job, workers, progress)
     return {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
 

@@ -1,0 +1,369 @@
+"""The learned reference model: geometry as memory, at toy scale.
+
+Per frame the network sees the RGB, the sensor depth (with its holes), and the ``lift``
+reprojection of the prompt's reference mask into that frame (the mask itself in the reference
+frame; for box and point prompts the GrabCut reference mask of :mod:`instrack.bench.models`,
+for text prompts the oracle view's ground truth, as the weight-free models get), all at the
+training resolution; it predicts the target's mask in that frame. A small U-Net (about 30k
+parameters) whose output adds a learned multiple of the reprojected mask: it starts as
+``lift`` and learns where the reprojection is wrong (sensor holes, noise, jitter, occlusion).
+
+Loss: BCE + Dice against the ground-truth masks of every frame of the clip, the reference
+frame included. ``instrack bench train`` trains it from the shards through
+:func:`instrack.data.TorchPrompts` in a torch DataLoader; ``instrack bench run --model learned
+--checkpoint CKPT`` predicts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError, require
+from . import models as M
+
+IN_CHANNELS = 6  # RGB, sensor depth / 4 m, depth valid, reprojected reference mask
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (stored in the checkpoint)."""
+
+    epochs: int = 4
+    """passes over the training split"""
+    resolution: int = 96
+    """longer side of the frames the network sees, px"""
+    frames: int = 8
+    """frames of a clip per training prompt: the reference frame and others drawn at random
+    (seeded per prompt); prediction sees every frame"""
+    batch: int = 4
+    """prompts per step (their frames together)"""
+    lr: float = 2e-3
+    """Adam learning rate"""
+    seed: int = 0
+    """initialisation, shuffling and sensor faults"""
+    faults: bool = True
+    """LiDAR faults on the sensor depth (as the benchmark of synthetic data has them)"""
+    shuffle_buffer: int = 64
+    """prompts shuffled together (a sample's prompts come in a row)"""
+    max_steps: int | None = None
+    """stop after this many steps (tests)"""
+    eval_prompts: int = 0
+    """the loss over the split's first N prompts (in order, all frames) is measured before and
+    after training (0: not measured)"""
+
+
+# ---------------------------------------------------------------------------------------------
+# inputs
+def _small(img: np.ndarray, size, nearest: bool = False) -> np.ndarray:
+    import cv2
+
+    return cv2.resize(img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+def _small_frame(fr: dict, s: float, size) -> dict:
+    K = np.asarray(fr["K"], float).copy()
+    K[:2] *= s
+    return dict(fr, K=K.tolist(), width=size[0], height=size[1])
+
+
+def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
+                  resolution: int) -> np.ndarray:
+    """(N, 6, h, w) float32: per frame RGB / 255, depth / 4 m, depth valid, and the reference
+    mask lifted with the sensor depth and reprojected into the frame (at the small size)."""
+    h0, w0 = ref_mask.shape
+    s = min(1.0, resolution / max(h0, w0))
+    size = (max(8, round(w0 * s)), max(8, round(h0 * s)))
+    frames = [_small_frame(f, size[0] / w0, size) for f in sample.meta["frames"]]
+    d_small = [_small(d, size, nearest=True) for d in depths]
+    ref = prompt["ref_frame"]
+    ref_small = _small(ref_mask.astype(np.float32), size) > 0.5
+    lifted = M.lift_world(ref_small, ref, d_small, frames)
+    x = np.zeros((sample.n_frames, IN_CHANNELS, size[1], size[0]), np.float32)
+    for k in range(sample.n_frames):
+        x[k, :3] = _small(sample.rgb[k], size).transpose(2, 0, 1) / 255.0
+        x[k, 3] = d_small[k] / 4.0
+        x[k, 4] = d_small[k] > 0
+        if k == ref:
+            x[k, 5] = ref_small
+        elif lifted is not None:
+            iv, iu, r = M.lift_project(*lifted, frames[k], d_small[k])
+            x[k, 5] = M.splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
+    return x
+
+
+def prompt_targets(item, shape) -> np.ndarray:
+    """(N, h, w) float32 ground truth at the small size (area share > 0.5)."""
+    h, w = shape
+    return np.stack([_small(g.astype(np.float32), (w, h)) > 0.5
+                     for g in item.gt_masks]).astype(np.float32)
+
+
+class TrainTransform:
+    """``TorchPrompts`` transform: a prompt item -> {"x", "y"} arrays (picklable for DataLoader
+    workers; the sensor depth of a sample is made once for its consecutive prompts)."""
+
+    def __init__(self, resolution: int, dataset_root=None, seed: int = 0, faults: bool = True,
+                 frames: int | None = None):
+        self.resolution, self.dataset_root = resolution, dataset_root
+        self.seed, self.faults, self.frames = seed, faults, frames
+        self._key, self._depths = None, None
+
+    def __call__(self, item) -> dict:
+        if item.sample.key != self._key:
+            self._key = item.sample.key
+            self._depths = M.sample_depths(item.sample, self.dataset_root, self.seed,
+                                           self.faults)
+        ref = item.prompt["ref_frame"]
+        ref_mask = M.reference_mask(item, item.sample.rgb[ref])
+        x = prompt_inputs(item.sample, item.prompt, ref_mask, self._depths, self.resolution)
+        y = prompt_targets(item, x.shape[2:])
+        if self.frames and self.frames < len(x):
+            from ..seeds import derive_rng
+
+            rng = derive_rng(self.seed, item.prompt["prompt_id"], "train-frames")
+            others = [k for k in range(len(x)) if k != ref]
+            keep = sorted([ref, *rng.choice(others, self.frames - 1, replace=False).tolist()])
+            x, y = x[keep], y[keep]
+        return {"x": x, "y": y, "prompt_id": item.prompt["prompt_id"]}
+
+
+def collate(batch: list) -> dict:
+    """Prompts of different clip lengths: their frames concatenated."""
+    import torch
+
+    return {"x": torch.from_numpy(np.concatenate([b["x"] for b in batch])),
+            "y": torch.from_numpy(np.concatenate([b["y"] for b in batch])),
+            "prompt_ids": [b["prompt_id"] for b in batch]}
+
+
+def shuffled(items, size: int, rng: np.random.Generator):
+    """A shuffle buffer over an item stream (seeded)."""
+    buf = []
+    for it in items:
+        buf.append(it)
+        if len(buf) >= size:
+            yield buf.pop(int(rng.integers(len(buf))))
+    while buf:
+        yield buf.pop(int(rng.integers(len(buf))))
+
+
+def _buffered(ds, size: int, seed: int):
+    """``ds`` (a TorchPrompts) behind a shuffle buffer, per DataLoader worker and epoch."""
+    from torch.utils.data import IterableDataset, get_worker_info
+
+    class Buffered(IterableDataset):
+        def set_epoch(self, epoch: int) -> None:
+            ds.set_epoch(epoch)
+
+        def __iter__(self):
+            info = get_worker_info()
+            wid = info.id if info is not None else 0
+            rng = np.random.default_rng([seed, ds.epoch, wid, 7])
+            return shuffled(iter(ds), size, rng)
+
+    return Buffered()
+
+
+# ---------------------------------------------------------------------------------------------
+# the network
+def build_net():
+    """A three-level U-Net, 6 -> 1 channels; the output adds a learned multiple of the
+    reprojected mask channel (initialised so that the untrained net is ``lift``)."""
+    torch = require("torch", "pip install 'instrack[torch]'")
+    nn = torch.nn
+
+    def block(a, b):
+        return nn.Sequential(nn.Conv2d(a, b, 3, padding=1), nn.GroupNorm(4, b), nn.ReLU(),
+                             nn.Conv2d(b, b, 3, padding=1), nn.GroupNorm(4, b), nn.ReLU())
+
+    class TinyUNet(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.e1, self.e2, self.e3 = block(IN_CHANNELS, 8), block(8, 16), block(16, 32)
+            self.d2, self.d1 = block(32 + 16, 16), block(16 + 8, 8)
+            self.head = nn.Conv2d(8, 1, 1)
+            self.prior = nn.Parameter(torch.tensor(4.0))
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
+
+        def forward(self, x):
+            f = nn.functional
+            h, w = x.shape[2:]
+            e1 = self.e1(x)
+            e2 = self.e2(f.max_pool2d(e1, 2, ceil_mode=True))
+            e3 = self.e3(f.max_pool2d(e2, 2, ceil_mode=True))
+            d2 = self.d2(torch.cat([f.interpolate(e3, size=e2.shape[2:], mode="bilinear",
+                                                  align_corners=False), e2], 1))
+            d1 = self.d1(torch.cat([f.interpolate(d2, size=(h, w), mode="bilinear",
+                                                  align_corners=False), e1], 1))
+            return self.head(d1)[:, 0] + self.prior * (2 * x[:, 5] - 1)
+
+    return TinyUNet()
+
+
+def loss_fn(logits, y):
+    """BCE + Dice (per frame, mean)."""
+    import torch
+
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, y)
+    p = torch.sigmoid(logits)
+    inter = (p * y).flatten(1).sum(1)
+    dice = 1 - (2 * inter + 1) / (p.flatten(1).sum(1) + y.flatten(1).sum(1) + 1)
+    return bce + dice.mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+def _manifest_sha(dataset: Path, split: str) -> str:
+    return hashlib.sha256((Path(dataset) / "shards" / f"{split}.json").read_bytes()).hexdigest()
+
+
+def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int = 0,
+          dataset_root=None, progress: bool = True) -> dict:
+    """Train from the split's shards; write the checkpoint (weights, config, seed, the
+    training manifest's sha256, the losses) and ``<ckpt>.loss.png``. Same inputs, seed and
+    worker count: identical checkpoints."""
+    torch = require("torch", "pip install 'instrack[torch]'")
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from ..data import TorchPrompts
+    from .run import resolve_split
+
+    split = resolve_split(dataset, split)
+    torch.manual_seed(cfg.seed)
+    torch.use_deterministic_algorithms(True)
+    ds = _buffered(TorchPrompts(dataset, split, shuffle=True, seed=cfg.seed,
+                                transform=TrainTransform(cfg.resolution, dataset_root,
+                                                         cfg.seed, cfg.faults, cfg.frames)),
+                   cfg.shuffle_buffer, cfg.seed)
+    loader = DataLoader(ds, batch_size=cfg.batch, num_workers=workers, collate_fn=collate)
+    net = build_net()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    before = _eval_loss(net, dataset, split, cfg, dataset_root)
+    losses, n_prompts, t0, step = [], 0, time.perf_counter(), 0
+    for epoch in range(cfg.epochs):
+        ds.set_epoch(epoch)
+        net.train()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                   disable=not progress, leave=False)
+        for b in bar:
+            loss = loss_fn(net(b["x"]), b["y"])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            n_prompts += len(b["prompt_ids"])
+            step += 1
+            bar.set_postfix(loss=f"{losses[-1]:.3f}")
+            if cfg.max_steps is not None and step >= cfg.max_steps:
+                break
+        if cfg.max_steps is not None and step >= cfg.max_steps:
+            break
+    if not losses:
+        raise DataError(f"split {split} has no prompts to train on", path=dataset)
+    seconds = time.perf_counter() - t0
+    after = _eval_loss(net, dataset, split, cfg, dataset_root)
+    doc = {"state_dict": net.state_dict(), "config": asdict(cfg), "seed": cfg.seed,
+           "split": split, "manifest_sha256": _manifest_sha(dataset, split), "losses": losses,
+           "parameters": sum(p.numel() for p in net.parameters())}
+    ckpt = Path(ckpt)
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    tmp = ckpt.with_name(f".{ckpt.name}.tmp")
+    torch.save(doc, tmp)
+    tmp.replace(ckpt)
+    _loss_plot(losses, cfg, ckpt.with_suffix(".loss.png"))
+    return {"steps": len(losses), "prompts": n_prompts, "seconds": seconds,
+            "first_loss": losses[0], "last_loss": losses[-1], "parameters": doc["parameters"],
+            "eval_before": before, "eval_after": after}
+
+
+def _eval_loss(net, dataset, split, cfg: TrainConfig, dataset_root) -> float | None:
+    """Mean loss over the split's first ``cfg.eval_prompts`` prompts, every frame."""
+    import torch
+
+    from ..data import InsTrack
+
+    if not cfg.eval_prompts:
+        return None
+    tf = TrainTransform(cfg.resolution, dataset_root, cfg.seed, cfg.faults, None)
+    net.eval()
+    total = []
+    with torch.no_grad():
+        for k, item in enumerate(InsTrack(dataset, split).prompts()):
+            if k >= cfg.eval_prompts:
+                break
+            b = collate([tf(item)])
+            total.append(float(loss_fn(net(b["x"]), b["y"])))
+    net.train()
+    return float(np.mean(total))
+
+
+def _loss_plot(losses: list, cfg: TrainConfig, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3), dpi=110)
+    ax.plot(losses, lw=0.8, alpha=0.5, label="step")
+    k = max(1, len(losses) // 20)
+    smooth = np.convolve(losses, np.ones(k) / k, mode="valid")
+    ax.plot(np.arange(len(smooth)) + k - 1, smooth, lw=1.6, label=f"mean of {k}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("BCE + Dice")
+    ax.set_title(f"instrack learned model: {cfg.epochs} epochs at {cfg.resolution} px")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# predicting
+_LOADED: dict = {}
+
+
+def load(ckpt) -> tuple:
+    """(network in eval mode, checkpoint document), cached per process."""
+    torch = require("torch", "pip install 'instrack[torch]'")
+    key = str(ckpt)
+    if key not in _LOADED:
+        try:
+            doc = torch.load(key, map_location="cpu", weights_only=False)
+            net = build_net()
+            net.load_state_dict(doc["state_dict"])
+        except (OSError, RuntimeError, KeyError, ValueError, EOFError) as exc:
+            raise DataError(f"not an instrack checkpoint ({exc})", path=ckpt)
+        net.eval()
+        _LOADED.clear()
+        _LOADED[key] = (net, doc)
+    return _LOADED[key]
+
+
+def predict_rles(ckpt, item, ref_mask: np.ndarray, depths: list) -> list:
+    """The learned model's masks (COCO RLE per frame, full size) for one prompt."""
+    import cv2
+    import torch
+
+    from ..masks import encode_rle
+
+    net, doc = load(ckpt)
+    x = prompt_inputs(item.sample, item.prompt, ref_mask, depths, doc["config"]["resolution"])
+    with torch.no_grad():
+        prob = torch.sigmoid(net(torch.from_numpy(x))).numpy()
+    h, w = ref_mask.shape
+    return [encode_rle(cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) > 0.5)
+            for p in prob]
+
+
+def describe(ckpt) -> str:
+    _, doc = load(ckpt)
+    return json.dumps({k: doc[k] for k in ("config", "seed", "split", "manifest_sha256",
+                                           "parameters")}, sort_keys=True)
