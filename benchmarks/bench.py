@@ -69,6 +69,7 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
 
     from instrack.bench import reference
     from instrack.bench.metrics import aggregate, prompt_scores
+    from instrack.bench.models import faults_default
     from instrack.bench.run import load_prediction, run_models
     from instrack.data import InsTrack
 
@@ -96,7 +97,7 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
         k += 1
         for m in models:
             t = time.perf_counter()
-            masks, _ = reference.predict(m, item, root)
+            masks, _ = reference.predict(m, item, root, faults=faults_default(root))
             sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], False,
                                item.sample.valid)
             t_slow += time.perf_counter() - t

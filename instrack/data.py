@@ -118,8 +118,12 @@ class Sample:
 
     @cached_property
     def depth_m(self) -> list:
-        return [self._decode(i, "depth.png", decode_png16).astype(np.float32) / 1000.0
-                for i in range(self.n_frames)]
+        out = []
+        for i in range(self.n_frames):
+            d = self._decode(i, "depth.png", decode_png16).astype(np.float32)
+            d /= np.float32(1000.0)  # in place: the same values as d / 1000.0
+            out.append(d)
+        return out
 
     @cached_property
     def instance(self) -> list:

@@ -71,7 +71,7 @@ def test_depth_metrics_median_scaled():
 def bench_report(pipeline_out, tmp_path_factory):
     rep = tmp_path_factory.mktemp("bench")
     assert main(["bench", "run", "--dataset", str(pipeline_out), "--split", "val",
-                 "--report", str(rep)]) == 0
+                 "--report", str(rep), "--write-depth"]) == 0
     return rep
 
 
@@ -151,7 +151,7 @@ def test_lift_on_fisheye_frames(tiny_root, tmp_path):
                  "dslr", "--target-keep", "0.6", "--split", "nvs_sem_val",
                  "--prompt-scope", "clip"]) == 0  # a mask prompt per (object, clip)
     assert main(["bench", "run", "--model", "copy,lift", "--dataset", str(out), "--split",
-                 "val", "--report", str(tmp_path / "rep")]) == 0
+                 "val", "--report", str(tmp_path / "rep"), "--sensor-faults", "off"]) == 0
     r = json.loads((tmp_path / "rep" / "results.json").read_text())
     assert r["lift"]["visual"]["n"] > 0
     assert r["lift"]["mask"]["s_miou"] > r["copy"]["mask"]["s_miou"] + 10

@@ -30,6 +30,8 @@ def add_commands(sub) -> None:
                    help="LiDAR faults on the sensor depth (noise growing with distance, holes on "
                         "dark and thin surfaces, depth-RGB pose jitter); auto: on for roots "
                         f"instrack synth wrote and for simulated depth, off for real LiDAR {d}")
+    r.add_argument("--write-depth", action="store_true",
+                   help="also write each model's depth PNGs (DIR/depth/; scored either way)")
     r.add_argument("--checkpoint", type=Path, default=None,
                    help="the learned model's checkpoint (instrack bench train)")
     r.set_defaults(func=cmd_run)
@@ -100,7 +102,8 @@ def cmd_run(a) -> int:
     faults = {"auto": None, "on": True, "off": False}[a.sensor_faults]
     results = run_models({m: a.report / "predictions" / m for m in models}, a.dataset, split,
                          a.scannetpp, a.shuffle, a.seed, a.workers, a.exclude_reference,
-                         progress=bar.update, faults=faults, checkpoint=a.checkpoint)
+                         progress=bar.update, faults=faults, checkpoint=a.checkpoint,
+                         write_depth=a.write_depth)
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
     return 0

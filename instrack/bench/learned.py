@@ -275,8 +275,12 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
            "parameters": sum(p.numel() for p in net.parameters())}
     ckpt = Path(ckpt)
     ckpt.parent.mkdir(parents=True, exist_ok=True)
+    import io
+
+    buf = io.BytesIO()  # torch names the archive after the file: one name, same bytes
+    torch.save(doc, buf)
     tmp = ckpt.with_name(f".{ckpt.name}.tmp")
-    torch.save(doc, tmp)
+    tmp.write_bytes(buf.getvalue())
     tmp.replace(ckpt)
     _loss_plot(losses, cfg, ckpt.with_suffix(".loss.png"))
     return {"steps": len(losses), "prompts": n_prompts, "seconds": seconds,

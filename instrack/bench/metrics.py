@@ -116,12 +116,16 @@ class DepthAccumulator:
     def parts(pred: np.ndarray, gt: np.ndarray, threshold: float = 1.03) -> tuple:
         """One frame's (abs rel sum, delta hits, valid pixels)."""
         valid = (gt > 0) & (pred > 0) & np.isfinite(pred)
-        if not valid.any():
+        n = int(np.count_nonzero(valid))
+        if not n:
             return 0.0, 0, 0
-        p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
-        p = p * (np.median(g) / np.median(p))
-        return (float(np.sum(np.abs(p - g) / g)),
-                int(np.count_nonzero(np.maximum(p / g, g / p) < threshold)), int(valid.sum()))
+        g = gt[valid].astype(np.float64)
+        p = pred[valid].astype(np.float64)
+        p *= np.median(g) / np.median(p)
+        r = p / g  # |s p - g| / g = |r - 1|
+        hits = int(np.count_nonzero(np.maximum(r, 1 / r) < threshold))
+        r -= 1
+        return float(np.abs(r, out=r).sum()), hits, n
 
     def add_parts(self, abs_rel_sum: float, hits: int, pixels: int) -> None:
         self.abs_rel_sum += abs_rel_sum

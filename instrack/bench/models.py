@@ -5,11 +5,11 @@ Reference-frame mask from the prompt:
 
 * mask prompt: the mask itself;
 * box prompt: OpenCV GrabCut initialised with the box (5 iterations), on a crop around the box
-  scaled to at most 256 px (``GRABCUT_SIDE``);
+  scaled to at most 160 px (``GRABCUT_SIDE``);
 * point prompt: GrabCut from the clicks (one click for a scene-scope point prompt; the clicks
   and the centre point of a clip-scope one): each click foreground with a disk of probable
   foreground, a window around the clicks probable background, a ring beyond it background, on
-  a crop at most 256 px; the components that hold a click;
+  a crop at most 160 px; the components that hold a click;
 * text prompt: ORACLE grounding: the target's ground-truth mask in the prompt's reference frame
   (the frame of the clip where the target is most visible). Text rows measure tracking, not
   language.
@@ -136,7 +136,7 @@ def _upsample(d: np.ndarray, w: int, h: int) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # reference masks: GrabCut on a crop around the prompt, at a bounded resolution
-GRABCUT_SIDE = 256
+GRABCUT_SIDE = 160
 """GrabCut runs on a crop around the prompt scaled so that its longer side is at most this"""
 
 
@@ -245,7 +245,9 @@ def reference_mask(item, rgb_ref: np.ndarray) -> np.ndarray:
     if p["type"] == "point":
         return grabcut_points(rgb_ref, p["points"] + ([p["centre_point"]]
                                                       if "centre_point" in p else []))
-    return item.gt_masks[p["ref_frame"]]  # text: oracle grounding of the reference view
+    # text: oracle grounding of the reference view (that frame's ground truth alone)
+    ids = np.asarray(p["object_ids"], dtype=np.uint16)
+    return np.isin(item.sample.instance[p["ref_frame"]], ids)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -392,12 +394,13 @@ def splat(iv, iu, r, m: np.ndarray, off=(0, 0)) -> np.ndarray:
 def track_lift(ref_mask, ref, n, depths, frames, **_):
     """Lift with the frames' own camera models (fisheye frames stay fisheye)."""
     lifted = lift_world(ref_mask, ref, depths, frames)
-    if lifted is None:
-        return [np.zeros_like(ref_mask) for _ in range(n)]
     out = []
     for k in range(n):
         if k == ref:
             out.append(ref_mask.copy())
+            continue
+        if lifted is None:  # no sensor depth under the reference mask: nothing to lift
+            out.append(np.zeros_like(ref_mask))
             continue
         iv, iu, r = lift_project(*lifted, frames[k], depths[k])
         out.append(splat(iv, iu, r, np.zeros(ref_mask.shape, np.uint8)))

@@ -63,18 +63,27 @@ def write_prediction_rles(pred_dir: Path, item, rles: list) -> None:
                   json.dumps(doc, sort_keys=True).encode())
 
 
-def write_depths(pred_dir: Path, sample, depths) -> None:
-    """The sample's predicted depth per frame (uint16 mm PNG), unless already written."""
+def depth_png(depth: np.ndarray) -> bytes:
+    """A predicted depth as written: uint16 mm PNG (fast deflate level)."""
     import cv2
 
     from ..streams import depth_to_mm
 
+    ok, buf = cv2.imencode(".png", depth_to_mm(depth), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    return buf.tobytes()
+
+
+def write_depths(pred_dir: Path, sample, depths, encoded: dict | None = None) -> None:
+    """The sample's predicted depth per frame (uint16 mm PNG), unless already written.
+    ``encoded``: {id(depth array): bytes} shared by the models that predict the same depth."""
     (Path(pred_dir) / "depth").mkdir(parents=True, exist_ok=True)
+    encoded = {} if encoded is None else encoded
     for k, d in enumerate(depths):
         p = Path(pred_dir) / "depth" / f"{sample.key}.f{k:03d}.png"
         if not p.exists():
-            ok, buf = cv2.imencode(".png", depth_to_mm(d))
-            _write_atomic(p, buf.tobytes())
+            if id(d) not in encoded:
+                encoded[id(d)] = depth_png(d)
+            _write_atomic(p, encoded[id(d)])
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -160,6 +169,9 @@ class Job:
     """LiDAR faults on the sensor depth (:func:`instrack.bench.models.lidar_faults`)"""
     checkpoint: str | None = None
     """the learned model's checkpoint"""
+    write_depth: bool = False
+    """write the computed models' depth PNGs (scored in memory either way, with the values
+    the PNGs would hold)"""
 
 
 def _existing(pred_dir, item):
@@ -187,14 +199,16 @@ def _predict_sample(sample, job: Job, work, items, dirs) -> dict:
             for m in todo:
                 write_prediction_rles(dirs[m], it, out[m])
                 preds[m][pid] = out[m]
-    for m in job.compute:
-        write_depths(dirs[m], sample, work.depths)
+    if job.write_depth:
+        encoded: dict = {}
+        for m in job.compute:  # every reference model predicts the sensor depth: encoded once
+            write_depths(dirs[m], sample, work.depths, encoded)
     return preds
 
 
 def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
     """Per frame with a depth prediction, its (abs rel sum, delta hits, pixels); predictions
-    with the same bytes are scored once."""
+    with the same bytes are decoded and scored once."""
     import hashlib
 
     import cv2
@@ -212,6 +226,21 @@ def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
                 raise DataError("depth prediction is unreadable or of the wrong size", path=p)
             cache[key] = DepthAccumulator.parts(d.astype(np.float32) / 1000.0,
                                                 sample.depth_m[k])
+        parts.append(cache[key])
+    return parts
+
+
+def _computed_depth_parts(work, cache: dict) -> list:
+    """The depth parts of the sensor depth the computed models predict, from memory: the
+    uint16 mm values a depth PNG would hold."""
+    from ..streams import depth_to_mm
+
+    parts = []
+    for k, d in enumerate(work.depths):
+        key = ("memory", k, id(d))
+        if key not in cache:
+            mm = depth_to_mm(d).astype(np.float32) / 1000.0
+            cache[key] = DepthAccumulator.parts(mm, work.sample.depth_m[k])
         parts.append(cache[key])
     return parts
 
@@ -248,8 +277,9 @@ def process_sample(sample, job: Job) -> dict:
                 continue
             rows.append({"type": it.prompt["type"], "s_miou": sc[0], "s_sr": sc[1],
                          "scene": sample.meta["scene_id"]})
-        results[name] = {"rows": rows, "missing": missing, "skipped": skipped,
-                         "depth": _depth_parts(d, sample, depth_cache)}
+        depth = (_computed_depth_parts(work, depth_cache) if name in preds
+                 else _depth_parts(d, sample, depth_cache))
+        results[name] = {"rows": rows, "missing": missing, "skipped": skipped, "depth": depth}
     return {"key": sample.key, "prompts": len(items), "results": results}
 
 
@@ -361,7 +391,7 @@ def _start_or_resume(pred_dir: Path, params: dict) -> None:
 def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
                shuffle: bool = False, seed: int = 0, workers: int = 1,
                exclude_reference: bool = False, progress=None, faults: bool | None = None,
-               checkpoint=None) -> dict:
+               checkpoint=None, write_depth: bool = False) -> dict:
     """Run the reference models ``{model: predictions directory}`` (resuming a stopped run
     with the same settings) and score them: {model: table row}. ``faults``: None = on for
     synthetic roots and simulated depth (:func:`instrack.bench.models.faults_default`)."""
@@ -379,7 +409,7 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
     job = Job(compute=tuple(pred_dirs), dirs=tuple((m, str(d)) for m, d in pred_dirs.items()),
               dataset_root=str(dataset_root) if dataset_root else None, seed=seed,
               shuffle=shuffle, exclude_reference=exclude_reference, faults=faults,
-              checkpoint=str(checkpoint) if checkpoint else None)
+              checkpoint=str(checkpoint) if checkpoint else None, write_depth=write_depth)
     results = run_samples(dataset, split, job, workers, progress)
     return {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
 
