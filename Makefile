@@ -6,7 +6,7 @@ DEMO   ?= out/demo
 SCENES ?= 4
 SEED   ?= 0
 
-.PHONY: setup build demo test bench clean
+.PHONY: setup build demo train-demo test bench clean
 
 PACKETS := instrack/raster/_packets.so
 
@@ -32,11 +32,25 @@ demo: setup
 	$(BIN)/instrack run --scannetpp $(DEMO)/scannetpp --out $(DEMO)/instrack --seed $(SEED) \
 	    --workers 2 --l3dd fixtures/l3dd_demo.json
 	$(BIN)/instrack bench run --model copy,flow,lift --dataset $(DEMO)/instrack --split val \
-	    --scannetpp $(DEMO)/scannetpp --report $(DEMO)/bench
+	    --scannetpp $(DEMO)/scannetpp --report $(DEMO)/bench --workers 2
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --split val --random 3 --out $(DEMO)/sheets
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --stats --out $(DEMO)/instrack/plots
 	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench;" \
 	    "contact sheets: $(DEMO)/sheets"
+
+# the learned reference model: synthetic scenes to train on, training, the benchmark with it
+TRAIN_DEMO ?= out/train-demo
+train-demo: setup
+	$(BIN)/instrack synth $(TRAIN_DEMO)/scannetpp --scenes 8 --seed $(SEED) --workers 2
+	$(BIN)/instrack run --scannetpp $(TRAIN_DEMO)/scannetpp --out $(TRAIN_DEMO)/instrack \
+	    --seed $(SEED) --workers 2
+	$(BIN)/instrack bench train --dataset $(TRAIN_DEMO)/instrack --split train \
+	    --scannetpp $(TRAIN_DEMO)/scannetpp --out $(TRAIN_DEMO)/learned.pt --workers 2
+	$(BIN)/python benchmarks/loader.py --dataset $(TRAIN_DEMO)/instrack \
+	    --scannetpp $(TRAIN_DEMO)/scannetpp
+	$(BIN)/instrack bench run --model copy,flow,lift,learned --checkpoint $(TRAIN_DEMO)/learned.pt \
+	    --dataset $(TRAIN_DEMO)/instrack --split val --scannetpp $(TRAIN_DEMO)/scannetpp \
+	    --report $(TRAIN_DEMO)/bench --workers 2
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -46,6 +60,7 @@ bench: setup
 	$(BIN)/python benchmarks/subsample.py
 	$(BIN)/python benchmarks/scale.py
 	$(BIN)/python benchmarks/release.py
+	$(BIN)/python benchmarks/bench.py
 
 clean:
 	rm -rf out .pytest_cache build instrack/raster/_packets*.so

@@ -117,10 +117,15 @@ class Sample:
         return [self._decode(i, "jpg", decode_jpg) for i in range(self.n_frames)]
 
     @cached_property
+    def depth_mm(self) -> list:
+        """(H, W) uint16 millimetres per frame, as stored (0 = invalid)."""
+        return [self._decode(i, "depth.png", decode_png16) for i in range(self.n_frames)]
+
+    @cached_property
     def depth_m(self) -> list:
         out = []
-        for i in range(self.n_frames):
-            d = self._decode(i, "depth.png", decode_png16).astype(np.float32)
+        for d in self.depth_mm:
+            d = d.astype(np.float32)
             d /= np.float32(1000.0)  # in place: the same values as d / 1000.0
             out.append(d)
         return out

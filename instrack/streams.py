@@ -117,6 +117,10 @@ FRAME_BYTES_F32 = DEPTH_W * DEPTH_H * 4
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     """Depth in metres -> uint16 millimetres (the on-disk convention; 0 = invalid), clipped to
     0..65535. The one place this conversion lives."""
+    if depth_m.dtype == np.float32:  # the same values, in place (no float64 copies)
+        x = depth_m * np.float32(1000.0)
+        np.rint(x, out=x)
+        return np.clip(x, 0, 65535, out=x).astype(np.uint16)
     return np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
 
 

@@ -18,7 +18,6 @@ What the models of :mod:`instrack.bench.models` compute, computed once where it 
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +68,55 @@ class LidarStreams:
         return out
 
 
+class FlowReach:
+    """How far the upsampled flow of one frame pair reaches, per tile of the frame: an exact
+    bound that keeps the warp's crop tight when the flow is large elsewhere in the frame.
+
+    The frame pixel at low-resolution position ``pos = (x + 0.5) * s - 0.5`` interpolates the
+    low-resolution pixels floor(pos) and floor(pos) + 1 (clamped at the border), so its flow
+    component is at most the largest one within 1 px of pos. Each tile of 8 x 8 low-resolution
+    pixels holds the largest component (in frame pixels) within 2 px of the tile."""
+
+    TILE = 8
+
+    def __init__(self, flow: np.ndarray, shape):
+        import cv2
+
+        h, w = shape
+        fh, fw = flow.shape[:2]
+        sx, sy = fw / w, fh / h
+        a = np.maximum(np.abs(flow[..., 0]) / sx, np.abs(flow[..., 1]) / sy).astype(np.float32)
+        a = cv2.dilate(a, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        t = self.TILE
+        ny, nx = -(-fh // t), -(-fw // t)
+        pad = np.zeros((ny * t, nx * t), np.float32)
+        pad[:fh, :fw] = a
+        self.reach = pad.reshape(ny, t, nx, t).max(axis=(1, 3))
+        self.xe = self._edges(nx, sx, w)
+        self.ye = self._edges(ny, sy, h)
+        self.max = float(self.reach.max()) if self.reach.size else 0.0
+
+    @classmethod
+    def _edges(cls, n: int, s: float, size: int) -> np.ndarray:
+        """Frame pixel edges of the tiles: tile j holds pixels whose position lies in
+        [j * TILE, (j + 1) * TILE) (up to rounding, which the 2 px dilation covers)."""
+        e = [0] + [int(np.clip(np.floor((cls.TILE * j + 0.5) / s - 0.5), 0, size))
+                   for j in range(1, n)] + [size]
+        return np.maximum.accumulate(np.asarray(e))
+
+    def region(self, y0: int, y1: int, x0: int, x1: int, shape):
+        """(y0, y1, x0, x1): the support box [y0, y1) x [x0, x1) grown to every tile whose
+        flow could reach within 2 px of it; every pixel outside samples background."""
+        dx = np.maximum(0, np.maximum(x0 - (self.xe[1:] - 1), self.xe[:-1] - (x1 - 1)))
+        dy = np.maximum(0, np.maximum(y0 - (self.ye[1:] - 1), self.ye[:-1] - (y1 - 1)))
+        inc = (dx[None, :] <= self.reach + 2) & (dy[:, None] <= self.reach + 2)
+        rows, cols = np.nonzero(inc)
+        if rows.size == 0:
+            return y0, y1, x0, x1
+        return (min(y0, int(self.ye[rows.min()])), max(y1, int(self.ye[rows.max() + 1])),
+                min(x0, int(self.xe[cols.min()])), max(x1, int(self.xe[cols.max() + 1])))
+
+
 class SampleWork:
     """What every prompt of one sample shares."""
 
@@ -90,16 +138,14 @@ class SampleWork:
         return self._depths
 
     def flow(self, cur: int, prev: int):
-        """(low-resolution flow cur -> prev, its largest component in frame pixels)."""
+        """(low-resolution flow cur -> prev, its :class:`FlowReach`)."""
         key = (cur, prev)
         if key not in self._flow:
             for j in key:
                 if j not in self._gray:
                     self._gray[j] = M.flow_gray(self.sample.rgb[j])
             f = M.farneback(self._gray[cur], self._gray[prev])
-            h, w = self.sample.rgb[cur].shape[:2]
-            scale = max(w / f.shape[1], h / f.shape[0])
-            self._flow[key] = (f, float(np.abs(f).max()) * scale if f.size else 0.0)
+            self._flow[key] = (f, FlowReach(f, self.sample.rgb[cur].shape[:2]))
         return self._flow[key]
 
     def runs(self, k: int) -> LabelRuns:
@@ -147,9 +193,9 @@ def lift_rles(ref_mask, ref_rle, ref: int, work: SampleWork) -> list[dict]:
 
 def flow_rles(ref_mask, ref: int, work: SampleWork) -> list[dict]:
     """``flow`` as :func:`instrack.bench.models.track_flow`, on crops. A frame pixel takes the
-    previous mask at its position plus the upsampled flow, which is never longer than the
-    largest low-resolution flow vector times the scale; the crop is the previous mask's box
-    grown by that plus 2 px, so every pixel outside samples background."""
+    previous mask at its position plus the upsampled flow; the crop is the previous mask's box
+    grown to every tile of the frame whose flow could reach it (:class:`FlowReach`), so every
+    pixel outside samples background."""
     shape = ref_mask.shape
     h, w = shape
     box = _bbox(ref_mask)
@@ -163,9 +209,8 @@ def flow_rles(ref_mask, ref: int, work: SampleWork) -> list[dict]:
             if masks[prev] is not None:
                 crop, off = masks[prev]
                 flow, reach = work.flow(cur, prev)
-                g = int(math.ceil(reach)) + 2
-                region = (max(0, off[0] - g), min(h, off[0] + crop.shape[0] + g),
-                          max(0, off[1] - g), min(w, off[1] + crop.shape[1] + g))
+                region = reach.region(off[0], off[0] + crop.shape[0], off[1],
+                                      off[1] + crop.shape[1], shape)
                 mx, my = M.flow_up(flow, shape, region)
                 m = M.warp(crop, off, mx, my)
                 b = _bbox(m)

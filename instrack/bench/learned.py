@@ -73,35 +73,40 @@ def _small_frame(fr: dict, s: float, size) -> dict:
 
 
 def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
-                  resolution: int) -> np.ndarray:
-    """(N, 6, h, w) float32: per frame RGB / 255, depth / 4 m, depth valid, and the reference
-    mask lifted with the sensor depth and reprojected into the frame (at the small size)."""
+                  resolution: int, keep: list | None = None) -> np.ndarray:
+    """(N, 6, h, w) float32 for the frames ``keep`` (all when None): per frame RGB / 255,
+    depth / 4 m, depth valid, and the reference mask lifted with the sensor depth and
+    reprojected into the frame (at the small size)."""
     h0, w0 = ref_mask.shape
     s = min(1.0, resolution / max(h0, w0))
     size = (max(8, round(w0 * s)), max(8, round(h0 * s)))
+    keep = list(range(sample.n_frames)) if keep is None else keep
     frames = [_small_frame(f, size[0] / w0, size) for f in sample.meta["frames"]]
-    d_small = [_small(d, size, nearest=True) for d in depths]
     ref = prompt["ref_frame"]
+    d_small = {k: _small(depths[k], size, nearest=True) for k in {ref, *keep}}
     ref_small = _small(ref_mask.astype(np.float32), size) > 0.5
     lifted = M.lift_world(ref_small, ref, d_small, frames)
-    x = np.zeros((sample.n_frames, IN_CHANNELS, size[1], size[0]), np.float32)
-    for k in range(sample.n_frames):
-        x[k, :3] = _small(sample.rgb[k], size).transpose(2, 0, 1) / 255.0
-        x[k, 3] = d_small[k] / 4.0
-        x[k, 4] = d_small[k] > 0
+    x = np.zeros((len(keep), IN_CHANNELS, size[1], size[0]), np.float32)
+    for i, k in enumerate(keep):
+        x[i, :3] = _small(sample.rgb[k], size).transpose(2, 0, 1) / 255.0
+        x[i, 3] = d_small[k] / 4.0
+        x[i, 4] = d_small[k] > 0
         if k == ref:
-            x[k, 5] = ref_small
+            x[i, 5] = ref_small
         elif lifted is not None:
             iv, iu, r = M.lift_project(*lifted, frames[k], d_small[k])
-            x[k, 5] = M.splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
+            x[i, 5] = M.splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
     return x
 
 
-def prompt_targets(item, shape) -> np.ndarray:
-    """(N, h, w) float32 ground truth at the small size (area share > 0.5)."""
+def prompt_targets(item, shape, keep: list | None = None) -> np.ndarray:
+    """(N, h, w) float32 ground truth of the frames ``keep`` at the small size (area share
+    > 0.5)."""
     h, w = shape
-    return np.stack([_small(g.astype(np.float32), (w, h)) > 0.5
-                     for g in item.gt_masks]).astype(np.float32)
+    ids = np.asarray(item.prompt["object_ids"], dtype=np.uint16)
+    keep = list(range(item.sample.n_frames)) if keep is None else keep
+    return np.stack([_small(np.isin(item.sample.instance[k], ids).astype(np.float32), (w, h))
+                     > 0.5 for k in keep]).astype(np.float32)
 
 
 class TrainTransform:
@@ -121,16 +126,18 @@ class TrainTransform:
                                            self.faults)
         ref = item.prompt["ref_frame"]
         ref_mask = M.reference_mask(item, item.sample.rgb[ref])
-        x = prompt_inputs(item.sample, item.prompt, ref_mask, self._depths, self.resolution)
-        y = prompt_targets(item, x.shape[2:])
-        if self.frames and self.frames < len(x):
+        n = item.sample.n_frames
+        keep = None
+        if self.frames and self.frames < n:
             from ..seeds import derive_rng
 
             rng = derive_rng(self.seed, item.prompt["prompt_id"], "train-frames")
-            others = [k for k in range(len(x)) if k != ref]
+            others = [k for k in range(n) if k != ref]
             keep = sorted([ref, *rng.choice(others, self.frames - 1, replace=False).tolist()])
-            x, y = x[keep], y[keep]
-        return {"x": x, "y": y, "prompt_id": item.prompt["prompt_id"]}
+        x = prompt_inputs(item.sample, item.prompt, ref_mask, self._depths, self.resolution,
+                          keep)
+        return {"x": x, "y": prompt_targets(item, x.shape[2:], keep),
+                "prompt_id": item.prompt["prompt_id"]}
 
 
 def collate(batch: list) -> dict:

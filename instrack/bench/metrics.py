@@ -100,6 +100,15 @@ def bootstrap_intervals(rows: list[dict], n_boot: int = 1000, seed: int = 0) -> 
     return out
 
 
+def _median_u16(v: np.ndarray) -> float:
+    """np.median of unsigned integers, from their histogram."""
+    c = np.cumsum(np.bincount(v))
+    n = int(c[-1])
+    lo = int(np.searchsorted(c, (n - 1) // 2, side="right"))
+    hi = int(np.searchsorted(c, n // 2, side="right"))
+    return (lo + hi) / 2
+
+
 @dataclass
 class DepthAccumulator:
     """Pixel-weighted Abs Rel and delta < 1.03 after per-frame median scaling."""
@@ -126,6 +135,22 @@ class DepthAccumulator:
         hits = int(np.count_nonzero(np.maximum(r, 1 / r) < threshold))
         r -= 1
         return float(np.abs(r, out=r).sum()), hits, n
+
+    @staticmethod
+    def parts_mm(pred_mm: np.ndarray, gt_mm: np.ndarray, threshold: float = 1.03) -> tuple:
+        """:meth:`parts` of uint16 millimetre images (the on-disk form), faster: exact
+        medians from histograms, the ratio in float32 (summed in float64)."""
+        valid = (gt_mm > 0) & (pred_mm > 0)
+        n = int(np.count_nonzero(valid))
+        if not n:
+            return 0.0, 0, 0
+        g, q = gt_mm[valid], pred_mm[valid]
+        r = q.astype(np.float32)
+        r *= np.float32(_median_u16(g) / _median_u16(q))
+        r /= g
+        hits = int(np.count_nonzero((r < threshold) & (r > 1 / threshold)))
+        r -= 1
+        return float(np.abs(r, out=r).sum(dtype=np.float64)), hits, n
 
     def add_parts(self, abs_rel_sum: float, hits: int, pixels: int) -> None:
         self.abs_rel_sum += abs_rel_sum

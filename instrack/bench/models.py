@@ -5,11 +5,11 @@ Reference-frame mask from the prompt:
 
 * mask prompt: the mask itself;
 * box prompt: OpenCV GrabCut initialised with the box (5 iterations), on a crop around the box
-  scaled to at most 160 px (``GRABCUT_SIDE``);
+  scaled to at most 128 px (``GRABCUT_SIDE``);
 * point prompt: GrabCut from the clicks (one click for a scene-scope point prompt; the clicks
   and the centre point of a clip-scope one): each click foreground with a disk of probable
   foreground, a window around the clicks probable background, a ring beyond it background, on
-  a crop at most 160 px; the components that hold a click;
+  a crop at most 128 px; the components that hold a click;
 * text prompt: ORACLE grounding: the target's ground-truth mask in the prompt's reference frame
   (the frame of the clip where the target is most visible). Text rows measure tracking, not
   language.
@@ -18,7 +18,7 @@ Trackers:
 
 * ``copy``: the reference mask pasted into every frame (the floor);
 * ``flow``: the mask warped frame to frame, outward from the reference in the order given, with
-  OpenCV Farneback dense optical flow computed at 480 px (``FLOW_SIDE``) and upsampled
+  OpenCV Farneback dense optical flow computed at 400 px (``FLOW_SIDE``) and upsampled
   (appearance only, as 2D trackers work);
 * ``lift``: the reference mask lifted to 3D with the sensor depth and pose, reprojected into
   every frame with a depth test against that frame's sensor depth, splats closed and holes
@@ -131,12 +131,15 @@ def _upsample(d: np.ndarray, w: int, h: int) -> np.ndarray:
     valid = (d > 0).astype(np.float32)
     up = cv2.resize(d, (w, h), interpolation=cv2.INTER_LINEAR)
     cv = cv2.resize(valid, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.where(cv > 0.99, up / np.maximum(cv, 1e-6), 0).astype(np.float32)
+    keep = cv > 0.99
+    np.divide(up, cv, out=up, where=keep)  # bilinear over the valid samples only
+    up[~keep] = 0
+    return up
 
 
 # ---------------------------------------------------------------------------------------------
 # reference masks: GrabCut on a crop around the prompt, at a bounded resolution
-GRABCUT_SIDE = 160
+GRABCUT_SIDE = 128
 """GrabCut runs on a crop around the prompt scaled so that its longer side is at most this"""
 
 
@@ -256,7 +259,7 @@ def track_copy(ref_mask, ref, n, **_):
     return [ref_mask.copy() for _ in range(n)]
 
 
-FLOW_SIDE = 480
+FLOW_SIDE = 400
 """Farneback runs on the frames scaled so that their longer side is at most this; the flow is
 upsampled bilinearly to the frame and the binary mask warped at full resolution"""
 
@@ -297,9 +300,11 @@ def flow_up(flow: np.ndarray, shape, region) -> tuple[np.ndarray, np.ndarray]:
     my = np.broadcast_to(((ys + 0.5) * sy - 0.5)[:, None], (y1 - y0, x1 - x0))
     f = cv2.remap(flow, np.ascontiguousarray(mx), np.ascontiguousarray(my), cv2.INTER_LINEAR,
                   borderMode=cv2.BORDER_REPLICATE)
-    gx = xs[None, :] + f[..., 0] / np.float32(sx)
-    gy = ys[:, None] + f[..., 1] / np.float32(sy)
-    return gx.astype(np.float32), gy.astype(np.float32)
+    gx = f[..., 0] / np.float32(sx)
+    gx += xs[None, :]
+    gy = f[..., 1] / np.float32(sy)
+    gy += ys[:, None]
+    return gx, gy
 
 
 def warp(prev: np.ndarray, off, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
@@ -347,8 +352,8 @@ def frame_camera(fr: dict):
 
 
 def lift_world(ref_mask, ref, depths, frames):
-    """(world points, their depths in the reference camera) of the mask's pixels with sensor
-    depth, or None when there are none."""
+    """(world points, their median depth in the reference camera) of the mask's pixels with
+    sensor depth, or None when there are none."""
     cam = frame_camera(frames[ref])
     ys, xs = np.nonzero(ref_mask & (depths[ref] > 0))
     if ys.size == 0:
@@ -357,25 +362,24 @@ def lift_world(ref_mask, ref, depths, frames):
     d = cam.unproject(np.stack([xs + 0.5, ys + 0.5], 1))
     pc = d / d[:, 2:3] * z[:, None]  # depth is camera z
     T = np.asarray(frames[ref]["cam_to_world"])
-    return pc @ T[:3, :3].T + T[:3, 3], z
+    return pc @ T[:3, :3].T + T[:3, 3], float(np.median(z))
 
 
-def lift_project(pw, z, frame: dict, depth: np.ndarray):
+def lift_project(pw, z_median: float, frame: dict, depth: np.ndarray):
     """(rows, cols, splat radius) of the lifted points that pass the depth test in a frame."""
     h, w = depth.shape
     ck = frame_camera(frame)
     w2c = np.linalg.inv(np.asarray(frame["cam_to_world"]))
-    p = pw @ w2c[:3, :3].T + w2c[:3, 3]
+    p = pw @ w2c[:3, :3].T
+    p += w2c[:3, 3]
     p = p[p[:, 2] > 0.05]
-    uv = ck.project(p)
-    good = np.all(np.isfinite(uv), axis=1)
-    iu, iv = np.floor(uv[good, 0]).astype(int), np.floor(uv[good, 1]).astype(int)
-    zz = p[good, 2]
-    inside = (iu >= 0) & (iv >= 0) & (iu < w) & (iv < h)
-    iu, iv, zz = iu[inside], iv[inside], zz[inside]
+    uv = np.floor(ck.project(p))  # NaN stays NaN and fails every comparison below
+    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
+    iu, iv = uv[inside, 0].astype(np.intp), uv[inside, 1].astype(np.intp)
+    zz = p[inside, 2]
     dk = depth[iv, iu]
     vis = (dk <= 0) | (zz <= dk * 1.05 + 0.05)  # depth test; holes in the sensor pass
-    ratio = float(np.median(z) / max(np.median(zz), 1e-6)) if zz.size else 1.0
+    ratio = float(z_median / max(np.median(zz), 1e-6)) if zz.size else 1.0
     r = int(np.clip(np.ceil(1.5 / max(ratio, 1e-3)), 1, 7))
     return iv[vis], iu[vis], r
 

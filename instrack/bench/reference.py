@@ -51,14 +51,13 @@ def score(dataset: Path, split: str, predictions: dict, exclude_reference: bool 
         if item.sample.key not in seen and depths is not None:
             seen.add(item.sample.key)
             import cv2
-            import numpy as np
 
             from ..streams import depth_to_mm
 
             for k, d in enumerate(depths):  # as written to and read back from a PNG
                 mm = cv2.imdecode(cv2.imencode(".png", depth_to_mm(d))[1],
                                   cv2.IMREAD_UNCHANGED)
-                depth.add(mm.astype(np.float32) / 1000.0, item.sample.depth_m[k])
+                depth.add_parts(*depth.parts_mm(mm, item.sample.depth_mm[k]))
     out = aggregate(rows)
     out["depth"] = depth.result()
     return out

@@ -222,10 +222,10 @@ def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
         key = (k, hashlib.sha256(data).digest())
         if key not in cache:
             d = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-            if d is None or d.shape != sample.depth_m[k].shape:
-                raise DataError("depth prediction is unreadable or of the wrong size", path=p)
-            cache[key] = DepthAccumulator.parts(d.astype(np.float32) / 1000.0,
-                                                sample.depth_m[k])
+            if d is None or d.shape != sample.depth_mm[k].shape or d.dtype != np.uint16:
+                raise DataError("depth prediction is unreadable, not 16-bit or of the wrong "
+                                "size", path=p)
+            cache[key] = DepthAccumulator.parts_mm(d, sample.depth_mm[k])
         parts.append(cache[key])
     return parts
 
@@ -239,8 +239,7 @@ def _computed_depth_parts(work, cache: dict) -> list:
     for k, d in enumerate(work.depths):
         key = ("memory", k, id(d))
         if key not in cache:
-            mm = depth_to_mm(d).astype(np.float32) / 1000.0
-            cache[key] = DepthAccumulator.parts(mm, work.sample.depth_m[k])
+            cache[key] = DepthAccumulator.parts_mm(depth_to_mm(d), work.sample.depth_mm[k])
         parts.append(cache[key])
     return parts
 
@@ -283,6 +282,9 @@ def process_sample(sample, job: Job) -> dict:
     return {"key": sample.key, "prompts": len(items), "results": results}
 
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _init_worker() -> None:
     import cv2
 
@@ -301,17 +303,27 @@ def run_samples(dataset: Path, split: str, job: Job, workers: int = 1, progress=
                 progress(out[-1]["prompts"])
         return out
     import multiprocessing as mp
+    import os
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     done, pending = {}, {}
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                             initializer=_init_worker) as pool:
-        for i, s in enumerate(samples):  # at most 2 samples per worker in flight (memory)
-            pending[pool.submit(process_sample, s, job)] = i
-            while len(pending) >= 2 * workers:
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})  # the workers' BLAS: one thread each
+    try:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_init_worker) as pool:
+            for i, s in enumerate(samples):  # at most 2 samples per worker in flight (memory)
+                pending[pool.submit(process_sample, s, job)] = i
+                while len(pending) >= 2 * workers:
+                    _collect(pending, done, progress, wait, FIRST_COMPLETED)
+            while pending:
                 _collect(pending, done, progress, wait, FIRST_COMPLETED)
-        while pending:
-            _collect(pending, done, progress, wait, FIRST_COMPLETED)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     return [done[i] for i in sorted(done)]
 
 
