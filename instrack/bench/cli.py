@@ -53,6 +53,8 @@ def add_commands(sub) -> None:
     t.add_argument("--lr", type=float, default=c.lr, help=f"Adam learning rate {d}")
     t.add_argument("--sensor-faults", choices=["auto", "on", "off"], default="auto",
                    help=f"as for bench run {d}")
+    t.add_argument("--eval-prompts", type=int, default=64,
+                   help=f"the loss over the split's first N prompts, before and after {d}")
     t.set_defaults(func=cmd_train)
     s = bs.add_parser("score", help="score a predictions directory")
     s.add_argument("--dataset", type=Path, required=True)
@@ -115,11 +117,14 @@ def cmd_train(a) -> int:
 
     faults = {"auto": faults_default(a.scannetpp), "on": True, "off": False}[a.sensor_faults]
     cfg = TrainConfig(epochs=a.epochs, resolution=a.resolution, batch=a.batch, lr=a.lr,
-                      seed=a.seed, faults=faults)
+                      seed=a.seed, faults=faults, eval_prompts=a.eval_prompts)
     r = train(a.dataset, a.split, a.out, cfg, a.workers, a.scannetpp)
     print(f"trained {r['parameters']} parameters: {r['steps']} steps, {r['prompts']} prompts "
           f"in {r['seconds']:.1f} s ({r['prompts'] / r['seconds']:.1f} prompts/s); loss "
           f"{r['first_loss']:.3f} -> {r['last_loss']:.3f}")
+    if r["eval_before"] is not None:
+        print(f"loss over the first {a.eval_prompts} prompts (all frames): "
+              f"{r['eval_before']:.3f} before training, {r['eval_after']:.3f} after")
     print(f"checkpoint: {a.out}; loss curve: {a.out.with_suffix('.loss.png')}")
     return 0
 

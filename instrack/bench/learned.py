@@ -8,10 +8,10 @@ training resolution; it predicts the target's mask in that frame. A small U-Net 
 parameters) whose output adds a learned multiple of the reprojected mask: it starts as
 ``lift`` and learns where the reprojection is wrong (sensor holes, noise, jitter, occlusion).
 
-Loss: BCE + Dice against the ground-truth masks of every frame of the clip, the reference
-frame included. ``instrack bench train`` trains it from the shards through
-:func:`instrack.data.TorchPrompts` in a torch DataLoader; ``instrack bench run --model learned
---checkpoint CKPT`` predicts.
+Loss: BCE + Dice (over the batch's frames together) against the ground-truth masks of every
+frame of the clip, the reference frame included. ``instrack bench train`` trains it from the
+shards through :func:`instrack.data.TorchPrompts` in a torch DataLoader; ``instrack bench run
+--model learned --checkpoint CKPT`` predicts.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import DataError, require
 from . import models as M
 
-IN_CHANNELS = 6  # RGB, sensor depth / 4 m, depth valid, reprojected reference mask
+IN_CHANNELS = 7  # RGB, sensor depth / 4 m, depth valid, reprojected reference mask and region
 
 
 @dataclass(frozen=True)
@@ -74,9 +74,10 @@ def _small_frame(fr: dict, s: float, size) -> dict:
 
 def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
                   resolution: int, keep: list | None = None) -> np.ndarray:
-    """(N, 6, h, w) float32 for the frames ``keep`` (all when None): per frame RGB / 255,
-    depth / 4 m, depth valid, and the reference mask lifted with the sensor depth and
-    reprojected into the frame (at the small size)."""
+    """(N, 7, h, w) float32 for the frames ``keep`` (all when None): per frame RGB / 255,
+    depth / 4 m, depth valid, the reference mask lifted with the sensor depth and reprojected
+    into the frame, and the same for the mask dilated by a third of its size (where to look
+    when the reference mask or the depth is wrong), at the small size."""
     h0, w0 = ref_mask.shape
     s = min(1.0, resolution / max(h0, w0))
     size = (max(8, round(w0 * s)), max(8, round(h0 * s)))
@@ -85,18 +86,29 @@ def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
     ref = prompt["ref_frame"]
     d_small = {k: _small(depths[k], size, nearest=True) for k in {ref, *keep}}
     ref_small = _small(ref_mask.astype(np.float32), size) > 0.5
-    lifted = M.lift_world(ref_small, ref, d_small, frames)
+    region = _region(ref_small)
+    lifted = [M.lift_world(m, ref, d_small, frames) for m in (ref_small, region)]
     x = np.zeros((len(keep), IN_CHANNELS, size[1], size[0]), np.float32)
     for i, k in enumerate(keep):
         x[i, :3] = _small(sample.rgb[k], size).transpose(2, 0, 1) / 255.0
         x[i, 3] = d_small[k] / 4.0
         x[i, 4] = d_small[k] > 0
-        if k == ref:
-            x[i, 5] = ref_small
-        elif lifted is not None:
-            iv, iu, r = M.lift_project(*lifted, frames[k], d_small[k])
-            x[i, 5] = M.splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
+        for c, m, lf in ((5, ref_small, lifted[0]), (6, region, lifted[1])):
+            if k == ref:
+                x[i, c] = m
+            elif lf is not None:
+                iv, iu, r = M.lift_project(*lf, frames[k], d_small[k])
+                x[i, c] = M.splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
     return x
+
+
+def _region(mask: np.ndarray) -> np.ndarray:
+    """The mask dilated by a third of its size (the square root of its area)."""
+    import cv2
+
+    r = max(2, int(np.sqrt(np.count_nonzero(mask)) / 3))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
 
 
 def prompt_targets(item, shape, keep: list | None = None) -> np.ndarray:
@@ -215,14 +227,14 @@ def build_net():
 
 
 def loss_fn(logits, y):
-    """BCE + Dice (per frame, mean)."""
+    """BCE + Dice, the Dice over all frames of the batch together (a frame where the target
+    is absent would otherwise cost nearly 1 for any soft mass)."""
     import torch
 
     bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, y)
     p = torch.sigmoid(logits)
-    inter = (p * y).flatten(1).sum(1)
-    dice = 1 - (2 * inter + 1) / (p.flatten(1).sum(1) + y.flatten(1).sum(1) + 1)
-    return bce + dice.mean()
+    dice = 1 - (2 * (p * y).sum() + 1) / (p.sum() + y.sum() + 1)
+    return bce + dice
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,9 +7,9 @@ Reference-frame mask from the prompt:
 * box prompt: OpenCV GrabCut initialised with the box (5 iterations), on a crop around the box
   scaled to at most 128 px (``GRABCUT_SIDE``);
 * point prompt: GrabCut from the clicks (one click for a scene-scope point prompt; the clicks
-  and the centre point of a clip-scope one): each click foreground with a disk of probable
-  foreground, a window around the clicks probable background, a ring beyond it background, on
-  a crop at most 128 px; the components that hold a click;
+  and the centre point of a clip-scope one) as from a box around them: a window around the
+  clicks probable foreground, each click definite foreground, a ring beyond the window
+  background, on a crop at most 128 px; the components that hold a click;
 * text prompt: ORACLE grounding: the target's ground-truth mask in the prompt's reference frame
   (the frame of the clip where the target is most visible). Text rows measure tracking, not
   language.
@@ -44,7 +44,7 @@ from ..masks import decode_rle
 from ..seeds import derive_rng
 
 MODELS = ("copy", "flow", "lift", "learned")
-VERSION = 3
+VERSION = 4
 """bumped when a model's predictions change (a resumed run redoes older predictions)"""
 
 
@@ -207,10 +207,10 @@ def _box_mask(box, h, w):
 
 
 def grabcut_points(rgb: np.ndarray, points) -> np.ndarray:
-    """Foreground from clicks: each click definite foreground with a disk of probable
-    foreground around it, a window around the clicks (grown by half their extent, at least an
-    eighth of the image's shorter side) probable background, a ring around that background;
-    the components holding a click."""
+    """Foreground from clicks, GrabCut as from a box around them: a window around the clicks
+    (grown by half their extent, at least a third of the image's shorter side) probable
+    foreground, each click and a small disk around it definite foreground, a ring around the
+    window background; the components holding a click."""
     import cv2
 
     h, w = rgb.shape[:2]
@@ -218,18 +218,16 @@ def grabcut_points(rgb: np.ndarray, points) -> np.ndarray:
     x0, y0 = pts.min(0)
     x1, y1 = pts.max(0)
     ext = int(max(x1 - x0, y1 - y0))
-    grow = max(ext // 2, min(h, w) // 8, 4)
+    grow = max(ext // 2, min(h, w) // 3, 4)
     inner = _window(x0, y0, x1, y1, grow, w, h)
     win = _window(inner[0], inner[1], inner[2] - 1, inner[3] - 1, max(8, grow // 2), w, h)
     labels = np.full((win[3] - win[1], win[2] - win[0]), cv2.GC_BGD, np.uint8)
     labels[inner[1] - win[1]:inner[3] - win[1], inner[0] - win[0]:inner[2] - win[0]] = \
-        cv2.GC_PR_BGD
-    r = max(2, int(0.15 * ext), min(h, w) // 50)
+        cv2.GC_PR_FGD
+    r = max(1, min(h, w) // 100)
     local = pts - np.array([win[0], win[1]])
     for x, y in local:
-        cv2.circle(labels, (int(x), int(y)), r, int(cv2.GC_PR_FGD), -1)
-    for x, y in local:
-        labels[max(0, y - 1):y + 2, max(0, x - 1):x + 2] = cv2.GC_FGD
+        cv2.circle(labels, (int(x), int(y)), r, int(cv2.GC_FGD), -1)
     fg = _grabcut_crop(rgb, win, labels, scale_points=local).astype(np.uint8)
     n, lab = cv2.connectedComponents(fg, connectivity=8)
     keep = {int(lab[y, x]) for x, y in local} - {0}
