@@ -206,24 +206,20 @@ def _box_mask(box, h, w):
     return m
 
 
-def grabcut_points(rgb: np.ndarray, points) -> np.ndarray:
-    """Foreground from clicks, GrabCut as from a box around them: a window around the clicks
-    (grown by half their extent, at least a third of the image's shorter side) probable
-    foreground, each click and a small disk around it definite foreground, a ring around the
-    window background; the components holding a click."""
+def _grabcut_window(rgb, pts, grow: int):
+    """One GrabCut from clicks with a window grown by ``grow`` px: (foreground, whether it
+    touches the window's edge)."""
     import cv2
 
     h, w = rgb.shape[:2]
-    pts = np.array([[min(w - 1, int(x)), min(h - 1, int(y))] for x, y in points])
     x0, y0 = pts.min(0)
     x1, y1 = pts.max(0)
-    ext = int(max(x1 - x0, y1 - y0))
-    grow = max(ext // 2, min(h, w) // 3, 4)
     inner = _window(x0, y0, x1, y1, grow, w, h)
     win = _window(inner[0], inner[1], inner[2] - 1, inner[3] - 1, max(8, grow // 2), w, h)
     labels = np.full((win[3] - win[1], win[2] - win[0]), cv2.GC_BGD, np.uint8)
-    labels[inner[1] - win[1]:inner[3] - win[1], inner[0] - win[0]:inner[2] - win[0]] = \
-        cv2.GC_PR_FGD
+    iy0, iy1, ix0, ix1 = inner[1] - win[1], inner[3] - win[1], inner[0] - win[0], \
+        inner[2] - win[0]
+    labels[iy0:iy1, ix0:ix1] = cv2.GC_PR_FGD
     r = max(1, min(h, w) // 100)
     local = pts - np.array([win[0], win[1]])
     for x, y in local:
@@ -231,9 +227,30 @@ def grabcut_points(rgb: np.ndarray, points) -> np.ndarray:
     fg = _grabcut_crop(rgb, win, labels, scale_points=local).astype(np.uint8)
     n, lab = cv2.connectedComponents(fg, connectivity=8)
     keep = {int(lab[y, x]) for x, y in local} - {0}
+    m = np.isin(lab, list(keep)) if keep else fg.astype(bool)
+    edge = np.zeros(m.shape, bool)
+    edge[iy0:iy1, ix0:ix1] = True
+    edge[iy0 + 1:iy1 - 1, ix0 + 1:ix1 - 1] = False
+    touches = bool((m & edge).any()) and (inner[0] > 0 or inner[1] > 0 or inner[2] < w or
+                                           inner[3] < h)
     out = np.zeros((h, w), bool)
-    out[win[1]:win[3], win[0]:win[2]] = np.isin(lab, list(keep)) if keep else fg.astype(bool)
-    return out
+    out[win[1]:win[3], win[0]:win[2]] = m
+    return out, touches
+
+
+POINT_WINDOW = 3
+"""a click's GrabCut window reaches this fraction of the image's shorter side around it"""
+
+
+def grabcut_points(rgb: np.ndarray, points) -> np.ndarray:
+    """Foreground from clicks, GrabCut as from a box around them: a window around the clicks
+    (grown by half their extent, at least 1 / POINT_WINDOW of the image's shorter side)
+    probable foreground, each click and a small disk around it definite foreground, a ring
+    around the window background; the components holding a click."""
+    h, w = rgb.shape[:2]
+    pts = np.array([[min(w - 1, int(x)), min(h - 1, int(y))] for x, y in points])
+    ext = int(max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1])))
+    return _grabcut_window(rgb, pts, max(ext // 2, min(h, w) // POINT_WINDOW, 4))[0]
 
 
 def reference_mask(item, rgb_ref: np.ndarray) -> np.ndarray:
