@@ -298,7 +298,8 @@ def test_anonymized_pixels_travel_into_the_shards(stamped_roots):
                 for p in s.meta["prompts"]:
                     if p["type"] == "point":
                         v = s.valid[p["ref_frame"]]
-                        for x, y in p["points"] + [p["centre_point"]]:
+                        centre = [p["centre_point"]] if "centre_point" in p else []
+                        for x, y in p["points"] + centre:
                             assert v[int(y), int(x)], (p["prompt_id"], x, y)
     assert seen_invalid > 0
 

@@ -35,14 +35,30 @@ def add_commands(sub) -> None:
     r.add_argument("--checkpoint", type=Path, default=None,
                    help="the learned model's checkpoint (instrack bench train)")
     r.set_defaults(func=cmd_run)
+    _add_train(bs, d)
+    s = bs.add_parser("score", help="score a predictions directory")
+    s.add_argument("--dataset", type=Path, required=True)
+    s.add_argument("--split", default="val")
+    s.add_argument("--predictions", type=Path, required=True)
+    s.add_argument("--name", default=None, help="row name (default: the directory's name)")
+    s.add_argument("--allow-missing", action="store_true",
+                   help="score prompts without a prediction as 0 and say how many")
+    s.add_argument("--exclude-reference", action="store_true")
+    s.add_argument("--report", type=Path, default=None, help="also write the tables here")
+    s.add_argument("--workers", type=int, default=1,
+                   help=f"processes the samples are spread over {d}")
+    s.set_defaults(func=cmd_score)
+
+
+def _add_train(bs, d: str) -> None:
+    from .learned import TrainConfig
+
     t = bs.add_parser("train", help="train the learned reference model on a split's shards")
     t.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     t.add_argument("--split", default="train", help=f"split (train = nvs_sem_train) {d}")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
     t.add_argument("--scannetpp", type=Path, default=None,
                    help="dataset root, for the real iPhone sensor depth (default: simulated)")
-    from .learned import TrainConfig
-
     c = TrainConfig()
     t.add_argument("--epochs", type=int, default=c.epochs, help=f"passes over the split {d}")
     t.add_argument("--workers", type=int, default=0, help=f"DataLoader workers {d}")
@@ -56,18 +72,6 @@ def add_commands(sub) -> None:
     t.add_argument("--eval-prompts", type=int, default=64,
                    help=f"the loss over the split's first N prompts, before and after {d}")
     t.set_defaults(func=cmd_train)
-    s = bs.add_parser("score", help="score a predictions directory")
-    s.add_argument("--dataset", type=Path, required=True)
-    s.add_argument("--split", default="val")
-    s.add_argument("--predictions", type=Path, required=True)
-    s.add_argument("--name", default=None, help="row name (default: the directory's name)")
-    s.add_argument("--allow-missing", action="store_true",
-                   help="score prompts without a prediction as 0 and say how many")
-    s.add_argument("--exclude-reference", action="store_true")
-    s.add_argument("--report", type=Path, default=None, help="also write the tables here")
-    s.add_argument("--workers", type=int, default=1,
-                   help=f"processes the samples are spread over {d}")
-    s.set_defaults(func=cmd_score)
 
 
 def _write_report(results: dict, report: Path, title: str) -> None:

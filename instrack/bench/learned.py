@@ -3,8 +3,9 @@
 Per frame the network sees the RGB, the sensor depth (with its holes), and the ``lift``
 reprojection of the prompt's reference mask into that frame (the mask itself in the reference
 frame; for box and point prompts the GrabCut reference mask of :mod:`instrack.bench.models`,
-for text prompts the oracle view's ground truth, as the weight-free models get), all at the
-training resolution; it predicts the target's mask in that frame. A small U-Net (about 30k
+for text prompts the oracle view's ground truth, as the weight-free models get) and of that
+mask dilated by a third of its size, all at the training resolution; it predicts the target's
+mask in that frame. A small U-Net (about 30k
 parameters) whose output adds a learned multiple of the reprojected mask: it starts as
 ``lift`` and learns where the reprojection is wrong (sensor holes, noise, jitter, occlusion).
 
@@ -250,7 +251,6 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     worker count: identical checkpoints."""
     torch = require("torch", "pip install 'instrack[torch]'")
     from torch.utils.data import DataLoader
-    from tqdm import tqdm
 
     from ..data import TorchPrompts
     from .run import resolve_split
@@ -266,25 +266,8 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     net = build_net()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     before = _eval_loss(net, dataset, split, cfg, dataset_root)
-    losses, n_prompts, t0, step = [], 0, time.perf_counter(), 0
-    for epoch in range(cfg.epochs):
-        ds.set_epoch(epoch)
-        net.train()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
-                   disable=not progress, leave=False)
-        for b in bar:
-            loss = loss_fn(net(b["x"]), b["y"])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-            n_prompts += len(b["prompt_ids"])
-            step += 1
-            bar.set_postfix(loss=f"{losses[-1]:.3f}")
-            if cfg.max_steps is not None and step >= cfg.max_steps:
-                break
-        if cfg.max_steps is not None and step >= cfg.max_steps:
-            break
+    t0 = time.perf_counter()
+    losses, n_prompts = _fit(net, opt, ds, loader, cfg, progress)
     if not losses:
         raise DataError(f"split {split} has no prompts to train on", path=dataset)
     seconds = time.perf_counter() - t0
@@ -326,6 +309,29 @@ def _eval_loss(net, dataset, split, cfg: TrainConfig, dataset_root) -> float | N
             total.append(float(loss_fn(net(b["x"]), b["y"])))
     net.train()
     return float(np.mean(total))
+
+
+def _fit(net, opt, ds, loader, cfg: TrainConfig, progress: bool) -> tuple[list, int]:
+    """The training loop: (loss per step, prompts seen)."""
+    from tqdm import tqdm
+
+    losses, n_prompts = [], 0
+    for epoch in range(cfg.epochs):
+        ds.set_epoch(epoch)
+        net.train()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                   disable=not progress, leave=False)
+        for b in bar:
+            loss = loss_fn(net(b["x"]), b["y"])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            n_prompts += len(b["prompt_ids"])
+            bar.set_postfix(loss=f"{losses[-1]:.3f}")
+            if cfg.max_steps is not None and len(losses) >= cfg.max_steps:
+                return losses, n_prompts
+    return losses, n_prompts
 
 
 def _loss_plot(losses: list, cfg: TrainConfig, path: Path) -> None:
