@@ -44,7 +44,7 @@ from ..masks import decode_rle
 from ..seeds import derive_rng
 
 MODELS = ("copy", "flow", "lift", "learned")
-VERSION = 4
+VERSION = 5
 """bumped when a model's predictions change (a resumed run redoes older predictions)"""
 
 
@@ -238,7 +238,7 @@ def _grabcut_window(rgb, pts, grow: int):
     return out, touches
 
 
-POINT_WINDOW = 3
+POINT_WINDOW = 10
 """a click's GrabCut window reaches this fraction of the image's shorter side around it"""
 
 
