@@ -5,7 +5,9 @@
 Prints, for the same mesh and rays: the raw embreex cast on 2 threads, open3d's cast_rays, the
 straightforward open3d implementation of the whole stage (cast_rays, numpy, cv2 PNG defaults,
 np.savez_compressed, written to disk), this stage (all outputs computed, encoded and written),
-the encoders one by one, and the stage's peak RSS measured in a child process over all frames.
+the encoders one by one, the floor (the packet kernel's cast alone plus the stage's three
+encoders alone, and stage / floor), and the stage's peak RSS measured in a child process over
+all frames.
 """
 
 from __future__ import annotations
@@ -163,6 +165,10 @@ def main():
         data = fn()
         enc[name] = (median_time(fn), len(data))
 
+    # the floor: the packet kernel's cast alone plus the stage's three encoders alone
+    t_floor = t_pk + sum(enc[k][0] for k in ("p2f runs + zlib-1 (stage)",
+                                             "inst PNG level 1, up filter, RLE (stage)",
+                                             "depth PNG level 1, sub filter (stage)"))
     rss = peak_rss_child(root, sid, a.frames)
     res = {
         "faces": mesh.n_faces, "image": f"{cam.width}x{cam.height}", "frames": len(frames),
@@ -173,6 +179,8 @@ def main():
         "stage_over_raw": t_stage / t_raw, "plain_over_raw": t_plain / t_raw,
         "stage_bytes_per_frame": stage_bytes, "plain_bytes_per_frame": plain_bytes,
         "peak_rss_gb": rss, "encoders": {k: {"s": v[0], "bytes": v[1]} for k, v in enc.items()},
+        "floor_s": t_floor, "stage_packets_over_floor": t_stage_pk / t_floor,
+        "plain_over_stage_packets": t_plain / t_stage_pk,
     }
     print(f"mesh: {mesh.n_faces:,} faces; frame {cam.width}x{cam.height} "
           f"({n_rays / 1e6:.2f} Mrays); {len(frames)} frames; load {t_load:.2f} s, "
@@ -187,8 +195,12 @@ def main():
                     ("straightforward open3d stage (all outputs, written)", t_plain),
                     ("instrack raster stage, embreex (all outputs, written)", t_stage),
                     ("instrack raster stage, embree-packets (all outputs, written)",
-                     t_stage_pk)]:
+                     t_stage_pk),
+                    ("floor: packet cast alone + the stage's encoders alone", t_floor)]:
         print(f"| {name} | {t:.3f} | {n_rays / t / 1e6:.1f} | {t / t_raw:.2f} |")
+    print(f"\nembree-packets stage / floor: {t_stage_pk / t_floor:.2f}x (target <= 1.3); "
+          f"straightforward open3d stage / embree-packets stage: {t_plain / t_stage_pk:.2f}x "
+          "(target >= 4)")
     print(f"\nbytes per frame: stage {stage_bytes / 1e6:.2f} MB, straightforward "
           f"{plain_bytes / 1e6:.2f} MB")
     print("| encoder (one frame) | ms | MB |\n|---|---|---|")

@@ -2,10 +2,10 @@
 
 The reader takes iPhone ``aligned_pose`` and DSLR COLMAP poses as camera-to-world with OpenCV
 camera axes (x right, y down, z forward). ScanNet++'s documentation is not explicit everywhere
-(``shared/docs/scannetpp.md`` marks it "check on real data"), so ``instrack check`` renders the
-mesh's vertex colours from a few frames under each plausible convention, compares every
-rendering with the frame's RGB image (normalised cross-correlation of grey values over the
-pixels the mesh covers), and reports which convention explains the images. When another
+(``docs/scannetpp-release.md``, "Pose conventions": check on real data), so ``instrack check``
+renders the mesh's vertex colours from a few frames under each plausible convention, compares
+every rendering with the frame's RGB image (normalised cross-correlation of grey values over
+the pixels the mesh covers), and reports which convention explains the images. When another
 convention beats OpenCV camera-to-world clearly, it fails with a message instead of letting
 the pipeline build masks that do not line up. It also writes a picture (image | rendering |
 blend) per checked frame, for a person to look at.

@@ -117,13 +117,6 @@ def scannetpp_nerfstudio_to_c2w(transform_matrix) -> np.ndarray:
     return M
 
 
-def rotation_angle_deg(Ra, Rb) -> np.ndarray:
-    """Geodesic angle in degrees between rotations; broadcasts over leading axes."""
-    Rrel = np.einsum("...ji,...jk->...ik", Ra, Rb)
-    tr = np.trace(Rrel, axis1=-2, axis2=-1)
-    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
-
-
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """(4, 4) camera-to-world with OpenCV axes: z toward ``target``, y down (against ``up``)."""
     eye = np.asarray(eye, dtype=np.float64)

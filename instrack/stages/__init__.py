@@ -14,7 +14,3 @@ STAGES: dict[str, StageDef] = {
                         prompts.inputs),
     "text": StageDef("text", text.TextConfig, ("raster", "prompts"), text.run, text.inputs),
 }
-
-
-def register(stage: StageDef) -> None:
-    STAGES[stage.name] = stage

@@ -192,8 +192,9 @@ def _prompt_set(scene_id, frames, labels, oid, c, a, ref, mask, valid, cfg, rng)
 
 def _scene_scope(scene_id, frames, clips, chosen, vis, qual, labels, refs, cfg, rng_for):
     """One reference frame per chosen object, drawn among its visible frames in the clips
-    that qualify (in a seeded order, the first whose mask is usable); the prompts' clip is the qualifying clip holding that frame where the
-    object is most visible (the earlier one on ties)."""
+    that qualify (in a seeded order, the first whose mask is usable); the prompts' clip is the
+    qualifying clip holding that frame where the object is most visible (the earlier one on
+    ties)."""
     prompts, too_small = [], 0
     for oid in chosen:
         spans = [clips[c] for c in qual.get(oid, [])]
