@@ -108,7 +108,7 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
             for key, v in (("slow", sc), ("fast", fs)):
                 rows[m][key].append({"type": item.prompt["type"], "s_miou": v[0],
                                      "s_sr": v[1]})
-    print(f"| path | prompts | seconds | seconds per prompt (copy + flow + lift) |")
+    print("| path | prompts | seconds | seconds per prompt (copy + flow + lift) |")
     print("|---|---|---|---|")
     print(f"| fast, --workers {workers} (predict + score) | {n} | {t_fast:.1f} | "
           f"{t_fast / n:.3f} |")

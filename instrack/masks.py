@@ -133,6 +133,14 @@ def _compress(counts: list[int], h: int, w: int) -> dict:
     return {"size": [h, w], "counts": rle["counts"].decode("utf-8")}
 
 
+def _merge_touching(starts: np.ndarray, ends: np.ndarray):
+    """Sorted runs [start, end) with each run that ends where the next starts joined to it."""
+    if starts.size < 2:
+        return starts, ends
+    touch = ends[:-1] == starts[1:]
+    return starts[np.insert(~touch, 0, True)], ends[np.append(~touch, True)]
+
+
 def _runs_to_counts(starts: np.ndarray, ends: np.ndarray, total: int) -> list[int]:
     """Foreground runs [start, end) in column-major order (sorted, merged) -> counts."""
     if starts.size == 0:
@@ -155,12 +163,8 @@ def encode_rle_crop(crop: np.ndarray, y0: int, x0: int, shape) -> dict:
     ex, ey = np.nonzero(d == -1)
     starts = (sx + x0).astype(np.int64) * h + sy + y0
     ends = (ex + x0).astype(np.int64) * h + ey + y0
-    if starts.size > 1:  # a run ending at a column's foot and the next starting at the top
-        keep = np.ones(starts.size, bool)
-        touch = ends[:-1] == starts[1:]
-        keep[1:] = ~touch
-        starts, ends = starts[keep], ends[np.append(~touch, True)]
-    return _compress(_runs_to_counts(starts, ends, h * w), h, w)
+    # a run ending at a column's foot and the next starting at the top are one run
+    return _compress(_runs_to_counts(*_merge_touching(starts, ends), h * w), h, w)
 
 
 class LabelRuns:
@@ -176,11 +180,8 @@ class LabelRuns:
 
     def rle(self, ids) -> dict:
         sel = np.isin(self.values, np.asarray(list(ids), dtype=self.values.dtype))
-        starts, ends = self.starts[sel], self.ends[sel]
-        if starts.size > 1:  # adjacent runs of two ids of the union are one run
-            touch = ends[:-1] == starts[1:]
-            starts = starts[np.insert(~touch, 0, True)]
-            ends = ends[np.append(~touch, True)]
+        # adjacent runs of two ids of the union are one run
+        starts, ends = _merge_touching(self.starts[sel], self.ends[sel])
         return _compress(_runs_to_counts(starts, ends, self.h * self.w), self.h, self.w)
 
 

@@ -214,3 +214,19 @@ def test_bootstrap_intervals_over_scenes():
     assert bootstrap_intervals(rows) == ci  # seeded
     one = bootstrap_intervals([r for r in rows if r["scene"] == "a"])
     assert one["point"]["s_miou"][0] == one["point"]["s_miou"][1] == pytest.approx(85.0)
+
+
+def test_rles_from_crops_and_label_runs_equal_pycocotools():
+    from instrack.masks import LabelRuns, encode_rle_crop
+
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        m = np.zeros((h, w), bool)
+        y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
+        y1, x1 = int(rng.integers(y0, h + 1)), int(rng.integers(x0, w + 1))
+        m[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < rng.random()
+        assert encode_rle_crop(m[y0:y1, x0:x1], y0, x0, (h, w)) == encode_rle(m)
+        lab = rng.integers(0, 4, (h, w)).astype(np.uint16)
+        ids = {int(v) for v in rng.integers(0, 4, 2)}
+        assert LabelRuns(lab).rle(ids) == encode_rle(np.isin(lab, list(ids)))

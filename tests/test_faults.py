@@ -50,6 +50,12 @@ def assert_healthy_identical(out, ref, scenes):
         assert digest(out / "scenes" / s) == digest(ref / "scenes" / s), s
 
 
+def skipped_of(out) -> dict:
+    """{scene: why} of every scene the packer left out (stats.json, all splits)."""
+    stats = json.loads((out / "stats.json").read_text())
+    return {s: w for st in stats.values() for s, w in st.get("skipped", {}).items()}
+
+
 def samples_of(out) -> dict:
     from instrack.data import InsTrack
 
@@ -100,8 +106,7 @@ def test_scene_broken_after_a_good_run_has_no_samples(clean, tmp_path, capsys):
     rep = json.loads((out / "run_report.json").read_text())
     assert list(rep["failed"]) == [bad] and str(anno) in rep["failed"][bad]
     assert bad not in samples_of(out)  # its old samples are gone from the new shards
-    stats = json.loads((out / "stats.json").read_text())
-    skipped = {s: w for st in stats.values() for s, w in st.get("skipped", {}).items()}
+    skipped = skipped_of(out)
     assert str(anno) in skipped[bad]
     assert f"`{bad}`" in (out / "README.md").read_text()
     assert_healthy_identical(out, ref, [s for s in scenes if s != bad])
@@ -116,8 +121,7 @@ def test_stale_units_are_not_packed_by_a_shards_only_run(clean, tmp_path):
     poses = dst / "data" / bad / "iphone" / "pose_intrinsic_imu.json"
     poses.write_text(poses.read_text().replace('"timestamp": 0.0', '"timestamp": 0.5', 1))
     assert run(dst, out, "--stages", "shards") == 1
-    stats = json.loads((out / "stats.json").read_text())
-    skipped = {s: w for st in stats.values() for s, w in st.get("skipped", {}).items()}
+    skipped = skipped_of(out)
     assert "stale" in skipped[bad] and "inputs" in skipped[bad]
     assert bad not in samples_of(out)
 
@@ -149,8 +153,7 @@ def test_changed_text_source_makes_text_units_stale(clean, tmp_path):
     l3dd.write_text(json.dumps([{"object_id": 1, "description": "the chair", "scene_id":
                                  scenes[0], "primary_key": "k1", "entities": []}]))
     assert run(root, out, "--stages", "shards", "--l3dd", str(l3dd)) == 1
-    stats = json.loads((out / "stats.json").read_text())
-    skipped = {s: w for st in stats.values() for s, w in st.get("skipped", {}).items()}
+    skipped = skipped_of(out)
     assert set(skipped) == set(scenes) and all("text output is stale" in w
                                                 for w in skipped.values())
     assert run(root, out, "--l3dd", str(l3dd)) == 0  # the full run redoes the text units
@@ -348,8 +351,7 @@ def test_image_changed_in_place_after_raster_is_not_packed(clean, tmp_path):
     data[len(data) // 2] ^= 0xFF
     jpg.write_bytes(bytes(data))
     assert run(dst, out) == 1
-    stats = json.loads((out / "stats.json").read_text())
-    skipped = {s: w for st in stats.values() for s, w in st.get("skipped", {}).items()}
+    skipped = skipped_of(out)
     assert str(jpg) in skipped[sid] and "changed" in skipped[sid]
     assert sid not in samples_of(out)
     assert run(dst, out, "--force") == 0  # redone from the new bytes, packed again

@@ -89,7 +89,6 @@ def _write_report(results: dict, report: Path, title: str) -> None:
 def cmd_run(a) -> int:
     from tqdm import tqdm
 
-    from ..data import InsTrack
     from .models import MODELS
     from .run import resolve_split, run_models
 
@@ -99,8 +98,7 @@ def cmd_run(a) -> int:
         print(f"error: unknown models {bad} (known: {list(MODELS)})", file=sys.stderr)
         return 2
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
-    n = sum(len(s.meta["prompts"]) for s in InsTrack(a.dataset, split).samples())
-    bar = tqdm(total=n, desc="+".join(models), unit="prompt", file=sys.stderr, leave=False)
+    bar = tqdm(total=_prompt_count(a.dataset, split), desc="+".join(models), unit="prompt", file=sys.stderr, leave=False)
     if "learned" in models and a.checkpoint is None:
         print("error: --model learned needs --checkpoint CKPT (instrack bench train)",
               file=sys.stderr)
@@ -113,6 +111,16 @@ def cmd_run(a) -> int:
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
     return 0
+
+
+def _prompt_count(dataset: Path, split: str) -> int | None:
+    """The split's prompts from the run's stats.json (the progress bar's total; reading every
+    shard to count them would read the split twice), None when it is not there."""
+    try:
+        st = json.loads((Path(dataset) / "stats.json").read_text())[split]
+        return sum(int(st[k]) for k in ("point", "box", "mask", "text"))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def cmd_train(a) -> int:

@@ -17,8 +17,7 @@ shards through :func:`instrack.data.TorchPrompts` in a torch DataLoader; ``instr
 
 from __future__ import annotations
 
-import hashlib
-import json
+import io
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -135,8 +134,9 @@ class TrainTransform:
     def __call__(self, item) -> dict:
         if item.sample.key != self._key:
             self._key = item.sample.key
-            self._depths = M.sample_depths(item.sample, self.dataset_root, self.seed,
-                                           self.faults)
+            from .engine import sample_depths
+
+            self._depths = sample_depths(item.sample, self.dataset_root, self.seed, self.faults)
         ref = item.prompt["ref_frame"]
         ref_mask = M.reference_mask(item, item.sample.rgb[ref])
         n = item.sample.n_frames
@@ -240,10 +240,6 @@ def loss_fn(logits, y):
 
 # ---------------------------------------------------------------------------------------------
 # training
-def _manifest_sha(dataset: Path, split: str) -> str:
-    return hashlib.sha256((Path(dataset) / "shards" / f"{split}.json").read_bytes()).hexdigest()
-
-
 def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int = 0,
           dataset_root=None, progress: bool = True) -> dict:
     """Train from the split's shards; write the checkpoint (weights, config, seed, the
@@ -253,7 +249,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     from torch.utils.data import DataLoader
 
     from ..data import TorchPrompts
-    from .run import resolve_split
+    from .run import manifest_sha, resolve_split
 
     split = resolve_split(dataset, split)
     torch.manual_seed(cfg.seed)
@@ -273,12 +269,10 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     seconds = time.perf_counter() - t0
     after = _eval_loss(net, dataset, split, cfg, dataset_root)
     doc = {"state_dict": net.state_dict(), "config": asdict(cfg), "seed": cfg.seed,
-           "split": split, "manifest_sha256": _manifest_sha(dataset, split), "losses": losses,
+           "split": split, "manifest_sha256": manifest_sha(dataset, split), "losses": losses,
            "parameters": sum(p.numel() for p in net.parameters())}
     ckpt = Path(ckpt)
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    import io
-
     buf = io.BytesIO()  # torch names the archive after the file: one name, same bytes
     torch.save(doc, buf)
     tmp = ckpt.with_name(f".{ckpt.name}.tmp")
@@ -390,9 +384,3 @@ def predict_rles(ckpt, item, ref_mask: np.ndarray, depths: list) -> list:
     h, w = ref_mask.shape
     return [encode_rle(cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) > 0.5)
             for p in prob]
-
-
-def describe(ckpt) -> str:
-    _, doc = load(ckpt)
-    return json.dumps({k: doc[k] for k in ("config", "seed", "split", "manifest_sha256",
-                                           "parameters")}, sort_keys=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..data import InsTrack
 from ..errors import DataError
-from ..masks import decode_rle, encode_rle
+from ..masks import decode_rle
 from .metrics import DepthAccumulator, aggregate, bootstrap_intervals
 
 log = logging.getLogger(__name__)
@@ -46,13 +46,6 @@ def resolve_split(root: Path, split: str) -> str:
     if alias and (shards / f"{alias}.json").is_file():
         return alias
     raise DataError(f"no split {split!r} in the dataset", path=shards)
-
-
-def write_prediction(pred_dir: Path, item, masks, depths=None) -> None:
-    """One prompt's predicted masks ((H, W) bool per frame) and, optionally, depths."""
-    write_prediction_rles(pred_dir, item, [encode_rle(m) for m in masks])
-    if depths is not None:
-        write_depths(pred_dir, item.sample, depths)
 
 
 def write_prediction_rles(pred_dir: Path, item, rles: list) -> None:
@@ -368,16 +361,10 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
 RUN_FILE = "run.json"
 
 
-def _file_sha(path) -> str:
-    import hashlib
+def manifest_sha(dataset: Path, split: str) -> str:
+    from ..shards import sha256_path
 
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _manifest_sha(dataset: Path, split: str) -> str:
-    import hashlib
-
-    return hashlib.sha256((Path(dataset) / "shards" / f"{split}.json").read_bytes()).hexdigest()
+    return sha256_path(Path(dataset) / "shards" / f"{split}.json")
 
 
 def _start_or_resume(pred_dir: Path, params: dict) -> None:
@@ -411,11 +398,13 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
 
     split = resolve_split(dataset, split)
     faults = faults_default(dataset_root) if faults is None else faults
-    ck = _file_sha(checkpoint) if checkpoint else None
+    from ..shards import sha256_path
+
+    ck = sha256_path(checkpoint) if checkpoint else None
     for m, d in pred_dirs.items():
         _start_or_resume(d, {"model": m, "model_version": VERSION, "split": split,
                              "seed": seed, "shuffle": shuffle, "sensor_faults": faults,
-                             "manifest_sha256": _manifest_sha(dataset, split),
+                             "manifest_sha256": manifest_sha(dataset, split),
                              "checkpoint_sha256": ck if m == "learned" else None,
                              "dataset_root": str(dataset_root) if dataset_root else None})
     job = Job(compute=tuple(pred_dirs), dirs=tuple((m, str(d)) for m, d in pred_dirs.items()),

@@ -202,9 +202,9 @@ def _scene_scope(scene_id, frames, clips, chosen, vis, qual, labels, refs, cfg, 
         if not pool:
             continue
         rng = rng_for("object", oid, "scene")
-        ref = next((int(pool[i]) for i in rng.permutation(len(pool))
-                    if _usable(refs(int(pool[i]))[0] == oid, refs(int(pool[i]))[1], cfg,
-                               cfg.n_points)), None)
+        order = (int(pool[i]) for i in rng.permutation(len(pool)))
+        ref = next((k for k in order if _usable(refs(k)[0] == oid, refs(k)[1], cfg,
+                                                 cfg.n_points)), None)
         if ref is None:  # every visible frame's mask is too small
             too_small += 1
             continue
