@@ -26,11 +26,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from instrack.raster.casters import EmbreeCaster, EmbreePacketCaster, Open3dCaster  # noqa: E402
-from instrack.raster.frame import world_rays  # noqa: E402
+from instrack.codecs import encode_p2f_runs, encode_png_rows  # noqa: E402
+from instrack.raster.casters import (EmbreeCaster, EmbreePacketCaster, Open3dCaster,  # noqa: E402
+                                     resolve_backend)
+from instrack.raster.frame import (FrameRasterizer, face_object_lookup, rasterize,  # noqa: E402
+                                   world_rays)
 from instrack.scannetpp import Scene, iter_frame_data  # noqa: E402
-from instrack.stages.raster import (RasterConfig, SceneRasterizer, depth_to_mm,  # noqa: E402
-                                    encode_p2f, encode_png16)
+from instrack.stages.raster import RasterConfig, SceneRasterizer  # noqa: E402
+from instrack.streams import depth_to_mm  # noqa: E402
 from instrack.synth import SynthConfig, synthesize  # noqa: E402
 
 
@@ -115,6 +118,10 @@ def main():
     t_cast = median_time(lambda: emb.cast(origin, dirs))
     t_o3d = median_time(lambda: o3d.cast(origin, dirs))
     t_pk = median_time(lambda: pk.cast(origin, dirs))
+    lookup = face_object_lookup(anno.face_object)
+    fused = FrameRasterizer(pk, mesh.faces, len(mesh.vertices), lookup)
+    t_fused = median_time(lambda: fused(cam, frames[0].cam_to_world))
+    out0 = fused(cam, frames[0].cam_to_world)
     # release the Embree 3 device (and its worker threads) before timing the embreex stage
     del pk
     import gc
@@ -143,38 +150,42 @@ def main():
                 len(frames) + 1)
         return dt, size
 
-    t_stage, stage_bytes = stage("embree")
-    t_stage_pk, _ = stage("embree-packets")
+    default = resolve_backend(RasterConfig().backend)
+    t_stage_pk, stage_bytes = stage("auto")  # the default flags
+    t_stage, _ = stage("embree")
 
-    # encoders one by one, on the first frame's maps
-    from instrack.raster.frame import face_object_lookup, rasterize
-
-    maps = rasterize(emb, cam, frames[0].cam_to_world, face_object_lookup(anno.face_object))
+    # encoders one by one, on the first frame
+    maps = rasterize(emb, cam, frames[0].cam_to_world, lookup)
+    mm = depth_to_mm(maps.depth)
+    p2f = (out0.height, out0.width, out0.run_values, out0.run_lengths)
     enc = {}
     for name, fn in [
-        ("p2f runs + zlib-1 (stage)", lambda: encode_p2f(maps.face_id, 1)),
+        (STAGE_ENC[0], lambda: encode_p2f_runs(*p2f, level=1)),
+        ("p2f runs + zlib-1 (before)", lambda: _zlib_p2f(*p2f)),
         ("p2f zlib-1 of row deltas", lambda: _row_delta_zlib(maps.face_id)),
         ("p2f np.savez_compressed", lambda: _savez(maps.face_id)),
-        ("inst PNG cv2 default (level 3)", lambda: encode_png16(maps.instance, 3)),
-        ("inst PNG level 1", lambda: encode_png16(maps.instance, 1)),
-        ("inst PNG level 1, up filter, RLE (stage)", lambda: encode_png16(maps.instance, 1, "up", True)),
-        ("depth PNG cv2 default (level 3)", lambda: encode_png16(depth_to_mm(maps.depth), 3)),
-        ("depth PNG level 1", lambda: encode_png16(depth_to_mm(maps.depth), 1)),
-        ("depth PNG level 1, sub filter (stage)", lambda: encode_png16(depth_to_mm(maps.depth), 1, "sub")),
+        (STAGE_ENC[1], lambda: encode_png_rows(out0.inst_rows, out0.width, 16, 1)),
+        ("inst PNG cv2 default (level 3)", lambda: _cv2_png(maps.instance, [])),
+        ("inst PNG cv2 level 1, up filter, RLE (before)", lambda: _cv2_png(
+            maps.instance, ["COMPRESSION", 1, "FILTER", "PNG_FILTER_UP", "STRATEGY",
+                            "PNG_STRATEGY_RLE"])),
+        (STAGE_ENC[2], lambda: encode_png_rows(out0.depth_rows, out0.width, 16, 1)),
+        ("depth PNG cv2 default (level 3)", lambda: _cv2_png(mm, [])),
+        ("depth PNG cv2 level 1, sub filter (before)", lambda: _cv2_png(
+            mm, ["COMPRESSION", 1, "FILTER", "PNG_FILTER_SUB"])),
     ]:
         data = fn()
         enc[name] = (median_time(fn), len(data))
 
-    # the floor: the packet kernel's cast alone plus the stage's three encoders alone
-    t_floor = t_pk + sum(enc[k][0] for k in ("p2f runs + zlib-1 (stage)",
-                                             "inst PNG level 1, up filter, RLE (stage)",
-                                             "depth PNG level 1, sub filter (stage)"))
+    # the floor: the packet kernel's plain cast alone plus the stage's three encoders alone
+    t_floor = t_pk + sum(enc[k][0] for k in STAGE_ENC)
     rss = peak_rss_child(root, sid, a.frames)
     res = {
         "faces": mesh.n_faces, "image": f"{cam.width}x{cam.height}", "frames": len(frames),
         "mesh_load_s": t_load, "build_embree_s": t_build_emb, "build_open3d_s": t_build_o3d,
         "raw_embree_2t_s": t_raw, "embree_caster_s": t_cast, "open3d_cast_s": t_o3d,
-        "packets_cast_s": t_pk, "build_packets_s": t_build_pk, "stage_packets_s": t_stage_pk,
+        "packets_cast_s": t_pk, "packets_fused_s": t_fused, "default_backend": default,
+        "build_packets_s": t_build_pk, "stage_packets_s": t_stage_pk,
         "plain_open3d_stage_s": t_plain, "stage_s": t_stage,
         "stage_over_raw": t_stage / t_raw, "plain_over_raw": t_plain / t_raw,
         "stage_bytes_per_frame": stage_bytes, "plain_bytes_per_frame": plain_bytes,
@@ -192,14 +203,15 @@ def main():
                     ("instrack EmbreeCaster.cast", t_cast),
                     ("open3d cast_rays", t_o3d),
                     ("instrack EmbreePacketCaster.cast (16-ray coherent packets)", t_pk),
+                    ("packet kernel with the fused per-pixel work (pk_frame)", t_fused),
                     ("straightforward open3d stage (all outputs, written)", t_plain),
-                    ("instrack raster stage, embreex (all outputs, written)", t_stage),
-                    ("instrack raster stage, embree-packets (all outputs, written)",
-                     t_stage_pk),
+                    ("instrack raster stage, --backend embree (embreex + numpy outputs)",
+                     t_stage),
+                    (f"instrack raster stage, default flags (auto = {default})", t_stage_pk),
                     ("floor: packet cast alone + the stage's encoders alone", t_floor)]:
         print(f"| {name} | {t:.3f} | {n_rays / t / 1e6:.1f} | {t / t_raw:.2f} |")
-    print(f"\nembree-packets stage / floor: {t_stage_pk / t_floor:.2f}x (target <= 1.3); "
-          f"straightforward open3d stage / embree-packets stage: {t_plain / t_stage_pk:.2f}x "
+    print(f"\ndefault stage / floor: {t_stage_pk / t_floor:.2f}x (target <= 1.3); "
+          f"straightforward open3d stage / default stage: {t_plain / t_stage_pk:.2f}x "
           "(target >= 4)")
     print(f"\nbytes per frame: stage {stage_bytes / 1e6:.2f} MB, straightforward "
           f"{plain_bytes / 1e6:.2f} MB")
@@ -209,6 +221,30 @@ def main():
     print(f"\npeak RSS of the raster stage over {a.frames} frames (child process): {rss:.2f} GB")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
+
+
+STAGE_ENC = ("p2f runs + ISA-L deflate-1 (stage)",
+             "inst PNG from the kernel's scanlines, ISA-L-1 (stage)",
+             "depth PNG from the kernel's scanlines, ISA-L-1 (stage)")
+
+
+def _zlib_p2f(h, w, values, lengths):
+    import zlib
+
+    d = np.diff(values, prepend=0).astype("<i4")
+    return zlib.compress(b"P2F1" + np.array([h, w, len(values)], "<u4").tobytes() + d.tobytes()
+                         + lengths.astype("<u4").tobytes(), 1)
+
+
+def _cv2_png(img, params):
+    import cv2
+
+    p = []
+    for i in range(0, len(params), 2):
+        key, val = params[i], params[i + 1]
+        p += [getattr(cv2, "IMWRITE_PNG_" + key),
+              getattr(cv2, "IMWRITE_" + val) if isinstance(val, str) else val]
+    return cv2.imencode(".png", img, p)[1].tobytes()
 
 
 def _row_delta_zlib(face):

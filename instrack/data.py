@@ -21,20 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .codecs import decode_p2f  # noqa: F401  (public: ``fNNN.p2f.zrle`` -> (H, W) int32)
 from .errors import DataError
 from .masks import decode_rle
 from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard_paths,
                      verify_split)
 
 
-def decode_p2f(data: bytes) -> np.ndarray:
-    """``fNNN.p2f.zrle`` -> (H, W) int32 pixel-to-face, -1 = no face."""
-    from .stages.raster import decode_p2f as _decode
-
-    try:
-        return _decode(data)
-    except Exception as exc:  # zlib.error, struct sizes
-        raise ValueError(f"not a P2F1 pixel-to-face payload ({exc})")
 
 
 def wds_decoders(depth: str = "mm") -> list:

@@ -205,7 +205,7 @@ def test_disk_full_stops_the_run_naming_the_path(clean, tmp_path, capsys, monkey
 
     root, scenes, _ = clean
     out = tmp_path / "out"
-    real = raster.encode_png16
+    real = raster.encode_png_rows
     calls = {"n": 0}
 
     def full(*a, **kw):
@@ -214,7 +214,7 @@ def test_disk_full_stops_the_run_naming_the_path(clean, tmp_path, capsys, monkey
             raise OSError(errno.ENOSPC, "No space left on device", str(out / "scenes"))
         return real(*a, **kw)
 
-    monkeypatch.setattr(raster, "encode_png16", full)
+    monkeypatch.setattr(raster, "encode_png_rows", full)
     assert run(root, out) == 2
     err = capsys.readouterr().err
     assert "No space left on device" in err and str(out) in err and "Traceback" not in err

@@ -7,7 +7,7 @@ from pycocotools import mask as mask_utils
 from instrack import masks
 from instrack.cli import main
 from instrack.stages.prompts import PromptsConfig, build_prompts, make_clips
-from instrack.stages.raster import read_png16
+from instrack.codecs import read_png16
 
 
 def _scene_dirs(out):

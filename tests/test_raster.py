@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from instrack.camera import Camera
+from instrack.codecs import decode_p2f, encode_p2f, encode_png
 from instrack.raster.casters import EmbreeCaster, Open3dCaster, make_caster
-from instrack.raster.frame import face_object_lookup, rasterize, world_rays
+from instrack.raster.frame import (FrameRasterizer, face_object_lookup, outputs_from_maps,
+                                   rasterize, world_rays)
 from instrack.scannetpp import Scene
-from instrack.stages.raster import decode_p2f, encode_p2f
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -166,7 +167,7 @@ def test_undistorted_maps_match_remapped_distorted_maps(tiny_root, tmp_path):
     import cv2
 
     from instrack.cli import main
-    from instrack.stages.raster import read_png16
+    from instrack.codecs import read_png16
 
     root, summaries = tiny_root
     sid = summaries[0]["scene_id"]
@@ -230,3 +231,74 @@ def test_packet_kernel_gives_embreex_ids(scene):
         assert np.mean(ma.face_id == mb.face_id) >= 0.9999
         same = ma.face_id == mb.face_id
         assert np.max(np.abs(ma.depth[same] - mb.depth[same])) < 1e-5
+
+
+FIELDS = ["run_values", "run_lengths", "depth_rows", "inst_rows", "pixels", "seen_vertex"]
+
+
+@pytest.mark.parametrize("size", [None, (97, 61), (800, 600)])
+def test_fused_kernel_equals_the_numpy_outputs(scene, size):
+    """The kernel's fused per-pixel work (runs, depth mm, instance ids, PNG scanlines, per-object
+    pixels and boxes, seen vertices) equals the same outputs computed in numpy from the maps of
+    the same caster: fisheye frames (invalid pixels), a width that is no multiple of 16, frames
+    split into 8 row chunks, a near/far window that clips, a frame seeing nothing."""
+    mesh = scene.mesh()
+    pk = make_caster(mesh.vertices, mesh.faces, "embree-packets")
+    lookup = face_object_lookup(scene.annotation().face_object)
+    frames = scene.frames("iphone")[::30] + scene.frames("dslr")[::6]
+    away = frames[0].cam_to_world.copy()
+    away[:3, 3] += 1000.0  # far outside the room: every ray misses
+    for k, (cam, T) in enumerate([(f.camera, f.cam_to_world) for f in frames]
+                                 + [(frames[0].camera, away)]):
+        cam = cam if size is None else cam.scaled(*size)
+        near, far = (0.05, 20.0) if k % 2 else (1.0, 2.5)
+        fr = FrameRasterizer(pk, mesh.faces, len(mesh.vertices), lookup, near, far)
+        got = fr(cam, T)
+        ref = outputs_from_maps(rasterize(pk, cam, T, lookup, near, far), fr.faces,
+                                fr.n_vertices, fr.n_ids)
+        for name in FIELDS:
+            a, b = getattr(got, name), getattr(ref, name)
+            assert a.dtype == b.dtype and np.array_equal(a, b), (k, name)
+        present = ref.pixels > 0
+        assert np.array_equal(got.boxes[present], ref.boxes[present]), k
+        assert got.hit_pixels == ref.hit_pixels
+
+
+def test_maps_are_identical_on_every_embree_backend(tiny_extracted_root, tmp_path):
+    """The raster stage's files are byte-identical whichever Embree backend made them (the
+    fused kernel or embreex with the numpy outputs)."""
+    from instrack.cli import main
+
+    root, summaries = tiny_extracted_root
+    sid = summaries[0]["scene_id"]
+    files = {}
+    for backend in EMBREE:
+        out = tmp_path / backend
+        assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", "--scenes",
+                     sid, "--stages", "subsample,raster", "--backend", backend]) == 0
+        maps = out / "scenes" / sid / "raster" / "maps"
+        files[backend] = {p.name: p.read_bytes() for p in sorted(maps.iterdir())}
+    assert len(files["embree"]) > 10 and files["embree"] == files["embree-packets"]
+
+
+def test_png_maps_read_back_with_cv2_and_pil(tmp_path):
+    import cv2
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    for img in [rng.integers(0, 65536, (37, 53), dtype=np.uint16),
+                rng.integers(0, 256, (5, 300), dtype=np.uint8),
+                np.zeros((1, 1), np.uint16)]:
+        p = tmp_path / "m.png"
+        p.write_bytes(encode_png(img, 1))
+        assert np.array_equal(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), img)
+        with Image.open(p) as im:
+            assert np.array_equal(np.asarray(im).astype(img.dtype), img)
+
+
+def test_pix2face_is_a_plain_zlib_stream():
+    import zlib
+
+    m = np.random.default_rng(0).integers(-1, 50, (40, 30), dtype=np.int32)
+    raw = zlib.decompress(encode_p2f(m))
+    assert raw[:4] == b"P2F1" and np.array_equal(decode_p2f(zlib.compress(raw)), m)

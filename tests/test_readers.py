@@ -14,7 +14,7 @@ import pytest
 
 from conftest import TINY
 from instrack.cli import main
-from instrack.stages.raster import read_p2f
+from instrack.codecs import read_p2f
 from instrack.synth import synthesize
 
 README = Path(__file__).resolve().parent.parent / "README.md"

@@ -206,7 +206,7 @@ def test_with_pix2face_members_match_instance_maps(tiny_root, pipeline_out, tmp_
 def test_corrupt_pix2face_payload_is_rejected():
     import zlib
 
-    from instrack.stages.raster import decode_p2f, encode_p2f
+    from instrack.codecs import decode_p2f, encode_p2f
 
     m = np.arange(12, dtype=np.int32).reshape(3, 4)
     good = zlib.decompress(encode_p2f(m))

@@ -93,4 +93,143 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
   }
 }
 
+// The raster stage's whole per-pixel work for rays [a, b), fused behind the cast, so no
+// full-frame pass remains in Python (see instrack.raster.frame.FusedFrame for the layout):
+//
+// * face ids (optional) and the pixel-to-face runs of [a, b): ``run_val`` / ``run_len`` (room
+//   for b - a runs; the number written is returned); neighbouring chunks' runs are joined by
+//   the caller;
+// * depth: t * z (camera z of the unit ray) kept when near <= depth <= far, else 0, as uint16
+//   millimetres rounded half to even (numpy's rint) and clipped to 0..65535;
+// * instance id = lookup[face + 1] (lookup[0] = 0: misses are background);
+// * both as PNG scanlines (1 filter byte + 2W bytes of big-endian uint16 per row, filter
+//   "sub"), [a, b) must then start and end on row boundaries (b may be the last pixel);
+// * per instance id: pixel count and inclusive box (x0, y0, x1, y1) into obj_px / obj_box
+//   (this chunk's own arrays, merged by the caller);
+// * seen_vertex[v] = 1 for the three vertices of every face some pixel hits (stores of the
+//   same value from both threads: relaxed atomics);
+// * the number of pixels with a hit into n_hits.
+// Metres -> uint16 mm, rounded half to even like numpy's rint (adding and subtracting 2^23 rounds
+// a float in [0, 2^23) in the default rounding mode; no SSE4.1 or libm call), clipped at 65535.
+static inline uint16_t to_mm(float dep) {
+  float v = dep * 1000.0f;
+  if (!(v > 0.0f)) return 0;
+  if (v >= 65535.0f) return 65535;
+  v = (v + 8388608.0f) - 8388608.0f;
+  return static_cast<uint16_t>(v);
+}
+
+static inline void put_sub(uint8_t* row, int64_t x, uint16_t v, uint16_t prev) {
+  row[1 + 2 * x] = static_cast<uint8_t>((v >> 8) - (prev >> 8));
+  row[2 + 2 * x] = static_cast<uint8_t>((v & 0xFF) - (prev & 0xFF));
+}
+
+int64_t pk_frame(void* handle, const float* o, const float* d, const float* R, const float* z,
+                 const uint8_t* valid, int64_t a, int64_t b, int64_t width,
+                 const uint16_t* lookup, float near_m, float far_m, int32_t* face_out,
+                 uint8_t* depth_rows, uint8_t* inst_rows, int32_t* run_val, uint32_t* run_len,
+                 const int32_t* faces, uint8_t* seen_vertex, int64_t* obj_px, int32_t* obj_box,
+                 int64_t* n_hits) {
+  PkScene* s = static_cast<PkScene*>(handle);
+  RTCIntersectContext ctx;
+  rtcInitIntersectContext(&ctx);
+  ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
+  const float inf = std::numeric_limits<float>::infinity();
+  const int64_t stride = 1 + 2 * width;
+  alignas(64) RTCRayHit16 rh;
+  alignas(64) int mask[16];
+  int64_t n_runs = 0;
+  int32_t cur_face = 0;
+  int64_t run_start = a, hits = 0;
+  uint16_t cur_id = 0, prev_mm = 0, prev_id = 0;
+  uint16_t run_id = 0;      // instance run within the current row
+  int64_t run_x0 = 0;
+  int64_t y = a / width, x = a - (a / width) * width;
+  auto flush_id = [&](int64_t x_end) {  // instance run [run_x0, x_end) of row y
+    if (x_end <= run_x0) return;
+    obj_px[run_id] += x_end - run_x0;
+    int32_t* bx = obj_box + 4 * static_cast<int64_t>(run_id);
+    if (run_x0 < bx[0]) bx[0] = static_cast<int32_t>(run_x0);
+    if (y < bx[1]) bx[1] = static_cast<int32_t>(y);
+    if (x_end - 1 > bx[2]) bx[2] = static_cast<int32_t>(x_end - 1);
+    if (y > bx[3]) bx[3] = static_cast<int32_t>(y);
+  };
+  for (int64_t base = a; base < b; base += 16) {
+    const int n = static_cast<int>((b - base) < 16 ? (b - base) : 16);
+    for (int k = 0; k < 16; ++k) {
+      const int64_t i = base + (k < n ? k : 0);
+      const float dx = d[3 * i], dy = d[3 * i + 1], dz = d[3 * i + 2];
+      mask[k] = k < n ? -1 : 0;
+      rh.ray.org_x[k] = o[0];
+      rh.ray.org_y[k] = o[1];
+      rh.ray.org_z[k] = o[2];
+      rh.ray.dir_x[k] = R[0] * dx + R[1] * dy + R[2] * dz;
+      rh.ray.dir_y[k] = R[3] * dx + R[4] * dy + R[5] * dz;
+      rh.ray.dir_z[k] = R[6] * dx + R[7] * dy + R[8] * dz;
+      rh.ray.tnear[k] = 0.0f;
+      rh.ray.tfar[k] = inf;
+      rh.ray.time[k] = 0.0f;
+      rh.ray.mask[k] = 0xFFFFFFFFu;
+      rh.ray.id[k] = static_cast<unsigned>(k);
+      rh.ray.flags[k] = 0;
+      rh.hit.geomID[k] = RTC_INVALID_GEOMETRY_ID;
+      rh.hit.primID[k] = RTC_INVALID_GEOMETRY_ID;
+      rh.hit.instID[0][k] = RTC_INVALID_GEOMETRY_ID;
+    }
+    rtcIntersect16(mask, s->scene, &ctx, &rh);
+    for (int k = 0; k < n; ++k) {
+      const int64_t i = base + k;
+      const bool hit = rh.hit.geomID[k] != RTC_INVALID_GEOMETRY_ID && (!valid || valid[i]);
+      const int32_t f = hit ? static_cast<int32_t>(rh.hit.primID[k]) : -1;
+      hits += hit;
+      if (face_out) face_out[i] = f;
+      if (f != cur_face || i == a) {  // a new pixel-to-face run (its instance id with it)
+        if (n_runs) run_len[n_runs - 1] = static_cast<uint32_t>(i - run_start);
+        run_val[n_runs++] = f;
+        run_start = i;
+        cur_face = f;
+        cur_id = lookup[f + 1];
+        if (f >= 0 && seen_vertex) {
+          const int32_t* tri = faces + 3 * static_cast<int64_t>(f);
+          for (int c = 0; c < 3; ++c) __atomic_store_n(seen_vertex + tri[c], 1, __ATOMIC_RELAXED);
+        }
+      }
+      uint16_t mm = 0;
+      if (hit) {
+        const float dep = rh.ray.tfar[k] * z[i];
+        if (dep >= near_m && dep <= far_m) mm = to_mm(dep);
+      }
+      const uint16_t id = cur_id;
+      if (x == 0) {  // a new row: filter byte, fresh "sub" predecessors, instance run
+        if (depth_rows) depth_rows[y * stride] = 1;
+        if (inst_rows) inst_rows[y * stride] = 1;
+        prev_mm = prev_id = 0;
+        run_id = id;
+        run_x0 = 0;
+      } else if (i == a) {  // a chunk starting inside a row
+        run_id = id;
+        run_x0 = x;
+      } else if (id != run_id) {
+        flush_id(x);
+        run_id = id;
+        run_x0 = x;
+      }
+      if (depth_rows) put_sub(depth_rows + y * stride, x, mm, prev_mm);
+      if (inst_rows) put_sub(inst_rows + y * stride, x, id, prev_id);
+      prev_mm = mm;
+      prev_id = id;
+      if (++x == width) {
+        flush_id(width);
+        run_x0 = width;
+        x = 0;
+        ++y;
+      }
+    }
+  }
+  if (n_runs) run_len[n_runs - 1] = static_cast<uint32_t>(b - run_start);
+  *n_hits = hits;
+  if (x > 0) flush_id(x);  // a chunk ending inside a row (no PNG rows asked then)
+  return n_runs;
+}
+
 }  // extern "C"

@@ -191,8 +191,8 @@ def _packets_lib() -> Path:
     """The compiled kernel: ``_packets.so`` (make build) or the ``_packets.<abi>.so`` that
     ``pip install`` builds."""
     here = Path(__file__).parent
-    found = sorted(here.glob("_packets*.so"))
-    return found[0] if found else here / "_packets.so"
+    found = sorted(here.glob("_packets*.so"), key=lambda p: (p.stat().st_mtime, p.name))
+    return found[-1] if found else here / "_packets.so"  # the newest, when both are there
 
 
 PACKETS_LIB = _packets_lib()
@@ -214,6 +214,9 @@ def _load_packets():
     lib.pk_build.argtypes = [P, i64, P, i64, ctypes.c_int]
     lib.pk_free.argtypes = [P]
     lib.pk_cast.argtypes = [P, P, P, P, i64, i64, P, P]
+    lib.pk_frame.restype = i64
+    lib.pk_frame.argtypes = [P, P, P, P, P, P, i64, i64, i64, P, ctypes.c_float, ctypes.c_float,
+                             P, P, P, P, P, P, P, P, P, P]
     return lib
 
 
@@ -268,6 +271,50 @@ class EmbreePacketCaster(Caster):
 
         self._map_chunks(work, k)
         return Hits(face, t)
+
+
+    def frame(self, origin, d32, z32, valid, rotation, width, lookup, n_ids, near_m, far_m,
+              faces, n_vertices, face_out=None):
+        """The fused per-pixel work of one frame (``pk_frame``), in row-aligned chunks on the
+        caster's threads. Returns ``(runs, depth_rows, inst_rows, pixels, boxes, seen,
+        hits)``:
+        ``runs`` a list of (values, lengths) per chunk in pixel order; rows (H, 1 + 2W) uint8
+        PNG scanlines; ``pixels`` (chunks, n_ids) int64 and ``boxes`` (chunks, n_ids, 4) int32
+        per chunk; ``seen`` (V,) uint8; ``hits`` the pixels with a face. ``valid`` None or (N,) uint8 (0 = a miss)."""
+        n = len(d32)
+        height = n // width
+        k = max(1, min(height, self.threads * 2)) if n > 65536 else 1
+        rows = np.linspace(0, height, k + 1).astype(np.int64)
+        o = self._local_origin(origin)
+        R = np.ascontiguousarray(rotation, dtype=np.float32)
+        depth_rows = np.empty((height, 1 + 2 * width), np.uint8)
+        inst_rows = np.empty((height, 1 + 2 * width), np.uint8)
+        pixels = np.zeros((k, n_ids), np.int64)
+        boxes = np.empty((k, n_ids, 4), np.int32)
+        boxes[..., :2], boxes[..., 2:] = np.int32([width, height]), -1
+        seen = np.zeros(n_vertices, np.uint8)
+        run_val = np.empty(n, np.int32)
+        run_len = np.empty(n, np.uint32)
+        counts = [0] * k
+        hits = np.zeros(k, np.int64)
+        ptr = (lambda x: x.ctypes.data if x is not None else None)
+        faces = np.ascontiguousarray(faces, dtype=np.int32)
+
+        def work(j):
+            a, b = int(rows[j] * width), int(rows[j + 1] * width)
+            if a < b:
+                counts[j] = self._lib.pk_frame(
+                    self._h, o.ctypes.data, d32.ctypes.data, R.ctypes.data, z32.ctypes.data,
+                    ptr(valid), a, b, width, lookup.ctypes.data, near_m, far_m, ptr(face_out),
+                    depth_rows.ctypes.data, inst_rows.ctypes.data, run_val[a:].ctypes.data,
+                    run_len[a:].ctypes.data, faces.ctypes.data, seen.ctypes.data,
+                    pixels[j].ctypes.data, boxes[j].ctypes.data, hits[j:].ctypes.data)
+
+        self._map_chunks(work, k)
+        runs = [(run_val[int(rows[j] * width):int(rows[j] * width) + counts[j]],
+                 run_len[int(rows[j] * width):int(rows[j] * width) + counts[j]])
+                for j in range(k)]
+        return runs, depth_rows, inst_rows, pixels, boxes, seen, int(hits.sum())
 
 
 def packets_available() -> bool:

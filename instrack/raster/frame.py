@@ -110,3 +110,118 @@ def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, fac
         c = c * (0.35 + 0.65 * np.abs(np.sum(normals[fo] * dirs[ok], axis=1, keepdims=True)))
     img[ok] = c
     return np.clip(img, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
+
+
+@dataclass(frozen=True)
+class FrameOutputs:
+    """What the raster stage writes and records of one frame, without full-frame arrays.
+
+    run_values / run_lengths: the pixel-to-face map's runs in row-major order (int32 face id,
+    -1 = no hit; uint32 length; neighbouring runs differ).
+    depth_rows / inst_rows: (H, 1 + 2W) uint8 PNG scanlines of the uint16 depth (mm) and
+    instance maps, filter "sub" (type byte 1, then big-endian samples minus their left
+    neighbour, byte-wise modulo 256), ready for deflate.
+    pixels: (n_ids,) int64 pixel count per instance id; boxes: (n_ids, 4) int32 inclusive
+    (x0, y0, x1, y1) per id (x0 = W, x1 = -1 when absent).
+    seen_vertex: (V,) bool, vertices of faces some pixel hits.
+    hit_pixels: pixels with a face.
+    """
+
+    height: int
+    width: int
+    run_values: np.ndarray
+    run_lengths: np.ndarray
+    depth_rows: np.ndarray
+    inst_rows: np.ndarray
+    pixels: np.ndarray
+    boxes: np.ndarray
+    seen_vertex: np.ndarray
+    hit_pixels: int
+
+
+class FrameRasterizer:
+    """The raster stage's per-frame work for one scene mesh and its face -> object table.
+
+    With the packet caster, everything runs fused behind the cast in the compiled kernel
+    (``pk_frame``), chunk by chunk on the caster's threads; other backends compute the same
+    outputs from :func:`rasterize`'s maps in numpy (:func:`outputs_from_maps`; the tests hold
+    the two equal)."""
+
+    def __init__(self, caster: Caster, faces: np.ndarray, n_vertices: int,
+                 face_object_ext: np.ndarray, near_m: float = 0.05, far_m: float = 20.0):
+        self.caster, self.n_vertices = caster, int(n_vertices)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
+        self.lookup = np.ascontiguousarray(face_object_ext, dtype=np.uint16)
+        self.n_ids = int(self.lookup.max()) + 1
+        self.near_m, self.far_m = float(near_m), float(far_m)
+        self.fused = hasattr(caster, "frame")
+
+    def __call__(self, camera: Camera, cam_to_world: np.ndarray) -> FrameOutputs:
+        if not self.fused:
+            maps = rasterize(self.caster, camera, cam_to_world, self.lookup, self.near_m,
+                             self.far_m)
+            return outputs_from_maps(maps, self.faces, self.n_vertices, self.n_ids)
+        d32, z32, valid = camera_rays32(camera)
+        valid_u8 = None if valid.all() else _as_u8(valid)
+        runs, depth_rows, inst_rows, pixels, boxes, seen, hits = self.caster.frame(
+            np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32, z32, valid_u8,
+            cam_to_world[:3, :3], camera.width, self.lookup, self.n_ids, self.near_m,
+            self.far_m, self.faces, self.n_vertices)
+        values, lengths = join_runs(runs)
+        box = np.empty((self.n_ids, 4), np.int32)
+        box[:, :2] = boxes[:, :, :2].min(axis=0)
+        box[:, 2:] = boxes[:, :, 2:].max(axis=0)
+        return FrameOutputs(camera.height, camera.width, values, lengths, depth_rows,
+                            inst_rows, pixels.sum(axis=0), box, seen.view(bool), hits)
+
+
+def _as_u8(valid: np.ndarray) -> np.ndarray:
+    hit = _VALID_U8.get(id(valid))
+    if hit is None or hit[0] is not valid:
+        _VALID_U8.clear()
+        hit = _VALID_U8[id(valid)] = (valid, np.ascontiguousarray(valid, dtype=np.uint8))
+    return hit[1]
+
+
+_VALID_U8: dict = {}
+
+
+def join_runs(runs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Runs of consecutive chunks -> the runs of the whole map (equal neighbours joined)."""
+    values = np.concatenate([r[0] for r in runs])
+    lengths = np.concatenate([r[1] for r in runs])
+    if len(values) < 2:
+        return values, lengths
+    start = np.ones(len(values), bool)
+    np.not_equal(values[1:], values[:-1], out=start[1:])
+    if start.all():
+        return values, lengths
+    idx = np.flatnonzero(start)
+    return values[idx], np.add.reduceat(lengths, idx).astype(np.uint32)
+
+
+def outputs_from_maps(maps: RasterMaps, faces: np.ndarray, n_vertices: int,
+                      n_ids: int) -> FrameOutputs:
+    """:class:`FrameOutputs` from full maps, in numpy (backends without the fused kernel)."""
+    from scipy import ndimage
+
+    from ..codecs import map_runs, sub_filter_rows
+    from ..streams import depth_to_mm
+
+    h, w = maps.instance.shape
+    values, lengths = map_runs(maps.face_id)
+    pixels = np.bincount(maps.instance.ravel(), minlength=n_ids).astype(np.int64)
+    boxes = np.empty((n_ids, 4), np.int32)
+    boxes[:, :2], boxes[:, 2:] = np.int32([w, h]), -1
+    for oid, sl in enumerate(ndimage.find_objects(maps.instance, max_label=n_ids - 1), 1):
+        if sl is not None:
+            boxes[oid] = (sl[1].start, sl[0].start, sl[1].stop - 1, sl[0].stop - 1)
+    if pixels[0]:
+        ys, xs = np.nonzero(maps.instance == 0)
+        boxes[0] = (xs.min(), ys.min(), xs.max(), ys.max())
+    seen = np.zeros(n_vertices, bool)
+    hit = values[values >= 0]
+    seen[faces[hit].ravel()] = True
+    return FrameOutputs(h, w, values, lengths, sub_filter_rows(depth_to_mm(maps.depth)),
+                        sub_filter_rows(maps.instance), pixels, boxes, seen,
+                        int(lengths[values >= 0].sum()))

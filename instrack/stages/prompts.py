@@ -293,7 +293,8 @@ def inputs(ctx) -> dict:
 
 
 def run(ctx, out_dir: Path) -> dict:
-    from .raster import read_frames_doc, read_png16
+    from ..codecs import read_png16
+    from .raster import read_frames_doc
 
     raster_dir = ctx.upstream("raster")
     doc = read_frames_doc(raster_dir)

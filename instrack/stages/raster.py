@@ -2,11 +2,8 @@
 
 Per kept frame (files under the unit directory, ``<id>`` = the source frame id):
 
-* ``maps/<id>.p2f.zrle``: pixel-to-face, (H, W) int32, -1 = no hit, run-length encoded in
-  row-major order and zlib-compressed (level ``zlib_level``) as one stream of little-endian
-  ``b"P2F1", uint32 H, W, N, int32 value_delta[N], uint32 run_length[N]`` (run values are
-  ``cumsum(value_delta)``; the runs cover H * W pixels): :func:`read_p2f`. Half the bytes and
-  two thirds of the time of zlib over row deltas, a third of ``np.savez_compressed``'s time.
+* ``maps/<id>.p2f.zrle``: pixel-to-face, (H, W) int32, -1 = no hit, as runs in row-major
+  order, deflated (format: :mod:`instrack.codecs`, :func:`~instrack.codecs.read_p2f`).
 * ``maps/<id>.inst.png``: instance id, (H, W) uint16 PNG, 0 = background or unannotated.
 * ``maps/<id>.depth.png``: camera z, uint16 millimetres PNG, 0 = invalid (ScanNet++ convention).
 * ``rgb/<id>.jpg`` when the maps are resized or undistorted (else ``frames.json`` points at the
@@ -15,14 +12,15 @@ Per kept frame (files under the unit directory, ``<id>`` = the source frame id):
   inclusive xyxy bbox, border contact, share of the object's vertices seen), plus the scene's
   objects (id, label, vertex count) and the face policy used.
 
-The caster is built once per scene; the frame loop keeps one frame's buffers alive at a time,
-and encoding/writing of frame i overlaps the cast of frame i+1 on a writer thread.
+The caster is built once per scene; the per-pixel work (instance lookup, depth in mm, the
+pixel-to-face runs, PNG scanlines, per-object pixels and boxes, seen vertices) runs fused
+behind the cast (:class:`~instrack.raster.frame.FrameRasterizer`); only deflate and writing
+remain, on a writer thread that overlaps the cast of the next frame.
 """
 
 from __future__ import annotations
 
 import json
-import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +30,8 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import DataError
-from ..raster.frame import RasterMaps, face_object_lookup, rasterize
-from ..streams import depth_to_mm
+from ..codecs import encode_p2f_runs, encode_png, encode_png_rows
+from ..raster.frame import FrameOutputs, FrameRasterizer, face_object_lookup, rasterize
 
 FRAMES_FILE = "frames.json"
 
@@ -58,16 +56,9 @@ class RasterConfig:
     """depth below this is invalid (metres)"""
     far_m: float = 20.0
     """depth beyond this is invalid (metres)"""
-    png_level: int = 1
-    """zlib level of the uint16 PNGs (1 = fastest; measured in benchmarks/raster.py)"""
-    depth_png_filter: Literal["none", "sub", "up", "fast", "all"] = "sub"
-    """PNG row filter of depth maps (sub: half the time of libpng's adaptive default, smaller)"""
-    inst_png_filter: Literal["none", "sub", "up", "fast", "all"] = "up"
-    """PNG row filter of instance maps"""
-    inst_png_rle: bool = True
-    """zlib RLE strategy for instance maps (large flat regions: faster and 2x smaller)"""
-    zlib_level: int = 1
-    """zlib level of the pixel-to-face files"""
+    deflate_level: int = 1
+    """ISA-L deflate level (0-3) of the PNG maps and the pixel-to-face files (1: 4x faster than
+    zlib level 1 and smaller on depth maps; measured in benchmarks/raster.py)"""
     write_pix2face: bool = True
     """write the pixel-to-face maps (the largest output)"""
     jpeg_quality: int = 92
@@ -82,107 +73,25 @@ class RasterConfig:
 
 
 # ---------------------------------------------------------------------------------------------
-# encodings
-P2F_MAGIC = b"P2F1"
-
-
-def encode_p2f(face_id: np.ndarray, level: int = 1) -> bytes:
-    """(H, W) int32 pixel-to-face -> run-length + zlib bytes (see the module docstring)."""
-    h, w = face_id.shape
-    flat = face_id.ravel()
-    starts = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    starts = np.concatenate([np.zeros(1, np.int64), starts])
-    vals = flat[starts].astype(np.int32)
-    lengths = np.diff(np.append(starts, flat.size)).astype(np.uint32)
-    dvals = np.empty_like(vals)  # value deltas: neighbouring runs hold nearby faces
-    dvals[0] = vals[0]
-    np.subtract(vals[1:], vals[:-1], out=dvals[1:])
-    header = P2F_MAGIC + np.array([h, w, len(vals)], "<u4").tobytes()
-    return zlib.compress(header + dvals.astype("<i4").tobytes() +
-                         lengths.astype("<u4").tobytes(), level)
-
-
-def decode_p2f(data: bytes) -> np.ndarray:
-    raw = zlib.decompress(data)
-    if raw[:4] != P2F_MAGIC or len(raw) < 16:
-        raise ValueError("not a P2F1 pixel-to-face payload")
-    h, w, n = (int(x) for x in np.frombuffer(raw[4:16], "<u4"))
-    if len(raw) != 16 + 8 * n:
-        raise ValueError(f"pixel-to-face payload has {len(raw)} bytes, expected {16 + 8 * n}")
-    dvals = np.frombuffer(raw[16:16 + 4 * n], "<i4")
-    lengths = np.frombuffer(raw[16 + 4 * n:], "<u4")
-    if int(lengths.sum()) != h * w:
-        raise ValueError("pixel-to-face runs do not cover the image")
-    vals = np.cumsum(dvals, dtype=np.int32)
-    return np.repeat(vals, lengths).reshape(h, w)
-
-
-def read_p2f(path: Path) -> np.ndarray:
-    """(H, W) int32 pixel-to-face map from a ``.p2f.zrle`` file."""
-    return decode_p2f(Path(path).read_bytes())
-
-
-_PNG_FILTERS = {"none": "IMWRITE_PNG_FILTER_NONE", "sub": "IMWRITE_PNG_FILTER_SUB",
-                "up": "IMWRITE_PNG_FILTER_UP", "fast": "IMWRITE_PNG_FAST_FILTERS",
-                "all": "IMWRITE_PNG_ALL_FILTERS"}
-
-
-def encode_png16(img: np.ndarray, level: int = 1, row_filter: str | None = None,
-                 rle: bool = False) -> bytes:
-    """PNG bytes of a uint16 (or uint8) image; ``row_filter`` None = libpng's adaptive default."""
-    import cv2
-
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
-    if row_filter is not None:
-        params += [cv2.IMWRITE_PNG_FILTER, getattr(cv2, _PNG_FILTERS[row_filter])]
-    if rle:
-        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-    ok, buf = cv2.imencode(".png", img, params)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def read_png16(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DataError("cannot read PNG", path=path)
-    return img
-
-
-# ---------------------------------------------------------------------------------------------
 # pure per-frame work
-def visibility(maps: RasterMaps, faces: np.ndarray, vertex_object: np.ndarray,
+def visibility(out: FrameOutputs, vertex_object: np.ndarray,
                vertex_counts: np.ndarray) -> list[dict]:
     """Per visible object: ``object_id, pixels, bbox (xyxy inclusive), touches_border,
     vertex_fraction`` (share of its vertices on a face some pixel hit)."""
-    from scipy import ndimage
-
-    inst = maps.instance
-    h, w = inst.shape
-    counts = np.bincount(inst.ravel())
-    ids = np.nonzero(counts)[0]
+    ids = np.flatnonzero(out.pixels)
     ids = ids[ids != 0]
     if ids.size == 0:
         return []
-    seen = np.zeros(len(faces) + 1, bool)
-    seen[maps.face_id.ravel() + 1] = True
-    seen_faces = np.nonzero(seen[1:])[0]
-    vseen = np.zeros(len(vertex_object), bool)
-    vseen[faces[seen_faces].ravel()] = True
-    seen_per_obj = np.bincount(vertex_object[vseen], minlength=len(vertex_counts))
-    slices = ndimage.find_objects(inst, max_label=int(ids.max()))
-    out = []
+    seen_per_obj = np.bincount(vertex_object[out.seen_vertex], minlength=len(vertex_counts))
+    h, w = out.height, out.width
+    res = []
     for oid in ids.tolist():
-        sy, sx = slices[oid - 1]
-        x0, x1, y0, y1 = sx.start, sx.stop - 1, sy.start, sy.stop - 1
+        x0, y0, x1, y1 = (int(v) for v in out.boxes[oid])
         nv = int(vertex_counts[oid]) if oid < len(vertex_counts) else 0
-        out.append({"object_id": oid, "pixels": int(counts[oid]), "bbox": [x0, y0, x1, y1],
+        res.append({"object_id": oid, "pixels": int(out.pixels[oid]), "bbox": [x0, y0, x1, y1],
                     "touches_border": bool(x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1),
                     "vertex_fraction": round(float(seen_per_obj[oid]) / nv, 6) if nv else 0.0})
-    return out
+    return res
 
 
 def output_camera(camera: Camera, cfg: RasterConfig) -> Camera:
@@ -267,27 +176,30 @@ class SceneRasterizer:
         n_ids = int(max(anno.vertex_object.max(), 0)) + 1
         self.vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
         (self.out_dir / "maps").mkdir(parents=True, exist_ok=True)
+        self.rasterize = FrameRasterizer(self.caster, mesh.faces, len(mesh.vertices),
+                                         self.lookup, cfg.near_m, cfg.far_m)
+        self._valid_png = {}
         self._pool = ThreadPoolExecutor(1)
         self._pending = []
         self.records = []
         self.hit_share = []
 
-    def _finish(self, fid, maps, rgb, valid, rec):
-        """Writer thread: per-object visibility into the record, then encode and write."""
+    def _finish(self, fid, out: FrameOutputs, rgb, valid, rec):
+        """Writer thread: per-object visibility into the record, then deflate and write."""
         import cv2
 
-        rec["visibility"] = visibility(maps, self.faces, self.anno.vertex_object,
-                                       self.vertex_counts)
-        cfg, m = self.cfg, self.out_dir / "maps"
-        if cfg.write_pix2face:
-            (m / f"{fid}.p2f.zrle").write_bytes(encode_p2f(maps.face_id, cfg.zlib_level))
-        (m / f"{fid}.inst.png").write_bytes(
-            encode_png16(maps.instance, cfg.png_level, cfg.inst_png_filter, cfg.inst_png_rle))
-        (m / f"{fid}.depth.png").write_bytes(
-            encode_png16(depth_to_mm(maps.depth), cfg.png_level, cfg.depth_png_filter))
-        (m / f"{fid}.valid.png").write_bytes(encode_png16(valid, cfg.png_level, "up", True))
+        rec["visibility"] = visibility(out, self.anno.vertex_object, self.vertex_counts)
+        level, m = self.cfg.deflate_level, self.out_dir / "maps"
+        if self.cfg.write_pix2face:
+            (m / f"{fid}.p2f.zrle").write_bytes(
+                encode_p2f_runs(out.height, out.width, out.run_values, out.run_lengths, level))
+        (m / f"{fid}.inst.png").write_bytes(encode_png_rows(out.inst_rows, out.width, 16, level))
+        (m / f"{fid}.depth.png").write_bytes(encode_png_rows(out.depth_rows, out.width, 16,
+                                                             level))
+        (m / f"{fid}.valid.png").write_bytes(valid if isinstance(valid, bytes)
+                                             else encode_png(valid, level))
         if rgb is not None:
-            ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+            ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
             (self.out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
 
     def _rgb(self, fd, cam):
@@ -299,12 +211,19 @@ class SceneRasterizer:
         return (transform_rgb(fd.rgb, f.camera, cam, self.cfg.undistort),
                 f"rgb/{f.frame_id}.jpg")
 
-    def _valid(self, fd, cam) -> np.ndarray:
-        """(H, W) uint8 255 = usable pixel, 0 = anonymized or outside the source image."""
+    def _valid(self, fd, cam) -> np.ndarray | bytes:
+        """(H, W) uint8 255 = usable pixel, 0 = anonymized or outside the source image; for a
+        frame with nothing anonymized, its PNG bytes (the same for every such frame)."""
         f = fd.frame
-        src = (np.full((f.camera.height, f.camera.width), 255, np.uint8) if fd.valid is None
-               else np.where(fd.valid, 255, 0).astype(np.uint8))
-        return transform_rgb(src, f.camera, cam, self.cfg.undistort, nearest=True)
+        whole = fd.valid is None or bool(fd.valid.all())  # nothing anonymized
+        if whole and (f.camera, cam) in self._valid_png:
+            return self._valid_png[f.camera, cam]
+        src = (np.full((f.camera.height, f.camera.width), 255, np.uint8) if whole
+               else fd.valid.view(np.uint8) * np.uint8(255))
+        img = transform_rgb(src, f.camera, cam, self.cfg.undistort, nearest=True)
+        if whole:
+            img = self._valid_png[f.camera, cam] = encode_png(img, self.cfg.deflate_level)
+        return img
 
     def fit(self, fd) -> dict | None:
         """Pose fit of an iPhone frame against its LiDAR depth (None without depth)."""
@@ -322,7 +241,7 @@ class SceneRasterizer:
         after :meth:`close`)."""
         cfg, f = self.cfg, fd.frame
         cam = output_camera(f.camera, cfg)
-        maps = rasterize(self.caster, cam, f.cam_to_world, self.lookup, cfg.near_m, cfg.far_m)
+        out = self.rasterize(cam, f.cam_to_world)
         rgb, rgb_path = self._rgb(fd, cam)
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
@@ -332,8 +251,8 @@ class SceneRasterizer:
         valid = self._valid(fd, cam)
         while self._pending:  # at most one frame being written behind the cast
             self._pending.pop(0).result()
-        self._pending.append(self._pool.submit(self._finish, f.frame_id, maps, rgb, valid, rec))
-        self.hit_share.append(float(np.count_nonzero(maps.face_id >= 0)) / maps.face_id.size)
+        self._pending.append(self._pool.submit(self._finish, f.frame_id, out, rgb, valid, rec))
+        self.hit_share.append(out.hit_pixels / (out.height * out.width))
         self.records.append(rec)
         return rec
 

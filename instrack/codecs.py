@@ -1,0 +1,148 @@
+"""Codecs of the files a unit writes: the pixel-to-face stream and the PNG maps.
+
+* Pixel-to-face (``*.p2f.zrle``): (H, W) int32, -1 = no hit, run-length encoded in row-major
+  order and deflated (zlib container) as one stream of little-endian
+  ``b"P2F1", uint32 H, W, N, int32 value_delta[N], uint32 run_length[N]``; run values are
+  ``cumsum(value_delta)`` and the runs cover H * W pixels. Any zlib reader decodes it.
+* PNG maps: standard greyscale PNGs (8- or 16-bit, one IDAT, no interlace), every row with the
+  "sub" filter, written here from scanlines (the raster kernel makes them while it casts) and
+  read by cv2, PIL or any PNG reader.
+
+Deflate is ISA-L's (``isal``, levels 0-3; level 1 measured 4x faster than zlib level 1 on
+depth maps and 2 % smaller: benchmarks/raster.py); the output is a plain zlib stream.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataError
+
+P2F_MAGIC = b"P2F1"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def deflate(data, level: int = 1) -> bytes:
+    """zlib-container deflate of ``data`` with ISA-L (levels 0-3)."""
+    from isal import isal_zlib
+
+    if not 0 <= int(level) <= 3:
+        raise ValueError(f"deflate level {level} outside ISA-L's 0..3")
+    return isal_zlib.compress(data, int(level))
+
+
+def inflate(data: bytes) -> bytes:
+    from isal import isal_zlib
+
+    return isal_zlib.decompress(data)
+
+
+# ---------------------------------------------------------------------------------------------
+# pixel-to-face
+def map_runs(face_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) int32 -> its row-major runs (values int32, lengths uint32)."""
+    flat = face_id.ravel()
+    starts = np.concatenate([np.zeros(1, np.int64), np.flatnonzero(flat[1:] != flat[:-1]) + 1])
+    lengths = np.diff(np.append(starts, flat.size)).astype(np.uint32)
+    return flat[starts].astype(np.int32), lengths
+
+
+def encode_p2f_runs(height: int, width: int, values: np.ndarray, lengths: np.ndarray,
+                    level: int = 1) -> bytes:
+    """The P2F1 bytes of a map given as its runs (neighbouring values may not be equal)."""
+    if int(lengths.sum()) != height * width:
+        raise ValueError("pixel-to-face runs do not cover the image")
+    deltas = np.empty(len(values), "<i4")  # neighbouring runs hold nearby faces
+    if len(values):
+        deltas[0] = values[0]
+        np.subtract(values[1:], values[:-1], out=deltas[1:])
+    header = P2F_MAGIC + np.array([height, width, len(values)], "<u4").tobytes()
+    return deflate(b"".join([header, deltas.tobytes(), np.asarray(lengths, "<u4").tobytes()]),
+                   level)
+
+
+def encode_p2f(face_id: np.ndarray, level: int = 1) -> bytes:
+    """(H, W) int32 pixel-to-face -> P2F1 bytes."""
+    return encode_p2f_runs(*face_id.shape, *map_runs(face_id), level=level)
+
+
+def decode_p2f(data: bytes) -> np.ndarray:
+    """P2F1 bytes -> (H, W) int32 (ValueError on anything else)."""
+    try:
+        raw = inflate(data)
+    except Exception as exc:
+        raise ValueError(f"pixel-to-face payload does not inflate ({exc})") from None
+    if raw[:4] != P2F_MAGIC or len(raw) < 16:
+        raise ValueError("not a P2F1 pixel-to-face payload")
+    h, w, n = (int(x) for x in np.frombuffer(raw[4:16], "<u4"))
+    if len(raw) != 16 + 8 * n:
+        raise ValueError(f"pixel-to-face payload has {len(raw)} bytes, expected {16 + 8 * n}")
+    dvals = np.frombuffer(raw[16:16 + 4 * n], "<i4")
+    lengths = np.frombuffer(raw[16 + 4 * n:], "<u4")
+    if int(lengths.sum()) != h * w:
+        raise ValueError("pixel-to-face runs do not cover the image")
+    vals = np.cumsum(dvals, dtype=np.int32)
+    return np.repeat(vals, lengths).reshape(h, w)
+
+
+def read_p2f(path: Path) -> np.ndarray:
+    """(H, W) int32 pixel-to-face map from a ``.p2f.zrle`` file."""
+    path = Path(path)
+    try:
+        return decode_p2f(path.read_bytes())
+    except ValueError as exc:
+        raise DataError(str(exc), path=path) from None
+
+
+# ---------------------------------------------------------------------------------------------
+# PNG
+def sub_filter_rows(img: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 or uint16 -> (H, 1 + W * bytes) uint8 PNG scanlines, filter "sub" (type
+    byte 1, then big-endian samples minus their left neighbour's, byte-wise modulo 256)."""
+    h, w = img.shape
+    bpp = 2 if img.dtype == np.uint16 else 1
+    if img.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"PNG maps are uint8 or uint16, not {img.dtype}")
+    be = np.ascontiguousarray(img, dtype=">u2" if bpp == 2 else np.uint8).view(np.uint8)
+    be = be.reshape(h, bpp * w)
+    rows = np.empty((h, 1 + bpp * w), np.uint8)
+    rows[:, 0] = 1
+    rows[:, 1:1 + bpp] = be[:, :bpp]
+    np.subtract(be[:, bpp:], be[:, :-bpp], out=rows[:, 1 + bpp:])
+    return rows
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(
+        ">I", zlib.crc32(data, zlib.crc32(kind)))
+
+
+def encode_png_rows(rows: np.ndarray, width: int, bit_depth: int, level: int = 1) -> bytes:
+    """A greyscale PNG from its filtered scanlines ((H, 1 + W * bit_depth / 8) uint8)."""
+    height = rows.shape[0]
+    if rows.shape[1] != 1 + width * bit_depth // 8:
+        raise ValueError(f"scanlines of {rows.shape[1]} bytes for a {width}-px, "
+                         f"{bit_depth}-bit row")
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, 0, 0, 0, 0)
+    return b"".join([PNG_SIGNATURE, _chunk(b"IHDR", ihdr),
+                     _chunk(b"IDAT", deflate(np.ascontiguousarray(rows), level)),
+                     _chunk(b"IEND", b"")])
+
+
+def encode_png(img: np.ndarray, level: int = 1) -> bytes:
+    """PNG bytes of a (H, W) uint8 or uint16 image."""
+    return encode_png_rows(sub_filter_rows(img), img.shape[1], 8 * img.dtype.itemsize, level)
+
+
+def read_png16(path: Path) -> np.ndarray:
+    """A PNG map as stored (uint8 or uint16), DataError naming the file when unreadable."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError("cannot read PNG", path=path)
+    return img
