@@ -274,6 +274,7 @@ def configure(a):
 
     from .pipeline import load_pipeline, override
     from .runner import RunContext
+    from .scannetpp import ScannetppSource
 
     pl = load_pipeline(a.pipeline)
     cfgs = dict(pl.configs)
@@ -296,8 +297,10 @@ def configure(a):
             surprise3d=tuple(str(p.resolve()) for p in a.surprise3d))
     if "shards" in cfgs and a.with_pix2face:
         cfgs["shards"] = dataclasses.replace(cfgs["shards"], with_pix2face=True)
-    run = RunContext(str(a.scannetpp.resolve()), str(a.out.resolve()), a.camera, a.seed, cfgs,
-                     a.overlap, a.face_policy, a.pose_source, a.rgb_source)
+    source = ScannetppSource(str(a.scannetpp.resolve()), a.overlap, a.face_policy,
+                             a.pose_source, a.rgb_source)
+    run = RunContext(source, str(a.out.resolve()), a.camera, a.seed, cfgs,
+                     after_unit=getattr(a, "after_unit", None))
     return pl, run
 
 
@@ -375,7 +378,9 @@ def cmd_run(a) -> int:
 
 
 def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
-    from .runner import StopRun, make_executor, run_stages, write_json_atomic
+    from .executors import make_executor
+    from .runner import StopRun, run_stages
+    from .units import write_json_atomic
 
     try:
         ex = make_executor(a.executor, a.workers, **({"address": a.ray_address}
@@ -421,9 +426,12 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
     return status
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, after_unit=None) -> int:
+    """The command line; ``after_unit``: the runner's fault-injection hook (tests only; see
+    :class:`instrack.runner.RunContext`)."""
     ap = build_parser()
     a = ap.parse_args(argv)
+    a.after_unit = after_unit
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     from .errors import DataError, EnvironmentProblem, environment_problem

@@ -11,7 +11,8 @@ import numpy as np
 
 from . import __version__
 from .camera import Camera
-from .runner import RunContext, read_marker
+from .runner import RunContext
+from .units import read_marker
 from .shards import ShardsConfig, write_split
 from .stages.text import REASONS
 from .textsources import SOURCES

@@ -15,7 +15,7 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
     from tqdm import tqdm
 
     from .dataset import build_splits, write_card
-    from .runner import write_json_atomic
+    from .units import write_json_atomic
 
     bars = {}
 

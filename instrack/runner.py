@@ -1,4 +1,4 @@
-"""The stage runner: units, completion markers, atomic writes, error policy, executors.
+"""The stage runner: units, completion markers, error policy, over any scene source.
 
 A *unit* is one (stage, scene). Its output directory ``OUT/scenes/<scene_id>/<stage>/`` is
 complete only when its marker ``_SUCCESS.json`` exists; the marker is written last, inside a
@@ -8,6 +8,9 @@ hash), seed, sha256 of every input (raw files and upstream markers) and of every
 
 A unit whose marker matches the current config, seed and inputs is skipped; ``force`` redoes it.
 Stages never see any of this: they get a :class:`UnitContext` and a directory to write into.
+The runner is handed its scenes through a :class:`SceneSource` (ScanNet++:
+:class:`instrack.scannetpp.ScannetppSource`) and runs its tasks on an
+:class:`~instrack.executors.Executor`; file conventions are :mod:`instrack.units`'.
 """
 
 from __future__ import annotations
@@ -18,45 +21,26 @@ import json
 import logging
 import os
 import shutil
-import signal
 import time
 import traceback
-import uuid
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Literal
+from typing import Callable, Literal, Protocol
 
 from . import __version__
 from .errors import DataError, EnvironmentProblem, environment_problem
-from .scannetpp import Scene
+from .executors import Executor
 from .seeds import derive_rng
+from .units import (MARKER, clean_stale, read_marker, sha256_path, swap_in, temp_dir,
+                    unit_dir, write_json_atomic)
 
 log = logging.getLogger(__name__)
 
-MARKER = "_SUCCESS.json"
 ErrorPolicy = Literal["stop", "skip"]
 
 
 # ---------------------------------------------------------------------------------------------
-# checksums and atomic files
-_HASH_CACHE: dict = {}
-
-
-def sha256_file(path: Path) -> str:
-    """sha256 hex of a file, cached by (path, size, mtime) within a process."""
-    path = Path(path)
-    st = path.stat()
-    key = (str(path), st.st_size, st.st_mtime_ns)
-    if key not in _HASH_CACHE:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 22), b""):
-                h.update(chunk)
-        _HASH_CACHE[key] = h.hexdigest()
-    return _HASH_CACHE[key]
-
-
+# input checksums
 #: inputs larger than this are fingerprinted, not hashed whole (an rgb.mkv is several GB)
 FINGERPRINT_BYTES = 64 << 20
 
@@ -68,7 +52,7 @@ def input_checksum(path: Path) -> str:
     path = Path(path)
     size = path.stat().st_size
     if size <= FINGERPRINT_BYTES:
-        return sha256_file(path)
+        return sha256_path(path)
     h = hashlib.sha256(str(size).encode())
     with open(path, "rb") as f:
         h.update(f.read(4 << 20))
@@ -98,68 +82,56 @@ def config_hash(config) -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    """Write JSON (sorted keys, stable bytes) via a temp file and rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
-    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1, default=_json_default) + "\n")
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
-def read_marker(unit_dir: Path) -> dict | None:
-    m = Path(unit_dir) / MARKER
-    if not m.is_file():
-        return None
-    try:
-        return json.loads(m.read_text())
-    except json.JSONDecodeError:
-        return None
-
-
 # ---------------------------------------------------------------------------------------------
 # contexts
+class SceneSource(Protocol):
+    """Where scenes come from (picklable: it travels to the workers). The runner only opens
+    scenes and records ``policies()``; stages use what ``open`` returns."""
+
+    root: str
+
+    def open(self, scene_id: str):
+        """The scene object the stages read (e.g. :class:`instrack.scannetpp.Scene`)."""
+
+    def policies(self) -> dict:
+        """The reader policies every marker records (a change redoes the units)."""
+
+    def input_bytes(self, scene_id: str) -> int:
+        """Size of the scene's largest input that a unit holds in memory (its mesh)."""
+
+
+#: memory a unit needs beyond its mesh (interpreter, libraries, one frame's buffers)
+BASE_MEMORY = 600 * 1024 ** 2
+#: bytes of working memory per byte of binary PLY (vertices, faces, BVH, annotation maps)
+MESH_FACTOR = 14
+
+
 @dataclass(frozen=True)
 class RunContext:
     """Everything a worker needs to run any unit (picklable)."""
 
-    dataset_root: str
+    source: SceneSource
     out_root: str
     camera: str = "iphone"
     seed: int = 0
     configs: dict = field(default_factory=dict)
     """stage name -> frozen config dataclass"""
-    overlap: str = "smallest"
-    face_policy: str = "majority"
-    pose_source: str = "aligned"
-    """iPhone poses: ``aligned`` (pose_intrinsic_imu.json) or ``colmap`` (iphone/colmap)"""
-    rgb_source: str = "auto"
-    """iPhone RGB: ``auto``, ``video`` (rgb.mkv / rgb.mp4) or ``extracted`` (rgb/*.jpg)"""
+    after_unit: Callable | None = None
+    """``after_unit(stage, scene_id, tmp_dir)``, called when a unit's outputs are written and
+    its marker is not: the tests' fault injection (a picklable callable), None in a normal run"""
+
+    @property
+    def dataset_root(self) -> str:
+        return self.source.root
 
     def policies(self) -> dict:
-        """The reader policies every marker records (a change redoes the units)."""
-        return {"overlap": self.overlap, "face": self.face_policy, "pose_source": self.pose_source,
-                "rgb_source": self.rgb_source}
+        return self.source.policies()
 
-    def scene(self, scene_id: str) -> Scene:
-        return Scene(Path(self.dataset_root), scene_id, self.overlap, self.face_policy,
-                     self.pose_source, self.rgb_source)
+    def scene(self, scene_id: str):
+        return self.source.open(scene_id)
 
     def unit_dir(self, stage: str, scene_id: str) -> Path:
-        return Path(self.out_root) / "scenes" / scene_id / stage
+        return unit_dir(self.out_root, stage, scene_id)
 
 
 @dataclass
@@ -167,7 +139,8 @@ class UnitContext:
     """What a stage's unit function sees."""
 
     run: RunContext
-    scene: Scene
+    scene: object
+    """what ``run.source.open`` returned"""
     stage: str
     config: object
     rng_seed: int
@@ -237,7 +210,7 @@ def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
         if not m.is_file():
             raise DataError(f"upstream stage {dep!r} is not complete", scene=scene_id,
                             path=m.parent)
-        sums[f"stage:{dep}"] = sha256_file(m)
+        sums[f"stage:{dep}"] = sha256_path(m)
     return sums
 
 
@@ -277,24 +250,20 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
         if not force and old is not None and all(old.get(k) == v for k, v in expect.items()):
             return UnitResult(stage.name, scene_id, "complete", stats=old.get("stats", {}))
         final.parent.mkdir(parents=True, exist_ok=True)
-        _clean_stale(final)
-        tmp = final.parent / f".{stage.name}.tmp-{uuid.uuid4().hex}"
-        tmp.mkdir()
+        clean_stale(final)
+        tmp = temp_dir(final)
         try:
             ctx = UnitContext(run, run.scene(scene_id), stage.name, cfg, run.seed)
             stats = stage.run(ctx, tmp) or {}
-            _fault_point(stage.name, scene_id)
-            outputs = {str(p.relative_to(tmp)): sha256_file(p)
+            if run.after_unit is not None:
+                run.after_unit(stage.name, scene_id, tmp)
+            outputs = {str(p.relative_to(tmp)): sha256_path(p)
                        for p in sorted(tmp.rglob("*")) if p.is_file()}
             marker = dict(expect, stage=stage.name, scene_id=scene_id,
                           config=dataclasses.asdict(cfg) if cfg is not None else None,
                           outputs=outputs, stats=stats)
             write_json_atomic(tmp / MARKER, marker)
-            if final.exists():
-                trash = final.parent / f".{stage.name}.trash-{uuid.uuid4().hex}"
-                os.replace(final, trash)
-                shutil.rmtree(trash, ignore_errors=True)
-            os.replace(tmp, final)
+            swap_in(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -321,116 +290,40 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
                           time.perf_counter() - t0)
 
 
-def _fault_point(stage: str, scene_id: str) -> None:
-    """Test hook for worker deaths: ``INSTRACK_KILL_ONCE=<stage>:<scene>:<flag file>`` kills
-    the running process with SIGKILL the first time that unit gets here (outputs written into
-    its temporary directory, marker not yet), creating the flag file so a retry goes through."""
-    spec = os.environ.get("INSTRACK_KILL_ONCE")
-    if not spec:
-        return
-    st, sid, flag = spec.split(":", 2)
-    if st == stage and sid == scene_id and not os.path.exists(flag):
-        Path(flag).write_text("killed\n")
-        os.kill(os.getpid(), signal.SIGKILL)
+@dataclass(frozen=True)
+class Task:
+    """One unit as an executor sees it (picklable; ``name``, ``cpus``, ``memory()``)."""
+
+    stage: StageDef
+    run: RunContext
+    scene_id: str
+    force: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"{self.stage.name}:{self.scene_id}"
+
+    @property
+    def cpus(self) -> int:
+        return self.stage.cpus
+
+    def memory(self) -> int:
+        try:
+            size = self.run.source.input_bytes(self.scene_id)
+        except OSError:
+            size = 0
+        return BASE_MEMORY + MESH_FACTOR * size
 
 
-def _clean_stale(final: Path) -> None:
-    """Remove leftovers of killed runs (temp and trash dirs) and a final dir without marker."""
-    for p in final.parent.glob(f".{final.name}.*-*"):
-        shutil.rmtree(p, ignore_errors=True)
-    if final.exists() and read_marker(final) is None:
-        shutil.rmtree(final)
+def run_task(task: Task) -> UnitResult:
+    """The executors' function (module level: picklable by reference)."""
+    return run_unit(task.stage, task.run, task.scene_id, task.force)
 
 
-def _run_unit_task(args):
-    stage, run, scene_id, force = args
-    return run_unit(stage, run, scene_id, force)
-
-
-# ---------------------------------------------------------------------------------------------
-# executors
-class Executor:
-    """Runs unit tasks; yields results in completion order."""
-
-    name = "base"
-
-    def map(self, tasks: list) -> Iterable[UnitResult]:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        pass
-
-
-class SerialExecutor(Executor):
-    name = "serial"
-
-    def map(self, tasks):
-        for t in tasks:
-            yield _run_unit_task(t)
-
-
-class LocalPoolExecutor(Executor):
-    """A local process pool (spawned workers: no state inherited from the parent).
-
-    When a worker dies (killed, out of memory) the pool breaks and every unit still running
-    or queued fails with it; those units are retried once on a fresh pool, and a unit that
-    breaks the pool again is reported failed.
-    """
-
-    name = "local"
-
-    def __init__(self, workers: int, retries: int = 1):
-        self.workers, self.retries = workers, retries
-        self._pool = self._new_pool()
-
-    def _new_pool(self):
-        import multiprocessing as mp
-
-        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
-
-    def map(self, tasks):
-        from concurrent.futures.process import BrokenProcessPool
-
-        todo, attempt = list(tasks), 0
-        while todo:
-            futures = {self._pool.submit(_run_unit_task, t): t for t in todo}
-            broken = []
-            for fut in as_completed(futures):
-                stage, _run, scene_id, _ = futures[fut]
-                try:
-                    yield fut.result()
-                except BrokenProcessPool:
-                    broken.append(futures[fut])
-                except Exception as exc:
-                    yield UnitResult(stage.name, scene_id, "failed",
-                                     f"scene {scene_id}: {type(exc).__name__}: {exc}")
-            if not broken:
-                return
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = self._new_pool()
-            attempt += 1
-            if attempt > self.retries:
-                for stage, _run, scene_id, _ in broken:
-                    yield UnitResult(stage.name, scene_id, "failed",
-                                     f"scene {scene_id}: worker died {attempt} times")
-                return
-            log.warning("a worker died; retrying %d unit(s) on a fresh pool", len(broken))
-            todo = sorted(broken, key=lambda t: t[2])
-
-    def close(self):
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-def make_executor(kind: str = "auto", workers: int = 1, **kw) -> Executor:
-    if kind == "ray":
-        from .ray_executor import RayExecutor
-
-        return RayExecutor(workers=workers, **kw)
-    if kind == "serial" or (kind == "auto" and workers <= 1):
-        return SerialExecutor()
-    if kind in ("local", "auto"):
-        return LocalPoolExecutor(workers)
-    raise ValueError(f"unknown executor {kind!r} (serial, local, ray)")
+def task_failed(task: Task, reason: str) -> UnitResult:
+    """What a task that never returned (its worker died, Ray failed) becomes."""
+    return UnitResult(task.stage.name, task.scene_id, "failed",
+                      f"scene {task.scene_id}: {reason}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -499,11 +392,11 @@ def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
     summary = Summary()
     alive = list(scene_ids)
     for stage in stages:
-        tasks = [(stage, run, s, force) for s in alive]
+        tasks = [Task(stage, run, s, force) for s in alive]
         failed = set()
         if progress:
             progress(stage.name, 0, len(tasks), None)
-        for k, res in enumerate(executor.map(tasks), 1):
+        for k, res in enumerate(executor.map(run_task, tasks, task_failed), 1):
             summary.add(res)
             if progress:
                 progress(stage.name, k, len(tasks), res)

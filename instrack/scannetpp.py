@@ -805,6 +805,32 @@ def read_frames(paths: ScenePaths, camera: Stream, pose_source: PoseSource = "al
 
 # ---------------------------------------------------------------------------------------------
 # one scene
+
+@dataclass(frozen=True)
+class ScannetppSource:
+    """ScanNet++ scenes under ``root`` with the reader's policies: the runner's scene source
+    (:class:`instrack.runner.SceneSource`)."""
+
+    root: str
+    overlap: OverlapPolicy = "smallest"
+    face_policy: FacePolicy = "majority"
+    pose_source: PoseSource = "aligned"
+    """iPhone poses: ``aligned`` (pose_intrinsic_imu.json) or ``colmap`` (iphone/colmap)"""
+    rgb_source: RgbSource = "auto"
+    """iPhone RGB: ``auto``, ``video`` (rgb.mkv / rgb.mp4) or ``extracted`` (rgb/*.jpg)"""
+
+    def open(self, scene_id: str) -> "Scene":
+        return Scene(Path(self.root), scene_id, self.overlap, self.face_policy,
+                     self.pose_source, self.rgb_source)
+
+    def policies(self) -> dict:
+        return {"overlap": self.overlap, "face": self.face_policy, "pose_source": self.pose_source,
+                "rgb_source": self.rgb_source}
+
+    def input_bytes(self, scene_id: str) -> int:
+        return ScenePaths(Path(self.root), scene_id).mesh.stat().st_size
+
+
 @dataclass
 class Scene:
     """Lazy accessors over one scene's files (each file read once)."""

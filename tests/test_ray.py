@@ -1,28 +1,32 @@
 """The Ray executor: a local loopback instance, byte-identical outputs, a worker killed."""
 
 import json
-import os
+from pathlib import Path
 
+import killhook
 from instrack.cli import main
-from instrack.runner import read_marker
+from instrack.units import read_marker
+from killhook import KillOnce
 
 from test_runner import tree_digest
 
-import ray  # noqa: F401  (make test installs the ray extra: a missing Ray fails here)
+import ray  # (make test installs the ray extra: a missing Ray fails here)
+import ray.cloudpickle
 
 
-def _run(root, out, *extra):
-    return main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", *extra])
+def _run(root, out, *extra, after_unit=None):
+    return main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", *extra],
+                after_unit=after_unit)
 
 
-def test_ray_matches_local_pool_and_survives_a_killed_worker(tiny_root, pipeline_out, tmp_path,
-                                                            monkeypatch):
+def test_ray_matches_local_pool_and_survives_a_killed_worker(tiny_root, pipeline_out, tmp_path):
     root, summaries = tiny_root
     victim = summaries[1]["scene_id"]
     flag = tmp_path / "killed.flag"
-    monkeypatch.setenv("INSTRACK_KILL_ONCE", f"raster:{victim}:{flag}")
+    ray.cloudpickle.register_pickle_by_value(killhook)  # Ray's workers do not import tests/
     out = tmp_path / "ray"
-    assert _run(root, out, "--executor", "ray", "--workers", "2") == 0
+    assert _run(root, out, "--executor", "ray", "--workers", "2",
+                after_unit=KillOnce("raster", victim, str(flag))) == 0
     assert flag.exists(), "the worker was not killed"
     rep = json.loads((out / "run_report.json").read_text())
     assert all(r["status"] == "done" for r in rep["results"])
@@ -32,13 +36,13 @@ def test_ray_matches_local_pool_and_survives_a_killed_worker(tiny_root, pipeline
             (pipeline_out / "shards" / f"{sp}.json").read_bytes()
 
 
-def test_local_pool_retries_a_killed_worker(tiny_root, pipeline_out, tmp_path, monkeypatch):
+def test_local_pool_retries_a_killed_worker(tiny_root, pipeline_out, tmp_path):
     root, summaries = tiny_root
     victim = summaries[0]["scene_id"]
     flag = tmp_path / "killed.flag"
-    monkeypatch.setenv("INSTRACK_KILL_ONCE", f"prompts:{victim}:{flag}")
     out = tmp_path / "pool"
-    assert _run(root, out, "--workers", "2") == 0
+    assert _run(root, out, "--workers", "2",
+                after_unit=KillOnce("prompts", victim, str(flag))) == 0
     assert flag.exists()
     assert read_marker(out / "scenes" / victim / "prompts") is not None
     assert tree_digest(out / "scenes") == tree_digest(pipeline_out / "scenes")
@@ -52,10 +56,13 @@ def test_killed_unit_never_reads_complete(tiny_root, tmp_path, monkeypatch):
     root, summaries = tiny_root
     victim = summaries[2]["scene_id"]
     flag = tmp_path / "killed.flag"
-    env = dict(os.environ, INSTRACK_KILL_ONCE=f"raster:{victim}:{flag}")
     out = tmp_path / "serial"
-    r = subprocess.run([sys.executable, "-m", "instrack.cli", "run", "--scannetpp", str(root),
-                        "--out", str(out), "--quiet"], env=env, capture_output=True)
+    script = ("import sys; sys.path.insert(0, sys.argv[1]); from killhook import KillOnce; "
+              "from instrack.cli import main; sys.exit(main(sys.argv[5:], "
+              "after_unit=KillOnce(sys.argv[2], sys.argv[3], sys.argv[4])))")
+    r = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent), "raster",
+                        victim, str(flag), "run", "--scannetpp", str(root), "--out", str(out),
+                        "--quiet"], capture_output=True)
     assert r.returncode == -9 and flag.exists()
     assert read_marker(out / "scenes" / victim / "raster") is None
     assert not (out / "scenes" / victim / "raster").exists()

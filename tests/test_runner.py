@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from instrack.cli import main
-from instrack.runner import MARKER, read_marker
+from instrack.units import MARKER, read_marker
 
 
 def tree_digest(d: Path) -> dict:

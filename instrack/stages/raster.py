@@ -319,7 +319,7 @@ def run(ctx, out_dir: Path) -> dict:
                "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
                    depth_form(paths) if camera == "iphone" else None],
                "anon_masks": mask_form(paths, camera),
-               "poses": ctx.run.pose_source if camera == "iphone" else "colmap",
+               "poses": ctx.scene.pose_source if camera == "iphone" else "colmap",
                "backend": r.backend}
     doc = {"scene_id": ctx.scene_id, "camera": camera,
            "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},

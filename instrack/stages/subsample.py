@@ -232,16 +232,18 @@ def blur_score(img: np.ndarray) -> float:
     return float(cv2.Laplacian(img, cv2.CV_64F).var())
 
 
-def visibility_pass(caster, frames, max_side: int) -> list[np.ndarray]:
-    """Per frame, the sorted unique face indices a low-resolution cast sees."""
-    from ..raster.frame import world_rays
+def visibility_pass(caster, faces: np.ndarray, n_vertices: int, frames,
+                    max_side: int) -> list[np.ndarray]:
+    """Per frame, the sorted unique face indices a low-resolution cast sees (through the raster
+    stage's :class:`~instrack.raster.frame.FrameRasterizer`: the fused kernel when built)."""
+    from ..raster.frame import FrameRasterizer
 
+    frame = FrameRasterizer(caster, faces, n_vertices, np.zeros(len(faces) + 1, np.uint16),
+                            near_m=0.0, far_m=np.inf)
     out = []
     for f in frames:
-        cam = f.camera.scaled_to_max_side(max_side)
-        origin, dirs = world_rays(cam, f.cam_to_world)
-        face = caster.cast(origin, dirs).face_id
-        out.append(np.unique(face[face >= 0]).astype(np.int32))
+        values = frame(f.camera.scaled_to_max_side(max_side), f.cam_to_world).run_values
+        out.append(np.unique(values[values >= 0]).astype(np.int32))
     return out
 
 
@@ -268,7 +270,8 @@ def run(ctx, out_dir: Path) -> dict:
                         scene=ctx.scene_id, path=path)
     mesh = ctx.scene.mesh()
     caster = make_caster(mesh.vertices, mesh.faces)
-    visible = visibility_pass(caster, usable, cfg.visibility_max_side)
+    visible = visibility_pass(caster, mesh.faces, len(mesh.vertices), usable,
+                              cfg.visibility_max_side)
     areas = mesh.face_areas()
     poses = np.stack([f.cam_to_world for f in usable])
     sel = select(poses, visible, areas, cfg)

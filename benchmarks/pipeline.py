@@ -1,0 +1,100 @@
+"""The whole pipeline per kept frame against the straightforward open3d raster stage.
+
+    python benchmarks/pipeline.py [--faces 2100000] [--frames 600] [--keep DIR]
+
+One synthetic scene in the release form (rgb.mkv, depth.bin, rgb_mask.mkv) at the iPhone's
+1920x1440 with a 2.1M-face mesh; ``instrack run`` with the default flags from an empty output
+directory (every stage and the shards), its time per kept frame and per stage (from
+``run_report.json``); then, in the same process, the straightforward open3d implementation of
+the raster stage (``benchmarks/raster.py``) on kept frames of the same scene, and the ratio of
+the two (the issue's target: the pipeline at most half the straightforward stage per frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from raster import straightforward_open3d_stage  # noqa: E402
+
+from instrack.cli import main  # noqa: E402
+from instrack.raster.casters import Open3dCaster, resolve_backend  # noqa: E402
+from instrack.scannetpp import Scene  # noqa: E402
+from instrack.synth import SynthConfig, synthesize  # noqa: E402
+
+
+def run_pipeline(root: Path, out: Path) -> float:
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet"]) == 0
+    return time.perf_counter() - t0
+
+
+def plain_stage_per_frame(scene: Scene, kept: list, n: int) -> float:
+    mesh, anno = scene.mesh(), scene.annotation()
+    o3d = Open3dCaster(mesh.vertices, mesh.faces)
+    frames = kept[:: max(1, len(kept) // n)][:n]
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        for f in frames:
+            straightforward_open3d_stage(o3d, f.camera, f, anno.face_object, Path(tmp))
+        return (time.perf_counter() - t0) / len(frames)
+
+
+def main_bench() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--faces", type=int, default=2_100_000)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1440)
+    ap.add_argument("--plain-frames", type=int, default=8,
+                    help="kept frames the straightforward stage is timed on")
+    ap.add_argument("--keep", type=Path, default=None, help="work here and keep the files")
+    a = ap.parse_args()
+    work = a.keep or Path(tempfile.mkdtemp(prefix="instrack-pipeline-"))
+    root = work / "root"
+    if not (root / "data").is_dir():
+        t = time.perf_counter()
+        synthesize(root, 1, 0, replace(SynthConfig(), faces=a.faces, frames=a.frames,
+                                       width=a.width, height=a.height, dslr_frames=0))
+        print(f"synthetic scene written in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    sid = next((root / "data").iterdir()).name
+    out = work / "out"
+    t_run = run_pipeline(root, out)
+    sel = json.loads((out / "scenes" / sid / "subsample" / "subsample.json").read_text())
+    kept_ids = {k["frame_id"] for k in sel["kept"]}
+    rep = json.loads((out / "run_report.json").read_text())
+    stages = {r["stage"]: r["seconds"] for r in rep["results"] if r["scene_id"] == sid}
+    frames_doc = json.loads((out / "scenes" / sid / "raster" / "frames.json").read_text())
+    n_kept = len(frames_doc["frames"])
+    scene = Scene(root, sid)
+    kept = [f for f in scene.frames("iphone") if f.frame_id in kept_ids]
+    t_plain = plain_stage_per_frame(scene, kept, a.plain_frames)
+    per_kept = t_run / n_kept
+    print(f"scene {sid}: {a.frames} frames {a.width}x{a.height}, {scene.mesh().n_faces:,} faces; "
+          f"{n_kept} kept frames rasterized; backend {frames_doc['sources']['backend']} "
+          f"(auto = {resolve_backend('auto')})")
+    print("| what | s | s per kept frame |\n|---|---|---|")
+    print(f"| `instrack run`, default flags, empty output (all stages + shards) | {t_run:.1f} | "
+          f"{per_kept:.3f} |")
+    for name, s in stages.items():
+        print(f"| stage {name} | {s:.1f} | {s / n_kept:.3f} |")
+    print(f"| straightforward open3d raster stage ({a.plain_frames} kept frames) | | "
+          f"{t_plain:.3f} |")
+    print(f"\npipeline per kept frame / straightforward stage per frame: {per_kept / t_plain:.2f} "
+          "(target <= 0.5)")
+    if a.keep is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main_bench()

@@ -1,0 +1,135 @@
+"""The on-disk layout of a run and the file conventions every writer shares.
+
+Layout: ``<out>/scenes/<scene_id>/<stage>/`` holds one unit's files and, last, its marker
+``_SUCCESS.json`` (what made it: config hash, seed, input checksums, package version, camera,
+reader policies; its outputs' sha256; the stage's statistics). A unit directory without a
+marker is not complete. Each stage's own files and their record types live with the stage
+(``stages/<name>.py``: a ``*_FILE`` name and a ``read_*`` function); the codecs of the maps in
+:mod:`instrack.codecs`.
+
+Conventions, one place each:
+
+* :func:`sha256_path`: sha256 of a file (cached by path, size and mtime in a process);
+* :func:`write_atomic` / :func:`write_json_atomic`: a file appears whole or not at all
+  (temporary sibling, then rename);
+* :func:`swap_in`: a finished temporary directory replaces the old one (old moved to a trash
+  sibling, new renamed in, trash removed), so a reader sees the old or the new, never half;
+* :func:`clean_stale`: leftovers of killed runs (temporary and trash siblings, an unmarked
+  directory) are removed before a unit is redone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+MARKER = "_SUCCESS.json"
+SCENES_DIR = "scenes"
+
+
+def unit_dir(out_root: Path, stage: str, scene_id: str) -> Path:
+    return Path(out_root) / SCENES_DIR / scene_id / stage
+
+
+_HASH_CACHE: dict = {}
+
+
+def sha256_path(path: Path) -> str:
+    """sha256 hex of a file, cached by (path, size, mtime) within a process."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key not in _HASH_CACHE:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 22), b""):
+                h.update(chunk)
+        _HASH_CACHE[key] = h.hexdigest()
+    return _HASH_CACHE[key]
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _tmp_sibling(path: Path, kind: str = "tmp") -> Path:
+    return path.with_name(f".{path.name}.{kind}-{uuid.uuid4().hex}")
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` via a temporary sibling and a rename."""
+    path = Path(path)
+    tmp = _tmp_sibling(path)
+    try:
+        if isinstance(data, str):
+            tmp.write_text(data)
+        else:
+            tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path: Path, obj, indent: int | None = 1) -> None:
+    """JSON with sorted keys (stable bytes), written atomically."""
+    write_atomic(path, json.dumps(obj, sort_keys=True, indent=indent, default=_json_default)
+                 + "\n")
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def temp_dir(final: Path) -> Path:
+    """A fresh temporary sibling directory of ``final`` to build its new contents in."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(final)
+    tmp.mkdir()
+    return tmp
+
+
+def swap_in(tmp: Path, final: Path) -> None:
+    """Replace ``final`` (if any) by the finished directory ``tmp``."""
+    final = Path(final)
+    if final.exists():
+        trash = _tmp_sibling(final, "trash")
+        os.replace(final, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+    os.replace(tmp, final)
+
+
+def clean_stale(final: Path) -> None:
+    """Remove leftovers of killed runs (temporary and trash siblings) and a final directory
+    without its marker."""
+    final = Path(final)
+    for p in final.parent.glob(f".{final.name}.*-*"):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    if final.exists() and read_marker(final) is None:
+        shutil.rmtree(final)
+
+
+def read_marker(unit: Path) -> dict | None:
+    """The marker of a unit directory, None when it is missing or unreadable (incomplete)."""
+    m = Path(unit) / MARKER
+    if not m.is_file():
+        return None
+    try:
+        return json.loads(m.read_text())
+    except json.JSONDecodeError:
+        return None
