@@ -33,7 +33,7 @@ from instrack.raster.frame import (FrameRasterizer, face_object_lookup, rasteriz
                                    world_rays)
 from instrack.scannetpp import Scene, iter_frame_data  # noqa: E402
 from instrack.stages.raster import RasterConfig, SceneRasterizer  # noqa: E402
-from instrack.streams import depth_to_mm  # noqa: E402
+from instrack.codecs import depth_to_mm  # noqa: E402
 from instrack.synth import SynthConfig, synthesize  # noqa: E402
 
 

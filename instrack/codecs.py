@@ -1,5 +1,7 @@
-"""Codecs of the files a unit writes: the pixel-to-face stream and the PNG maps.
+"""Codecs of the files a unit writes: depth in millimetres, the pixel-to-face stream, the PNG
+maps.
 
+* Depth: metres <-> uint16 millimetres, 0 = invalid (ScanNet++'s convention).
 * Pixel-to-face (``*.p2f.zrle``): (H, W) int32, -1 = no hit, run-length encoded in row-major
   order and deflated (zlib container) as one stream of little-endian
   ``b"P2F1", uint32 H, W, N, int32 value_delta[N], uint32 run_length[N]``; run values are
@@ -39,6 +41,25 @@ def inflate(data: bytes) -> bytes:
     from isal import isal_zlib
 
     return isal_zlib.decompress(data)
+
+
+# ---------------------------------------------------------------------------------------------
+# depth
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Depth in metres -> uint16 millimetres (the on-disk convention; 0 = invalid), rounded half
+    to even and clipped to 0..65535 (the raster kernel's ``to_mm`` gives the same values)."""
+    if depth_m.dtype == np.float32:  # the same values, in place (no float64 copies)
+        x = depth_m * np.float32(1000.0)
+        np.rint(x, out=x)
+        return np.clip(x, 0, 65535, out=x).astype(np.uint16)
+    return np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def depth_to_m(depth_mm: np.ndarray) -> np.ndarray:
+    """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
+    d = np.asarray(depth_mm).astype(np.float32)
+    d /= np.float32(1000.0)
+    return d
 
 
 # ---------------------------------------------------------------------------------------------

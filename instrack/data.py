@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .codecs import decode_p2f  # noqa: F401  (public: ``fNNN.p2f.zrle`` -> (H, W) int32)
+from .codecs import decode_p2f, depth_to_m  # noqa: F401  (public: ``fNNN.p2f.zrle`` -> (H, W) int32)
 from .errors import DataError
 from .masks import decode_rle
 from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard_paths,
@@ -48,7 +48,7 @@ def wds_decoders(depth: str = "mm") -> list:
             return decode_png16(data)
         if key.endswith(".depth.png"):
             d = decode_png16(data)
-            return d if depth == "mm" else d.astype(np.float32) / 1000.0
+            return d if depth == "mm" else depth_to_m(d)
         if key.endswith(".valid.png"):
             return decode_png8(data) >= 128
         if key.endswith(".p2f.zrle"):
@@ -116,12 +116,7 @@ class Sample:
 
     @cached_property
     def depth_m(self) -> list:
-        out = []
-        for d in self.depth_mm:
-            d = d.astype(np.float32)
-            d /= np.float32(1000.0)  # in place: the same values as d / 1000.0
-            out.append(d)
-        return out
+        return [depth_to_m(d) for d in self.depth_mm]
 
     @cached_property
     def instance(self) -> list:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -12,7 +11,7 @@ import numpy as np
 from . import __version__
 from .camera import Camera
 from .runner import RunContext
-from .units import read_marker
+from .units import read_marker, sha256_path, write_atomic
 from .shards import ShardsConfig, write_split
 from .stages.text import REASONS
 from .textsources import SOURCES
@@ -103,7 +102,7 @@ def changed_source_image(run: RunContext, scene_id: str) -> str | None:
             continue
         p = root / f["rgb"][len("source:"):]
         try:
-            same = hashlib.sha256(p.read_bytes()).hexdigest() == f["rgb_sha256"]
+            same = sha256_path(p) == f["rgb_sha256"]
         except OSError:
             same = False
         if not same:
@@ -364,9 +363,7 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
               "(url, nsamples, filesize, sha256)", "- `stats.json`: these tables as data", "",
               "## Reading the shards", "", *READING_THE_SHARDS, ""]
     text = "\n".join(lines)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)  # never a half-written card
+    write_atomic(path, text)  # never a half-written card
     return text
 
 

@@ -25,7 +25,6 @@ Policies, recorded in every output's metadata:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ import numpy as np
 from .camera import Camera
 from .errors import DataError
 from .geometry import colmap_to_cam_to_world, pose_problem, scannetpp_nerfstudio_to_c2w
+from .units import sha256_bytes
 
 log = logging.getLogger(__name__)
 
@@ -994,7 +994,7 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
                 if img is None:
                     problem = f"unreadable image {f.image_path.name}"
                 else:
-                    sha = hashlib.sha256(raw).hexdigest()
+                    sha = sha256_bytes(raw)
             if img is not None and img.shape[:2] != (f.camera.height, f.camera.width):
                 problem = (f"image is {img.shape[1]}x{img.shape[0]}, the camera says "
                            f"{f.camera.width}x{f.camera.height}")

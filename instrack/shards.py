@@ -16,13 +16,10 @@ manifest is written last (a split without its manifest is not complete).
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
-import os
 import shutil
 import tarfile
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +27,7 @@ import numpy as np
 
 from . import __version__
 from .errors import DataError
+from .units import sha256_path, swap_in, temp_dir, write_json_atomic
 
 MANIFEST_KIND = "wids-shard-index-v1"
 
@@ -100,14 +98,6 @@ class ShardWriter:
         return self.shards
 
 
-def sha256_path(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def write_split(out_root: Path, split: str, samples, cfg: ShardsConfig) -> dict:
     """Write ``samples`` (iterable of ``(key, members)``) as the shards of ``split``.
 
@@ -115,9 +105,8 @@ def write_split(out_root: Path, split: str, samples, cfg: ShardsConfig) -> dict:
     loses its manifest, is swapped out, and the new manifest is written last.
     """
     base = Path(out_root) / "shards"
-    base.mkdir(parents=True, exist_ok=True)
-    tmp = base / f".{split}.tmp-{uuid.uuid4().hex}"
-    tmp.mkdir()
+    final, mpath = base / split, base / f"{split}.json"
+    tmp = temp_dir(final)
     try:
         w = ShardWriter(tmp, f"instrack-{split}-%06d.tar", cfg.max_count, cfg.max_bytes)
         for key, members in samples:
@@ -127,17 +116,10 @@ def write_split(out_root: Path, split: str, samples, cfg: ShardsConfig) -> dict:
                     "instrack_version": __version__,
                     "shardlist": [dict(s, url=f"{split}/{s['url']}") for s in shards],
                     "nsamples": sum(s["nsamples"] for s in shards)}
-        final, mpath = base / split, base / f"{split}.json"
         if mpath.exists():
             mpath.unlink()
-        if final.exists():
-            trash = base / f".{split}.trash-{uuid.uuid4().hex}"
-            os.replace(final, trash)
-            shutil.rmtree(trash, ignore_errors=True)
-        os.replace(tmp, final)
-        t = mpath.with_name(f".{mpath.name}.tmp")
-        t.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-        os.replace(t, mpath)
+        swap_in(tmp, final)
+        write_json_atomic(mpath, manifest)
         return manifest
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .codecs import depth_to_m
+from .units import write_atomic
+
 GT_COLOUR = (40, 220, 60)      # RGB
 PRED_COLOUR = (230, 60, 200)
 REF_COLOUR = (255, 200, 0)
@@ -261,9 +264,7 @@ def link_plots_in_card(card: Path, plots: list[Path], title: str = "Plots") -> N
     rel = [p.resolve().relative_to(base) if p.resolve().is_relative_to(base) else p
            for p in plots]
     text += f"\n## {title}\n\n" + "\n".join(f"![{p.stem}]({p})" for p in rel) + "\n"
-    tmp = card.with_name(f".{card.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(card)
+    write_atomic(card, text)
 
 
 
@@ -338,11 +339,10 @@ def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
         h, w = img.shape[:2]
         scale = 320 / w
         size = (320, max(1, round(h * scale)))
-        rendered = cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.depth.png"),
-                              cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+        rendered = depth_to_m(cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.depth.png"),
+                                         cv2.IMREAD_UNCHANGED))
         sensor = (np.zeros((h, w), np.float32) if fd.depth_mm is None else
-                  cv2.resize(fd.depth_mm.astype(np.float32) / 1000, (w, h),
-                             interpolation=cv2.INTER_NEAREST))
+                  cv2.resize(depth_to_m(fd.depth_mm), (w, h), interpolation=cv2.INTER_NEAREST))
         inst = cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.inst.png"), cv2.IMREAD_UNCHANGED)
         blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
         interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
@@ -357,7 +357,5 @@ def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
     sheet = np.concatenate([np.pad(t, ((0, 2), (0, width - t.shape[1]), (0, 0))) for t in tiles])
     jpg = out / "pose_fit_worst.jpg"
     ok, buf = cv2.imencode(".jpg", sheet[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-    tmp = jpg.with_name(f".{jpg.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(jpg)
+    write_atomic(jpg, buf.tobytes())
     return [plot, jpg]

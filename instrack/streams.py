@@ -30,6 +30,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from .codecs import depth_to_mm
 from .errors import DataError
 
 DEPTH_W, DEPTH_H = 256, 192
@@ -112,16 +113,6 @@ def iter_video_frames(path: Path, indices: Iterable[int], scene: str | None = No
 # depth.bin
 FRAME_BYTES_U16 = DEPTH_W * DEPTH_H * 2
 FRAME_BYTES_F32 = DEPTH_W * DEPTH_H * 4
-
-
-def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Depth in metres -> uint16 millimetres (the on-disk convention; 0 = invalid), clipped to
-    0..65535. The one place this conversion lives."""
-    if depth_m.dtype == np.float32:  # the same values, in place (no float64 copies)
-        x = depth_m * np.float32(1000.0)
-        np.rint(x, out=x)
-        return np.clip(x, 0, 65535, out=x).astype(np.uint16)
-    return np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
 
 
 def _m_to_mm(d: np.ndarray) -> np.ndarray:

@@ -24,7 +24,8 @@ from .camera import Camera
 from .geometry import cam_to_world_to_colmap, look_at, scannetpp_nerfstudio_from_c2w
 from .scannetpp import ScenePaths, split_path
 from .seeds import derive_rng
-from .streams import DEPTH_H, DEPTH_W, depth_to_mm
+from .codecs import depth_to_mm
+from .streams import DEPTH_H, DEPTH_W
 
 log = logging.getLogger(__name__)
 

@@ -135,7 +135,7 @@ def test_seed_changes_prompts_but_not_frames(tiny_root, pipeline_out, tmp_path):
     assert changed >= 2
 
 
-def _toy_doc(n_frames, objects, width=20, height=10):
+def _toy_doc(n_frames, objects, width=20, height=10, share=0.001):
     """A frames document with given per-frame visible pixel counts {oid: [px per frame]}."""
     frames = []
     for k in range(n_frames):
@@ -144,7 +144,7 @@ def _toy_doc(n_frames, objects, width=20, height=10):
         frames.append({"frame_id": f"frame_{k:06d}", "position": k, "visibility": vis,
                        "camera": {"model": "PINHOLE", "width": width, "height": height,
                                   "params": [10, 10, 10, 5]}, "cam_to_world": np.eye(4).tolist(),
-                       "rgb": ""})
+                       "rgb": "", "visible_min_px": max(1.0, share * width * height)})
     return {"frames": frames, "objects": [{"object_id": o, "label": f"l{o}", "vertices": 9}
                                           for o in objects]}
 
@@ -161,8 +161,8 @@ def test_edge_cases_split_thin_border_tiny():
     inst[0:8, 24:30] = 3
     inst[15, 17:20] = 4
     objs = {1: [98] * 6, 2: [13] * 6, 3: [48] * 6, 4: [3] * 6}
-    doc = _toy_doc(6, objs, 30, 20)
-    cfg = PromptsConfig(min_visible_share=0.001, clip_frames=6)  # 1 px suffices to be visible
+    doc = _toy_doc(6, objs, 30, 20, share=0.001)  # 1 px suffices to be visible
+    cfg = PromptsConfig(clip_frames=6)
     rec = build_prompts("s", doc, lambda k: inst, cfg, lambda *k: derive_rng(0, *k))
     by = {(p["object_ids"][0], p["type"]): p for p in rec["prompts"]}
     assert by[(1, "box")]["box"] == [1, 2, 21, 8] and by[(1, "box")]["components"] == 2
@@ -177,8 +177,8 @@ def test_max_objects_and_exclusions():
     from instrack.seeds import derive_rng
 
     objs = {o: [50] * 6 for o in range(1, 31)}
-    doc = _toy_doc(6, objs)
-    cfg = PromptsConfig(min_visible_share=0.01, exclude_labels=("L7",))
+    doc = _toy_doc(6, objs, share=0.01)
+    cfg = PromptsConfig(exclude_labels=("L7",))
     inst = np.zeros((10, 20), np.uint16)
     rec = build_prompts("s", doc, lambda k: inst, cfg, lambda *k: derive_rng(3, *k))
     assert len(rec["chosen"]) == 20 and 7 not in rec["candidates"]

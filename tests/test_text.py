@@ -8,6 +8,7 @@ import pytest
 
 from instrack.cli import main
 from instrack.l3ddspec import spec_from_l3dd
+from instrack.stages.raster import RasterConfig
 from instrack.stages.text import TextConfig, join_records, split_report
 from instrack.synth import SynthConfig, synthesize
 from instrack.textsources import parse_surprise3d, read_source
@@ -46,14 +47,13 @@ def l3dd_run(tmp_path_factory):
 
 def test_every_l3dd_record_joined_or_rejected_for_visibility(l3dd_run):
     _, out = l3dd_run
-    cfg = TextConfig()
     n_joined = n_rej = 0
     for sd in sorted((out / "scenes").iterdir()):
         text = json.loads((sd / "text" / "text.json").read_text())
         frames = json.loads((sd / "raster" / "frames.json").read_text())["frames"]
         clips = json.loads((sd / "prompts" / "prompts.json").read_text())["clips"]
         size = frames[0]["camera"]["width"] * frames[0]["camera"]["height"]
-        thr = max(1.0, cfg.min_visible_share * size)
+        thr = max(1.0, RasterConfig().min_visible_share * size)
 
         def visible_in(frame, targets):
             return sum(v["pixels"] for v in frame["visibility"]
@@ -95,7 +95,7 @@ def test_l3dd_split_report_counts(l3dd_run):
 def _frames_doc(objs_px):
     frames = [{"frame_id": f"frame_{k:06d}", "position": 10 * k,
                "camera": {"model": "PINHOLE", "width": 10, "height": 10, "params": [5, 5, 5, 5]},
-               "cam_to_world": np.eye(4).tolist(), "rgb": "",
+               "cam_to_world": np.eye(4).tolist(), "rgb": "", "visible_min_px": 1.0,
                "visibility": [{"object_id": o, "pixels": px[k], "bbox": [0, 0, 1, 1],
                                "touches_border": False, "vertex_fraction": 1.0}
                               for o, px in objs_px.items() if px[k]]} for k in range(12)]

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError, require
+from ..units import write_atomic
 from . import models as M
 
 IN_CHANNELS = 7  # RGB, sensor depth / 4 m, depth valid, reprojected reference mask and region
@@ -275,9 +276,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()  # torch names the archive after the file: one name, same bytes
     torch.save(doc, buf)
-    tmp = ckpt.with_name(f".{ckpt.name}.tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(ckpt)
+    write_atomic(ckpt, buf.getvalue())
     _loss_plot(losses, cfg, ckpt.with_suffix(".loss.png"))
     return {"steps": len(losses), "prompts": n_prompts, "seconds": seconds,
             "first_loss": losses[0], "last_loss": losses[-1], "parameters": doc["parameters"],

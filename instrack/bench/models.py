@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..codecs import depth_to_m
 from ..masks import decode_rle
 from ..seeds import derive_rng
 
@@ -103,7 +104,7 @@ def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0,
     if lidar is None and dataset_root is not None and sample.meta["camera"] == "iphone":
         lidar = _lidar(sample, dataset_root)
     if lidar and fr["frame_id"] in lidar:
-        low = lidar[fr["frame_id"]].astype(np.float32) / 1000.0
+        low = depth_to_m(lidar[fr["frame_id"]])
     else:
         gt = sample.depth_m[k]
         dw, dh = max(4, round(w * 2 / 15)), max(3, round(h * 2 / 15))

@@ -52,7 +52,7 @@ def score(dataset: Path, split: str, predictions: dict, exclude_reference: bool 
             seen.add(item.sample.key)
             import cv2
 
-            from ..streams import depth_to_mm
+            from ..codecs import depth_to_mm
 
             for k, d in enumerate(depths):  # as written to and read back from a PNG
                 mm = cv2.imdecode(cv2.imencode(".png", depth_to_mm(d))[1],

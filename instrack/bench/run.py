@@ -21,6 +21,7 @@ import numpy as np
 from ..data import InsTrack
 from ..errors import DataError
 from ..masks import decode_rle
+from ..units import write_atomic
 from .metrics import DepthAccumulator, aggregate, bootstrap_intervals
 
 log = logging.getLogger(__name__)
@@ -57,13 +58,10 @@ def write_prediction_rles(pred_dir: Path, item, rles: list) -> None:
 
 
 def depth_png(depth: np.ndarray) -> bytes:
-    """A predicted depth as written: uint16 mm PNG (fast deflate level)."""
-    import cv2
+    """A predicted depth as written: uint16 mm PNG (the maps' codec)."""
+    from ..codecs import depth_to_mm, encode_png
 
-    from ..streams import depth_to_mm
-
-    ok, buf = cv2.imencode(".png", depth_to_mm(depth), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    return buf.tobytes()
+    return encode_png(depth_to_mm(depth), 1)
 
 
 def write_depths(pred_dir: Path, sample, depths, encoded: dict | None = None) -> None:
@@ -79,11 +77,7 @@ def write_depths(pred_dir: Path, sample, depths, encoded: dict | None = None) ->
             _write_atomic(p, encoded[id(d)])
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    """A killed run never leaves a half-written prediction that reads as complete."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+_write_atomic = write_atomic  # a killed run never leaves a half-written prediction
 
 
 def load_prediction_rles(pred_dir: Path, item) -> list | None:
@@ -226,7 +220,7 @@ def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
 def _computed_depth_parts(work, cache: dict) -> list:
     """The depth parts of the sensor depth the computed models predict, from memory: the
     uint16 mm values a depth PNG would hold."""
-    from ..streams import depth_to_mm
+    from ..codecs import depth_to_mm
 
     parts = []
     for k, d in enumerate(work.depths):
@@ -362,7 +356,7 @@ RUN_FILE = "run.json"
 
 
 def manifest_sha(dataset: Path, split: str) -> str:
-    from ..shards import sha256_path
+    from ..units import sha256_path
 
     return sha256_path(Path(dataset) / "shards" / f"{split}.json")
 
@@ -398,7 +392,7 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
 
     split = resolve_split(dataset, split)
     faults = faults_default(dataset_root) if faults is None else faults
-    from ..shards import sha256_path
+    from ..units import sha256_path
 
     ck = sha256_path(checkpoint) if checkpoint else None
     for m, d in pred_dirs.items():

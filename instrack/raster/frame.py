@@ -206,7 +206,7 @@ def outputs_from_maps(maps: RasterMaps, faces: np.ndarray, n_vertices: int,
     from scipy import ndimage
 
     from ..codecs import map_runs, sub_filter_rows
-    from ..streams import depth_to_mm
+    from ..codecs import depth_to_mm
 
     h, w = maps.instance.shape
     values, lengths = map_runs(maps.face_id)

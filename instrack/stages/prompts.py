@@ -3,8 +3,8 @@
 * A *clip* is up to ``clip_frames`` consecutive kept frames (the raster stage's order, which
   is source order); clips start every ``clip_stride`` frames (overlapping when the stride is
   shorter), and the last clip ends on the last kept frame.
-* An object is *visible* in a frame with at least ``min_visible_share`` of the image's pixels;
-  *candidates* are visible in at least ``min_frames`` kept frames. Up to ``max_objects`` are
+* An object is *visible* in a frame with at least the frame's ``visible_min_px`` pixels (the
+  raster stage's ``min_visible_share`` of the image); *candidates* are visible in at least ``min_frames`` kept frames. Up to ``max_objects`` are
   chosen at random with the scene's seed (labels in ``exclude_labels`` never).
 * Scene scope (the default, as the G2TAM paper counts its prompts: 5.02 point prompts per box
   prompt, at most 20 objects per scene): a candidate must also be visible in at least
@@ -52,8 +52,6 @@ class PromptsConfig:
     """kept frames per clip"""
     clip_stride: int = 24
     """kept frames between clip starts (< clip_frames: clips overlap)"""
-    min_visible_share: float = 0.001
-    """an object is visible in a frame with at least this share of the image's pixels"""
     min_frames: int = 5
     """frames an object must be visible in (scene-wide to be a candidate; per clip, capped at
     the clip's length, to be prompted there)"""
@@ -82,14 +80,12 @@ def make_clips(n_frames: int, clip_frames: int, stride: int) -> list[tuple[int, 
     return [(s, s + clip_frames) for s in starts]
 
 
-def visible_frames(frames_doc: dict, cfg: PromptsConfig) -> dict[int, list[int]]:
+def visible_frames(frames_doc: dict) -> dict[int, list[int]]:
     """object id -> sorted indices of the frames where it is visible."""
     out: dict[int, list[int]] = {}
     for k, fr in enumerate(frames_doc["frames"]):
-        cam = fr["camera"]
-        thr = cfg.min_visible_share * cam["width"] * cam["height"]
         for v in fr["visibility"]:
-            if v["pixels"] >= max(1.0, thr):
+            if v["pixels"] >= fr["visible_min_px"]:
                 out.setdefault(int(v["object_id"]), []).append(k)
     return out
 
@@ -101,7 +97,7 @@ def choose_objects(frames_doc: dict, cfg: PromptsConfig, rng: np.random.Generato
     them drawn at random (both sorted)."""
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     excluded = {x.lower() for x in cfg.exclude_labels}
-    vis = visible_frames(frames_doc, cfg)
+    vis = visible_frames(frames_doc)
     cands = sorted(oid for oid, fr in vis.items()
                    if len(fr) >= cfg.min_frames and labels.get(oid, "").lower() not in excluded
                    and (eligible is None or oid in eligible))
@@ -271,7 +267,7 @@ def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsCo
     -> (H, W) bool`` usable pixels (None: all)."""
     frames = frames_doc["frames"]
     clips = make_clips(len(frames), cfg.clip_frames, cfg.clip_stride)
-    vis = visible_frames(frames_doc, cfg)
+    vis = visible_frames(frames_doc)
     qual = _qualifying(vis, clips, cfg)
     cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"),
                                    set(qual) if cfg.scope == "scene" else None)

@@ -8,8 +8,9 @@ Per kept frame (files under the unit directory, ``<id>`` = the source frame id):
 * ``maps/<id>.depth.png``: camera z, uint16 millimetres PNG, 0 = invalid (ScanNet++ convention).
 * ``rgb/<id>.jpg`` when the maps are resized or undistorted (else ``frames.json`` points at the
   source image).
-* ``frames.json``: per frame its camera, pose, RGB path and per-object visibility (pixels,
-  inclusive xyxy bbox, border contact, share of the object's vertices seen), plus the scene's
+* ``frames.json``: per frame its camera, pose, RGB path, per-object visibility (pixels,
+  inclusive xyxy bbox, border contact, share of the object's vertices seen) and the pixels an
+  object needs to count as visible (``visible_min_px``, from ``min_visible_share``), plus the scene's
   objects (id, label, vertex count) and the face policy used.
 
 The caster is built once per scene; the per-pixel work (instance lookup, depth in mm, the
@@ -30,7 +31,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import DataError
-from ..codecs import encode_p2f_runs, encode_png, encode_png_rows
+from ..codecs import depth_to_m, encode_p2f_runs, encode_png, encode_png_rows
 from ..raster.frame import FrameOutputs, FrameRasterizer, face_object_lookup, rasterize
 
 FRAMES_FILE = "frames.json"
@@ -59,6 +60,10 @@ class RasterConfig:
     deflate_level: int = 1
     """ISA-L deflate level (0-3) of the PNG maps and the pixel-to-face files (1: 4x faster than
     zlib level 1 and smaller on depth maps; measured in benchmarks/raster.py)"""
+    min_visible_share: float = 0.001
+    """an object (or a text record's targets together) is visible in a frame with at least this
+    share of the image's pixels (at least 1 px): each frame records the pixel count as
+    ``visible_min_px``, which the prompts and text stages use (so it survives --max-side)"""
     write_pix2face: bool = True
     """write the pixel-to-face maps (the largest output)"""
     jpeg_quality: int = 92
@@ -92,6 +97,11 @@ def visibility(out: FrameOutputs, vertex_object: np.ndarray,
                     "touches_border": bool(x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1),
                     "vertex_fraction": round(float(seen_per_obj[oid]) / nv, 6) if nv else 0.0})
     return res
+
+
+def visible_min_px(camera: Camera, share: float) -> float:
+    """Pixels an object needs in a frame of ``camera`` to count as visible there."""
+    return max(1.0, share * camera.width * camera.height)
 
 
 def output_camera(camera: Camera, cfg: RasterConfig) -> Camera:
@@ -138,7 +148,7 @@ def pose_fit(rendered_m: np.ndarray, sensor_mm: np.ndarray, tol_m: float = 0.05,
     max(tol_m, tol_rel * sensor); None when no pixel is valid in both), ``median_abs_m`` and
     ``valid_px``.
     """
-    sensor = sensor_mm.astype(np.float32) / 1000.0
+    sensor = depth_to_m(sensor_mm)
     both = (rendered_m > 0) & (sensor > 0)
     n = int(np.count_nonzero(both))
     if n == 0:
@@ -245,7 +255,8 @@ class SceneRasterizer:
         rgb, rgb_path = self._rgb(fd, cam)
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
-               "visibility": None, "pose_fit": fit, "anonymized": fd.valid is not None}
+               "visibility": None, "pose_fit": fit, "anonymized": fd.valid is not None,
+               "visible_min_px": visible_min_px(cam, cfg.min_visible_share)}
         if rgb is None:  # the source file is packed as it is: the packer checks it is unchanged
             rec["rgb_sha256"] = fd.rgb_sha256
         valid = self._valid(fd, cam)

@@ -11,8 +11,8 @@ to the clip that fits it best:
   records are placed by visibility alone.
 * SURPRISE3D: the clip where the target is most visible (sum of its visible pixels).
 
-A clip qualifies when the target (union) is visible, with at least ``min_visible_share`` of the
-image, in at least ``min(min_frames, clip length)`` of its frames (``min_frames`` = 1 by
+A clip qualifies when the target (union) is visible, with at least the frame's
+``visible_min_px`` pixels (the raster stage's ``min_visible_share`` of the image), in at least ``min(min_frames, clip length)`` of its frames (``min_frames`` = 1 by
 default: every record whose target is visible in one kept frame joins). Each prompt records
 the target's visibility in its clip (``visible_frames``, ``visible_px``) so a trainer can
 filter. Each prompt carries an
@@ -54,8 +54,6 @@ class TextConfig:
     """L3DD json files (absolute paths)"""
     surprise3d: tuple = ()
     """SURPRISE3D json files (absolute paths)"""
-    min_visible_share: float = 0.001
-    """the target is visible in a frame with at least this share of the image's pixels"""
     min_frames: int = 1
     """frames of a clip the target must be visible in (capped at the clip's length); 1: every
     record whose target is visible in a kept frame joins, as the paper's validation counts
@@ -86,8 +84,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
     known = {o["object_id"] for o in frames_doc["objects"]}
     local_label = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     positions = {f["frame_id"]: f["position"] for f in frames_doc["frames"]}
-    sizes = {f["frame_id"]: f["camera"]["width"] * f["camera"]["height"]
-             for f in frames_doc["frames"]}
+    min_px = {f["frame_id"]: f["visible_min_px"] for f in frames_doc["frames"]}
     clips = prompts_doc["clips"]
     prompts, rejects = [], []
     for r in records:
@@ -117,8 +114,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
         for c in clips:
             n = len(c["frame_ids"])
             px = _pixels_by_frame(c, r.targets, n)
-            vis = [p >= max(1.0, cfg.min_visible_share * sizes[f])
-                   for p, f in zip(px, c["frame_ids"])]
+            vis = [p >= min_px[f] for p, f in zip(px, c["frame_ids"])]
             ever |= any(vis)
             if sum(vis) < min(cfg.min_frames, n):
                 continue
