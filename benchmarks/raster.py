@@ -122,11 +122,6 @@ def main():
     fused = FrameRasterizer(pk, mesh.faces, len(mesh.vertices), lookup)
     t_fused = median_time(lambda: fused(cam, frames[0].cam_to_world))
     out0 = fused(cam, frames[0].cam_to_world)
-    # release the Embree 3 device (and its worker threads) before timing the embreex stage
-    del pk
-    import gc
-
-    gc.collect()
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -177,8 +172,10 @@ def main():
         data = fn()
         enc[name] = (median_time(fn), len(data))
 
-    # the floor: the packet kernel's plain cast alone plus the stage's three encoders alone
-    t_floor = t_pk + sum(enc[k][0] for k in STAGE_ENC)
+    # the floor, for the same frames: the packet kernel's plain cast alone plus the stage's
+    # three encoders alone on that frame's outputs
+    t_floor = float(np.mean([floor_of_frame(pk, fused, cam, fd.frame.cam_to_world)
+                             for fd in decoded]))
     rss = peak_rss_child(root, sid, a.frames)
     res = {
         "faces": mesh.n_faces, "image": f"{cam.width}x{cam.height}", "frames": len(frames),
@@ -226,6 +223,18 @@ def main():
 STAGE_ENC = ("p2f runs + ISA-L deflate-1 (stage)",
              "inst PNG from the kernel's scanlines, ISA-L-1 (stage)",
              "depth PNG from the kernel's scanlines, ISA-L-1 (stage)")
+
+
+def floor_of_frame(pk, fused, cam, cam_to_world) -> float:
+    """Median of 3: the plain packet cast of the frame + the stage's encoders on its outputs."""
+    origin, dirs = world_rays(cam, cam_to_world)
+    dirs = np.ascontiguousarray(dirs, dtype=np.float32)
+    out = fused(cam, cam_to_world)
+    p2f = (out.height, out.width, out.run_values, out.run_lengths)
+    return (median_time(lambda: pk.cast(origin, dirs))
+            + median_time(lambda: encode_p2f_runs(*p2f, level=1))
+            + median_time(lambda: encode_png_rows(out.inst_rows, out.width, 16, 1))
+            + median_time(lambda: encode_png_rows(out.depth_rows, out.width, 16, 1)))
 
 
 def _zlib_p2f(h, w, values, lengths):

@@ -231,7 +231,7 @@ def _bar(total, desc, disable=False):
 def resolve_scenes(a) -> tuple[list[str], dict]:
     """Scene ids to run and {split name: [scene ids]}. A scene in two splits is an error."""
     from .errors import DataError
-    from .scannetpp import list_scenes, read_split, split_path
+    from .scannetpp import ScenePaths, list_scenes, read_split, split_path
 
     overrides = dict(x.split("=", 1) for x in a.split_file)
     names = a.split or ["nvs_sem_train", "nvs_sem_val"]
@@ -255,9 +255,10 @@ def resolve_scenes(a) -> tuple[list[str], dict]:
     scene_ids = [s for ids in splits.values() for s in ids]
     if a.scenes:
         unknown = [s for s in a.scenes if s not in scene_ids and
-                   not (Path(a.scannetpp) / "data" / s).is_dir()]
+                   not ScenePaths(a.scannetpp, s).scene_dir.is_dir()]
         if unknown:
-            raise DataError(f"unknown scene ids {unknown}", path=Path(a.scannetpp) / "data")
+            raise DataError(f"unknown scene ids {unknown}",
+                            path=ScenePaths(a.scannetpp, unknown[0]).scene_dir.parent)
         scene_ids = list(a.scenes)
         chosen = set(scene_ids)
         splits = {n: [s for s in ids if s in chosen] for n, ids in splits.items()}

@@ -139,7 +139,7 @@ class Sample:
         for attr in ("rgb", "depth_m", "instance", "valid", "pix2face"):
             getattr(self, attr)
         for k, fr in enumerate(self.meta["frames"]):
-            want = (fr["height"], fr["width"])
+            want = (fr["camera"]["height"], fr["camera"]["width"])
             for name, arr in (("jpg", self.rgb[k]), ("depth.png", self.depth_m[k]),
                               ("inst.png", self.instance[k]), ("valid.png", self.valid[k])):
                 if arr.shape[:2] != want:

@@ -112,10 +112,9 @@ def changed_source_image(run: RunContext, scene_id: str) -> str | None:
 
 
 def _frame_json(fr: dict) -> dict:
-    cam = Camera.from_json(fr["camera"])
-    return {"frame_id": fr["frame_id"], "position": fr["position"], "width": cam.width,
-            "height": cam.height, "K": cam.K.tolist(),
-            "distortion": {"model": cam.model, "params": cam.distortion.tolist()},
+    """A shard frame: the raster record's camera as it is (:meth:`Camera.to_json` form)."""
+    return {"frame_id": fr["frame_id"], "position": fr["position"],
+            "camera": Camera.from_json(fr["camera"]).to_json(),
             "cam_to_world": fr["cam_to_world"], "pose_fit": fr.get("pose_fit")}
 
 

@@ -116,11 +116,21 @@ def components(mask: np.ndarray) -> int:
     return int(n - 1)
 
 
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two boolean masks; 1.0 when both are empty."""
+def iou(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """IoU of two (H, W) bool masks over the ``valid`` pixels (all when None); 1.0 when both
+    are empty there (the benchmark's per-frame convention, on RLEs in
+    :func:`instrack.bench.engine.score_rles`)."""
+    if valid is not None:
+        a, b = a & valid, b & valid
     inter = np.count_nonzero(a & b)
-    union = np.count_nonzero(a | b)
+    union = np.count_nonzero(a) + np.count_nonzero(b) - inter
     return 1.0 if union == 0 else inter / union
+
+
+def touches_border(box, width: int, height: int) -> bool:
+    """Whether an inclusive xyxy box touches the image's border."""
+    x0, y0, x1, y1 = box
+    return bool(x0 == 0 or y0 == 0 or x1 == width - 1 or y1 == height - 1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -210,7 +210,8 @@ def test_fuzz_prediction_files(pipeline_out, data):
 
     item = next(iter(InsTrack(pipeline_out, "nvs_sem_val").prompts()))
     n = item.sample.n_frames
-    h, w = item.sample.meta["frames"][0]["height"], item.sample.meta["frames"][0]["width"]
+    cam = item.sample.meta["frames"][0]["camera"]
+    h, w = cam["height"], cam["width"]
     valid = json.dumps({"prompt_id": item.prompt["prompt_id"], "sample": item.sample.key,
                         "masks": [{"size": [h, w], "counts": f"{h * w}"}] * n}).encode()
     if data.draw(st.booleans()):

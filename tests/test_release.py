@@ -538,7 +538,8 @@ def test_benchmark_sensor_depth_is_the_lidar_of_depth_bin(pipeline_out, tiny_roo
     idx = [int(f["frame_id"][6:]) for f in s.meta["frames"]]
     lidar = dict(iter_depth_bin(paths.iphone_depth_bin, idx))
     for k, fr in enumerate(s.meta["frames"]):
-        expect = _upsample(lidar[idx[k]].astype(np.float32) / 1000, fr["width"], fr["height"])
+        expect = _upsample(lidar[idx[k]].astype(np.float32) / 1000, fr["camera"]["width"],
+                           fr["camera"]["height"])
         assert np.array_equal(got[k], expect)
         assert not np.array_equal(got[k], stand_in[k])
 

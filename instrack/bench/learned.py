@@ -67,10 +67,10 @@ def _small(img: np.ndarray, size, nearest: bool = False) -> np.ndarray:
     return cv2.resize(img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
 
-def _small_frame(fr: dict, s: float, size) -> dict:
-    K = np.asarray(fr["K"], float).copy()
-    K[:2] *= s
-    return dict(fr, K=K.tolist(), width=size[0], height=size[1])
+def _small_frame(fr: dict, size) -> dict:
+    from ..camera import Camera
+
+    return dict(fr, camera=Camera.from_json(fr["camera"]).scaled(*size).to_json())
 
 
 def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
@@ -83,7 +83,7 @@ def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
     s = min(1.0, resolution / max(h0, w0))
     size = (max(8, round(w0 * s)), max(8, round(h0 * s)))
     keep = list(range(sample.n_frames)) if keep is None else keep
-    frames = [_small_frame(f, size[0] / w0, size) for f in sample.meta["frames"]]
+    frames = [_small_frame(f, size) for f in sample.meta["frames"]]
     ref = prompt["ref_frame"]
     d_small = {k: _small(depths[k], size, nearest=True) for k in {ref, *keep}}
     ref_small = _small(ref_mask.astype(np.float32), size) > 0.5

@@ -25,16 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..masks import iou
 
-def frame_iou(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """IoU of two (H, W) bool masks over the ``valid`` pixels (all when None); both empty = 1."""
-    if valid is not None:
-        pred, gt = pred & valid, gt & valid
-    g = np.count_nonzero(gt)
-    if g == 0:
-        return 1.0 if np.count_nonzero(pred) == 0 else 0.0
-    inter = np.count_nonzero(pred & gt)
-    return inter / (np.count_nonzero(pred) + g - inter)
+
+frame_iou = iou  # the per-frame score: IoU over the valid pixels, both empty = 1
 
 
 def prompt_scores(preds: list, gts: list, ref_frame: int, exclude_reference: bool = False,

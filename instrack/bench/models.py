@@ -100,7 +100,7 @@ def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0,
     import cv2
 
     fr = sample.meta["frames"][k]
-    w, h = fr["width"], fr["height"]
+    w, h = fr["camera"]["width"], fr["camera"]["height"]
     if lidar is None and dataset_root is not None and sample.meta["camera"] == "iphone":
         lidar = _lidar(sample, dataset_root)
     if lidar and fr["frame_id"] in lidar:
@@ -356,15 +356,10 @@ def track_flow(ref_mask, ref, n, rgbs, order, **_):
 
 
 def frame_camera(fr: dict):
-    """The shard frame's camera (K and distortion) as a :class:`instrack.camera.Camera`."""
+    """The shard frame's camera as a :class:`instrack.camera.Camera`."""
     from ..camera import Camera
 
-    K = np.asarray(fr["K"])
-    model, dist = fr["distortion"]["model"], list(fr["distortion"]["params"])
-    params = (K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist)
-    if model == "SIMPLE_PINHOLE":
-        model = "PINHOLE"
-    return Camera(model, fr["width"], fr["height"], params[:4] if model == "PINHOLE" else params)
+    return Camera.from_json(fr["camera"])
 
 
 def lift_world(ref_mask, ref, depths, frames):

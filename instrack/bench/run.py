@@ -109,9 +109,10 @@ def load_prediction_rles(pred_dir: Path, item) -> list | None:
     if len(doc["masks"]) != n:
         raise DataError(f"{len(doc['masks'])} masks for a clip of {n} frames", path=p)
     for k, (rle, fr) in enumerate(zip(doc["masks"], item.sample.meta["frames"])):
-        if list(rle["size"]) != [fr["height"], fr["width"]]:
+        w, h = fr["camera"]["width"], fr["camera"]["height"]
+        if list(rle["size"]) != [h, w]:
             raise DataError(f"frame {k}: mask is {rle['size'][1]}x{rle['size'][0]}, the frame "
-                            f"is {fr['width']}x{fr['height']}", path=p)
+                            f"is {w}x{h}", path=p)
         counts = rle["counts"]
         if isinstance(counts, list):
             rle = doc["masks"][k] = _compressed(rle)

@@ -124,12 +124,14 @@ static inline void put_sub(uint8_t* row, int64_t x, uint16_t v, uint16_t prev) {
   row[2 + 2 * x] = static_cast<uint8_t>((v & 0xFF) - (prev & 0xFF));
 }
 
-int64_t pk_frame(void* handle, const float* o, const float* d, const float* R, const float* z,
-                 const uint8_t* valid, int64_t a, int64_t b, int64_t width,
-                 const uint16_t* lookup, float near_m, float far_m, int32_t* face_out,
-                 uint8_t* depth_rows, uint8_t* inst_rows, int32_t* run_val, uint32_t* run_len,
-                 const int32_t* faces, uint8_t* seen_vertex, int64_t* obj_px, int32_t* obj_box,
-                 int64_t* n_hits) {
+int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
+                 const float* __restrict z, const uint8_t* __restrict valid, int64_t a,
+                 int64_t b, int64_t width, const uint16_t* __restrict lookup, float near_m,
+                 float far_m, int32_t* __restrict face_out, uint8_t* __restrict depth_rows,
+                 uint8_t* __restrict inst_rows, int32_t* __restrict run_val,
+                 uint32_t* __restrict run_len, const int32_t* __restrict faces,
+                 uint8_t* seen_vertex, int64_t* __restrict obj_px,
+                 int32_t* __restrict obj_box, int64_t* n_hits) {
   PkScene* s = static_cast<PkScene*>(handle);
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);

@@ -277,13 +277,13 @@ class EmbreePacketCaster(Caster):
               faces, n_vertices, face_out=None):
         """The fused per-pixel work of one frame (``pk_frame``), in row-aligned chunks on the
         caster's threads. Returns ``(runs, depth_rows, inst_rows, pixels, boxes, seen,
-        hits)``:
-        ``runs`` a list of (values, lengths) per chunk in pixel order; rows (H, 1 + 2W) uint8
-        PNG scanlines; ``pixels`` (chunks, n_ids) int64 and ``boxes`` (chunks, n_ids, 4) int32
-        per chunk; ``seen`` (V,) uint8; ``hits`` the pixels with a face. ``valid`` None or (N,) uint8 (0 = a miss)."""
+        hits)``: ``runs`` a list of (values, lengths) per chunk in pixel order (views, valid
+        until the next call); rows (H, 1 + 2W) uint8 PNG scanlines; ``pixels`` (chunks,
+        n_ids) int64 and ``boxes`` (chunks, n_ids, 4) int32 per chunk; ``seen`` (V,) uint8;
+        ``hits`` the pixels with a face. ``valid``: None or (N,) uint8 (0 = a miss)."""
         n = len(d32)
         height = n // width
-        k = max(1, min(height, self.threads * 2)) if n > 65536 else 1
+        k = max(1, min(height, self.threads * 16)) if n > 65536 else 1
         rows = np.linspace(0, height, k + 1).astype(np.int64)
         o = self._local_origin(origin)
         R = np.ascontiguousarray(rotation, dtype=np.float32)
@@ -293,8 +293,7 @@ class EmbreePacketCaster(Caster):
         boxes = np.empty((k, n_ids, 4), np.int32)
         boxes[..., :2], boxes[..., 2:] = np.int32([width, height]), -1
         seen = np.zeros(n_vertices, np.uint8)
-        run_val = np.empty(n, np.int32)
-        run_len = np.empty(n, np.uint32)
+        run_val, run_len = self._run_buffers(n)
         counts = [0] * k
         hits = np.zeros(k, np.int64)
         ptr = (lambda x: x.ctypes.data if x is not None else None)
@@ -313,8 +312,17 @@ class EmbreePacketCaster(Caster):
         self._map_chunks(work, k)
         runs = [(run_val[int(rows[j] * width):int(rows[j] * width) + counts[j]],
                  run_len[int(rows[j] * width):int(rows[j] * width) + counts[j]])
-                for j in range(k)]
+                for j in range(k)]  # views of scratch buffers: valid until the next call
         return runs, depth_rows, inst_rows, pixels, boxes, seen, int(hits.sum())
+
+    def _run_buffers(self, n: int):
+        """Scratch room for the chunks' runs, kept between frames (a frame's worth of fresh
+        pages costs page faults every frame); the caller copies the runs out
+        (:func:`instrack.raster.frame.join_runs`) before the next call."""
+        buf = getattr(self, "_runs", None)
+        if buf is None or len(buf[0]) < n:
+            buf = self._runs = (np.empty(n, np.int32), np.empty(n, np.uint32))
+        return buf
 
 
 def packets_available() -> bool:

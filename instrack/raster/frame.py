@@ -187,7 +187,8 @@ _VALID_U8: dict = {}
 
 
 def join_runs(runs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Runs of consecutive chunks -> the runs of the whole map (equal neighbours joined)."""
+    """Runs of consecutive chunks -> the runs of the whole map (equal neighbours joined), in
+    new arrays."""
     values = np.concatenate([r[0] for r in runs])
     lengths = np.concatenate([r[1] for r in runs])
     if len(values) < 2:

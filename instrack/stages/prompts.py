@@ -126,7 +126,7 @@ def visual_prompt(mask: np.ndarray, cfg: PromptsConfig, rng: np.random.Generator
         "mask": masks.encode_rle(mask),
         "area_px": int(np.count_nonzero(mask)),
         "erosion_fallback": bool(fallback),
-        "touches_border": bool(box[0] == 0 or box[1] == 0 or box[2] == w - 1 or box[3] == h - 1),
+        "touches_border": masks.touches_border(box, w, h),
         "components": masks.components(mask),
     }
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import DataError
+from ..masks import touches_border
 from ..codecs import depth_to_m, encode_p2f_runs, encode_png, encode_png_rows
 from ..raster.frame import FrameOutputs, FrameRasterizer, face_object_lookup, rasterize
 
@@ -94,7 +95,7 @@ def visibility(out: FrameOutputs, vertex_object: np.ndarray,
         x0, y0, x1, y1 = (int(v) for v in out.boxes[oid])
         nv = int(vertex_counts[oid]) if oid < len(vertex_counts) else 0
         res.append({"object_id": oid, "pixels": int(out.pixels[oid]), "bbox": [x0, y0, x1, y1],
-                    "touches_border": bool(x0 == 0 or y0 == 0 or x1 == w - 1 or y1 == h - 1),
+                    "touches_border": touches_border((x0, y0, x1, y1), w, h),
                     "vertex_fraction": round(float(seen_per_obj[oid]) / nv, 6) if nv else 0.0})
     return res
 
