@@ -247,7 +247,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
 #: the dataset card's "Reading the shards" section (the README has the same, with recipes)
 READING_THE_SHARDS = [
     "| member | decodes to | note |", "|---|---|---|",
-    "| `json` | dict | frames (K, distortion, cam_to_world, pose_fit), objects, prompts, "
+    "| `json` | dict | frames (camera, cam_to_world, pose_fit), objects, prompts, "
     "provenance |",
     "| `fNNN.jpg` | (H, W, 3) uint8 RGB | |",
     "| `fNNN.inst.png` | (H, W) **uint16** object id, 0 = background | 16-bit PNG |",
