@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
@@ -16,6 +17,26 @@ def _csv(s: str) -> list[str]:
 
 
 def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> None:
+    """The options of ``instrack run`` (and of each stage alone): what to run on, how to run
+    it, the reader's policies and every stage setting (generated from the config classes)."""
+    from .scannetpp import ScannetppSource
+    from .stages import FINAL_STEPS, STAGES
+
+    _add_scene_options(p, stage)
+    _add_execution_options(p)
+    add_dataclass_options(p.add_argument_group("reader policies (ScanNet++)"), "source",
+                          ScannetppSource, skip=("root",))
+    g = p.add_argument_group(
+        "stage settings (each overrides the pipeline file's value; shown: the built-in default)")
+    steps = {**STAGES, **FINAL_STEPS}
+    names = [f.name for st in steps.values() for f in dataclasses.fields(st.config_cls)]
+    shared = {n for n in names if names.count(n) > 1}
+    for name, st in steps.items():
+        add_dataclass_options(g, name, st.config_cls, shared=shared, label=name)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_scene_options(p, stage) -> None:
     d = "(default: %(default)s)"
     p.add_argument("--scannetpp", required=True, type=Path, metavar="ROOT",
                    help="ScanNet++ dataset root (holds data/ and splits/)")
@@ -39,6 +60,10 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                    help="L3DD json file(s) for text prompts, repeatable")
     p.add_argument("--surprise3d", action="append", default=[], type=Path, metavar="FILE",
                    help="SURPRISE3D json file(s) for text prompts, repeatable")
+
+
+def _add_execution_options(p) -> None:
+    d = "(default: %(default)s)"
     p.add_argument("--workers", type=int, default=1, help=f"parallel scene workers {d}")
     p.add_argument("--executor", choices=["auto", "serial", "local", "ray"], default="auto",
                    help=f"auto = serial for 1 worker, a local process pool otherwise {d}")
@@ -48,46 +73,101 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
     p.add_argument("--on-error", choices=["stop", "skip"], default="skip",
                    help=f"stop at the first failed scene, or record it and go on {d}")
     p.add_argument("--force", action="store_true", help="redo units that are complete")
-    p.add_argument("--overlap", choices=["smallest", "last", "first"], default="smallest",
-                   help=f"which segGroup owns a vertex in several {d}")
-    p.add_argument("--face-policy", choices=["majority", "first_vertex"], default="majority",
-                   help=f"face -> object rule {d}")
-    p.add_argument("--pose-source", choices=["aligned", "colmap"], default="aligned",
-                   help="iPhone poses: aligned_pose of pose_intrinsic_imu.json, or iphone/colmap "
-                        f"(the toolkit's own; unregistered frames are dropped) {d}")
-    p.add_argument("--rgb-source", choices=["auto", "video", "extracted"], default="auto",
-                   help="iPhone RGB: decoded from rgb.mkv / rgb.mp4, or extracted rgb/*.jpg; "
-                        f"auto = extracted frames when rgb/ holds JPEGs, else the video {d}")
-    g = p.add_argument_group("stage settings (override the pipeline file)")
-    g.add_argument("--mode", choices=["pose", "coverage", "uniform"], default=None,
-                   help="subsample: selection rule (pipeline default: pose)")
-    g.add_argument("--target-keep", type=float, default=None,
-                   help="subsample: share of usable frames to keep (pipeline default: 0.2)")
-    g.add_argument("--max-side", type=int, default=None,
-                   help="raster: longer side of the maps in pixels (default: source size)")
-    g.add_argument("--image-scale", type=float, default=None,
-                   help="raster: scale of the maps relative to the source (alternative to "
-                        "--max-side)")
-    g.add_argument("--undistort", action="store_true", default=None,
-                   help="raster: rasterize into the undistorted pinhole camera")
-    g.add_argument("--backend", choices=["auto", "embree", "embree-packets", "open3d"],
-                   default=None,
-                   help="raster: ray caster (default: auto = embree-packets, the compiled "
-                        "16-ray packet kernel, when it was built, else embree = embreex)")
-    g.add_argument("--min-fit", type=float, default=None, metavar="F",
-                   help="raster: drop iPhone frames whose pose fit (share of pixels where "
-                        "rendered and LiDAR depth agree within max(5 cm, 5%%)) is below F "
-                        "(default: measure and report only)")
-    g.add_argument("--prompt-scope", choices=["scene", "clip"], default=None,
-                   help="scene: one reference frame per object, five one-click point prompts, "
-                        "a box and a mask (the paper's counts; the pipeline's default); clip: "
-                        "a reference frame per (object, clip), one 5-click point prompt")
-    g.add_argument("--with-pix2face", action="store_true", default=False,
-                   help="shards: add fNNN.p2f.zrle members (int32 pixel-to-face, P2F1 runs + zlib)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+# ---------------------------------------------------------------------------------------------
+# options made from config dataclasses: field docstring -> help, Literal -> choices, bool ->
+# --x / --no-x, the dataclass default shown with its unit
+#: options named otherwise than ``--<field>`` (kept from earlier releases)
+OPTION_NAMES = {("prompts", "scope"): "--prompt-scope", ("synth", "n_objects"): "--objects"}
+#: field name suffix -> unit shown after the default
+UNITS = (("_m", " m"), ("_deg", " degrees"), ("_px", " px"))
+
+
+def field_docs(cls) -> dict[str, str]:
+    """Field name -> the docstring written under it in the class body (read from source)."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    except (OSError, TypeError, IndexError):
+        return {}
+    out = {}
+    for a, b in zip(body, body[1:]):
+        if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
+                and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+                and isinstance(b.value.value, str)):
+            out[a.target.id] = " ".join(b.value.value.split())
+    return out
+
+
+def option_kwargs(tp) -> dict | None:
+    """argparse keywords for a field of type ``tp`` (None: not settable from the command line)."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        rest = [t for t in args if t is not type(None)]
+        return option_kwargs(rest[0]) if len(rest) == 1 else None
+    if origin is typing.Literal:
+        return {"choices": list(args), "type": type(args[0])}
+    if tp is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if tp in (int, float, str):
+        return {"type": tp, "metavar": tp.__name__.upper()}
+    if tp is tuple or origin is tuple:
+        return {"type": lambda t: tuple(_csv(t)), "metavar": "A,B,..."}
+    return None
+
+
+def _shown(default, name: str) -> str:
+    unit = next((u for suffix, u in UNITS if name.endswith(suffix)), "")
+    if isinstance(default, tuple):
+        return ",".join(map(str, default)) or "none"
+    return f"{default}{unit if default is not None else ''}"
+
+
+def add_dataclass_options(group, step: str, cls, shared=frozenset(), skip=(), label=None):
+    """One option per field of ``cls`` (dest ``cfg:<step>:<field>``, default None = keep the
+    configured value). Fields in ``hash_exclude`` are inputs with options of their own."""
+    import typing
+
+    hints, docs = typing.get_type_hints(cls), field_docs(cls)
+    for f in dataclasses.fields(cls):
+        kw = option_kwargs(hints[f.name])
+        if f.default is not dataclasses.MISSING and isinstance(f.default, tuple) and f.default:
+            kind = type(f.default[0])  # a tuple of numbers: parse them as such
+            kw = dict(kw, type=lambda t, kind=kind: tuple(kind(x) for x in _csv(t)))
+        if f.name in skip or f.name in getattr(cls, "hash_exclude", ()) or kw is None:
+            continue
+        flag = OPTION_NAMES.get((step, f.name)) or "--" + (
+            f"{step}-{f.name}" if f.name in shared else f.name).replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        doc = docs.get(f.name, f.name.replace("_", " "))
+        text = f"{label + ': ' if label else ''}{doc} (default: {_shown(default, f.name)})"
+        group.add_argument(flag, dest=f"cfg:{step}:{f.name}", default=None,
+                           help=text.replace("%", "%%"), **kw)
+
+
+def dataclass_overrides(a, step: str) -> dict:
+    """The options :func:`add_dataclass_options` made for ``step`` that were given."""
+    prefix = f"cfg:{step}:"
+    return {k[len(prefix):]: v for k, v in vars(a).items()
+            if k.startswith(prefix) and v is not None}
+
+
+#: the command line's one registry: modules whose ``add_commands(subparsers)`` adds their
+#: commands (this module: synth, run, one command per stage, verify)
+COMMANDS = ("instrack.cli", "instrack.bench.cli", "instrack.show", "instrack.check",
+            "instrack.doctor")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import importlib
+
     from . import __version__
 
     ap = argparse.ArgumentParser(prog="instrack", description="Regenerate the InsTrack dataset "
@@ -95,39 +175,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"instrack {__version__}")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", required=True)
+    for mod in COMMANDS:
+        importlib.import_module(mod).add_commands(sub)
+    return ap
 
-    s = sub.add_parser("synth", help="write synthetic scenes in the ScanNet++ layout")
-    d = "(default: %(default)s)"
-    s.add_argument("root", type=Path, help="dataset root to write")
-    s.add_argument("--scenes", type=int, default=4, help=f"number of scenes {d}")
-    s.add_argument("--seed", type=int, default=0, help=f"seed {d}")
-    s.add_argument("--faces", type=int, default=20000, help=f"target faces per mesh {d}")
-    s.add_argument("--frames", type=int, default=240, help=f"iPhone frames per scene {d}")
-    s.add_argument("--image-stride", type=int, default=1,
-                   help=f"write an RGB image for every k-th frame only {d}")
-    s.add_argument("--width", type=int, default=192, help=f"iPhone image width, px {d}")
-    s.add_argument("--height", type=int, default=144, help=f"iPhone image height, px {d}")
-    s.add_argument("--objects", type=int, default=10, help=f"furniture per scene {d}")
-    s.add_argument("--dslr-frames", type=int, default=24, help=f"DSLR images per scene {d}")
-    s.add_argument("--laps", type=int, default=2, help=f"loops the iPhone walks {d}")
-    s.add_argument("--offset-m", type=lambda t: tuple(float(x) for x in t.split(",")),
-                   default=(0.0, 0.0, 0.0), help="translate scenes by X,Y,Z metres")
-    s.add_argument("--extracted", action="store_true",
-                   help="write the iPhone stream as extracted frames (rgb/*.jpg, depth/*.png, "
-                        "rgb_masks/*.png) instead of the release form (rgb.mkv, depth.bin, "
-                        "rgb_mask.mkv)")
-    s.add_argument("--depth-encoding", choices=["lz4-u16", "deflate-f32", "deflate-f32-frames"],
-                   default="lz4-u16", help=f"depth.bin encoding (release form) {d}")
-    s.add_argument("--workers", type=int, default=1, help=f"scenes written in parallel {d}")
-    s.add_argument("--stamp-frames", action="store_true",
-                   help="draw each iPhone frame's number into its pixels (12-bit block code)")
-    s.add_argument("--spec", type=Path, default=None,
-                   help="JSON spec of scene ids, splits, object ids and labels")
-    s.add_argument("--l3dd", type=Path, default=None, metavar="FILE",
-                   help="take scene ids, object ids and labels from an L3DD file (the first "
-                        "--scenes of its scenes; a quarter go to nvs_sem_val)")
-    s.set_defaults(func=cmd_synth)
 
+def add_commands(sub) -> None:
+    _add_synth(sub)
     r = sub.add_parser("run", help="run the pipeline's stages over scenes", epilog=EXIT_CODES,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_options(r)
@@ -146,8 +200,27 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--deep", action="store_true",
                    help="also decode every member of every sample and count the samples")
     v.set_defaults(func=cmd_verify)
-    _add_extra_commands(sub)
-    return ap
+
+
+def _add_synth(sub) -> None:
+    from .synth import SynthConfig
+
+    s = sub.add_parser("synth", help="write synthetic scenes in the ScanNet++ layout")
+    d = "(default: %(default)s)"
+    s.add_argument("root", type=Path, help="dataset root to write")
+    s.add_argument("--scenes", type=int, default=4, help=f"number of scenes {d}")
+    s.add_argument("--seed", type=int, default=0, help=f"seed {d}")
+    s.add_argument("--workers", type=int, default=1, help=f"scenes written in parallel {d}")
+    s.add_argument("--spec", type=Path, default=None,
+                   help="JSON spec of scene ids, splits, object ids and labels")
+    s.add_argument("--l3dd", type=Path, default=None, metavar="FILE",
+                   help="take scene ids, object ids and labels from an L3DD file (the first "
+                        "--scenes of its scenes; a quarter go to nvs_sem_val)")
+    g = s.add_argument_group("scene settings (SynthConfig)")
+    g.add_argument("--extracted", dest="cfg:synth:release_form", action="store_false",
+                   default=None, help="the same as --no-release-form")
+    add_dataclass_options(g, "synth", SynthConfig)
+    s.set_defaults(func=cmd_synth)
 
 
 def deep_check(dataset: Path, split: str) -> list[str]:
@@ -184,27 +257,10 @@ def cmd_verify(a) -> int:
     return 1 if bad or not splits else 0
 
 
-def _add_extra_commands(sub) -> None:
-    """Commands that live in their own modules (bench, show)."""
-    for mod in EXTRA_COMMANDS:
-        import importlib
-
-        importlib.import_module(mod).add_commands(sub)
-
-
-#: modules with an ``add_commands(subparsers)`` function
-EXTRA_COMMANDS: list[str] = ["instrack.bench.cli", "instrack.show", "instrack.check",
-                             "instrack.doctor"]
-
-
 def cmd_synth(a) -> int:
     from .synth import SynthConfig, load_spec, synthesize
 
-    cfg = SynthConfig(faces=a.faces, frames=a.frames, image_stride=a.image_stride,
-                      width=a.width, height=a.height, n_objects=a.objects,
-                      dslr_frames=a.dslr_frames, laps=a.laps, offset_m=a.offset_m,
-                      release_form=not a.extracted, depth_encoding=a.depth_encoding,
-                      stamp_frames=a.stamp_frames)
+    cfg = SynthConfig(**dataclass_overrides(a, "synth"))
     spec = load_spec(a.spec) if a.spec else None
     if a.l3dd:
         from .l3ddspec import spec_from_l3dd
@@ -271,35 +327,21 @@ def resolve_scenes(a) -> tuple[list[str], dict]:
 
 def configure(a):
     """Pipeline + command-line overrides -> (Pipeline, RunContext)."""
-    import dataclasses
-
-    from .pipeline import load_pipeline, override
+    from .pipeline import load_pipeline
     from .runner import RunContext
     from .scannetpp import ScannetppSource
+    from .stages import FINAL_STEPS, STAGES
 
     pl = load_pipeline(a.pipeline)
     cfgs = dict(pl.configs)
-    from .stages import STAGES
-
-    from .final import FINAL_STEPS
-
-    for name in STAGES:
-        cfgs.setdefault(name, STAGES[name].config_cls())
-    for name, (cls, _) in FINAL_STEPS.items():
-        cfgs.setdefault(name, cls())
-    cfgs["subsample"] = override(cfgs["subsample"], mode=a.mode, target_keep=a.target_keep)
-    cfgs["raster"] = override(cfgs["raster"], max_side=a.max_side, undistort=a.undistort,
-                              backend=a.backend, image_scale=a.image_scale, min_fit=a.min_fit)
-    if "prompts" in cfgs:
-        cfgs["prompts"] = override(cfgs["prompts"], scope=getattr(a, "prompt_scope", None))
+    for name, step in {**STAGES, **FINAL_STEPS}.items():
+        cfg = cfgs.get(name) or step.config_cls()
+        cfgs[name] = dataclasses.replace(cfg, **dataclass_overrides(a, name))
     if "text" in cfgs and (a.l3dd or a.surprise3d):
         cfgs["text"] = dataclasses.replace(
             cfgs["text"], l3dd=tuple(str(p.resolve()) for p in a.l3dd),
             surprise3d=tuple(str(p.resolve()) for p in a.surprise3d))
-    if "shards" in cfgs and a.with_pix2face:
-        cfgs["shards"] = dataclasses.replace(cfgs["shards"], with_pix2face=True)
-    source = ScannetppSource(str(a.scannetpp.resolve()), a.overlap, a.face_policy,
-                             a.pose_source, a.rgb_source)
+    source = ScannetppSource(str(a.scannetpp.resolve()), **dataclass_overrides(a, "source"))
     run = RunContext(source, str(a.out.resolve()), a.camera, a.seed, cfgs,
                      after_unit=getattr(a, "after_unit", None))
     return pl, run
@@ -349,9 +391,8 @@ def validate_run_inputs(run) -> None:
 
 
 def cmd_run(a) -> int:
-    from .final import FINAL_STEPS
     from .runner import RunLock
-    from .stages import STAGES
+    from .stages import FINAL_STEPS, STAGES
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
     try:
@@ -379,7 +420,6 @@ def cmd_run(a) -> int:
 
 
 def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
-    from .executors import make_executor
     from .runner import StopRun, run_stages
     from .units import write_json_atomic
 
@@ -415,7 +455,6 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
     print(summary.table(names))
     if status == 0 and finals:
         from .final import run_final
-
         from .stages import STAGES
 
         status = run_final(finals, run, splits, summary, a, [STAGES[n] for n in pl.stages])
@@ -425,6 +464,21 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
               f"in {a.out / 'run_report.json'})", file=sys.stderr)
         status = 1
     return status
+
+
+def make_executor(kind: str = "auto", workers: int = 1, **kw):
+    """``serial``, ``local`` (a process pool), ``ray``, or ``auto`` (serial for 1 worker)."""
+    if kind == "ray":
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(workers=workers, **kw)
+    from .executors import LocalPoolExecutor, SerialExecutor
+
+    if kind == "serial" or (kind == "auto" and workers <= 1):
+        return SerialExecutor()
+    if kind in ("local", "auto"):
+        return LocalPoolExecutor(workers)
+    raise ValueError(f"unknown executor {kind!r} (serial, local, ray)")
 
 
 def main(argv: list[str] | None = None, after_unit=None) -> int:

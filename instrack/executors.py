@@ -4,7 +4,8 @@ They know nothing of stages, scenes or datasets: a task only has to offer ``name
 and Ray task names), ``cpus`` (cores it keeps busy) and ``memory()`` (bytes to reserve); what
 a failure becomes is the caller's ``on_failure(task, reason)``. The runner
 (:mod:`instrack.runner`) makes the tasks; :mod:`instrack.ray_executor` adds a Ray executor
-behind the same interface.
+behind the same interface (and imports this module, never the other way round; the command
+line picks one: :func:`instrack.cli.make_executor`).
 """
 
 from __future__ import annotations
@@ -86,16 +87,3 @@ class LocalPoolExecutor(Executor):
 
     def close(self):
         self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-def make_executor(kind: str = "auto", workers: int = 1, **kw) -> Executor:
-    """``serial``, ``local`` (a process pool), ``ray``, or ``auto`` (serial for 1 worker)."""
-    if kind == "ray":
-        from .ray_executor import RayExecutor
-
-        return RayExecutor(workers=workers, **kw)
-    if kind == "serial" or (kind == "auto" and workers <= 1):
-        return SerialExecutor()
-    if kind in ("local", "auto"):
-        return LocalPoolExecutor(workers)
-    raise ValueError(f"unknown executor {kind!r} (serial, local, ray)")

@@ -6,7 +6,6 @@ import logging
 import sys
 from pathlib import Path
 
-from .shards import ShardsConfig
 
 log = logging.getLogger(__name__)
 
@@ -40,18 +39,16 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
     return stats
 
 
-#: name -> (config class, function(run, splits, summary, quiet) -> stats)
-FINAL_STEPS: dict = {"shards": (ShardsConfig, run_shards)}
-
-
 def run_final(names, run, splits: dict, summary, args, stages=()) -> int:
     """Run the split-level steps ``names`` (after the per-scene stages); ``stages``: the
     pipeline's per-scene stages, every one of which a scene must have complete and current
     for this run to be packed."""
     status = 0
     for name in names:
-        _, fn = FINAL_STEPS[name]
-        stats = fn(run, splits, summary, getattr(args, "quiet", False), stages)
+        from .stages import FINAL_STEPS
+
+        stats = FINAL_STEPS[name].run(run, splits, summary, getattr(args, "quiet", False),
+                                      stages)
         if name == "shards":
             failed = summary.failed_scenes()
             left_out = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()

@@ -39,8 +39,7 @@ BUILTIN = {"name": "instrack", "stages": ["subsample", "raster", "prompts", "tex
 
 
 def load_pipeline(name_or_path: str = "default") -> Pipeline:
-    from .stages import STAGES
-    from .final import FINAL_STEPS
+    from .stages import FINAL_STEPS, STAGES
 
     if name_or_path == "default" and not (PIPELINE_DIR / "default.toml").is_file():
         import logging
@@ -48,7 +47,7 @@ def load_pipeline(name_or_path: str = "default") -> Pipeline:
         logging.getLogger(__name__).warning(
             "%s not found (not a source checkout): using the built-in default stage graph "
             "with every stage's dataclass defaults", PIPELINE_DIR / "default.toml")
-        cfgs = {s: (STAGES[s].config_cls if s in STAGES else FINAL_STEPS[s][0])()
+        cfgs = {s: (STAGES[s] if s in STAGES else FINAL_STEPS[s]).config_cls()
                 for s in BUILTIN["stages"] + BUILTIN["final"]}
         return Pipeline(BUILTIN["name"], tuple(BUILTIN["stages"]), tuple(BUILTIN["final"]), cfgs)
     path = pipeline_path(name_or_path)
@@ -57,10 +56,10 @@ def load_pipeline(name_or_path: str = "default") -> Pipeline:
     final = tuple(d.get("final", []))
     configs = {}
     for s in stages + final:
-        cls = STAGES[s].config_cls if s in STAGES else FINAL_STEPS.get(s, (None,))[0]
-        if cls is None:
+        step = STAGES.get(s) or FINAL_STEPS.get(s)
+        if step is None:
             raise ValueError(f"{path}: unknown stage {s!r}")
-        configs[s] = make_config(cls, d.get(s, {}), f"{path}: [{s}]")
+        configs[s] = make_config(step.config_cls, d.get(s, {}), f"{path}: [{s}]")
     return Pipeline(d.get("name", path.stem), stages, final, configs)
 
 

@@ -182,6 +182,17 @@ class StageDef:
 
 
 @dataclass(frozen=True)
+class FinalStep:
+    """A split-level step after the per-scene stages (packing the shards).
+
+    run: ``(run, splits, summary, quiet, stages) -> stats``."""
+
+    name: str
+    config_cls: type
+    run: Callable
+
+
+@dataclass(frozen=True)
 class UnitResult:
     stage: str
     scene_id: str

@@ -813,11 +813,15 @@ class ScannetppSource:
 
     root: str
     overlap: OverlapPolicy = "smallest"
+    """which segGroup owns a vertex listed in several"""
     face_policy: FacePolicy = "majority"
+    """face -> object rule: the object of most of its vertices, or of its first vertex"""
     pose_source: PoseSource = "aligned"
-    """iPhone poses: ``aligned`` (pose_intrinsic_imu.json) or ``colmap`` (iphone/colmap)"""
+    """iPhone poses: aligned_pose of pose_intrinsic_imu.json, or iphone/colmap (the toolkit's
+    own; unregistered frames are dropped)"""
     rgb_source: RgbSource = "auto"
-    """iPhone RGB: ``auto``, ``video`` (rgb.mkv / rgb.mp4) or ``extracted`` (rgb/*.jpg)"""
+    """iPhone RGB: decoded from rgb.mkv / rgb.mp4, or extracted rgb/*.jpg; auto = extracted
+    frames when rgb/ holds JPEGs, else the video"""
 
     def open(self, scene_id: str) -> "Scene":
         return Scene(Path(self.root), scene_id, self.overlap, self.face_policy,

@@ -17,6 +17,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -74,7 +75,7 @@ class SynthConfig:
     release_form: bool = True
     """write the iPhone stream as the release ships it (rgb.mkv, rgb_mask.mkv, depth.bin);
     False: extracted rgb/*.jpg, rgb_masks/*.png, depth/*.png"""
-    depth_encoding: str = "lz4-u16"
+    depth_encoding: Literal["lz4-u16", "deflate-f32", "deflate-f32-frames"] = "lz4-u16"
     """depth.bin encoding (release form): deflate-f32, lz4-u16 or deflate-f32-frames"""
     anonymize_every: int = 7
     """every k-th iPhone frame (and DSLR image) gets an anonymized rectangle in its mask

@@ -135,7 +135,7 @@ class TrainTransform:
     def __call__(self, item) -> dict:
         if item.sample.key != self._key:
             self._key = item.sample.key
-            from .engine import sample_depths
+            from .sensor import sample_depths
 
             self._depths = sample_depths(item.sample, self.dataset_root, self.seed, self.faults)
         ref = item.prompt["ref_frame"]

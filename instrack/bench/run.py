@@ -235,7 +235,8 @@ def _computed_depth_parts(work, cache: dict) -> list:
 def process_sample(sample, job: Job) -> dict:
     """Predict (``job.compute``) what is not predicted yet, then score every directory."""
     from ..data import PromptItem
-    from .engine import SampleWork, frame_order, sample_depths, score_rles
+    from .engine import SampleWork, frame_order, score_rles
+    from .sensor import sample_depths
 
     dirs = {name: Path(d) for name, d in job.dirs}
     work = SampleWork(sample, lambda: sample_depths(sample, job.dataset_root, job.seed,

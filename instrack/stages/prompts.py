@@ -36,6 +36,7 @@ import numpy as np
 
 from .. import masks
 from ..errors import DataError
+from ..runner import StageDef
 
 PROMPTS_FILE = "prompts.json"
 
@@ -315,3 +316,6 @@ def run(ctx, out_dir: Path) -> dict:
 
 def read_prompts(unit_dir: Path) -> dict:
     return json.loads((Path(unit_dir) / PROMPTS_FILE).read_text())
+
+
+STAGE = StageDef("prompts", PromptsConfig, ("raster",), run, inputs)

@@ -30,10 +30,11 @@ from typing import Literal
 import numpy as np
 
 from ..camera import Camera
+from ..codecs import depth_to_m, encode_p2f_runs, encode_png, encode_png_rows
 from ..errors import DataError
 from ..masks import touches_border
-from ..codecs import depth_to_m, encode_p2f_runs, encode_png, encode_png_rows
 from ..raster.frame import FrameOutputs, FrameRasterizer, face_object_lookup, rasterize
+from ..runner import StageDef
 
 FRAMES_FILE = "frames.json"
 
@@ -43,10 +44,11 @@ class RasterConfig:
     """Rasterization settings."""
 
     backend: Literal["auto", "embree", "embree-packets", "open3d"] = "auto"
-    """ray caster: auto (default) = embree-packets when its kernel was built (pip install or
-    make build compile it), else embree; embree = embreex single rays; embree-packets = 16-ray
-    coherent packets through the compiled kernel (3.5x faster casts, same ids); open3d = the
-    independent cross-check. The backend used is recorded in frames.json"""
+    """ray caster: auto = embree-packets when its kernel was built (pip install or make build
+    compile it), else embree; embree = embreex single rays; embree-packets = 16-ray coherent
+    packets through the compiled kernel, the per-pixel work fused behind the cast (about 4x
+    faster casts than embreex, same ids); open3d = the independent cross-check. The backend
+    used is recorded in frames.json"""
     max_side: int | None = None
     """longer side of the maps in pixels (None = the source image size); RGB resized to match"""
     image_scale: float | None = None
@@ -348,3 +350,6 @@ def run(ctx, out_dir: Path) -> dict:
 
 def read_frames_doc(unit_dir: Path) -> dict:
     return json.loads((Path(unit_dir) / FRAMES_FILE).read_text())
+
+
+STAGE = StageDef("raster", RasterConfig, ("subsample",), run, inputs, cpus=2)

@@ -29,6 +29,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import DataError
+from ..runner import StageDef
 
 SUBSAMPLE_FILE = "subsample.json"
 
@@ -304,3 +305,5 @@ def run(ctx, out_dir: Path) -> dict:
 def read_selection(unit_dir: Path) -> dict:
     return json.loads((Path(unit_dir) / SUBSAMPLE_FILE).read_text())
 
+
+STAGE = StageDef("subsample", SubsampleConfig, (), run, inputs)

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from ..runner import StageDef
 from ..textsources import SOURCES, TextRecord, read_sources, same_label
 
 TEXT_FILE = "text.json"
@@ -219,3 +220,6 @@ def split_report(cfg: TextConfig, split_scenes: dict, text_docs: dict) -> dict:
         for k, v in doc["report"]["rejected"].items():
             rep["rejected"][k] += v
     return out
+
+
+STAGE = StageDef("text", TextConfig, ("raster", "prompts"), run, inputs)

@@ -1,0 +1,173 @@
+"""Readers on small real-format fixtures written by hand, expected values written out as numbers.
+
+Nothing here goes through ``instrack.synth`` or the geometry helpers the readers use: a
+convention shared by the writer and the reader (the way the synthetic scenes are made) would
+pass every round trip, so each expectation is computed by hand in the comments.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from instrack.scannetpp import ScenePaths, read_colmap_cameras, read_colmap_images, read_frames
+
+# COLMAP images.txt as COLMAP writes it: two lines per image, the second its POINTS2D
+# (X, Y, POINT3D_ID triples; -1 = not triangulated; empty for an image without points).
+IMAGES_TXT = """\
+# Image list with two lines of data per image:
+#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME
+#   POINTS2D[] as (X, Y, POINT3D_ID)
+# Number of images: 3, mean observations per image: 2
+1 1 0 0 0 0 0 0 1 DSC00001.JPG
+100.5 200.25 17 300.0 50.0 -1
+2 0.7071067811865476 0 0.7071067811865476 0 1 2 3 1 DSC00002.JPG
+
+3 0 1 0 0 0.5 0 0 1 DSC00003.JPG
+10.0 20.0 5 30.0 40.0 6 50.0 60.0 -1
+"""
+CAMERAS_TXT = """\
+# Camera list with one line of data per camera:
+#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]
+# Number of cameras: 1
+1 OPENCV_FISHEYE 219 146 100.5 101.5 109.5 73.0 0.01 -0.002 0.0003 -0.00004
+"""
+# Expected camera-to-world (OpenCV axes), by hand from world-to-camera (R(q), t):
+#   image 1: q = identity, t = 0                      -> identity
+#   image 2: q = (cos 45, 0, sin 45, 0): R = R_y(90) = [[0,0,1],[0,1,0],[-1,0,0]], t = (1,2,3)
+#            c2w rotation R^T = [[0,0,-1],[0,1,0],[1,0,0]]; centre -R^T t = (3, -2, -1)
+#   image 3: q = (0, 1, 0, 0): R = R_x(180) = diag(1, -1, -1), t = (0.5, 0, 0)
+#            c2w rotation diag(1, -1, -1); centre -R^T t = (-0.5, 0, 0)
+EXPECTED_C2W = {
+    "DSC00001.JPG": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+    "DSC00002.JPG": [[0, 0, -1, 3], [0, 1, 0, -2], [1, 0, 0, -1], [0, 0, 0, 1]],
+    "DSC00003.JPG": [[1, 0, 0, -0.5], [0, -1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]],
+}
+
+# dslr/nerfstudio/transforms.json as the toolkit writes it (common/utils/nerfstudio.py:
+# c2w[0:3, 1:3] *= -1; c2w = c2w[[1, 0, 2, 3], :]; c2w[2, :] *= -1), worked by hand for
+#   c2w = [[0, 0, 1, 1], [-1, 0, 0, 2], [0, -1, 0, 3], [0, 0, 0, 1]]
+#   (camera at (1, 2, 3) looking along world +x, image right = world -y, image down = -z):
+#   negate columns 1, 2 of the top rows: [[0, 0, -1, 1], [-1, 0, 0, 2], [0, 1, 0, 3], ...]
+#   swap rows 0 and 1:                   [[-1, 0, 0, 2], [0, 0, -1, 1], [0, 1, 0, 3], ...]
+#   negate row 2:                        [[-1, 0, 0, 2], [0, 0, -1, 1], [0, -1, 0, -3], ...]
+TRANSFORM_MATRIX = [[-1, 0, 0, 2], [0, 0, -1, 1], [0, -1, 0, -3], [0, 0, 0, 1]]
+NS_EXPECTED_C2W = [[0, 0, 1, 1], [-1, 0, 0, 2], [0, -1, 0, 3], [0, 0, 0, 1]]
+
+
+@pytest.fixture()
+def dslr_scene(tmp_path):
+    p = ScenePaths(tmp_path, "0a1b2c3d4e")
+    p.dslr_colmap.mkdir(parents=True)
+    (p.dslr_colmap / "cameras.txt").write_text(CAMERAS_TXT)
+    (p.dslr_colmap / "images.txt").write_text(IMAGES_TXT)
+    p.dslr_images_dir.mkdir(parents=True)
+    for name in EXPECTED_C2W:
+        (p.dslr_images_dir / name).write_bytes(b"")
+    p.dslr_transforms.parent.mkdir(parents=True)
+    p.dslr_transforms.write_text(json.dumps({
+        "camera_model": "OPENCV_FISHEYE", "fl_x": 100.5, "fl_y": 101.5, "cx": 109.5,
+        "cy": 73.0, "w": 219, "h": 146, "k1": 0.01, "k2": -0.002, "k3": 0.0003, "k4": -0.00004,
+        "frames": [{"file_path": "DSC00002.JPG", "transform_matrix": TRANSFORM_MATRIX}],
+        "test_frames": [{"file_path": "DSC00003.JPG", "transform_matrix": TRANSFORM_MATRIX,
+                         "is_bad": True}]}))
+    return p
+
+
+def test_colmap_images_txt_with_points2d_lines_is_read_as_written(tmp_path):
+    f = tmp_path / "images.txt"
+    f.write_text(IMAGES_TXT)
+    got = read_colmap_images(f)
+    assert [g[0] for g in got] == list(EXPECTED_C2W)  # POINTS2D lines are never images
+    assert [g[1] for g in got] == [1, 1, 1] and all(g[3] is None for g in got)
+    for name, _, T, _ in got:
+        np.testing.assert_allclose(T, EXPECTED_C2W[name], atol=1e-12)
+
+
+def test_colmap_cameras_txt_fisheye(tmp_path):
+    f = tmp_path / "cameras.txt"
+    f.write_text(CAMERAS_TXT)
+    cam = read_colmap_cameras(f)[1]
+    assert (cam.model, cam.width, cam.height) == ("OPENCV_FISHEYE", 219, 146)
+    np.testing.assert_allclose(cam.K, [[100.5, 0, 109.5], [0, 101.5, 73.0], [0, 0, 1]])
+    np.testing.assert_allclose(cam.distortion, [0.01, -0.002, 0.0003, -0.00004])
+
+
+def test_dslr_frames_from_colmap_and_from_transforms_json(dslr_scene):
+    by_colmap = {f.frame_id: f for f in read_frames(dslr_scene, "dslr")}
+    assert sorted(by_colmap) == ["DSC00001", "DSC00002", "DSC00003"]
+    for name, T in EXPECTED_C2W.items():
+        np.testing.assert_allclose(by_colmap[name[:-4]].cam_to_world, T, atol=1e-12)
+    assert by_colmap["DSC00003"].is_bad and not by_colmap["DSC00002"].is_bad  # from the json
+    from instrack.scannetpp import read_dslr_frames
+
+    ns = {f.frame_id: f for f in read_dslr_frames(dslr_scene, source="nerfstudio")}
+    np.testing.assert_allclose(ns["DSC00002"].cam_to_world, NS_EXPECTED_C2W, atol=0)
+    cam = ns["DSC00002"].camera
+    assert cam.model == "OPENCV_FISHEYE" and (cam.width, cam.height) == (219, 146)
+    np.testing.assert_allclose(cam.params, [100.5, 101.5, 109.5, 73.0, 0.01, -0.002, 0.0003,
+                                            -0.00004])
+
+
+def test_iphone_pose_intrinsic_imu_json(tmp_path):
+    """pose_intrinsic_imu.json as the release has it: per frame ``aligned_pose`` (camera to
+    world, OpenCV axes, mesh frame), ``intrinsic`` (3x3 at the RGB size), ``pose`` and ``imu``
+    (not used); a frame with a non-finite pose keeps a reason to be dropped."""
+    p = ScenePaths(tmp_path, "0a1b2c3d4e")
+    p.iphone_rgb_dir.mkdir(parents=True)
+    import cv2
+
+    for k in (0, 1):
+        cv2.imwrite(str(p.iphone_rgb(f"frame_{k:06d}")), np.zeros((36, 48, 3), np.uint8))
+    pose = [[0, 0, 1, 1.5], [-1, 0, 0, 2.0], [0, -1, 0, 1.25], [0, 0, 0, 1]]
+    K = [[40.0, 0, 24.25], [0, 41.0, 18.5], [0, 0, 1]]
+    p.iphone_poses.write_text(json.dumps({
+        "frame_000000": {"aligned_pose": pose, "intrinsic": K, "pose": pose,
+                         "imu": {"timestamp": 0.0}},
+        "frame_000001": {"aligned_pose": [[float("nan")] * 4] * 4, "intrinsic": K}}))
+    frames = read_frames(p, "iphone")
+    assert [f.frame_id for f in frames] == ["frame_000000", "frame_000001"]
+    np.testing.assert_allclose(frames[0].cam_to_world, pose, atol=0)
+    np.testing.assert_allclose(frames[0].camera.K, K, atol=0)
+    assert (frames[0].camera.width, frames[0].camera.height) == (48, 36)
+    assert frames[0].pose_problem is None and frames[1].pose_problem
+
+
+def test_binary_ply_segments_and_annotation(tmp_path):
+    """A binary little-endian PLY as the release's mesh_aligned_0.05.ply is laid out (float
+    xyz, uchar rgb, int list faces), segments.json and segments_anno.json, all written here;
+    the object of each vertex and face worked out by hand."""
+    import struct
+
+    from instrack.scannetpp import Scene
+
+    p = ScenePaths(tmp_path, "0a1b2c3d4e")
+    p.mesh.parent.mkdir(parents=True)
+    verts = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (1.0, 1.0, 0.5), (2.0, 2.0, 2.0)]
+    faces = [(0, 1, 2), (1, 3, 2), (3, 4, 2)]
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\n"
+              "property float y\nproperty float z\nproperty uchar red\nproperty uchar green\n"
+              "property uchar blue\nelement face 3\nproperty list uchar int vertex_indices\n"
+              "end_header\n").encode()
+    body = b"".join(struct.pack("<fffBBB", *v, 10, 20, 30) for v in verts)
+    body += b"".join(struct.pack("<Biii", 3, *f) for f in faces)
+    p.mesh.write_bytes(header + body)
+    # segments: vertices 0,1 -> segment 40; 2 -> 41; 3,4 -> 42 (ids are labels, not 0..V-1)
+    p.segments.write_text(json.dumps({"sceneId": "0a1b2c3d4e", "segIndices": [40, 40, 41, 42, 42]}))
+    p.segments_anno.write_text(json.dumps({"sceneId": "0a1b2c3d4e", "segGroups": [
+        {"id": 3, "objectId": 3, "label": "table", "segments": [40, 41]},
+        {"id": 9, "objectId": 9, "label": "lamp", "segments": [42]},
+        {"id": 0, "objectId": 0, "label": "background", "segments": []}]}))
+    scene = Scene(tmp_path, "0a1b2c3d4e")
+    mesh = scene.mesh()
+    np.testing.assert_array_equal(mesh.faces, faces)
+    np.testing.assert_allclose(mesh.vertices, verts)
+    anno = scene.annotation()
+    # vertices: 0, 1, 2 -> table (3); 3, 4 -> lamp (9)
+    np.testing.assert_array_equal(anno.vertex_object, [3, 3, 3, 9, 9])
+    # faces by majority of their vertices: (0,1,2) -> 3; (1,3,2) -> 3 (two of three);
+    # (3,4,2) -> 9 (two of three)
+    np.testing.assert_array_equal(anno.face_object, [3, 3, 9])
+    assert [g.id for g in anno.groups] == [3, 9] and anno.skipped_groups[0]["id"] == 0
