@@ -13,6 +13,7 @@ from .camera import Camera
 from .runner import RunContext
 from .units import read_marker, sha256_path, write_atomic
 from .shards import ShardsConfig, write_split
+from .stages import prompts, raster, subsample, text
 from .stages.text import REASONS
 from .textsources import SOURCES
 
@@ -64,13 +65,14 @@ def _ratio_lines(stats: dict) -> list[str]:
     return lines
 
 
+#: the units the packer reads (it also requires the pipeline's other stages to be complete)
 PACKED_STAGES = ("subsample", "raster", "prompts", "text")
 
 
-def scene_units(run: RunContext, scene_id: str) -> dict | None:
+def scene_units(run: RunContext, scene_id: str, stages=PACKED_STAGES) -> dict | None:
     """{stage: unit dir} when the scene's units have markers (see :func:`why_not_packable`
     for whether they are current)."""
-    dirs = {s: run.unit_dir(s, scene_id) for s in PACKED_STAGES}
+    dirs = {s: run.unit_dir(s, scene_id) for s in dict.fromkeys((*stages, *PACKED_STAGES))}
     if any(read_marker(d) is None for d in dirs.values()):
         return None
     return dirs
@@ -95,12 +97,12 @@ def why_not_packable(run: RunContext, scene_id: str, stages, failed: dict) -> st
 def changed_source_image(run: RunContext, scene_id: str) -> str | None:
     """Why a source image the raster stage decoded would not be packed as decoded (changed or
     gone since; the unit's input listing sees names and sizes only), or None."""
-    doc = json.loads((run.unit_dir("raster", scene_id) / "frames.json").read_text())
-    root = Path(run.dataset_root)
+    unit = run.unit_dir("raster", scene_id)
+    doc = raster.read_frames_doc(unit)
     for f in doc["frames"]:
-        if not f["rgb"].startswith("source:") or not f.get("rgb_sha256"):
+        if not f.get("rgb_sha256"):  # re-encoded by the stage: in the unit, checked there
             continue
-        p = root / f["rgb"][len("source:"):]
+        p = raster.rgb_file(unit, f, run.dataset_root)
         try:
             same = sha256_path(p) == f["rgb_sha256"]
         except OSError:
@@ -140,9 +142,9 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
                   provenance: dict):
     """Yield ``(key, members)`` per clip of a complete scene."""
     dirs = scene_units(run, scene_id)
-    frames_doc = json.loads((dirs["raster"] / "frames.json").read_text())
-    prompts_doc = json.loads((dirs["prompts"] / "prompts.json").read_text())
-    text_doc = json.loads((dirs["text"] / "text.json").read_text())
+    frames_doc = raster.read_frames_doc(dirs["raster"])
+    prompts_doc = prompts.read_prompts(dirs["prompts"])
+    text_doc = text.read_text(dirs["text"])
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     by_id = {f["frame_id"]: f for f in frames_doc["frames"]}
     all_prompts = prompts_doc["prompts"] + text_doc["prompts"]
@@ -161,28 +163,24 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             "provenance": provenance,
         }
         members = {"json": json.dumps(meta, sort_keys=True).encode()}
+        wanted = [m for m in raster.MAP_FILES if m != "p2f.zrle" or cfg.with_pix2face]
         for i, f in enumerate(frames):
-            fid = f["frame_id"]
-            rgb = f["rgb"]
-            src = root / rgb[len("source:"):] if rgb.startswith("source:") else dirs["raster"] / rgb
-            members[f"f{i:03d}.jpg"] = src.read_bytes()  # checked by changed_source_image
-            members[f"f{i:03d}.depth.png"] = (dirs["raster"] / "maps" / f"{fid}.depth.png").read_bytes()
-            members[f"f{i:03d}.inst.png"] = (dirs["raster"] / "maps" / f"{fid}.inst.png").read_bytes()
-            members[f"f{i:03d}.valid.png"] = (dirs["raster"] / "maps" / f"{fid}.valid.png").read_bytes()
-            if cfg.with_pix2face:  # the raster unit's bytes as they are (P2F1 runs + zlib)
-                members[f"f{i:03d}.p2f.zrle"] = (dirs["raster"] / "maps" /
-                                                 f"{fid}.p2f.zrle").read_bytes()
+            # the source image is checked unchanged by changed_source_image; the maps are the
+            # raster unit's bytes as they are
+            members[f"f{i:03d}.jpg"] = raster.rgb_file(dirs["raster"], f, root).read_bytes()
+            for m in wanted:
+                members[f"f{i:03d}.{m}"] = raster.map_path(dirs["raster"], f["frame_id"],
+                                                            m).read_bytes()
         yield key, members
 
 
-def provenance_for(run: RunContext, scene_ids: list[str]) -> dict:
-    hashes = {}
-    for s in scene_ids:
-        dirs = scene_units(run, s)
-        if dirs:
-            for st, d in dirs.items():
-                hashes[st] = read_marker(d)["config_hash"]
-            break
+def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) -> dict:
+    """What made the shards: package version, seed, each stage's config hash (as its markers
+    record it), the text sources' licenses, the reader policies."""
+    from .runner import config_hash
+
+    hashes = ({st: config_hash(run.configs.get(st)) for st in dict.fromkeys(
+        (*stages, *PACKED_STAGES))} if scene_ids else {})
     used = [k for k in SOURCES if (k == "l3dd" and run.configs["text"].l3dd) or
             (k == "surprise3d" and run.configs["text"].surprise3d)]
     return {"package_version": __version__, "seed": run.seed, "config_hash": hashes,
@@ -208,8 +206,8 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
         why = {s: why_not_packable(run, s, stages, failed) for s in sorted(ids)}
         complete = [s for s, w in why.items() if w is None]
         for s in complete:
-            text_docs[s] = json.loads((run.unit_dir("text", s) / "text.json").read_text())
-        prov = provenance_for(run, complete)
+            text_docs[s] = text.read_text(run.unit_dir("text", s))
+        prov = provenance_for(run, complete, [st.name for st in stages])
 
         def samples():
             for k, s in enumerate(complete):
@@ -225,8 +223,8 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
               "text": 0, "subsample": {}}
         st["pose_fit"] = {s: pose_fit_summary(run, s) for s in complete}
         for s in complete:
-            sub = read_marker(run.unit_dir("subsample", s))["stats"]
-            pr = read_marker(run.unit_dir("prompts", s))["stats"]
+            sub = subsample.read_selection(run.unit_dir("subsample", s))["stats"]
+            pr = prompts.read_prompts(run.unit_dir("prompts", s))["stats"]
             st["subsample"][s] = {k: sub[k] for k in ("frames_in", "usable", "kept",
                                                       "keep_ratio", "coverage")}
             st["frames_in"] += sub["frames_in"]
@@ -275,7 +273,7 @@ def pose_fit_summary(run: RunContext, scene_id: str) -> dict:
     ``frames``: kept frames with a fit; ``median`` / ``min`` agreement; ``below``: frames under
     :data:`FIT_FLAG`; ``dropped``: frames ``--min-fit`` dropped; ``depth``: the depth source
     (None: no depth stream, e.g. DSLR)."""
-    doc = json.loads((run.unit_dir("raster", scene_id) / "frames.json").read_text())
+    doc = raster.read_frames_doc(run.unit_dir("raster", scene_id))
     fits = [f["pose_fit"] for f in doc["frames"] if f.get("pose_fit")]
     agree = [x["agree"] for x in fits if x["agree"] is not None]
     med_abs = [x["median_abs_m"] for x in fits if x["median_abs_m"] is not None]
@@ -295,6 +293,14 @@ def paper_key(split: str) -> str | None:
 
 def write_card(run: RunContext, stats: dict, path: Path) -> str:
     """The dataset card (Markdown): what was built from what, config, licenses, statistics."""
+    lines = [*_statistics_lines(run, stats), *_ratio_lines(stats), *_subsample_lines(stats),
+             *_pose_fit_lines(run, stats), *_join_lines(stats), *_tail_lines(run, stats)]
+    text = "\n".join(lines)
+    write_atomic(path, text)  # never a half-written card
+    return text
+
+
+def _statistics_lines(run, stats) -> list[str]:
     lines = ["# InsTrack (regenerated with instrack)", "",
              f"Built by instrack {__version__} from the ScanNet++-layout root "
              f"`{run.dataset_root}` ({run.camera} stream), seed {run.seed}.", "",
@@ -310,25 +316,31 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
         lines.append(f"| {sp} | {st['scenes']} | {st['frames_in']} | {st['frames_kept']} | "
                      f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
                      f"{st['mask']} | {st['text']} | {ref} |")
-    lines += ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 val "
-              "scenes); a synthetic run only shows the pipeline works.", ""]
-    lines += _ratio_lines(stats)
-    lines += ["## Frame subsampling", "",
-              "| split | scene | frames in | usable | kept | keep ratio (of usable) | coverage |",
-              "|---|---|---|---|---|---|---|"]
+    return lines + ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 "
+                    "val scenes); a synthetic run only shows the pipeline works.", ""]
+
+
+def _subsample_lines(stats) -> list[str]:
+    lines = ["## Frame subsampling", "",
+             "| split | scene | frames in | usable | kept | keep ratio (of usable) | coverage |",
+             "|---|---|---|---|---|---|---|"]
     for sp, st in stats.items():
         for sid, sub in sorted(st.get("subsample", {}).items()):
             lines.append(f"| {sp} | {sid} | {sub['frames_in']} | {sub['usable']} | "
                          f"{sub['kept']} | {sub['keep_ratio']:.3f} | {sub['coverage']:.4f} |")
-    lines += ["", "Coverage: area of mesh faces seen by the kept frames / area seen by all "
-              "usable frames (low-resolution visibility pass).", "", "## Pose fit", "",
-              "Per kept iPhone frame, the mesh's depth rendered at the LiDAR's 256x192 against "
-              "the LiDAR depth: the share of pixels valid in both that agree within max(5 cm, "
-              f"5%). Frames below {FIT_FLAG} are counted; `--min-fit F` drops frames below F.",
-              "",
-              "| split | scene | depth | frames | median fit | min fit | "
-              f"< {FIT_FLAG} | dropped | median abs. diff (m) |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    return lines + ["", "Coverage: area of mesh faces seen by the kept frames / area seen by all "
+                    "usable frames (low-resolution visibility pass).", ""]
+
+
+def _pose_fit_lines(run, stats) -> list[str]:
+    lines = ["## Pose fit", "",
+             "Per kept iPhone frame, the mesh's depth rendered at the LiDAR's 256x192 against "
+             "the LiDAR depth: the share of pixels valid in both that agree within max(5 cm, "
+             f"5%). Frames below {FIT_FLAG} are counted; `--min-fit F` drops frames below F.",
+             "",
+             "| split | scene | depth | frames | median fit | min fit | "
+             f"< {FIT_FLAG} | dropped | median abs. diff (m) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for sp, st in stats.items():
         for sid, pf in sorted(st.get("pose_fit", {}).items()):
             if not pf["depth"]:
@@ -338,32 +350,36 @@ def write_card(run: RunContext, stats: dict, path: Path) -> str:
             lines.append(f"| {sp} | {sid} | {pf['depth']} | {pf['frames']} | {pf['median']} | "
                          f"{pf['min']} | {pf['below']} | {pf['dropped']} | "
                          f"{pf['median_abs_m']} |")
-    lines += ["",
-              "## Text join report", "",
-              "| split | read | joined | " + " | ".join(REASONS) + " |",
-              "|---|---|---|" + "---|" * len(REASONS)]
+    return lines + [""]
+
+
+def _join_lines(stats) -> list[str]:
+    lines = ["## Text join report", "",
+             "| split | read | joined | " + " | ".join(REASONS) + " |",
+             "|---|---|---|" + "---|" * len(REASONS)]
     for sp, st in stats.items():
         j = st["join"]
         lines.append(f"| {sp} | {j['read']} | {j['joined']} | " +
                      " | ".join(str(j["rejected"][k]) for k in REASONS) + " |")
+    return lines
+
+
+def _tail_lines(run, stats) -> list[str]:
     skipped = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()}
-    lines += ["", "## Skipped scenes", ""]
+    lines = ["", "## Skipped scenes", ""]
     lines += [f"- `{s}`: {why}" for s, why in sorted(skipped.items())] or ["none"]
     lines += ["", "## Configuration", "", "```json",
               json.dumps({k: _asdict(v) for k, v in sorted(run.configs.items())}, indent=1,
                          sort_keys=True), "```", "",
               "## Licenses", "",
               "- ScanNet++ data: the ScanNet++ Terms of Use apply to everything derived from it."]
-    for k, v in SOURCES.items():
-        lines.append(f"- {v['name']}: {v['license']}")
-    lines += ["", "## Files", "",
-              "- `shards/<split>/instrack-<split>-NNNNNN.tar`: WebDataset shards, one sample per "
-              "clip (`<scene>_<clip>`), members below", "- `shards/<split>.json`: wids manifest "
-              "(url, nsamples, filesize, sha256)", "- `stats.json`: these tables as data", "",
-              "## Reading the shards", "", *READING_THE_SHARDS, ""]
-    text = "\n".join(lines)
-    write_atomic(path, text)  # never a half-written card
-    return text
+    lines += [f"- {v['name']}: {v['license']}" for v in SOURCES.values()]
+    return lines + ["", "## Files", "",
+                    "- `shards/<split>/instrack-<split>-NNNNNN.tar`: WebDataset shards, one "
+                    "sample per clip (`<scene>_<clip>`), members below",
+                    "- `shards/<split>.json`: wids manifest (url, nsamples, filesize, sha256)",
+                    "- `stats.json`: these tables as data", "",
+                    "## Reading the shards", "", *READING_THE_SHARDS, ""]
 
 
 def _asdict(cfg):

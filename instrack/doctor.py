@@ -56,53 +56,75 @@ class SceneReport:
     def ok(self) -> bool:
         return not self.problems
 
+    def problem(self, msg: str, path) -> None:
+        self.problems.append(f"{msg} ({path})")
+
 
 def inspect_scene(root: Path, scene_id: str) -> SceneReport:
     """Look at one scene's files (headers, counts; no full decode but depth.bin's stream)."""
-    from . import streams
-    from .scannetpp import (ScenePaths, _ply_header_counts, depth_form, first_image_size,
-                            frame_number)
+    from .scannetpp import ScenePaths
 
     p = ScenePaths(Path(root), scene_id)
     r = SceneReport(scene_id)
-
-    def problem(msg, path):
-        r.problems.append(f"{msg} ({path})")
-
     if not p.scene_dir.is_dir():
-        problem("scene directory not found", p.scene_dir)
+        r.problem("scene directory not found", p.scene_dir)
         return r
+    _inspect_scans(p, r)
+    keys = _inspect_poses(p, r)
+    _inspect_rgb(p, r, keys)
+    _inspect_depth(p, r)
+    r.masks = ("rgb_masks/*.png" if p.iphone_mask_dir.is_dir() else
+               p.iphone_mask_video.name if p.iphone_mask_video.is_file() else "none")
+    if p.dslr_images_dir.is_dir():
+        r.dslr_images = len(list(p.dslr_images_dir.iterdir()))
+    r.iphone_colmap = (p.iphone_colmap / "images.txt").is_file()
+    return r
+
+
+def _inspect_scans(p, r: SceneReport) -> None:
+    from .scannetpp import _ply_header_counts
+
     try:
-        counts = _ply_header_counts(p.mesh, scene_id) if p.mesh.is_file() else None
+        counts = _ply_header_counts(p.mesh, r.scene_id) if p.mesh.is_file() else None
         if counts is None:
-            problem("mesh not found", p.mesh)
+            r.problem("mesh not found", p.mesh)
         else:
             r.faces = counts.get("face")
     except DataError as exc:
-        problem(exc.detail, p.mesh)
+        r.problem(exc.detail, p.mesh)
     if not p.segments.is_file():
-        problem("segments.json not found", p.segments)
+        r.problem("segments.json not found", p.segments)
     r.annotation = p.segments_anno.is_file()
     if not r.annotation:
-        problem("no segments_anno.json (a test scene, or an incomplete download)",
-                p.segments_anno)
-    else:
-        try:
-            doc = json.loads(p.segments_anno.read_text())
-            r.objects = len(doc.get("segGroups", []))
-            if not r.objects:
-                r.notes.append("segments_anno.json has no segGroups")
-        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
-            problem(f"segments_anno.json is not valid JSON ({exc})", p.segments_anno)
-    keys = []
-    if p.iphone_poses.is_file():
-        try:
-            keys = list(json.loads(p.iphone_poses.read_text()))
-            r.json_frames = len(keys)
-        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
-            problem(f"pose_intrinsic_imu.json is not valid JSON ({exc})", p.iphone_poses)
-    else:
-        problem("pose_intrinsic_imu.json not found", p.iphone_poses)
+        r.problem("no segments_anno.json (a test scene, or an incomplete download)",
+                  p.segments_anno)
+        return
+    try:
+        doc = json.loads(p.segments_anno.read_text())
+        r.objects = len(doc.get("segGroups", []))
+        if not r.objects:
+            r.notes.append("segments_anno.json has no segGroups")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+        r.problem(f"segments_anno.json is not valid JSON ({exc})", p.segments_anno)
+
+
+def _inspect_poses(p, r: SceneReport) -> list:
+    if not p.iphone_poses.is_file():
+        r.problem("pose_intrinsic_imu.json not found", p.iphone_poses)
+        return []
+    try:
+        keys = list(json.loads(p.iphone_poses.read_text()))
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
+        r.problem(f"pose_intrinsic_imu.json is not valid JSON ({exc})", p.iphone_poses)
+        return []
+    r.json_frames = len(keys)
+    return keys
+
+
+def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
+    from . import streams
+    from .scannetpp import first_image_size, frame_number
+
     has_video = p.iphone_video.is_file()
     n_jpg = len(list(p.iphone_rgb_dir.glob("*.jpg"))) if p.iphone_rgb_dir.is_dir() else 0
     r.rgb = {(True, True): "both", (True, False): "video", (False, True): "extracted",
@@ -111,17 +133,17 @@ def inspect_scene(root: Path, scene_id: str) -> SceneReport:
                  "v2 (rgb.mkv)" if has_video else "extracted only" if n_jpg else "?")
     if has_video:
         try:
-            info = streams.video_info(p.iphone_video, scene_id)
+            info = streams.video_info(p.iphone_video, r.scene_id)
             r.video_frames, r.video_codec = info.frames, info.codec
             r.width, r.height = info.width, info.height
         except DataError as exc:
-            problem(exc.detail, p.iphone_video)
+            r.problem(exc.detail, p.iphone_video)
     elif n_jpg:
         size = first_image_size(sorted(p.iphone_rgb_dir.glob("*.jpg"))[:3])
         if size:
             r.width, r.height = size
     else:
-        problem("no iPhone RGB: neither rgb.mkv / rgb.mp4 nor rgb/*.jpg", p.iphone_dir)
+        r.problem("no iPhone RGB: neither rgb.mkv / rgb.mp4 nor rgb/*.jpg", p.iphone_dir)
     if r.video_frames is not None and keys:
         last = max((frame_number(k) or 0) for k in keys)
         past = sum(1 for k in keys if (frame_number(k) or 0) >= r.video_frames)
@@ -129,25 +151,25 @@ def inspect_scene(root: Path, scene_id: str) -> SceneReport:
             r.notes.append(f"{past} posed frames past the end of the video (dropped)")
         if r.video_frames > last + 1:
             r.notes.append(f"{r.video_frames - last - 1} video frames without a pose (ignored)")
+
+
+def _inspect_depth(p, r: SceneReport) -> None:
+    from . import streams
+    from .scannetpp import depth_form
+
     form = depth_form(p)
     if form == "bin":
         try:
-            enc, n = streams.count_depth_bin(p.iphone_depth_bin, scene_id)
+            enc, n = streams.count_depth_bin(p.iphone_depth_bin, r.scene_id)
             r.depth, r.depth_frames = f"depth.bin ({enc})", n
         except DataError as exc:
-            problem(exc.detail, p.iphone_depth_bin)
+            r.problem(exc.detail, p.iphone_depth_bin)
             r.depth = "depth.bin (broken)"
     elif form == "png":
         r.depth = "depth/*.png"
         r.depth_frames = len(list(p.iphone_depth_dir.glob("*.png")))
     else:
         r.notes.append("no LiDAR depth: no pose fit")
-    r.masks = ("rgb_masks/*.png" if p.iphone_mask_dir.is_dir() else
-               p.iphone_mask_video.name if p.iphone_mask_video.is_file() else "none")
-    if p.dslr_images_dir.is_dir():
-        r.dslr_images = len(list(p.dslr_images_dir.iterdir()))
-    r.iphone_colmap = (p.iphone_colmap / "images.txt").is_file()
-    return r
 
 
 # ---------------------------------------------------------------------------------------------

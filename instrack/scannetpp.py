@@ -638,29 +638,33 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
 
     if pose_source == "colmap":
         return _iphone_colmap_frames(paths, keys, frame)
-    fallback = None  # frames with a broken record keep a camera, and a reason to be dropped
-    parsed = []
+    return [frame(key, i, Camera.pinhole(K, w, h), T, problem)
+            for i, (key, T, K, problem) in enumerate(_aligned_poses(d, keys, scene, pj))]
+
+
+def _aligned_poses(d: dict, keys: list, scene, pj) -> list[tuple]:
+    """(key, cam_to_world, K, problem) per record of pose_intrinsic_imu.json; a frame with a
+    broken record keeps the first finite intrinsic and a reason to be dropped."""
+    fallback, parsed = None, []
     for key in keys:
         rec = d[key]
         T = _matrix(rec.get("aligned_pose") if isinstance(rec, dict) else None, (4, 4))
         K = _matrix(rec.get("intrinsic") if isinstance(rec, dict) else None, (3, 3))
         if K is not None and fallback is None:
             fallback = K
-        parsed.append((T, K))
+        parsed.append((key, T, K))
     if fallback is None:
         raise DataError("no frame has a finite 3x3 intrinsic", scene=scene, path=pj)
-    frames = []
-    for i, (key, (T, K)) in enumerate(zip(keys, parsed)):
+    out = []
+    for key, T, K in parsed:
+        problem = "no valid 4x4 aligned_pose" if T is None else pose_problem(T)
         if T is None:
-            problem = "no valid 4x4 aligned_pose"
             T = np.full((4, 4), np.nan)
-        else:
-            problem = pose_problem(T)
         if K is None:
             problem = problem or "no finite 3x3 intrinsic"
             K = fallback
-        frames.append(frame(key, i, Camera.pinhole(K, w, h), T, problem))
-    return frames
+        out.append((key, T, K, problem))
+    return out
 
 
 def _iphone_colmap_frames(paths: ScenePaths, keys: list, frame) -> list[Frame]:
@@ -983,40 +987,9 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
     depth_stream = (_Lockstep(streams.iter_depth_bin(paths.iphone_depth_bin, key, scene))
                     if dform == "bin" else None)
     for f, k in zip(frames, key):
-        img, problem, sha = None, f.image_problem, None
-        if rgb and problem is None:
-            if rgb_stream is not None:
-                img = rgb_stream.get(k)
-                if img is None:
-                    problem = f"not decoded from {video.name}"
-            else:
-                try:
-                    raw = Path(f.image_path).read_bytes()
-                except OSError:
-                    raw = b""
-                img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
-                if img is None:
-                    problem = f"unreadable image {f.image_path.name}"
-                else:
-                    sha = sha256_bytes(raw)
-            if img is not None and img.shape[:2] != (f.camera.height, f.camera.width):
-                problem = (f"image is {img.shape[1]}x{img.shape[0]}, the camera says "
-                           f"{f.camera.width}x{f.camera.height}")
-                img = None
-        valid = None
-        if mform == "png" and f.mask_path is not None:
-            m = cv2.imread(str(f.mask_path), cv2.IMREAD_GRAYSCALE)
-            if m is None:
-                problem = problem or f"unreadable anonymization mask {Path(f.mask_path).name}"
-            valid = None if m is None else m >= 128
-        elif mask_stream is not None:
-            m = mask_stream.get(k)
-            if m is None:
-                problem = problem or f"no frame {k} in {paths.iphone_mask_video.name}"
-            valid = None if m is None else m >= 128
-        if valid is not None and valid.shape != (f.camera.height, f.camera.width):
-            valid = cv2.resize(valid.astype(np.uint8), (f.camera.width, f.camera.height),
-                               interpolation=cv2.INTER_NEAREST).astype(bool)
+        img, problem, sha = (_frame_rgb(f, k, rgb_stream, video) if rgb and f.image_problem is None
+                             else (None, f.image_problem, None))
+        valid, mask_problem = _frame_mask(f, k, mform, mask_stream, paths)
         d = None
         if dform == "png":
             d = cv2.imread(str(paths.iphone_depth(f.frame_id)), cv2.IMREAD_UNCHANGED)
@@ -1024,7 +997,54 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
                 d = None
         elif depth_stream is not None:
             d = depth_stream.get(k)
-        yield FrameData(f, img, problem, valid, d, sha if img is not None else None)
+        yield FrameData(f, img, problem or mask_problem, valid, d,
+                        sha if img is not None else None)
+
+
+def _frame_rgb(f: Frame, k: int, rgb_stream, video) -> tuple:
+    """(BGR image or None, problem or None, sha256 of the source file or None) of a frame."""
+    import cv2
+
+    img, problem, sha = None, None, None
+    if rgb_stream is not None:
+        img = rgb_stream.get(k)
+        if img is None:
+            problem = f"not decoded from {video.name}"
+    else:
+        try:
+            raw = Path(f.image_path).read_bytes()
+        except OSError:
+            raw = b""
+        img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
+        if img is None:
+            problem = f"unreadable image {f.image_path.name}"
+        else:
+            sha = sha256_bytes(raw)
+    if img is not None and img.shape[:2] != (f.camera.height, f.camera.width):
+        problem = (f"image is {img.shape[1]}x{img.shape[0]}, the camera says "
+                   f"{f.camera.width}x{f.camera.height}")
+        img = None
+    return img, problem, sha
+
+
+def _frame_mask(f: Frame, k: int, mform, mask_stream, paths) -> tuple:
+    """(anonymization mask as bool at the camera's size or None, problem or None)."""
+    import cv2
+
+    m, problem = None, None
+    if mform == "png" and f.mask_path is not None:
+        m = cv2.imread(str(f.mask_path), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            problem = f"unreadable anonymization mask {Path(f.mask_path).name}"
+    elif mask_stream is not None:
+        m = mask_stream.get(k)
+        if m is None:
+            problem = f"no frame {k} in {paths.iphone_mask_video.name}"
+    valid = None if m is None else m >= 128
+    if valid is not None and valid.shape != (f.camera.height, f.camera.width):
+        valid = cv2.resize(valid.astype(np.uint8), (f.camera.width, f.camera.height),
+                           interpolation=cv2.INTER_NEAREST).astype(bool)
+    return valid, problem
 
 
 def read_lidar_depth(paths: ScenePaths, frame_ids) -> dict:

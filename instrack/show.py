@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .codecs import depth_to_m
+from .codecs import depth_to_m, read_png16
 from .units import write_atomic
 
 GT_COLOUR = (40, 220, 60)      # RGB
@@ -295,18 +295,36 @@ def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
     worst frames: image | rendered depth | sensor depth | instance overlay), or [] when no
     scene has a depth stream."""
     import cv2
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .scannetpp import iter_frame_data
+    from .stages import raster
 
     per_scene = {sid: pf for st in stats.values() for sid, pf in st.get("pose_fit", {}).items()
                  if pf["depth"] and pf["agree"]}
     if not per_scene:
         return []
     out.mkdir(parents=True, exist_ok=True)
+    plot = _pose_fit_plot(per_scene, out / "pose_fit.png")
+    rows = []
+    for sid in sorted(per_scene):
+        for fr in raster.read_frames_doc(run.unit_dir("raster", sid))["frames"]:
+            if fr.get("pose_fit") and fr["pose_fit"]["agree"] is not None:
+                rows.append((fr["pose_fit"]["agree"], sid, fr))
+    rows.sort(key=lambda r: (r[0], r[1], r[2]["position"]))
+    tiles = [_pose_fit_tile(run, sid, fr, agree) for agree, sid, fr in rows[:worst]]
+    width = max(t.shape[1] for t in tiles)
+    sheet = np.concatenate([np.pad(t, ((0, 2), (0, width - t.shape[1]), (0, 0))) for t in tiles])
+    jpg = out / "pose_fit_worst.jpg"
+    ok, buf = cv2.imencode(".jpg", sheet[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    write_atomic(jpg, buf.tobytes())
+    return [plot, jpg]
+
+
+def _pose_fit_plot(per_scene: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(per_scene) + 2), 3), dpi=100)
     names = sorted(per_scene)
     ax.boxplot([per_scene[s]["agree"] for s in names], showfliers=True)
@@ -315,47 +333,37 @@ def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
     ax.set_ylim(0, 1.02)
     ax.set_title("rendered vs LiDAR depth per kept frame")
     fig.tight_layout()
-    plot = out / "pose_fit.png"
-    fig.savefig(plot)
+    fig.savefig(path)
     plt.close(fig)
-    rows = []
-    for sid in names:
-        d = run.unit_dir("raster", sid)
-        doc = __import__("json").loads((d / "frames.json").read_text())
-        for fr in doc["frames"]:
-            if fr.get("pose_fit") and fr["pose_fit"]["agree"] is not None:
-                rows.append((fr["pose_fit"]["agree"], sid, fr))
-    rows.sort(key=lambda r: (r[0], r[1], r[2]["position"]))
-    tiles = []
-    for agree, sid, fr in rows[:worst]:
-        scene = run.scene(sid)
-        frame = next(f for f in scene.frames(run.camera) if f.frame_id == fr["frame_id"])
-        fd = next(iter_frame_data(scene.paths, [frame], run.camera, masks=False))
-        unit = run.unit_dir("raster", sid)
-        rgb_ref = fr["rgb"]
-        src = (Path(run.dataset_root) / rgb_ref[len("source:"):] if rgb_ref.startswith("source:")
-               else unit / rgb_ref)
-        img = cv2.imread(str(src), cv2.IMREAD_COLOR)[:, :, ::-1]
-        h, w = img.shape[:2]
-        scale = 320 / w
-        size = (320, max(1, round(h * scale)))
-        rendered = depth_to_m(cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.depth.png"),
-                                         cv2.IMREAD_UNCHANGED))
-        sensor = (np.zeros((h, w), np.float32) if fd.depth_mm is None else
-                  cv2.resize(depth_to_m(fd.depth_mm), (w, h), interpolation=cv2.INTER_NEAREST))
-        inst = cv2.imread(str(unit / "maps" / f"{fr['frame_id']}.inst.png"), cv2.IMREAD_UNCHANGED)
-        blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
-        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
-        row = np.concatenate([cv2.resize(x, size, interpolation=interp) for x in
-                              (img, colour_depth(rendered), colour_depth(sensor), blend)], axis=1)
-        caption = np.zeros((20, row.shape[1], 3), np.uint8)
-        _text(caption, f"{sid} {fr['frame_id']}: fit {agree:.4f}, median |diff| "
-                       f"{fr['pose_fit']['median_abs_m']:.3f} m   (image | rendered depth | "
-                       "LiDAR depth | instances)", (4, 14))
-        tiles.append(np.concatenate([caption, row]))
-    width = max(t.shape[1] for t in tiles)
-    sheet = np.concatenate([np.pad(t, ((0, 2), (0, width - t.shape[1]), (0, 0))) for t in tiles])
-    jpg = out / "pose_fit_worst.jpg"
-    ok, buf = cv2.imencode(".jpg", sheet[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-    write_atomic(jpg, buf.tobytes())
-    return [plot, jpg]
+    return path
+
+
+def _pose_fit_tile(run, sid: str, fr: dict, agree: float) -> np.ndarray:
+    """One frame: caption over image | rendered depth | LiDAR depth | instance overlay."""
+    import cv2
+
+    from .scannetpp import iter_frame_data
+    from .stages import raster
+
+    scene = run.scene(sid)
+    frame = next(f for f in scene.frames(run.camera) if f.frame_id == fr["frame_id"])
+    fd = next(iter_frame_data(scene.paths, [frame], run.camera, masks=False))
+    unit = run.unit_dir("raster", sid)
+    img = cv2.imread(str(raster.rgb_file(unit, fr, run.dataset_root)),
+                     cv2.IMREAD_COLOR)[:, :, ::-1]
+    h, w = img.shape[:2]
+    scale = 320 / w
+    size = (320, max(1, round(h * scale)))
+    rendered = depth_to_m(read_png16(raster.map_path(unit, fr["frame_id"], "depth.png")))
+    sensor = (np.zeros((h, w), np.float32) if fd.depth_mm is None else
+              cv2.resize(depth_to_m(fd.depth_mm), (w, h), interpolation=cv2.INTER_NEAREST))
+    inst = read_png16(raster.map_path(unit, fr["frame_id"], "inst.png"))
+    blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
+    row = np.concatenate([cv2.resize(x, size, interpolation=interp) for x in
+                          (img, colour_depth(rendered), colour_depth(sensor), blend)], axis=1)
+    caption = np.zeros((20, row.shape[1], 3), np.uint8)
+    _text(caption, f"{sid} {fr['frame_id']}: fit {agree:.4f}, median |diff| "
+                   f"{fr['pose_fit']['median_abs_m']:.3f} m   (image | rendered depth | "
+                   "LiDAR depth | instances)", (4, 14))
+    return np.concatenate([caption, row])

@@ -160,12 +160,61 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
     W = float(np.sqrt(area) * rng.uniform(1.0, 1.25))
     D = float(area / W)
     H = float(rng.uniform(2.6, 3.0))
-    parts: list[_Part] = []
-    surf_ids = {lab: [oid for oid, l2 in objects if l2 == lab] for lab in SURFACE_LABELS}
     furn = [(oid, lab) for oid, lab in objects if lab not in SURFACE_LABELS]
+    parts, placed = _place_furniture(rng, furn, W, D)
+    # an unannotated clutter object touching the first one
+    if placed:
+        x, y, rx, ry, _, _ = placed[0]
+        v, f = _primitive("box", np.array([0.25, 0.25, 0.25]))
+        v = v - [0, 0, v[:, 2].min()] + [x + rx + 0.125, y, 0.0]
+        parts.append(_Part(v, f, rng.integers(40, 255, size=3), 0, "clutter"))
+    # subdivide furniture to ~30% of the face budget
+    furn_faces = sum(len(p.faces) for p in parts)
+    times = 0
+    while furn_faces * 4 ** (times + 1) <= 0.3 * cfg.faces:
+        times += 1
+    for p in parts:
+        p.vertices, p.faces = _subdivide(p.vertices, p.faces, times)
+        p.colors = _colors(len(p.vertices), p.colors, rng)
+    budget = max(cfg.faces - sum(len(p.faces) for p in parts), 12)
+    parts += _room_surfaces(rng, objects, (W, D, H), budget, label_surfaces)
+    # one segGroup overlapping the first box: its upper half, a 'drawer'
+    boxes = [p for p in parts if p.object_id and p.label not in SURFACE_LABELS]
+    if boxes:
+        p = boxes[0]
+        zmid = (p.vertices[:, 2].min() + p.vertices[:, 2].max()) / 2
+        used = {oid for oid, _ in objects} | {q.object_id for q in parts}
+        new_id = next(i for i in range(1, 65535) if i not in used)
+        p.extra_groups.append((new_id, "drawer", p.vertices[:, 2] > zmid))
+    return parts, (W, D, H)
 
-    # furniture footprints: outside the camera corridor (elliptic radius 0.3..0.75)
-    placed = []  # (x, y, rx, ry, top, part_index)
+
+def _furniture_spot(rng, size, placed, W, D, stack_on):
+    """(x, y, z0) of a footprint outside the camera corridor (elliptic radius 0.3..0.75),
+    resting on ``stack_on`` when given; ``size`` shrinks to fit what it rests on."""
+    for _attempt in range(200):
+        if stack_on is not None:
+            size[:2] = np.minimum(size[:2], 0.8 * 2 * np.array(stack_on[2:4]))
+            return stack_on[0], stack_on[1], stack_on[4]
+        inner = rng.random() < 0.3
+        if inner:
+            r = rng.uniform(0.0, 0.22)
+        else:
+            r = rng.uniform(0.82, 0.98)
+        phi = rng.uniform(0, 2 * np.pi)
+        x, y = r * np.cos(phi) * W / 2, r * np.sin(phi) * D / 2
+        x = float(np.clip(x, -W / 2 + size[0] / 2 + 0.02, W / 2 - size[0] / 2 - 0.02))
+        y = float(np.clip(y, -D / 2 + size[1] / 2 + 0.02, D / 2 - size[1] / 2 - 0.02))
+        if all(abs(x - p[0]) >= (size[0] / 2 + p[2]) or abs(y - p[1]) >= (size[1] / 2 + p[3])
+               for p in placed):
+            return x, y, 0.0
+    return x, y, 0.0  # crowded room: allow interpenetration rather than loop forever
+
+
+def _place_furniture(rng, furn, W, D):
+    """Furniture parts and their footprints ``(x, y, rx, ry, top, part_index)``."""
+    parts: list[_Part] = []
+    placed = []
     shapes = {lab: shp for lab, shp in FURNITURE}
     for k, (oid, lab) in enumerate(furn):
         shape = shapes.get(lab, ["box", "cylinder", "sphere"][int(rng.integers(3))])
@@ -177,28 +226,7 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
         stack_on = None
         if k % 5 == 4 and placed:  # rest on an earlier object
             stack_on = placed[int(rng.integers(len(placed)))]
-        for _attempt in range(200):
-            if stack_on is not None:
-                x, y = stack_on[0], stack_on[1]
-                size[:2] = np.minimum(size[:2], 0.8 * 2 * np.array(stack_on[2:4]))
-                z0 = stack_on[4]
-                break
-            inner = rng.random() < 0.3
-            if inner:
-                r = rng.uniform(0.0, 0.22)
-            else:
-                r = rng.uniform(0.82, 0.98)
-            phi = rng.uniform(0, 2 * np.pi)
-            x, y = r * np.cos(phi) * W / 2, r * np.sin(phi) * D / 2
-            x = float(np.clip(x, -W / 2 + size[0] / 2 + 0.02, W / 2 - size[0] / 2 - 0.02))
-            y = float(np.clip(y, -D / 2 + size[1] / 2 + 0.02, D / 2 - size[1] / 2 - 0.02))
-            ok = all(abs(x - p[0]) >= (size[0] / 2 + p[2]) or abs(y - p[1]) >= (size[1] / 2 + p[3])
-                     for p in placed)
-            if ok:
-                z0 = 0.0
-                break
-        else:
-            z0 = 0.0  # crowded room: allow interpenetration rather than loop forever
+        x, y, z0 = _furniture_spot(rng, size, placed, W, D, stack_on)
         v, f = _primitive(shape, size)
         v = v - [0, 0, v[:, 2].min()]
         yaw = float(rng.uniform(-0.3, 0.3)) if shape == "box" else 0.0
@@ -208,25 +236,13 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
         parts.append(_Part(v, f, np.zeros((0, 3), np.uint8), oid, lab, yaw))
         placed.append((x, y, size[0] / 2, size[1] / 2, z0 + size[2], len(parts) - 1))
         parts[-1].colors = base  # replaced after subdivision
+    return parts, placed
 
-    # an unannotated clutter object touching the first one
-    if placed:
-        x, y, rx, ry, _, _ = placed[0]
-        v, f = _primitive("box", np.array([0.25, 0.25, 0.25]))
-        v = v - [0, 0, v[:, 2].min()] + [x + rx + 0.125, y, 0.0]
-        parts.append(_Part(v, f, rng.integers(40, 255, size=3), 0, "clutter"))
 
-    # subdivide furniture to ~30% of the face budget
-    furn_faces = sum(len(p.faces) for p in parts)
-    times = 0
-    while furn_faces * 4 ** (times + 1) <= 0.3 * cfg.faces:
-        times += 1
-    for p in parts:
-        p.vertices, p.faces = _subdivide(p.vertices, p.faces, times)
-        p.colors = _colors(len(p.vertices), p.colors, rng)
-    budget = max(cfg.faces - sum(len(p.faces) for p in parts), 12)
-
-    # room surfaces: cells in proportion to area
+def _room_surfaces(rng, objects, dims, budget, label_surfaces) -> list:
+    """Floor, ceiling and four walls as grids, cells in proportion to their area."""
+    W, D, H = dims
+    surf_ids = {lab: [oid for oid, l2 in objects if l2 == lab] for lab in SURFACE_LABELS}
     surfaces = [
         ("floor", np.array([-W / 2, -D / 2, 0]), np.array([W, 0, 0]), np.array([0, D, 0])),
         ("ceiling", np.array([-W / 2, -D / 2, H]), np.array([0, D, 0]), np.array([W, 0, 0])),
@@ -237,7 +253,7 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
     ]
     total_area = sum(np.linalg.norm(e1) * np.linalg.norm(e2) for _, _, e1, e2 in surfaces)
     default_ids = iter(range(max([oid for oid, _ in objects] + [0]) + 1, 65535))
-    wall_k = 0
+    wall_k, parts = 0, []
     for lab, p0, e1, e2 in surfaces:
         a1, a2 = np.linalg.norm(e1), np.linalg.norm(e2)
         cells = budget / 2 * a1 * a2 / total_area
@@ -246,26 +262,17 @@ def build_room(rng: np.random.Generator, cfg: SynthConfig, objects: list[tuple[i
         v, f = _grid(p0, e1, e2, n1, n2)
         if lab == "wall":
             ids = surf_ids["wall"]
-            oid = ids[wall_k] if wall_k < len(ids) else (next(default_ids) if label_surfaces
-                                                          else 0)
+            oid = ids[wall_k] if wall_k < len(ids) else None
             wall_k += 1
         elif lab == "floor":
-            oid = surf_ids["floor"][0] if surf_ids["floor"] else (
-                next(default_ids) if label_surfaces else 0)
+            oid = surf_ids["floor"][0] if surf_ids["floor"] else None
         else:
             oid = surf_ids["ceiling"][0] if surf_ids["ceiling"] else 0
+        if oid is None:  # an unlabelled wall or floor: a fresh id, or unannotated
+            oid = next(default_ids) if label_surfaces else 0
         base = {"floor": (150, 120, 90), "ceiling": (230, 230, 230), "wall": (200, 195, 185)}[lab]
         parts.append(_Part(v, f, _colors(len(v), base, rng, 0.25), oid, lab))
-
-    # one segGroup overlapping the first box: its upper half, a 'drawer'
-    boxes = [p for p in parts if p.object_id and p.label not in SURFACE_LABELS]
-    if boxes:
-        p = boxes[0]
-        zmid = (p.vertices[:, 2].min() + p.vertices[:, 2].max()) / 2
-        used = {oid for oid, _ in objects} | {q.object_id for q in parts}
-        new_id = next(i for i in range(1, 65535) if i not in used)
-        p.extra_groups.append((new_id, "drawer", p.vertices[:, 2] > zmid))
-    return parts, (W, D, H)
+    return parts
 
 
 # ---------------------------------------------------------------------------------------------
@@ -441,10 +448,7 @@ def colmap_points2d(vertices: np.ndarray, camera: Camera, T: np.ndarray, rng,
 def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
                 objects: list[tuple[int, str]] | None = None) -> dict:
     """Write one synthetic scene under ``root/data/scene_id``; returns a summary dict."""
-    import cv2
-
     from .raster.casters import EmbreeCaster, make_caster
-    from .raster.frame import render_colours
 
     rng = derive_rng(seed, scene_id, "synth")
     from_spec = objects is not None
@@ -477,36 +481,44 @@ def write_scene(root: Path, scene_id: str, seed: int, cfg: SynthConfig,
                   vertices, rng,
                   derive_rng(seed, scene_id, "depth-noise"), points_rng)
 
-    # DSLR (fisheye)
     if cfg.dslr_frames:
-        w, h = cfg.dslr_width, cfg.dslr_height
-        fcam = Camera("OPENCV_FISHEYE", w, h, (0.46 * w, 0.46 * w, w / 2 + 0.7, h / 2 - 0.4,
-                                               -0.02, 0.003, -0.0005, 0.00005))
-        dposes = dslr_trajectory(rng, room, cfg)
-        paths.dslr_images_dir.mkdir(parents=True, exist_ok=True)
-        images, frames, test_frames = [], [], []
-        for k, T in enumerate(dposes):
-            name = f"DSC{k + 1:05d}.JPG"
-            rgb = render_colours(caster, fcam, T, faces, colf, normals)
-            cv2.imwrite(str(paths.dslr_images_dir / name), rgb[:, :, ::-1],
-                        [cv2.IMWRITE_JPEG_QUALITY, 92])
-            if cfg.anonymize_every:
-                paths.dslr_mask_dir.mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(str(paths.dslr_mask_dir / name.replace(".JPG", ".png")),
-                            anon_mask(w, h, k, cfg.anonymize_every))
-            images.append((name, T))
-            rec = {"file_path": name, "transform_matrix": scannetpp_nerfstudio_from_c2w(T).tolist(),
-                   "mask_path": name.replace(".JPG", ".png"), "is_bad": bool(k % 11 == 5)}
-            (test_frames if k % 10 == 9 else frames).append(rec)
-        _write_colmap(paths.dslr_colmap, "OPENCV_FISHEYE", fcam, tuple(fcam.params), images,
-                      vertices, points_rng)
-        fx, fy, cx, cy, k1, k2, k3, k4 = fcam.params
-        _dump_json(paths.dslr_transforms, {
-            "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k1, "k2": k2,
-            "k3": k3, "k4": k4, "camera_model": "OPENCV_FISHEYE", "frames": frames,
-            "test_frames": test_frames}, indent=1)
+        _write_dslr(paths, cfg, dslr_trajectory(rng, room, cfg), caster, faces, colf, normals,
+                    vertices, points_rng)
     return {"scene_id": scene_id, "vertices": len(vertices), "faces": len(faces),
             "objects": len(groups), "frames": len(poses)}
+
+
+def _write_dslr(paths, cfg, dposes, caster, faces, colf, normals, vertices, points_rng):
+    """The DSLR stream: fisheye JPEGs, anonymization masks, dslr/colmap, transforms.json."""
+    import cv2
+
+    from .raster.frame import render_colours
+
+    w, h = cfg.dslr_width, cfg.dslr_height
+    fcam = Camera("OPENCV_FISHEYE", w, h, (0.46 * w, 0.46 * w, w / 2 + 0.7, h / 2 - 0.4,
+                                           -0.02, 0.003, -0.0005, 0.00005))
+    paths.dslr_images_dir.mkdir(parents=True, exist_ok=True)
+    images, frames, test_frames = [], [], []
+    for k, T in enumerate(dposes):
+        name = f"DSC{k + 1:05d}.JPG"
+        rgb = render_colours(caster, fcam, T, faces, colf, normals)
+        cv2.imwrite(str(paths.dslr_images_dir / name), rgb[:, :, ::-1],
+                    [cv2.IMWRITE_JPEG_QUALITY, 92])
+        if cfg.anonymize_every:
+            paths.dslr_mask_dir.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(paths.dslr_mask_dir / name.replace(".JPG", ".png")),
+                        anon_mask(w, h, k, cfg.anonymize_every))
+        images.append((name, T))
+        rec = {"file_path": name, "transform_matrix": scannetpp_nerfstudio_from_c2w(T).tolist(),
+               "mask_path": name.replace(".JPG", ".png"), "is_bad": bool(k % 11 == 5)}
+        (test_frames if k % 10 == 9 else frames).append(rec)
+    _write_colmap(paths.dslr_colmap, "OPENCV_FISHEYE", fcam, tuple(fcam.params), images,
+                  vertices, points_rng)
+    fx, fy, cx, cy, k1, k2, k3, k4 = fcam.params
+    _dump_json(paths.dslr_transforms, {
+        "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k1, "k2": k2,
+        "k3": k3, "k4": k4, "camera_model": "OPENCV_FISHEYE", "frames": frames,
+        "test_frames": test_frames}, indent=1)
 
 
 def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, vertices, rng,

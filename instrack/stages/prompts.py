@@ -315,6 +315,7 @@ def run(ctx, out_dir: Path) -> dict:
 
 
 def read_prompts(unit_dir: Path) -> dict:
+    """The unit's ``prompts.json`` (schema: ``schemas/prompts.schema.json``)."""
     return json.loads((Path(unit_dir) / PROMPTS_FILE).read_text())
 
 

@@ -202,15 +202,17 @@ class SceneRasterizer:
         import cv2
 
         rec["visibility"] = visibility(out, self.anno.vertex_object, self.vertex_counts)
-        level, m = self.cfg.deflate_level, self.out_dir / "maps"
+        level = self.cfg.deflate_level
+        u = self.out_dir
         if self.cfg.write_pix2face:
-            (m / f"{fid}.p2f.zrle").write_bytes(
+            map_path(u, fid, "p2f.zrle").write_bytes(
                 encode_p2f_runs(out.height, out.width, out.run_values, out.run_lengths, level))
-        (m / f"{fid}.inst.png").write_bytes(encode_png_rows(out.inst_rows, out.width, 16, level))
-        (m / f"{fid}.depth.png").write_bytes(encode_png_rows(out.depth_rows, out.width, 16,
-                                                             level))
-        (m / f"{fid}.valid.png").write_bytes(valid if isinstance(valid, bytes)
-                                             else encode_png(valid, level))
+        map_path(u, fid, "inst.png").write_bytes(encode_png_rows(out.inst_rows, out.width, 16,
+                                                                 level))
+        map_path(u, fid, "depth.png").write_bytes(encode_png_rows(out.depth_rows, out.width, 16,
+                                                                  level))
+        map_path(u, fid, "valid.png").write_bytes(valid if isinstance(valid, bytes)
+                                                  else encode_png(valid, level))
         if rgb is not None:
             ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
             (self.out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
@@ -219,7 +221,7 @@ class SceneRasterizer:
         """The RGB to write (None: pack the source file as it is) and its record path."""
         f = fd.frame
         if cam == f.camera and f.video is None:
-            return None, "source:" + str(Path(f.image_path).relative_to(self.root))
+            return None, SOURCE_PREFIX + str(Path(f.image_path).relative_to(self.root))
         (self.out_dir / "rgb").mkdir(exist_ok=True)
         return (transform_rgb(fd.rgb, f.camera, cam, self.cfg.undistort),
                 f"rgb/{f.frame_id}.jpg")
@@ -281,10 +283,40 @@ class SceneRasterizer:
 
 
 def run(ctx, out_dir: Path) -> dict:
-    from ..scannetpp import depth_form, iter_frame_data, mask_form
+    cfg: RasterConfig = ctx.config
+    kept = _kept_frames(ctx)
+    mesh, anno = ctx.scene.mesh(), ctx.scene.annotation()
+    paths, camera = ctx.scene.paths, ctx.run.camera
+    if not anno.groups:  # nothing to prompt or track: skipped, not packed as an empty scene
+        raise DataError("no annotated objects (no segGroup with an id > 0): nothing to track",
+                        scene=ctx.scene_id, path=paths.segments_anno)
+    r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
+    records, dropped = _rasterize_frames(r, paths, kept, camera, cfg)
+    if not records:
+        raise DataError(f"no kept frame could be rasterized ({len(dropped)} dropped, first: "
+                        f"{dropped[0]['reason'] if dropped else 'none kept'})",
+                        scene=ctx.scene_id, path=paths.scene_dir / camera)
+    objects = [{"object_id": g.id, "label": g.label,
+                "vertices": int(r.vertex_counts[g.id]) if g.id < len(r.vertex_counts) else 0}
+               for g in anno.groups]
+    doc = {"scene_id": ctx.scene_id, "camera": camera,
+           "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
+           "skipped_groups": list(anno.skipped_groups),
+           "sources": _sources(ctx, kept, records, r.backend), "objects": objects,
+           "frames": records, "dropped": dropped}
+    (out_dir / FRAMES_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
+    hs = r.hit_share
+    fits = [rec["pose_fit"]["agree"] for rec in records
+            if rec["pose_fit"] and rec["pose_fit"]["agree"] is not None]
+    return {"frames": len(records), "faces": mesh.n_faces, "dropped": len(dropped),
+            "mean_hit_share": round(float(np.mean(hs)) if hs else 0.0, 6),
+            "median_pose_fit": round(float(np.median(fits)), 6) if fits else None}
+
+
+def _kept_frames(ctx) -> list:
+    """The frames the subsample stage kept, from the scene's current frame list."""
     from .subsample import read_selection
 
-    cfg: RasterConfig = ctx.config
     sel = read_selection(ctx.upstream("subsample"))
     frames = {f.frame_id: f for f in ctx.scene.frames(ctx.run.camera)}
     kept = []
@@ -294,13 +326,13 @@ def run(ctx, out_dir: Path) -> dict:
             raise DataError(f"kept frame {k['frame_id']} is no longer in the scene's frame "
                             "list", scene=ctx.scene_id)
         kept.append(f)
-    mesh = ctx.scene.mesh()
-    anno = ctx.scene.annotation()
-    paths, camera = ctx.scene.paths, ctx.run.camera
-    if not anno.groups:  # nothing to prompt or track: skipped, not packed as an empty scene
-        raise DataError("no annotated objects (no segGroup with an id > 0): nothing to track",
-                        scene=ctx.scene_id, path=paths.segments_anno)
-    r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
+    return kept
+
+
+def _rasterize_frames(r: SceneRasterizer, paths, kept, camera, cfg) -> tuple[list, list]:
+    """(frame records, dropped frames), both in source order."""
+    from ..scannetpp import iter_frame_data
+
     dropped = []
     try:
         for fd in iter_frame_data(paths, kept, camera):
@@ -317,39 +349,49 @@ def run(ctx, out_dir: Path) -> dict:
             r.process(fd, fit)
     finally:
         records = r.close()
-    if not records:
-        raise DataError(f"no kept frame could be rasterized ({len(dropped)} dropped, first: "
-                        f"{dropped[0]['reason'] if dropped else 'none kept'})",
-                        scene=ctx.scene_id, path=paths.scene_dir / camera)
-    records.sort(key=lambda rec: rec["position"])
-    dropped.sort(key=lambda d: d["position"])
-    objects = [{"object_id": g.id, "label": g.label,
-                "vertices": int(r.vertex_counts[g.id]) if g.id < len(r.vertex_counts) else 0}
-               for g in anno.groups]
+    return (sorted(records, key=lambda rec: rec["position"]),
+            sorted(dropped, key=lambda d: d["position"]))
+
+
+def _sources(ctx, kept, records, backend: str) -> dict:
+    """Where the frames came from (frames.json ``sources``)."""
+    from ..scannetpp import depth_form, mask_form
+
+    paths, camera, cfg = ctx.scene.paths, ctx.run.camera, ctx.config
     video = any(f.video is not None for f in kept)
-    sources = {"rgb": ("video:" + paths.iphone_video.name) if video else "extracted",
-               "rgb_jpeg_quality": cfg.jpeg_quality if video or any(
-                   not rec["rgb"].startswith("source:") for rec in records) else None,
-               "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
-                   depth_form(paths) if camera == "iphone" else None],
-               "anon_masks": mask_form(paths, camera),
-               "poses": ctx.scene.pose_source if camera == "iphone" else "colmap",
-               "backend": r.backend}
-    doc = {"scene_id": ctx.scene_id, "camera": camera,
-           "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
-           "skipped_groups": list(anno.skipped_groups),
-           "sources": sources, "objects": objects, "frames": records, "dropped": dropped}
-    (out_dir / FRAMES_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
-    hs = r.hit_share
-    fits = [rec["pose_fit"]["agree"] for rec in records
-            if rec["pose_fit"] and rec["pose_fit"]["agree"] is not None]
-    return {"frames": len(records), "faces": mesh.n_faces, "dropped": len(dropped),
-            "mean_hit_share": round(float(np.mean(hs)) if hs else 0.0, 6),
-            "median_pose_fit": round(float(np.median(fits)), 6) if fits else None}
+    reencoded = video or any(not rec["rgb"].startswith(SOURCE_PREFIX) for rec in records)
+    return {"rgb": ("video:" + paths.iphone_video.name) if video else "extracted",
+            "rgb_jpeg_quality": cfg.jpeg_quality if reencoded else None,
+            "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
+                depth_form(paths) if camera == "iphone" else None],
+            "anon_masks": mask_form(paths, camera),
+            "poses": ctx.scene.pose_source if camera == "iphone" else "colmap",
+            "backend": backend}
 
 
 def read_frames_doc(unit_dir: Path) -> dict:
+    """The unit's ``frames.json`` (schema: ``schemas/frames.schema.json``)."""
     return json.loads((Path(unit_dir) / FRAMES_FILE).read_text())
+
+
+#: the per-frame map files of a unit: shard member suffix -> file name pattern
+MAP_FILES = {"depth.png": "{}.depth.png", "inst.png": "{}.inst.png", "valid.png": "{}.valid.png",
+             "p2f.zrle": "{}.p2f.zrle"}
+SOURCE_PREFIX = "source:"
+
+
+def map_path(unit_dir: Path, frame_id: str, member: str) -> Path:
+    """The file of a frame's map (``member``: a key of :data:`MAP_FILES`)."""
+    return Path(unit_dir) / "maps" / MAP_FILES[member].format(frame_id)
+
+
+def rgb_file(unit_dir: Path, record: dict, dataset_root: Path) -> Path:
+    """The RGB a frame record points at: a source image packed as it is (``source:`` + its
+    path under the dataset root) or the unit's re-encoded ``rgb/<id>.jpg``."""
+    ref = record["rgb"]
+    if ref.startswith(SOURCE_PREFIX):
+        return Path(dataset_root) / ref[len(SOURCE_PREFIX):]
+    return Path(unit_dir) / ref
 
 
 STAGE = StageDef("raster", RasterConfig, ("subsample",), run, inputs, cpus=2)

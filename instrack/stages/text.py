@@ -84,58 +84,22 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
     past it are a reject)."""
     known = {o["object_id"] for o in frames_doc["objects"]}
     local_label = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
-    positions = {f["frame_id"]: f["position"] for f in frames_doc["frames"]}
-    min_px = {f["frame_id"]: f["visible_min_px"] for f in frames_doc["frames"]}
     clips = prompts_doc["clips"]
     prompts, rejects = [], []
     for r in records:
-        missing = [t for t in r.targets if t not in known]
-        if missing:
+        why = _record_problem(r, known, local_label, use_frames_used, n_poses)
+        if why is None:
+            stats, ever = _clip_visibility(r, clips, frames_doc, cfg, use_frames_used)
+            if not stats:
+                why = {"reason": "no clip with enough visibility" if ever
+                       else "target never visible in a kept frame"}
+        if why is not None:
             rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
-                            "reason": "object id not in segments_anno"})
+                            **why})
             continue
-        drift = [(i, lab) for i, lab in r.entity_labels
-                 if i in local_label and not same_label(lab, local_label[i])]
-        if drift:
-            i, lab = drift[0]
-            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
-                            "reason": "label differs from the annotation",
-                            "detail": f"record says {i}_{lab}, segments_anno says "
-                                      f"{local_label[i]!r}"})
-            continue
-        if use_frames_used and n_poses is not None and r.frames_used and \
-                (max(r.frames_used) >= n_poses or min(r.frames_used) < 0):
-            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
-                            "reason": "frames_used outside the pose list",
-                            "detail": f"positions {min(r.frames_used)}..{max(r.frames_used)}, "
-                                      f"the pose list has {n_poses}"})
-            continue
-        stats = []  # (clip index, visible frames, total pixels, overlap, px per frame)
-        ever = False
-        for c in clips:
-            n = len(c["frame_ids"])
-            px = _pixels_by_frame(c, r.targets, n)
-            vis = [p >= min_px[f] for p, f in zip(px, c["frame_ids"])]
-            ever |= any(vis)
-            if sum(vis) < min(cfg.min_frames, n):
-                continue
-            overlap = 0
-            if r.frames_used and use_frames_used:
-                lo, hi = min(r.frames_used), max(r.frames_used)
-                a, b = positions[c["frame_ids"][0]], positions[c["frame_ids"][-1]]
-                overlap = max(0, min(hi, b) - max(lo, a) + 1)
-            stats.append((c["clip"], sum(vis), sum(px), overlap, px))
-        if not stats:
-            reason = ("no clip with enough visibility" if ever
-                      else "target never visible in a kept frame")
-            rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
-                            "reason": reason})
-            continue
-        if r.source == "l3dd":
-            best = max(stats, key=lambda s: (s[3], s[2], -s[0]))
-        else:
-            best = max(stats, key=lambda s: (s[2], -s[0]))
-        clip_i, n_vis, total_px, overlap, px = best
+        rank = ((lambda s: (s[3], s[2], -s[0])) if r.source == "l3dd"
+                else (lambda s: (s[2], -s[0])))
+        clip_i, n_vis, total_px, overlap, px = max(stats, key=rank)
         ref = max(range(len(px)), key=lambda k: (px[k], -k))
         prompts.append({
             "prompt_id": f"{scene_id}_{clip_i:04d}_{r.source}_{safe_id(r.key)}",
@@ -149,6 +113,46 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
         })
     prompts.sort(key=lambda p: p["prompt_id"])
     return prompts, rejects
+
+
+def _record_problem(r: TextRecord, known, local_label, use_frames_used, n_poses) -> dict | None:
+    """Why a record cannot join whatever the visibility (``{"reason", "detail"?}``), or None."""
+    if any(t not in known for t in r.targets):
+        return {"reason": "object id not in segments_anno"}
+    drift = [(i, lab) for i, lab in r.entity_labels
+             if i in local_label and not same_label(lab, local_label[i])]
+    if drift:
+        i, lab = drift[0]
+        return {"reason": "label differs from the annotation",
+                "detail": f"record says {i}_{lab}, segments_anno says {local_label[i]!r}"}
+    if use_frames_used and n_poses is not None and r.frames_used and \
+            (max(r.frames_used) >= n_poses or min(r.frames_used) < 0):
+        return {"reason": "frames_used outside the pose list",
+                "detail": f"positions {min(r.frames_used)}..{max(r.frames_used)}, "
+                          f"the pose list has {n_poses}"}
+    return None
+
+
+def _clip_visibility(r: TextRecord, clips, frames_doc, cfg, use_frames_used):
+    """([(clip index, visible frames, total pixels, frames_used overlap, px per frame)] of the
+    clips the target qualifies in, whether it is visible in any kept frame at all)."""
+    positions = {f["frame_id"]: f["position"] for f in frames_doc["frames"]}
+    min_px = {f["frame_id"]: f["visible_min_px"] for f in frames_doc["frames"]}
+    stats, ever = [], False
+    for c in clips:
+        n = len(c["frame_ids"])
+        px = _pixels_by_frame(c, r.targets, n)
+        vis = [p >= min_px[f] for p, f in zip(px, c["frame_ids"])]
+        ever |= any(vis)
+        if sum(vis) < min(cfg.min_frames, n):
+            continue
+        overlap = 0
+        if r.frames_used and use_frames_used:
+            lo, hi = min(r.frames_used), max(r.frames_used)
+            a, b = positions[c["frame_ids"][0]], positions[c["frame_ids"][-1]]
+            overlap = max(0, min(hi, b) - max(lo, a) + 1)
+        stats.append((c["clip"], sum(vis), sum(px), overlap, px))
+    return stats, ever
 
 
 def inputs(ctx) -> dict:
@@ -184,6 +188,7 @@ def run(ctx, out_dir: Path) -> dict:
 
 
 def read_text(unit_dir: Path) -> dict:
+    """The unit's ``text.json`` (schema: ``schemas/text.schema.json``)."""
     return json.loads((Path(unit_dir) / TEXT_FILE).read_text())
 
 
