@@ -28,11 +28,11 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
                           ScannetppSource, skip=("root",))
     g = p.add_argument_group(
         "stage settings (each overrides the pipeline file's value; shown: the built-in default)")
-    steps = {**STAGES, **FINAL_STEPS}
-    names = [f.name for st in steps.values() for f in dataclasses.fields(st.config_cls)]
-    shared = {n for n in names if names.count(n) > 1}
-    for name, st in steps.items():
-        add_dataclass_options(g, name, st.config_cls, shared=shared, label=name)
+    taken: set = set()  # a field name an earlier stage has: this stage's option is prefixed
+    for name, st in {**STAGES, **FINAL_STEPS}.items():
+        fields = {f.name for f in dataclasses.fields(st.config_cls)}
+        add_dataclass_options(g, name, st.config_cls, shared=fields & taken, label=name)
+        taken |= fields
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -132,7 +132,9 @@ def _shown(default, name: str) -> str:
 
 def add_dataclass_options(group, step: str, cls, shared=frozenset(), skip=(), label=None):
     """One option per field of ``cls`` (dest ``cfg:<step>:<field>``, default None = keep the
-    configured value). Fields in ``hash_exclude`` are inputs with options of their own."""
+    configured value): ``--<field>``, or ``--<step>-<field>`` for the names in ``shared`` (an
+    earlier stage has them, so a new stage never renames another's option). Fields in
+    ``hash_exclude`` are inputs with options of their own."""
     import typing
 
     hints, docs = typing.get_type_hints(cls), field_docs(cls)

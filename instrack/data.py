@@ -311,3 +311,21 @@ def default_transform(item: PromptItem) -> dict:
     if "text" in p:
         out["text"] = p["text"]
     return out
+
+
+def resolve_split(root: Path, split: str) -> str:
+    """``val`` / ``train`` also name the ScanNet++ split files' manifests."""
+    shards = Path(root) / "shards"
+    if (shards / f"{split}.json").is_file():
+        return split
+    alias = {"val": "nvs_sem_val", "train": "nvs_sem_train"}.get(split)
+    if alias and (shards / f"{alias}.json").is_file():
+        return alias
+    raise DataError(f"no split {split!r} in the dataset", path=shards)
+
+
+def manifest_sha(dataset: Path, split: str) -> str:
+    """sha256 of a split's manifest: which shards a checkpoint or a score was made from."""
+    from .units import sha256_path
+
+    return sha256_path(Path(dataset) / "shards" / f"{split}.json")

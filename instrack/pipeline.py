@@ -33,11 +33,6 @@ def pipeline_path(name_or_path: str) -> Path:
     raise FileNotFoundError(f"no pipeline {name_or_path!r} (looked for {p} and {q})")
 
 
-#: the stage graph of pipelines/default.toml, for installs without the repository's files
-BUILTIN = {"name": "instrack", "stages": ["subsample", "raster", "prompts", "text"],
-           "final": ["shards"]}
-
-
 def load_pipeline(name_or_path: str = "default") -> Pipeline:
     from .stages import FINAL_STEPS, STAGES
 
@@ -45,11 +40,10 @@ def load_pipeline(name_or_path: str = "default") -> Pipeline:
         import logging
 
         logging.getLogger(__name__).warning(
-            "%s not found (not a source checkout): using the built-in default stage graph "
-            "with every stage's dataclass defaults", PIPELINE_DIR / "default.toml")
-        cfgs = {s: (STAGES[s] if s in STAGES else FINAL_STEPS[s]).config_cls()
-                for s in BUILTIN["stages"] + BUILTIN["final"]}
-        return Pipeline(BUILTIN["name"], tuple(BUILTIN["stages"]), tuple(BUILTIN["final"]), cfgs)
+            "%s not found (a broken install): running every registered stage in dependency "
+            "order with its dataclass defaults", PIPELINE_DIR / "default.toml")
+        cfgs = {s: step.config_cls() for s, step in {**STAGES, **FINAL_STEPS}.items()}
+        return Pipeline("instrack", tuple(STAGES), tuple(FINAL_STEPS), cfgs)
     path = pipeline_path(name_or_path)
     d = tomllib.loads(path.read_text())
     stages = tuple(d.get("stages", []))
@@ -70,9 +64,3 @@ def make_config(cls, overrides: dict, where: str = ""):
         raise ValueError(f"{where}: unknown keys {sorted(bad)} (known: {sorted(names)})")
     vals = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     return cls(**vals)
-
-
-def override(config, **changes):
-    """config with the non-None ``changes`` applied."""
-    ch = {k: v for k, v in changes.items() if v is not None}
-    return dataclasses.replace(config, **ch) if ch else config

@@ -229,7 +229,8 @@ def add_commands(sub) -> None:
 
 
 def cmd_show(a) -> int:
-    from .bench.run import load_prediction, resolve_split
+    from .bench.run import load_prediction
+    from .data import resolve_split
 
     if a.stats:
         plots = stats_plots(a.dataset, a.out)

@@ -90,7 +90,8 @@ def cmd_run(a) -> int:
     from tqdm import tqdm
 
     from .models import MODELS
-    from .run import resolve_split, run_models
+    from ..data import resolve_split
+    from .run import run_models
 
     models = [m for m in a.model.split(",") if m]
     bad = [m for m in models if m not in MODELS]

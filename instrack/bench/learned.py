@@ -250,7 +250,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     from torch.utils.data import DataLoader
 
     from ..data import TorchPrompts
-    from .run import manifest_sha, resolve_split
+    from ..data import manifest_sha, resolve_split
 
     split = resolve_split(dataset, split)
     torch.manual_seed(cfg.seed)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import InsTrack
+from ..data import InsTrack, manifest_sha, resolve_split
 from ..errors import DataError
 from ..masks import decode_rle
 from ..units import write_atomic
@@ -36,17 +36,6 @@ PAPER_ROWS = {
     "Pi3 (paper)": {"depth": (2.54, 86.72)},
     "G2TAM (paper)": {"overall": (74.3, 80.1), "depth": (2.51, 86.91)},
 }
-
-
-def resolve_split(root: Path, split: str) -> str:
-    """``val`` / ``train`` also name the ScanNet++ split files' manifests."""
-    shards = Path(root) / "shards"
-    if (shards / f"{split}.json").is_file():
-        return split
-    alias = {"val": "nvs_sem_val", "train": "nvs_sem_train"}.get(split)
-    if alias and (shards / f"{alias}.json").is_file():
-        return alias
-    raise DataError(f"no split {split!r} in the dataset", path=shards)
 
 
 def write_prediction_rles(pred_dir: Path, item, rles: list) -> None:
@@ -355,12 +344,6 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
 
 
 RUN_FILE = "run.json"
-
-
-def manifest_sha(dataset: Path, split: str) -> str:
-    from ..units import sha256_path
-
-    return sha256_path(Path(dataset) / "shards" / f"{split}.json")
 
 
 def _start_or_resume(pred_dir: Path, params: dict) -> None:

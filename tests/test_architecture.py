@@ -1,0 +1,174 @@
+"""The architecture's promises, checked: a stage is a module plus a pipeline entry, CLI options
+follow the config dataclasses, no import cycle, no function over 60 lines."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import typing
+from pathlib import Path
+
+import pytest
+
+import instrack
+from instrack.cli import build_parser, configure
+from instrack.stages import FINAL_STEPS, STAGES
+
+PKG = Path(instrack.__file__).resolve().parent
+REPO = PKG.parent
+README = REPO / "README.md"
+
+
+def _recipe(name: str) -> str:
+    for block in re.findall(r"```python\n(.*?)```", README.read_text(), re.S):
+        if block.startswith(f"# recipe: {name}\n"):
+            return block
+    raise AssertionError(f"README has no recipe {name}")
+
+
+def test_a_new_stage_is_a_module_and_a_pipeline_entry(tiny_root, tmp_path):
+    """The README's worked example, saved as instrack/stages/far.py of a copy of the package
+    and listed in a pipeline file: it runs, has its option, its marker and its provenance."""
+    root, summaries = tiny_root
+    copy = tmp_path / "src"
+    shutil.copytree(PKG, copy / "instrack", ignore=shutil.ignore_patterns("__pycache__"))
+    for d in ("schemas", "pipelines"):
+        shutil.copytree(REPO / d, copy / d)
+    (copy / "instrack" / "stages" / "far.py").write_text(_recipe("new-stage"))
+    text = (REPO / "pipelines" / "default.toml").read_text()
+    text = text.replace('stages = ["subsample", "raster", "prompts", "text"]',
+                        'stages = ["subsample", "raster", "prompts", "text", "far"]')
+    assert '"far"' in text
+    pipeline = tmp_path / "with_far.toml"
+    pipeline.write_text(text + "\n[far]\nbeyond_m = 2.5\n")
+    env = dict(os.environ, PYTHONPATH=str(copy))  # and cwd: python -m puts it first on sys.path
+    cli = [sys.executable, "-m", "instrack.cli"]
+    out = tmp_path / "out"
+    r = subprocess.run(cli + ["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                              "--pipeline", str(pipeline), "--workers", "2"],
+                       env=env, capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for s in summaries:
+        unit = out / "scenes" / s["scene_id"] / "far"
+        marker = json.loads((unit / "_SUCCESS.json").read_text())
+        assert marker["config"] == {"beyond_m": 2.5}
+        share = json.loads((unit / "far.json").read_text())
+        frames = json.loads((out / "scenes" / s["scene_id"] / "raster" / "frames.json")
+                            .read_text())["frames"]
+        assert sorted(share) == sorted(f["frame_id"] for f in frames)
+        assert all(0.0 <= v <= 1.0 for v in share.values()) and any(v > 0 for v in share.values())
+    manifest = json.loads((out / "shards" / "nvs_sem_val.json").read_text())
+    tar = out / "shards" / manifest["shardlist"][0]["url"]
+    import tarfile
+
+    with tarfile.open(tar) as tf:
+        meta = json.loads(tf.extractfile(next(m for m in tf if m.name.endswith(".json"))).read())
+    assert "far" in meta["provenance"]["config_hash"]
+    h = subprocess.run(cli + ["far", "--help"], env=env, capture_output=True, text=True,
+                       cwd=tmp_path)
+    assert h.returncode == 0 and "--beyond-m" in h.stdout and "--far-beyond-m" not in h.stdout
+    assert "--far-m" in h.stdout  # the raster stage's option keeps its name
+
+
+def _example(tp, default):
+    """A value of type ``tp`` other than ``default``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Literal:
+        return next(a for a in args if a != default)
+    if len([a for a in args if a is not type(None)]) == 1:
+        tp = next(a for a in args if a is not type(None))
+    if tp is bool:
+        return not default
+    if tp is int:
+        return 3 if default != 3 else 4
+    if tp is float:
+        return 0.375 if default != 0.375 else 0.5
+    if tp is tuple:
+        return ("a", "b")
+    raise AssertionError(f"no example for {tp}")
+
+
+def _as_arg(value) -> str:
+    return ",".join(value) if isinstance(value, tuple) else str(value)
+
+
+def test_every_config_field_is_an_option_that_reaches_the_config(tmp_path):
+    parser = build_parser()
+    for name, step in {**STAGES, **FINAL_STEPS}.items():
+        cls = step.config_cls
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in getattr(cls, "hash_exclude", ()):
+                continue  # inputs (text sources): options of their own
+            value = _example(hints[f.name], f.default)
+            flag = next(a.option_strings for a in parser._subparsers._group_actions[0]
+                        .choices["run"]._actions if a.dest == f"cfg:{name}:{f.name}")
+            argv = ["run", "--scannetpp", str(tmp_path), "--out", str(tmp_path / "o")]
+            if isinstance(value, bool):
+                argv.append(flag[0] if value else flag[1])
+            else:
+                argv += [flag[0], _as_arg(value)]
+            _, run = configure(parser.parse_args(argv))
+            assert getattr(run.configs[name], f.name) == value, (name, f.name, flag)
+
+
+def _modules():
+    for p in sorted(PKG.rglob("*.py")):
+        mod = ".".join(p.relative_to(PKG.parent).with_suffix("").parts)
+        yield (mod[: -len(".__init__")] if mod.endswith(".__init__") else mod), p
+
+
+def _imports(mod: str, path: Path, known: set) -> set:
+    out = set()
+    is_pkg = path.name == "__init__.py"
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            base = mod.split(".") if is_pkg else mod.split(".")[:-1]
+            if node.level:
+                base = base[: len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            names = [target] + [f"{target}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        out |= {n for n in names if n in known and n != mod}
+    return out
+
+
+def test_no_import_cycle():
+    """Counting imports inside functions too: a cycle deferred to call time is still one."""
+    mods = dict(_modules())
+    graph = {m: _imports(m, p, set(mods)) for m, p in mods.items()}
+    # a package's __init__ importing its own submodules (the stage registry) is not a cycle
+    graph = {m: {d for d in ds if not d.startswith(m + ".")} for m, ds in graph.items()}
+    state: dict = {}
+
+    def visit(m, stack):
+        state[m] = "open"
+        for d in sorted(graph[m]):
+            if state.get(d) == "open":
+                pytest.fail("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
+            if d not in state:
+                visit(d, stack + [d])
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+
+
+def test_no_function_over_60_lines():
+    long = [f"{p.relative_to(REPO)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for _, p in _modules() for n in ast.walk(ast.parse(p.read_text()))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.end_lineno - n.lineno + 1 > 60]
+    assert not long, long
