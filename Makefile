@@ -58,6 +58,7 @@ test: setup
 bench: setup
 	$(BIN)/python benchmarks/raster.py
 	$(BIN)/python benchmarks/subsample.py
+	$(BIN)/python benchmarks/pipeline.py
 	$(BIN)/python benchmarks/scale.py
 	$(BIN)/python benchmarks/release.py
 	$(BIN)/python benchmarks/bench.py

@@ -68,10 +68,12 @@ def test_installed_package_runs_the_pipeline_and_the_benchmark(installed):
     r = _run(venv, work, "synth", "root", "--scenes", "2", "--frames", "60", "--width", "64",
              "--height", "48", "--dslr-frames", "0", "--faces", "4000")
     assert r.returncode == 0, r.stderr
-    r = _run(venv, work, "run", "--scannetpp", "root", "--out", "out", "--quiet", "--backend",
-             "embree-packets")
+    r = _run(venv, work, "run", "--scannetpp", "root", "--out", "out", "--quiet")  # defaults
     assert r.returncode == 0, r.stderr
-    assert "built-in default stage graph" not in r.stderr  # the pipeline file was found
+    assert "broken install" not in r.stderr  # the pipeline file was found
+    for frames in (work / "out" / "scenes").glob("*/raster/frames.json"):
+        # the wheel's compiled kernel is what --backend auto picked
+        assert json.loads(frames.read_text())["sources"]["backend"] == "embree-packets"
     r = _run(venv, work, "bench", "run", "--model", "copy", "--dataset", "out", "--split", "val",
              "--scannetpp", "root", "--report", "bench")
     assert r.returncode == 0, r.stderr

@@ -51,6 +51,33 @@ void pk_free(void* handle) {
   delete s;
 }
 
+// One packet: rays base .. base + n - 1 (n <= 16; unused lanes masked off and given ray base)
+// from origin o, directions d (camera frame) rotated by R into the world.
+static inline void fill_packet(RTCRayHit16& rh, int* valid, const float* o, const float* d,
+                               const float* R, int64_t base, int n) {
+  const float inf = std::numeric_limits<float>::infinity();
+  for (int k = 0; k < 16; ++k) {
+    const int64_t i = base + (k < n ? k : 0);
+    const float x = d[3 * i], y = d[3 * i + 1], z = d[3 * i + 2];
+    valid[k] = k < n ? -1 : 0;
+    rh.ray.org_x[k] = o[0];
+    rh.ray.org_y[k] = o[1];
+    rh.ray.org_z[k] = o[2];
+    rh.ray.dir_x[k] = R[0] * x + R[1] * y + R[2] * z;
+    rh.ray.dir_y[k] = R[3] * x + R[4] * y + R[5] * z;
+    rh.ray.dir_z[k] = R[6] * x + R[7] * y + R[8] * z;
+    rh.ray.tnear[k] = 0.0f;
+    rh.ray.tfar[k] = inf;
+    rh.ray.time[k] = 0.0f;
+    rh.ray.mask[k] = 0xFFFFFFFFu;
+    rh.ray.id[k] = static_cast<unsigned>(k);
+    rh.ray.flags[k] = 0;
+    rh.hit.geomID[k] = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.primID[k] = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0][k] = RTC_INVALID_GEOMETRY_ID;
+  }
+}
+
 // Cast rays [a, b): origin o (3), directions d (N x 3, camera frame), rotation R (3 x 3,
 // row-major, world = R @ d). Writes face ids (-1 = miss) and t (inf = miss) for [a, b).
 void pk_cast(void* handle, const float* o, const float* d, const float* R, int64_t a, int64_t b,
@@ -64,26 +91,7 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
   alignas(64) int valid[16];
   for (int64_t base = a; base < b; base += 16) {
     const int n = static_cast<int>((b - base) < 16 ? (b - base) : 16);
-    for (int k = 0; k < 16; ++k) {
-      const int64_t i = base + (k < n ? k : 0);
-      const float x = d[3 * i], y = d[3 * i + 1], z = d[3 * i + 2];
-      valid[k] = k < n ? -1 : 0;
-      rh.ray.org_x[k] = o[0];
-      rh.ray.org_y[k] = o[1];
-      rh.ray.org_z[k] = o[2];
-      rh.ray.dir_x[k] = R[0] * x + R[1] * y + R[2] * z;
-      rh.ray.dir_y[k] = R[3] * x + R[4] * y + R[5] * z;
-      rh.ray.dir_z[k] = R[6] * x + R[7] * y + R[8] * z;
-      rh.ray.tnear[k] = 0.0f;
-      rh.ray.tfar[k] = inf;
-      rh.ray.time[k] = 0.0f;
-      rh.ray.mask[k] = 0xFFFFFFFFu;
-      rh.ray.id[k] = static_cast<unsigned>(k);
-      rh.ray.flags[k] = 0;
-      rh.hit.geomID[k] = RTC_INVALID_GEOMETRY_ID;
-      rh.hit.primID[k] = RTC_INVALID_GEOMETRY_ID;
-      rh.hit.instID[0][k] = RTC_INVALID_GEOMETRY_ID;
-    }
+    fill_packet(rh, valid, o, d, R, base, n);
     rtcIntersect16(valid, s->scene, &ctx, &rh);
     for (int k = 0; k < n; ++k) {
       const bool hit = rh.hit.geomID[k] != RTC_INVALID_GEOMETRY_ID;
@@ -94,7 +102,7 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
 }
 
 // The raster stage's whole per-pixel work for rays [a, b), fused behind the cast, so no
-// full-frame pass remains in Python (see instrack.raster.frame.FusedFrame for the layout):
+// full-frame pass remains in Python (see instrack.raster.frame.FrameOutputs for the layout):
 //
 // * face ids (optional) and the pixel-to-face runs of [a, b): ``run_val`` / ``run_len`` (room
 //   for b - a runs; the number written is returned); neighbouring chunks' runs are joined by
@@ -136,7 +144,6 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
   ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
-  const float inf = std::numeric_limits<float>::infinity();
   const int64_t stride = 1 + 2 * width;
   alignas(64) RTCRayHit16 rh;
   alignas(64) int mask[16];
@@ -158,26 +165,7 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
   };
   for (int64_t base = a; base < b; base += 16) {
     const int n = static_cast<int>((b - base) < 16 ? (b - base) : 16);
-    for (int k = 0; k < 16; ++k) {
-      const int64_t i = base + (k < n ? k : 0);
-      const float dx = d[3 * i], dy = d[3 * i + 1], dz = d[3 * i + 2];
-      mask[k] = k < n ? -1 : 0;
-      rh.ray.org_x[k] = o[0];
-      rh.ray.org_y[k] = o[1];
-      rh.ray.org_z[k] = o[2];
-      rh.ray.dir_x[k] = R[0] * dx + R[1] * dy + R[2] * dz;
-      rh.ray.dir_y[k] = R[3] * dx + R[4] * dy + R[5] * dz;
-      rh.ray.dir_z[k] = R[6] * dx + R[7] * dy + R[8] * dz;
-      rh.ray.tnear[k] = 0.0f;
-      rh.ray.tfar[k] = inf;
-      rh.ray.time[k] = 0.0f;
-      rh.ray.mask[k] = 0xFFFFFFFFu;
-      rh.ray.id[k] = static_cast<unsigned>(k);
-      rh.ray.flags[k] = 0;
-      rh.hit.geomID[k] = RTC_INVALID_GEOMETRY_ID;
-      rh.hit.primID[k] = RTC_INVALID_GEOMETRY_ID;
-      rh.hit.instID[0][k] = RTC_INVALID_GEOMETRY_ID;
-    }
+    fill_packet(rh, mask, o, d, R, base, n);
     rtcIntersect16(mask, s->scene, &ctx, &rh);
     for (int k = 0; k < n; ++k) {
       const int64_t i = base + k;
