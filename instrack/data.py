@@ -89,6 +89,13 @@ class Sample:
     shard: Path | None = None
     """the shard the sample was read from (named in every decode error)"""
 
+    @cached_property
+    def cameras(self) -> list:
+        """Per frame its :class:`instrack.camera.Camera` (from the json's ``camera`` record)."""
+        from .camera import Camera
+
+        return [Camera.from_json(f["camera"]) for f in self.meta["frames"]]
+
     @property
     def n_frames(self) -> int:
         return len(self.meta["frames"])

@@ -3,8 +3,8 @@
 Layout: ``<out>/scenes/<scene_id>/<stage>/`` holds one unit's files and, last, its marker
 ``_SUCCESS.json`` (what made it: config hash, seed, input checksums, package version, camera,
 reader policies; its outputs' sha256; the stage's statistics). A unit directory without a
-marker is not complete. Each stage's own files and their record types live with the stage
-(``stages/<name>.py``: a ``*_FILE`` name and a ``read_*`` function); the codecs of the maps in
+marker is not complete. Each stage declares its JSON record (a :class:`UnitRecord`: file name,
+schema, read and write) and its other files in its own module; the codecs of the maps are in
 :mod:`instrack.codecs`.
 
 Conventions, one place each:
@@ -25,6 +25,7 @@ import json
 import os
 import shutil
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 MARKER = "_SUCCESS.json"
@@ -33,6 +34,42 @@ SCENES_DIR = "scenes"
 
 def unit_dir(out_root: Path, stage: str, scene_id: str) -> Path:
     return Path(out_root) / SCENES_DIR / scene_id / stage
+
+
+@dataclass(frozen=True)
+class UnitRecord:
+    """A stage's JSON record file: its name in the unit, its JSON Schema
+    (``schemas/<schema>.schema.json``) and its byte layout (sorted keys, ``indent``), with the
+    one way it is read and written. Each stage module declares its own."""
+
+    name: str
+    schema: str
+    indent: int | None = None
+
+    def path(self, unit: Path) -> Path:
+        return Path(unit) / self.name
+
+    def write(self, unit: Path, doc: dict) -> None:
+        """Into a unit being built (its temporary directory: the marker makes it final)."""
+        self.path(unit).write_text(json.dumps(doc, sort_keys=True, indent=self.indent) + "\n")
+
+    def read(self, unit: Path) -> dict:
+        """The record of a unit; DataError naming the file when missing or not JSON."""
+        from .errors import DataError
+
+        p = self.path(unit)
+        scene = Path(unit).parent.name  # <out>/scenes/<scene>/<stage>
+        try:
+            return json.loads(p.read_text())
+        except FileNotFoundError:
+            raise DataError("file not found", scene=scene, path=p) from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataError(f"not valid JSON ({exc})", scene=scene, path=p) from None
+
+    def validate(self, doc: dict) -> None:
+        from .schemas import validate
+
+        validate(self.schema, doc)
 
 
 _HASH_CACHE: dict = {}

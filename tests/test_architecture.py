@@ -172,3 +172,48 @@ def test_no_function_over_60_lines():
             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
             and n.end_lineno - n.lineno + 1 > 60]
     assert not long, long
+
+
+def test_every_stage_record_is_declared_read_and_valid(pipeline_out):
+    """Each stage module declares its JSON record (UnitRecord); a run's records read back
+    through it and validate against the schema it names; a missing one is a DataError naming
+    the scene and the file."""
+    from instrack.errors import DataError
+    from instrack.stages import prompts, raster, subsample, text
+    from instrack.units import UnitRecord
+
+    records = {"subsample": subsample.SELECTION, "raster": raster.FRAMES,
+               "prompts": prompts.PROMPTS, "text": text.TEXT}
+    assert all(isinstance(r, UnitRecord) for r in records.values())
+    scenes = sorted((pipeline_out / "scenes").iterdir())
+    for sd in scenes:
+        for stage, rec in records.items():
+            doc = rec.read(sd / stage)
+            rec.validate(doc)
+            assert rec.path(sd / stage).read_text() == json.dumps(
+                doc, sort_keys=True, indent=rec.indent) + "\n"  # the one byte layout
+    with pytest.raises(DataError) as e:
+        raster.FRAMES.read(pipeline_out / "scenes" / "nosuchscene" / "raster")
+    assert "scene nosuchscene" in str(e.value) and "frames.json" in str(e.value)
+
+
+def test_one_camera_record_from_the_reader_to_the_loader(tiny_root, pipeline_out):
+    """The reader's Camera, the raster record's ``camera`` and the shard frame's ``camera``
+    are one shape (Camera.to_json); the loader gives back the reader's Camera exactly."""
+    from instrack.data import InsTrack
+    from instrack.scannetpp import Scene
+    from instrack.stages import raster
+
+    root, _ = tiny_root
+    n = 0
+    for split in ("nvs_sem_train", "nvs_sem_val"):
+        for sample in InsTrack(pipeline_out, split).samples():
+            scene = Scene(root, sample.meta["scene_id"])
+            by_id = {f.frame_id: f for f in scene.frames(sample.meta["camera"])}
+            recs = {f["frame_id"]: f for f in raster.read_frames_doc(
+                pipeline_out / "scenes" / sample.meta["scene_id"] / "raster")["frames"]}
+            for fr, cam in zip(sample.meta["frames"], sample.cameras):
+                assert fr["camera"] == recs[fr["frame_id"]]["camera"] == cam.to_json()
+                assert cam == by_id[fr["frame_id"]].camera
+                n += 1
+    assert n > 10

@@ -27,7 +27,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -37,8 +36,9 @@ import numpy as np
 from .. import masks
 from ..errors import DataError
 from ..runner import StageDef
+from ..units import UnitRecord
 
-PROMPTS_FILE = "prompts.json"
+PROMPTS = UnitRecord("prompts.json", "prompts")
 
 
 @dataclass(frozen=True)
@@ -310,13 +310,11 @@ def run(ctx, out_dir: Path) -> dict:
         return read_png16(p) >= 128
 
     rec = build_prompts(ctx.scene_id, doc, load_instance, ctx.config, ctx.rng, load_valid)
-    (out_dir / PROMPTS_FILE).write_text(json.dumps(rec, sort_keys=True) + "\n")
+    PROMPTS.write(out_dir, rec)
     return rec["stats"]
 
 
-def read_prompts(unit_dir: Path) -> dict:
-    """The unit's ``prompts.json`` (schema: ``schemas/prompts.schema.json``)."""
-    return json.loads((Path(unit_dir) / PROMPTS_FILE).read_text())
+read_prompts = PROMPTS.read  # the unit's prompts.json
 
 
 STAGE = StageDef("prompts", PromptsConfig, ("raster",), run, inputs)

@@ -21,7 +21,6 @@ remain, on a writer thread that overlaps the cast of the next frame.
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +34,9 @@ from ..errors import DataError
 from ..masks import touches_border
 from ..raster.frame import FrameOutputs, FrameRasterizer, face_object_lookup, rasterize
 from ..runner import StageDef
+from ..units import UnitRecord
 
-FRAMES_FILE = "frames.json"
+FRAMES = UnitRecord("frames.json", "frames")
 
 
 @dataclass(frozen=True)
@@ -304,7 +304,7 @@ def run(ctx, out_dir: Path) -> dict:
            "skipped_groups": list(anno.skipped_groups),
            "sources": _sources(ctx, kept, records, r.backend), "objects": objects,
            "frames": records, "dropped": dropped}
-    (out_dir / FRAMES_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
+    FRAMES.write(out_dir, doc)
     hs = r.hit_share
     fits = [rec["pose_fit"]["agree"] for rec in records
             if rec["pose_fit"] and rec["pose_fit"]["agree"] is not None]
@@ -369,9 +369,7 @@ def _sources(ctx, kept, records, backend: str) -> dict:
             "backend": backend}
 
 
-def read_frames_doc(unit_dir: Path) -> dict:
-    """The unit's ``frames.json`` (schema: ``schemas/frames.schema.json``)."""
-    return json.loads((Path(unit_dir) / FRAMES_FILE).read_text())
+read_frames_doc = FRAMES.read  # the unit's frames.json
 
 
 #: the per-frame map files of a unit: shard member suffix -> file name pattern

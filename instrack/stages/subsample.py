@@ -21,7 +21,6 @@ usable frame.
 from __future__ import annotations
 
 import heapq
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -30,8 +29,9 @@ import numpy as np
 
 from ..errors import DataError
 from ..runner import StageDef
+from ..units import UnitRecord
 
-SUBSAMPLE_FILE = "subsample.json"
+SELECTION = UnitRecord("subsample.json", "subsample", indent=1)
 
 
 @dataclass(frozen=True)
@@ -298,12 +298,11 @@ def run(ctx, out_dir: Path) -> dict:
                     for f, r in dropped],
         "stats": stats,
     }
-    (out_dir / SUBSAMPLE_FILE).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    SELECTION.write(out_dir, record)
     return stats
 
 
-def read_selection(unit_dir: Path) -> dict:
-    return json.loads((Path(unit_dir) / SUBSAMPLE_FILE).read_text())
+read_selection = SELECTION.read  # the unit's subsample.json
 
 
 STAGE = StageDef("subsample", SubsampleConfig, (), run, inputs)

@@ -30,16 +30,16 @@ report, which sees every record).
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 from ..runner import StageDef
+from ..units import UnitRecord
 from ..textsources import SOURCES, TextRecord, read_sources, same_label
 
-TEXT_FILE = "text.json"
+TEXT = UnitRecord("text.json", "text")
 REASONS = ("scene not in the run", "object id not in segments_anno",
            "label differs from the annotation", "frames_used outside the pose list",
            "target never visible in a kept frame", "no clip with enough visibility",
@@ -182,14 +182,12 @@ def run(ctx, out_dir: Path) -> dict:
     doc = {"scene_id": ctx.scene_id, "prompts": prompts, "rejects": rejects, "report": report,
            "licenses": {s: SOURCES[s]["license"] for s in SOURCES
                         if any(r.source == s for r in mine)}}
-    (out_dir / TEXT_FILE).write_text(json.dumps(doc, sort_keys=True) + "\n")
+    TEXT.write(out_dir, doc)
     return {"text_prompts": len(prompts), "text_read": len(mine),
             "text_rejected": len(rejects)}
 
 
-def read_text(unit_dir: Path) -> dict:
-    """The unit's ``text.json`` (schema: ``schemas/text.schema.json``)."""
-    return json.loads((Path(unit_dir) / TEXT_FILE).read_text())
+read_text = TEXT.read  # the unit's text.json
 
 
 def split_report(cfg: TextConfig, split_scenes: dict, text_docs: dict) -> dict:
