@@ -296,5 +296,7 @@ def cmd_doctor(a) -> int:
     if a.json:
         doc = {"scenes": [dict(asdict(r), ok=r.ok) for r in reports],
                "cost_model": asdict(model) if model else None, "estimate_total_s": total}
-        a.json.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+        from .units import write_json_atomic
+
+        write_json_atomic(a.json, doc)
     return 0 if all(r.ok for r in reports) else 1

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ..units import write_atomic, write_json_atomic
+
 
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="the PIST benchmark: reference models and scoring")
@@ -78,9 +80,9 @@ def _write_report(results: dict, report: Path, title: str) -> None:
     from .run import report_chart, report_markdown
 
     report.mkdir(parents=True, exist_ok=True)
-    (report / "results.json").write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    write_json_atomic(report / "results.json", results)
     md = report_markdown(results, title)
-    (report / "results.md").write_text(md)
+    write_atomic(report / "results.md", md)
     report_chart(results, report / "results.png")
     print(md)
     print(f"report: {report / 'results.md'}, {report / 'results.json'}, {report / 'results.png'}")
