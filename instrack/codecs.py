@@ -10,8 +10,8 @@ maps.
   "sub" filter, written here from scanlines (the raster kernel makes them while it casts) and
   read by cv2, PIL or any PNG reader.
 
-Deflate is ISA-L's (``isal``, levels 0-3; level 1 measured 4x faster than zlib level 1 on
-depth maps and 2 % smaller: benchmarks/raster.py); the output is a plain zlib stream.
+Deflate is ISA-L's (``isal``, levels 0-3; level 1 measured about 4x faster than zlib level 1 on
+depth maps and 5 % smaller: benchmarks/raster.py); the output is a plain zlib stream.
 """
 
 from __future__ import annotations
