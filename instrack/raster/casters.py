@@ -283,7 +283,9 @@ class EmbreePacketCaster(Caster):
         ``hits`` the pixels with a face. ``valid``: None or (N,) uint8 (0 = a miss)."""
         n = len(d32)
         height = n // width
-        k = max(1, min(height, self.threads * 16)) if n > 65536 else 1
+        # 16 row chunks per thread (little idle time at a frame's end), fewer when there are
+        # so many object ids that the chunks' own counts and boxes would cost more than that
+        k = max(1, min(height, self.threads * 16, (1 << 20) // n_ids)) if n > 65536 else 1
         rows = np.linspace(0, height, k + 1).astype(np.int64)
         o = self._local_origin(origin)
         R = np.ascontiguousarray(rotation, dtype=np.float32)
