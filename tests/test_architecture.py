@@ -217,3 +217,27 @@ def test_one_camera_record_from_the_reader_to_the_loader(tiny_root, pipeline_out
                 assert cam == by_id[fr["frame_id"]].camera
                 n += 1
     assert n > 10
+
+
+def test_synth_options_come_from_synthconfig(tmp_path, monkeypatch):
+    """``instrack synth``'s scene settings are SynthConfig's fields (old names kept)."""
+    import instrack.synth as synth
+    from instrack.cli import main
+
+    seen = {}
+
+    def fake(root, n, seed, cfg, spec=None, progress=None, workers=1):
+        seen.update(cfg=cfg, n=n, seed=seed)
+        return []
+
+    monkeypatch.setattr(synth, "synthesize", fake)
+    assert main(["synth", str(tmp_path / "r"), "--scenes", "2", "--objects", "3",
+                 "--extracted", "--offset-m", "1,2.5,-3", "--depth-encoding", "deflate-f32",
+                 "--lap-jitter-m", "0.125", "--stamp-frames"]) == 0
+    cfg = seen["cfg"]
+    assert (cfg.n_objects, cfg.release_form, cfg.offset_m, cfg.depth_encoding) == (
+        3, False, (1.0, 2.5, -3.0), "deflate-f32")
+    assert cfg.lap_jitter_m == 0.125 and cfg.stamp_frames is True and seen["n"] == 2
+    untouched = {f.name for f in dataclasses.fields(cfg)} - {
+        "n_objects", "release_form", "offset_m", "depth_encoding", "lap_jitter_m", "stamp_frames"}
+    assert all(getattr(cfg, k) == getattr(synth.SynthConfig(), k) for k in untouched)
