@@ -162,7 +162,7 @@ class FrameRasterizer:
                              self.far_m)
             return outputs_from_maps(maps, self.faces, self.n_vertices, self.n_ids)
         d32, z32, valid = camera_rays32(camera)
-        valid_u8 = None if valid.all() else _as_u8(valid)
+        valid_u8 = _as_u8(valid)
         runs, depth_rows, inst_rows, pixels, boxes, seen, hits = self.caster.frame(
             np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32, z32, valid_u8,
             cam_to_world[:3, :3], camera.width, self.lookup, self.n_ids, self.near_m,
@@ -175,11 +175,14 @@ class FrameRasterizer:
                             inst_rows, pixels.sum(axis=0), box, seen.view(bool), hits)
 
 
-def _as_u8(valid: np.ndarray) -> np.ndarray:
+def _as_u8(valid: np.ndarray) -> np.ndarray | None:
+    """A camera's valid-pixel mask as the kernel takes it: None when every pixel is valid,
+    else uint8 (cached with the camera's rays)."""
     hit = _VALID_U8.get(id(valid))
     if hit is None or hit[0] is not valid:
         _VALID_U8.clear()
-        hit = _VALID_U8[id(valid)] = (valid, np.ascontiguousarray(valid, dtype=np.uint8))
+        u8 = None if valid.all() else np.ascontiguousarray(valid, dtype=np.uint8)
+        hit = _VALID_U8[id(valid)] = (valid, u8)
     return hit[1]
 
 
