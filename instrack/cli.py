@@ -103,15 +103,16 @@ def field_docs(cls) -> dict[str, str]:
     return out
 
 
-def option_kwargs(tp) -> dict | None:
-    """argparse keywords for a field of type ``tp`` (None: not settable from the command line)."""
+def option_kwargs(tp, default=None) -> dict | None:
+    """argparse keywords for a field of type ``tp`` (None: not settable from the command line);
+    a tuple's items are parsed like ``default``'s (strings when it is empty)."""
     import types
     import typing
 
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
         rest = [t for t in args if t is not type(None)]
-        return option_kwargs(rest[0]) if len(rest) == 1 else None
+        return option_kwargs(rest[0], default) if len(rest) == 1 else None
     if origin is typing.Literal:
         return {"choices": list(args), "type": type(args[0])}
     if tp is bool:
@@ -119,7 +120,8 @@ def option_kwargs(tp) -> dict | None:
     if tp in (int, float, str):
         return {"type": tp, "metavar": tp.__name__.upper()}
     if tp is tuple or origin is tuple:
-        return {"type": lambda t: tuple(_csv(t)), "metavar": "A,B,..."}
+        kind = type(default[0]) if isinstance(default, tuple) and default else str
+        return {"type": lambda t: tuple(kind(x) for x in _csv(t)), "metavar": "A,B,..."}
     return None
 
 
@@ -139,15 +141,14 @@ def add_dataclass_options(group, step: str, cls, shared=frozenset(), skip=(), la
 
     hints, docs = typing.get_type_hints(cls), field_docs(cls)
     for f in dataclasses.fields(cls):
-        kw = option_kwargs(hints[f.name])
-        if f.default is not dataclasses.MISSING and isinstance(f.default, tuple) and f.default:
-            kind = type(f.default[0])  # a tuple of numbers: parse them as such
-            kw = dict(kw, type=lambda t, kind=kind: tuple(kind(x) for x in _csv(t)))
-        if f.name in skip or f.name in getattr(cls, "hash_exclude", ()) or kw is None:
+        if f.name in skip or f.name in getattr(cls, "hash_exclude", ()):
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kw = option_kwargs(hints[f.name], default)
+        if kw is None:
             continue
         flag = OPTION_NAMES.get((step, f.name)) or "--" + (
             f"{step}-{f.name}" if f.name in shared else f.name).replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         doc = docs.get(f.name, f.name.replace("_", " "))
         text = f"{label + ': ' if label else ''}{doc} (default: {_shown(default, f.name)})"
         group.add_argument(flag, dest=f"cfg:{step}:{f.name}", default=None,

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .codecs import decode_p2f, depth_to_m  # noqa: F401  (public: ``fNNN.p2f.zrle`` -> (H, W) int32)
+# decode_p2f is public here too: ``fNNN.p2f.zrle`` -> (H, W) int32
+from .codecs import decode_p2f, depth_to_m  # noqa: F401
 from .errors import DataError
 from .masks import decode_rle
 from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard_paths,

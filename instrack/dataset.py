@@ -69,10 +69,10 @@ def _ratio_lines(stats: dict) -> list[str]:
 PACKED_STAGES = ("subsample", "raster", "prompts", "text")
 
 
-def scene_units(run: RunContext, scene_id: str, stages=PACKED_STAGES) -> dict | None:
+def scene_units(run: RunContext, scene_id: str) -> dict | None:
     """{stage: unit dir} when the scene's units have markers (see :func:`why_not_packable`
     for whether they are current)."""
-    dirs = {s: run.unit_dir(s, scene_id) for s in dict.fromkeys((*stages, *PACKED_STAGES))}
+    dirs = {s: run.unit_dir(s, scene_id) for s in PACKED_STAGES}
     if any(read_marker(d) is None for d in dirs.values()):
         return None
     return dirs
@@ -138,16 +138,28 @@ def _prompt_json(p: dict) -> dict:
     return out
 
 
+def read_scene_records(run: RunContext, scene_id: str, text_doc: dict | None = None) -> dict:
+    """The records the packer reads of a complete scene, each read once: {stage: record}."""
+    return {"subsample": subsample.read_selection(run.unit_dir("subsample", scene_id)),
+            "raster": raster.read_frames_doc(run.unit_dir("raster", scene_id)),
+            "prompts": prompts.read_prompts(run.unit_dir("prompts", scene_id)),
+            "text": text_doc if text_doc is not None else text.read_text(
+                run.unit_dir("text", scene_id))}
+
+
 def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
-                  provenance: dict):
-    """Yield ``(key, members)`` per clip of a complete scene."""
-    dirs = scene_units(run, scene_id)
-    frames_doc = raster.read_frames_doc(dirs["raster"])
-    prompts_doc = prompts.read_prompts(dirs["prompts"])
-    text_doc = text.read_text(dirs["text"])
+                  provenance: dict, records: dict):
+    """Yield ``(key, members)`` per clip of a complete scene (``records``: its
+    :func:`read_scene_records`)."""
+    unit = run.unit_dir("raster", scene_id)
+    frames_doc, prompts_doc = records["raster"], records["prompts"]
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     by_id = {f["frame_id"]: f for f in frames_doc["frames"]}
-    all_prompts = prompts_doc["prompts"] + text_doc["prompts"]
+    by_clip: dict = {}
+    for p in sorted(prompts_doc["prompts"] + records["text"]["prompts"],
+                    key=lambda p: p["prompt_id"]):
+        by_clip.setdefault(p["clip"], []).append(_prompt_json(p))
+    wanted = [m for m in raster.MAP_FILES if m != "p2f.zrle" or cfg.with_pix2face]
     root = Path(run.dataset_root)
     for clip in prompts_doc["clips"]:
         c = clip["clip"]
@@ -158,19 +170,16 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             "clip": c, "frames": [_frame_json(f) for f in frames],
             "objects": [{"object_id": int(o), "label": labels.get(int(o), ""),
                          "visible_px": px} for o, px in clip["objects"].items()],
-            "prompts": [_prompt_json(p) for p in sorted(all_prompts, key=lambda p: p["prompt_id"])
-                        if p["clip"] == c],
+            "prompts": by_clip.get(c, []),
             "provenance": provenance,
         }
         members = {"json": json.dumps(meta, sort_keys=True).encode()}
-        wanted = [m for m in raster.MAP_FILES if m != "p2f.zrle" or cfg.with_pix2face]
         for i, f in enumerate(frames):
             # the source image is checked unchanged by changed_source_image; the maps are the
             # raster unit's bytes as they are
-            members[f"f{i:03d}.jpg"] = raster.rgb_file(dirs["raster"], f, root).read_bytes()
+            members[f"f{i:03d}.jpg"] = raster.rgb_file(unit, f, root).read_bytes()
             for m in wanted:
-                members[f"f{i:03d}.{m}"] = raster.map_path(dirs["raster"], f["frame_id"],
-                                                            m).read_bytes()
+                members[f"f{i:03d}.{m}"] = raster.map_path(unit, f["frame_id"], m).read_bytes()
         yield key, members
 
 
@@ -208,10 +217,14 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
         for s in complete:
             text_docs[s] = text.read_text(run.unit_dir("text", s))
         prov = provenance_for(run, complete, [st.name for st in stages])
+        per_scene = {}  # scene -> its records' statistics, taken while the scene is packed
 
         def samples():
             for k, s in enumerate(complete):
-                yield from scene_samples(run, s, sp, cfg, prov)
+                records = read_scene_records(run, s, text_docs[s])
+                per_scene[s] = (records["subsample"]["stats"], records["prompts"]["stats"],
+                                pose_fit_summary(records["raster"]))
+                yield from scene_samples(run, s, sp, cfg, prov, records)
                 if progress:
                     progress(sp, k + 1, len(complete))
 
@@ -220,11 +233,9 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
               "skipped": {s: why[s] for s in sorted(ids) if s not in complete},
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
-              "text": 0, "subsample": {}}
-        st["pose_fit"] = {s: pose_fit_summary(run, s) for s in complete}
+              "text": 0, "subsample": {}, "pose_fit": {}}
         for s in complete:
-            sub = subsample.read_selection(run.unit_dir("subsample", s))["stats"]
-            pr = prompts.read_prompts(run.unit_dir("prompts", s))["stats"]
+            sub, pr, st["pose_fit"][s] = per_scene[s]
             st["subsample"][s] = {k: sub[k] for k in ("frames_in", "usable", "kept",
                                                       "keep_ratio", "coverage")}
             st["frames_in"] += sub["frames_in"]
@@ -267,13 +278,12 @@ READING_THE_SHARDS = [
 FIT_FLAG = 0.9
 
 
-def pose_fit_summary(run: RunContext, scene_id: str) -> dict:
+def pose_fit_summary(doc: dict) -> dict:
     """Per scene: how the kept frames' poses fit the mesh (from the raster unit's frames.json).
 
     ``frames``: kept frames with a fit; ``median`` / ``min`` agreement; ``below``: frames under
     :data:`FIT_FLAG`; ``dropped``: frames ``--min-fit`` dropped; ``depth``: the depth source
     (None: no depth stream, e.g. DSLR)."""
-    doc = raster.read_frames_doc(run.unit_dir("raster", scene_id))
     fits = [f["pose_fit"] for f in doc["frames"] if f.get("pose_fit")]
     agree = [x["agree"] for x in fits if x["agree"] is not None]
     med_abs = [x["median_abs_m"] for x in fits if x["median_abs_m"] is not None]

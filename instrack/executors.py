@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable
 
 log = logging.getLogger(__name__)
@@ -57,10 +58,9 @@ class LocalPoolExecutor(Executor):
         return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
 
     def _round(self, fn, todo, on_failure, broken):
+        """One pass over ``todo``; tasks whose worker died go to ``broken``."""
         futures = {self._pool.submit(fn, t): t for t in todo}
         for fut in as_completed(futures):
-            from concurrent.futures.process import BrokenProcessPool
-
             try:
                 yield fut.result()
             except BrokenProcessPool:

@@ -52,7 +52,7 @@ def input_checksum(path: Path) -> str:
     path = Path(path)
     size = path.stat().st_size
     if size <= FINGERPRINT_BYTES:
-        return sha256_path(path)
+        return sha256_path(path, cache=True)
     h = hashlib.sha256(str(size).encode())
     with open(path, "rb") as f:
         h.update(f.read(4 << 20))
@@ -221,7 +221,7 @@ def unit_inputs(stage: StageDef, run: RunContext, scene_id: str) -> dict:
         if not m.is_file():
             raise DataError(f"upstream stage {dep!r} is not complete", scene=scene_id,
                             path=m.parent)
-        sums[f"stage:{dep}"] = sha256_path(m)
+        sums[f"stage:{dep}"] = sha256_path(m, cache=True)
     return sums
 
 
@@ -260,7 +260,6 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
         old = read_marker(final)
         if not force and old is not None and all(old.get(k) == v for k, v in expect.items()):
             return UnitResult(stage.name, scene_id, "complete", stats=old.get("stats", {}))
-        final.parent.mkdir(parents=True, exist_ok=True)
         clean_stale(final)
         tmp = temp_dir(final)
         try:

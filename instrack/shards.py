@@ -9,9 +9,10 @@ Layout: ``OUT/shards/<split>/instrack-<split>-%06d.tar`` and the manifest
 (uint16 objectId, 0 background), ``<key>.fNNN.valid.png`` (uint8, 255 = usable pixel) and,
 with ``with_pix2face``, ``<key>.fNNN.p2f.zrle`` (int32 pixel-to-face, -1 = none, in the raster
 stage's ``P2F1`` runs + deflate format: :func:`instrack.codecs.decode_p2f`). Members are
-sorted within a sample, samples by key; mtime, uid, gid, names and mode are fixed, so the same inputs give byte-identical tars. Shards roll at ``max_count`` samples or
-``max_bytes``. A split's shards are written into a temporary directory and swapped in; the
-manifest is written last (a split without its manifest is not complete).
+sorted within a sample, samples by key; mtime, uid, gid, names and mode are fixed, so the
+same inputs give byte-identical tars. Shards roll at ``max_count`` samples or ``max_bytes``.
+A split's shards are written into a temporary directory and swapped in; the manifest is
+written last (a split without its manifest is not complete).
 """
 
 from __future__ import annotations

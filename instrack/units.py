@@ -9,7 +9,7 @@ schema, read and write) and its other files in its own module; the codecs of the
 
 Conventions, one place each:
 
-* :func:`sha256_path`: sha256 of a file (cached by path, size and mtime in a process);
+* :func:`sha256_path`: sha256 of a file (optionally cached by path, size and mtime);
 * :func:`write_atomic` / :func:`write_json_atomic`: a file appears whole or not at all
   (temporary sibling, then rename);
 * :func:`swap_in`: a finished temporary directory replaces the old one (old moved to a trash
@@ -75,18 +75,24 @@ class UnitRecord:
 _HASH_CACHE: dict = {}
 
 
-def sha256_path(path: Path) -> str:
-    """sha256 hex of a file, cached by (path, size, mtime) within a process."""
+def sha256_path(path: Path, cache: bool = False) -> str:
+    """sha256 hex of a file. ``cache``: remember it by (path, size, mtime) within the process
+    (the runner, which checksums a scene's inputs for every stage); integrity checks read the
+    bytes every time."""
     path = Path(path)
-    st = path.stat()
-    key = (str(path), st.st_size, st.st_mtime_ns)
-    if key not in _HASH_CACHE:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 22), b""):
-                h.update(chunk)
+    key = None
+    if cache:
+        st = path.stat()
+        key = (str(path), st.st_size, st.st_mtime_ns)
+        if key in _HASH_CACHE:
+            return _HASH_CACHE[key]
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    if key is not None:
         _HASH_CACHE[key] = h.hexdigest()
-    return _HASH_CACHE[key]
+    return h.hexdigest()
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -156,7 +162,10 @@ def clean_stale(final: Path) -> None:
     without its marker."""
     final = Path(final)
     for p in final.parent.glob(f".{final.name}.*-*"):
-        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
     if final.exists() and read_marker(final) is None:
         shutil.rmtree(final)
 

@@ -272,7 +272,6 @@ class EmbreePacketCaster(Caster):
         self._map_chunks(work, k)
         return Hits(face, t)
 
-
     def frame(self, origin, d32, z32, valid, rotation, width, lookup, n_ids, near_m, far_m,
               faces, n_vertices, face_out=None):
         """The fused per-pixel work of one frame (``pk_frame``), in row-aligned chunks on the

@@ -209,8 +209,7 @@ def outputs_from_maps(maps: RasterMaps, faces: np.ndarray, n_vertices: int,
     """:class:`FrameOutputs` from full maps, in numpy (backends without the fused kernel)."""
     from scipy import ndimage
 
-    from ..codecs import map_runs, sub_filter_rows
-    from ..codecs import depth_to_mm
+    from ..codecs import depth_to_mm, map_runs, sub_filter_rows
 
     h, w = maps.instance.shape
     values, lengths = map_runs(maps.face_id)
@@ -220,12 +219,13 @@ def outputs_from_maps(maps: RasterMaps, faces: np.ndarray, n_vertices: int,
     for oid, sl in enumerate(ndimage.find_objects(maps.instance, max_label=n_ids - 1), 1):
         if sl is not None:
             boxes[oid] = (sl[1].start, sl[0].start, sl[1].stop - 1, sl[0].stop - 1)
-    if pixels[0]:
-        ys, xs = np.nonzero(maps.instance == 0)
-        boxes[0] = (xs.min(), ys.min(), xs.max(), ys.max())
+    if pixels[0]:  # background's box, as the kernel keeps it for every id
+        bg = maps.instance == 0
+        ys, xs = np.flatnonzero(bg.any(axis=1)), np.flatnonzero(bg.any(axis=0))
+        boxes[0] = (xs[0], ys[0], xs[-1], ys[-1])
     seen = np.zeros(n_vertices, bool)
-    hit = values[values >= 0]
-    seen[faces[hit].ravel()] = True
+    hit = values >= 0
+    seen[faces[values[hit]].ravel()] = True
     return FrameOutputs(h, w, values, lengths, sub_filter_rows(depth_to_mm(maps.depth)),
                         sub_filter_rows(maps.instance), pixels, boxes, seen,
-                        int(lengths[values >= 0].sum()))
+                        int(lengths[hit].sum()))

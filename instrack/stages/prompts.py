@@ -4,8 +4,9 @@
   is source order); clips start every ``clip_stride`` frames (overlapping when the stride is
   shorter), and the last clip ends on the last kept frame.
 * An object is *visible* in a frame with at least the frame's ``visible_min_px`` pixels (the
-  raster stage's ``min_visible_share`` of the image); *candidates* are visible in at least ``min_frames`` kept frames. Up to ``max_objects`` are
-  chosen at random with the scene's seed (labels in ``exclude_labels`` never).
+  raster stage's ``min_visible_share`` of the image); *candidates* are visible in at least
+  ``min_frames`` kept frames. Up to ``max_objects`` are chosen at random with the scene's seed
+  (labels in ``exclude_labels`` never).
 * Scene scope (the default, as the G2TAM paper counts its prompts: 5.02 point prompts per box
   prompt, at most 20 objects per scene): a candidate must also be visible in at least
   ``min(min_frames, clip length)`` frames of one clip (it *qualifies* there). Each chosen

@@ -10,8 +10,8 @@ Per kept frame (files under the unit directory, ``<id>`` = the source frame id):
   source image).
 * ``frames.json``: per frame its camera, pose, RGB path, per-object visibility (pixels,
   inclusive xyxy bbox, border contact, share of the object's vertices seen) and the pixels an
-  object needs to count as visible (``visible_min_px``, from ``min_visible_share``), plus the scene's
-  objects (id, label, vertex count) and the face policy used.
+  object needs to count as visible (``visible_min_px``, from ``min_visible_share``), plus the
+  scene's objects (id, label, vertex count) and the face policy used.
 
 The caster is built once per scene; the per-pixel work (instance lookup, depth in mm, the
 pixel-to-face runs, PNG scanlines, per-object pixels and boxes, seen vertices) runs fused
@@ -182,7 +182,6 @@ class SceneRasterizer:
 
         self.cfg, self.out_dir, self.root, self.scene_id = cfg, Path(out_dir), dataset_root, scene_id
         self.backend = resolve_backend(cfg.backend)
-        self.faces = mesh.faces
         self.anno = anno
         self.caster = make_caster(mesh.vertices, mesh.faces, self.backend)
         self.lookup = face_object_lookup(anno.face_object)
@@ -215,7 +214,7 @@ class SceneRasterizer:
                                                   else encode_png(valid, level))
         if rgb is not None:
             ok, buf = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
-            (self.out_dir / "rgb" / f"{fid}.jpg").write_bytes(buf.tobytes())
+            (self.out_dir / rec["rgb"]).write_bytes(buf.tobytes())
 
     def _rgb(self, fd, cam):
         """The RGB to write (None: pack the source file as it is) and its record path."""
