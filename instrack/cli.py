@@ -73,6 +73,9 @@ def _add_execution_options(p) -> None:
     p.add_argument("--on-error", choices=["stop", "skip"], default="skip",
                    help=f"stop at the first failed scene, or record it and go on {d}")
     p.add_argument("--force", action="store_true", help="redo units that are complete")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="a split whose scenes are not all downloaded is a clean run (exit 0, "
+                        "not 3); the card still says how many are missing")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,50 +285,33 @@ def cmd_synth(a) -> int:
 
 
 def _bar(total, desc, disable=False):
-    from tqdm import tqdm
+    from .progress import progress
 
-    return tqdm(total=total, desc=desc, disable=disable, file=sys.stderr, leave=False)
+    return progress(total=total, desc=desc, unit="scene", disable=disable)
 
 
 def resolve_scenes(a) -> tuple[list[str], dict]:
-    """Scene ids to run and {split name: [scene ids]}. A scene in two splits is an error."""
-    from .errors import DataError
-    from .scannetpp import ScenePaths, list_scenes, read_split, split_path
+    """Scene ids to run and {split name: [downloaded scene ids]}; ``a.selection`` keeps the
+    whole :class:`~instrack.scannetpp.Selection` (what the splits list, what is not
+    downloaded). A wrong root or an empty selection raises DataError (exit 2, nothing
+    written)."""
+    from .scannetpp import resolve_selection
 
     overrides = dict(x.split("=", 1) for x in a.split_file)
-    names = a.split or ["nvs_sem_train", "nvs_sem_val"]
-    splits = {}
-    for n in names:
-        p = overrides.get(n)
-        if p is None and not split_path(a.scannetpp, n).is_file():
-            if a.split:  # asked for explicitly
-                raise DataError(f"split {n!r} not found", path=split_path(a.scannetpp, n))
-            continue
-        splits[n] = read_split(a.scannetpp, n, p)
-    owner = {}
-    for n, ids in splits.items():
-        for s in ids:
-            if s in owner:
-                raise DataError(f"scene {s} is in both split {owner[s]!r} and {n!r}")
-            owner[s] = n
-    if not splits:
-        ids = list_scenes(a.scannetpp)
-        splits = {"all": ids}
-    scene_ids = [s for ids in splits.values() for s in ids]
-    if a.scenes:
-        unknown = [s for s in a.scenes if s not in scene_ids and
-                   not ScenePaths(a.scannetpp, s).scene_dir.is_dir()]
-        if unknown:
-            raise DataError(f"unknown scene ids {unknown}",
-                            path=ScenePaths(a.scannetpp, unknown[0]).scene_dir.parent)
-        scene_ids = list(a.scenes)
-        chosen = set(scene_ids)
-        splits = {n: [s for s in ids if s in chosen] for n, ids in splits.items()}
-        listed = {s for ids in splits.values() for s in ids}
-        extra = [s for s in scene_ids if s not in listed]
-        if extra:  # asked for by id but in no split file: their own split, never dropped
-            splits["unsplit"] = extra
-    return scene_ids, splits
+    sel = resolve_selection(a.scannetpp, a.split, overrides, a.scenes)
+    a.selection = sel
+    return sel.scene_ids, sel.splits
+
+
+def report_not_downloaded(sel, root: Path) -> None:
+    """ONE line for the split scenes absent from ``data/`` (a partial download)."""
+    if not sel.missing_count:
+        return
+    parts = ", ".join(f"{n}: {len(sel.splits[n])} of {len(sel.listed[n])} downloaded"
+                      for n in sel.listed if n in sel.not_downloaded)
+    print(f"partial download: {sel.missing_count} scene(s) of the selected splits are not "
+          f"under {Path(root) / 'data'} ({parts}); running the {len(sel.scene_ids)} that are "
+          "(listed in run_report.json and the dataset card)", file=sys.stderr)
 
 
 def configure(a):
@@ -354,9 +340,14 @@ def configure(a):
 EXIT_CODES = """exit status:
   0  every scene was done (or already complete) and packed
   1  some scenes were skipped (listed on stderr, in run_report.json and the dataset card)
-  2  the run could not start or had to stop: bad arguments or run-level inputs (split,
-     pipeline or text source files), OUT not a writable directory, another run holding OUT's
-     lock, disk full, permission denied, read-only file system"""
+  2  the run could not start or had to stop, and nothing was written: bad arguments or
+     run-level inputs (a --scannetpp root that does not exist or has no data/, a selection
+     with no downloaded scene, split, pipeline or text source files), OUT not a writable
+     directory, another run holding OUT's lock, disk full, permission denied, read-only file
+     system
+  3  every downloaded scene was done and packed, but the selected splits list scenes that are
+     not under ROOT/data/ (a partial download: one line on stderr, the list in
+     run_report.json, the splits marked partial in the card); --allow-partial makes this 0"""
 
 
 def check_out_dir(out: Path) -> None:
@@ -398,6 +389,7 @@ def cmd_run(a) -> int:
     from .stages import FINAL_STEPS, STAGES
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
+    report_not_downloaded(a.selection, a.scannetpp)
     try:
         pl, run = configure(a)
     except (ValueError, FileNotFoundError, TypeError) as exc:
@@ -454,6 +446,8 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
         status = 2 if stop.environment else 1
     finally:
         ex.close()
+    summary.not_downloaded = a.selection.not_downloaded
+    summary.listed = {n: len(ids) for n, ids in a.selection.listed.items()}
     write_json_atomic(a.out / "run_report.json", summary.to_json())
     print(summary.table(names))
     if status == 0 and finals:
@@ -466,6 +460,12 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
         print(f"{len(failed)} scene(s) skipped: {', '.join(sorted(failed))} (reasons above and "
               f"in {a.out / 'run_report.json'})", file=sys.stderr)
         status = 1
+    n_missing = a.selection.missing_count
+    if status == 0 and n_missing and not a.allow_partial:
+        print(f"partial: {n_missing} scene(s) of the selected splits not downloaded; the "
+              "splits are marked partial in the dataset card (exit 3; --allow-partial takes a "
+              "partial split as complete)", file=sys.stderr)
+        status = 3
     return status
 
 

@@ -55,6 +55,17 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     return np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
 
 
+def sensor_depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """A sensor's float32 metres -> uint16 mm exactly as the ScanNet++ toolkit extracts
+    ``depth.bin`` (``iphone/prepare_iphone_data.py``: ``(depth * 1000).astype(np.uint16)``, a
+    float32 product truncated toward zero), so a ``depth.bin`` read here and the toolkit's
+    extracted ``depth/*.png`` hold the same bytes. Values that cast leaves to the platform
+    (NaN, inf, negative, 65.536 m or more) are 0 = invalid."""
+    x = np.asarray(depth_m, dtype=np.float32) * np.float32(1000.0)
+    ok = np.isfinite(x) & (x >= 0) & (x < 65536)
+    return np.where(ok, x, 0).astype(np.uint16)
+
+
 def depth_to_m(depth_mm: np.ndarray) -> np.ndarray:
     """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
     d = np.asarray(depth_mm).astype(np.float32)

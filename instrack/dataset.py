@@ -229,7 +229,9 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                     progress(sp, k + 1, len(complete))
 
         manifest = write_split(Path(run.out_root), sp, samples(), cfg)
-        st = {"scenes": len(complete), "scenes_listed": len(ids),
+        st = {"scenes": len(complete),
+              "scenes_listed": getattr(summary, "listed", {}).get(sp, len(ids)),
+              "not_downloaded": list(getattr(summary, "not_downloaded", {}).get(sp, [])),
               "skipped": {s: why[s] for s in sorted(ids) if s not in complete},
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
@@ -323,7 +325,11 @@ def _statistics_lines(run, stats) -> list[str]:
             continue
         pk = PAPER.get(paper_key(sp) or "", {})
         ref = (f"{pk['scenes']} / {pk['text']} / {pk['point']} / {pk['box']}" if pk else "-")
-        lines.append(f"| {sp} | {st['scenes']} | {st['frames_in']} | {st['frames_kept']} | "
+        scenes = str(st["scenes"])
+        if st.get("not_downloaded"):
+            scenes += f" (partial: {st['scenes_listed'] - len(st['not_downloaded'])} of " \
+                      f"{st['scenes_listed']} downloaded)"
+        lines.append(f"| {sp} | {scenes} | {st['frames_in']} | {st['frames_kept']} | "
                      f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
                      f"{st['mask']} | {st['text']} | {ref} |")
     return lines + ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 "
@@ -378,6 +384,13 @@ def _tail_lines(run, stats) -> list[str]:
     skipped = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()}
     lines = ["", "## Skipped scenes", ""]
     lines += [f"- `{s}`: {why}" for s, why in sorted(skipped.items())] or ["none"]
+    missing = {sp: st["not_downloaded"] for sp, st in stats.items() if st.get("not_downloaded")}
+    lines += ["", "## Not downloaded", ""]
+    lines += [f"- {sp}: {len(ids)} of {stats[sp]['scenes_listed']} scenes of the split file "
+              f"have no folder under data/: " + ", ".join(f"`{s}`" for s in ids[:20]) +
+              (f" and {len(ids) - 20} more (all in run_report.json and stats.json)"
+               if len(ids) > 20 else "")
+              for sp, ids in missing.items()] or ["none: every scene of the splits was there"]
     lines += ["", "## Configuration", "", "```json",
               json.dumps({k: _asdict(v) for k, v in sorted(run.configs.items())}, indent=1,
                          sort_keys=True), "```", "",

@@ -4,7 +4,9 @@ Per scene: which streams exist and in which form (iPhone RGB as video / extracte
 LiDAR depth as depth.bin with its encoding or PNGs, anonymization masks, DSLR, iPhone colmap),
 the frame counts of pose_intrinsic_imu.json and of the video, whether the annotation is there,
 the mesh size, the release version the scene looks like (v1: rgb.mp4; v2: rgb.mkv) and an
-estimate of what ``instrack run`` will cost. A scene that cannot run says why.
+estimate of what ``instrack run`` will cost. A scene that cannot run says why. Per root: each
+scene's split (``splits/*.txt``), the split scenes not downloaded, the downloaded scenes in no
+split, and the timestamp gaps of each ``rgb.mkv``.
 
 The cost model is calibrated on this machine at the start of each doctor run, on the first
 scene that can run: the time to read its mesh and build the caster (per face), the per-frame
@@ -33,10 +35,13 @@ class SceneReport:
     """What one scene holds. ``problems``: reasons it cannot run (empty = it can)."""
 
     scene_id: str
+    split: str = "-"
     release: str = "?"
     rgb: str = "none"
     video_frames: int | None = None
     video_codec: str | None = None
+    video_gaps: list = field(default_factory=list)
+    """timestamp gaps of rgb.mkv: [decode index before the gap, missing time slots]"""
     json_frames: int | None = None
     depth: str = "none"
     depth_frames: int | None = None
@@ -136,6 +141,15 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
             info = streams.video_info(p.iphone_video, r.scene_id)
             r.video_frames, r.video_codec = info.frames, info.codec
             r.width, r.height = info.width, info.height
+            r.video_gaps = [list(g) for g in info.gaps]
+            if info.gaps:
+                where = ", ".join(f"{k} slot(s) after frame {a}" for a, k in info.gaps[:5])
+                r.notes.append(
+                    f"{p.iphone_video.name} has {len(info.gaps)} timestamp gap(s) ({where}"
+                    f"{', ...' if len(info.gaps) > 5 else ''}): frame_%06d names a different "
+                    "frame by decode index and by time slot; compare the rgb_ncc of "
+                    "--frame-numbering decode and time in frames.json (README, 'Reading "
+                    "ScanNet++ as downloaded')")
         except DataError as exc:
             r.problem(exc.detail, p.iphone_video)
     elif n_jpg:
@@ -144,6 +158,14 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
             r.width, r.height = size
     else:
         r.problem("no iPhone RGB: neither rgb.mkv / rgb.mp4 nor rgb/*.jpg", p.iphone_dir)
+    if n_jpg and keys:
+        missing = sum(1 for k in keys if not p.iphone_rgb(k).is_file())
+        if missing:
+            r.notes.append(
+                f"rgb/ holds {len(keys) - missing} of {len(keys)} posed frames (the toolkit's "
+                "COLMAP-only extraction writes the registered subset): " +
+                (f"the other {missing} are decoded from {p.iphone_video.name}" if has_video
+                 else f"the other {missing} have no image (dropped)"))
     if r.video_frames is not None and keys:
         last = max((frame_number(k) or 0) for k in keys)
         past = sum(1 for k in keys if (frame_number(k) or 0) >= r.video_frames)
@@ -254,14 +276,52 @@ def _cell(v) -> str:
     return "-" if v is None else str(v)
 
 
-def cmd_doctor(a) -> int:
-    from .scannetpp import list_scenes
+def split_membership(root: Path) -> dict[str, list[str]]:
+    """Every ``splits/*.txt`` of the root: split name -> scene ids (as written)."""
+    from .scannetpp import read_split
 
-    ids = a.scenes.split(",") if a.scenes else list_scenes(a.root)
+    d = Path(root) / "splits"
+    return {f.stem: read_split(root, f.stem, f) for f in sorted(d.glob("*.txt"))} \
+        if d.is_dir() else {}
+
+
+def split_lines(splits: dict, downloaded: list[str]) -> list[str]:
+    """What the split files say of this download: per split how many of its scenes are here
+    (and which are not, up to 10), and the downloaded scenes in no split."""
+    have, out = set(downloaded), []
+    for name, ids in splits.items():
+        missing = [s for s in ids if s not in have]
+        line = f"split {name}: {len(ids) - len(missing)} of {len(ids)} scenes downloaded"
+        if missing:
+            line += (f"; not downloaded: {', '.join(missing[:10])}"
+                     f"{f' and {len(missing) - 10} more' if len(missing) > 10 else ''}")
+        out.append(line)
+    listed = {s for ids in splits.values() for s in ids}
+    nosplit = [s for s in downloaded if s not in listed]
+    if splits and nosplit:
+        out.append(f"in no split file: {len(nosplit)} downloaded scene(s): "
+                   f"{', '.join(nosplit[:10])}{' ...' if len(nosplit) > 10 else ''}")
+    return out
+
+
+def cmd_doctor(a) -> int:
+    from .scannetpp import check_root, list_scenes
+
+    try:
+        check_root(a.root)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    splits = split_membership(a.root)
+    downloaded = list_scenes(a.root)
+    ids = a.scenes.split(",") if a.scenes else downloaded
     if not ids:
         print(f"error: no scenes under {Path(a.root) / 'data'}", file=sys.stderr)
         return 2
+    owner = {s: n for n, sids in splits.items() for s in sids}
     reports = [inspect_scene(a.root, s) for s in ids]
+    for r in reports:
+        r.split = owner.get(r.scene_id, "none" if splits else "-")
     model = None
     if not a.no_estimate:
         for r in reports:
@@ -274,9 +334,10 @@ def cmd_doctor(a) -> int:
     for r in reports:
         est = model.estimate(r) if model else None
         r.estimate_s = round(est, 2) if est else None
-    cols = ["scene", "release", "rgb", "video", "json", "depth", "masks", "dslr", "colmap",
-            "objects", "faces", "est. s", "status"]
-    rows = [[r.scene_id, r.release, r.rgb, _cell(r.video_frames), _cell(r.json_frames),
+    cols = ["scene", "split", "release", "rgb", "video", "gaps", "json", "depth", "masks",
+            "dslr", "colmap", "objects", "faces", "est. s", "status"]
+    rows = [[r.scene_id, r.split, r.release, r.rgb, _cell(r.video_frames),
+             str(len(r.video_gaps)) if r.video_frames is not None else "-", _cell(r.json_frames),
              r.depth, r.masks, str(r.dslr_images), "yes" if r.iphone_colmap else "no",
              _cell(r.objects), _cell(r.faces), _cell(r.estimate_s),
              "ok" if r.ok else "CANNOT RUN"] for r in reports]
@@ -289,12 +350,18 @@ def cmd_doctor(a) -> int:
             print(f"{r.scene_id}: cannot run: {msg}")
         for msg in r.notes:
             print(f"{r.scene_id}: note: {msg}")
+    for line in split_lines(splits, downloaded):
+        print(line)
     total = sum(r.estimate_s or 0 for r in reports)
     if model:
         print(f"estimated `instrack run` time on this machine: {total / 3600:.2f} h "
               f"({total:.0f} s) for {sum(r.ok for r in reports)} scenes")
     if a.json:
+        have = set(downloaded)
         doc = {"scenes": [dict(asdict(r), ok=r.ok) for r in reports],
+               "splits": {n: {"listed": len(sids), "not_downloaded":
+                              [s for s in sids if s not in have]} for n, sids in splits.items()},
+               "no_split": [s for s in downloaded if splits and s not in owner],
                "cost_model": asdict(model) if model else None, "estimate_total_s": total}
         from .units import write_json_atomic
 

@@ -11,8 +11,6 @@ log = logging.getLogger(__name__)
 
 
 def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> dict:
-    from tqdm import tqdm
-
     from .dataset import build_splits, write_card
     from .units import write_json_atomic
 
@@ -22,7 +20,9 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
         if quiet:
             return
         if sp not in bars:
-            bars[sp] = tqdm(total=n, desc=f"shards {sp}", file=sys.stderr, leave=False)
+            from .progress import progress as progress_bar
+
+            bars[sp] = progress_bar(total=n, desc=f"shards {sp}", unit="scene")
         bars[sp].update(1)
         if k == n:
             bars[sp].close()

@@ -343,6 +343,10 @@ class Summary:
     """Outcome of a batch: per stage, scenes done / already complete / failed (with reasons)."""
 
     results: list = field(default_factory=list)
+    not_downloaded: dict = field(default_factory=dict)
+    """split name -> the scene ids its file lists that have no data/<id>/ folder"""
+    listed: dict = field(default_factory=dict)
+    """split name -> how many scenes its file lists"""
 
     def add(self, r: UnitResult) -> None:
         self.results.append(r)
@@ -377,7 +381,8 @@ class Summary:
     def to_json(self) -> dict:
         return {"results": [dataclasses.asdict(r) for r in
                             sorted(self.results, key=lambda r: (r.stage, r.scene_id))],
-                "failed": self.failed_scenes(), "stopped": self.stopped()}
+                "failed": self.failed_scenes(), "stopped": self.stopped(),
+                "not_downloaded": self.not_downloaded, "listed": self.listed}
 
 
 class StopRun(Exception):

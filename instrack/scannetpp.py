@@ -14,10 +14,14 @@ Layout (see ``docs/scannetpp-release.md``)::
 
 Policies, recorded in every output's metadata:
 
+* object ids: a segGroup's ``objectId`` is what is painted into the vertices (the toolkit's
+  ``common/utils/anno.py`` and ``semantic/transforms/mesh.py``; L3DD and SURPRISE3D name
+  objectIds); its ``id`` is kept as ``group_id`` and the groups where the two differ are
+  counted;
 * overlapping segGroups (a vertex in two objects): ``smallest`` (default; the group with the
-  fewest vertices wins, ties to the later group in file order, as ScanNet++'s 3D ground truth
-  prefers the smallest instance), ``last`` (last group in file order wins, the toolkit's 2D
-  rule) or ``first``;
+  fewest vertices wins, ties to the EARLIER group in file order, as the toolkit's 3D ground
+  truth does: ``np.argmin`` over the groups in file order, ``semantic/transforms/mesh.py``),
+  ``last`` (last group in file order wins, the toolkit's 2D rule) or ``first``;
 * face -> object: ``majority`` (default; the id two or three of the face's vertices share, else
   the first vertex's) or ``first_vertex`` (the toolkit's ``faces[:, 0]``).
 """
@@ -43,6 +47,7 @@ log = logging.getLogger(__name__)
 OverlapPolicy = Literal["smallest", "last", "first"]
 PoseSource = Literal["aligned", "colmap"]
 RgbSource = Literal["auto", "video", "extracted"]
+FrameNumbering = Literal["decode", "time"]
 FacePolicy = Literal["majority", "first_vertex"]
 Stream = Literal["iphone", "dslr"]
 
@@ -171,6 +176,88 @@ def read_split(root: Path, name: str, path: Path | None = None) -> list[str]:
 def list_scenes(root: Path) -> list[str]:
     d = Path(root) / "data"
     return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.is_dir() else []
+
+
+def check_root(root: Path) -> None:
+    """A ScanNet++ root exists and holds ``data/``: a DataError naming the path otherwise (the
+    run stops before anything is written)."""
+    root = Path(root)
+    if not root.exists():
+        raise DataError("ScanNet++ root does not exist", path=root)
+    if not root.is_dir():
+        raise DataError("ScanNet++ root is not a directory", path=root)
+    if not (root / "data").is_dir():
+        raise DataError("not a ScanNet++ root: no data/ folder (scenes are expected at "
+                        "ROOT/data/<scene_id>/)", path=root)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The scenes a run covers.
+
+    scene_ids: the downloaded scenes to run, in split order. splits: split name -> its
+    downloaded scene ids (what is packed). listed: split name -> every scene id its file
+    lists. not_downloaded: split name -> the listed scene ids with no ``data/<id>/`` folder.
+    Scene ids are opaque strings, compared as written (``7104910700000``, ``511061232``).
+    """
+
+    scene_ids: list
+    splits: dict
+    listed: dict
+    not_downloaded: dict
+
+    @property
+    def missing_count(self) -> int:
+        return sum(len(v) for v in self.not_downloaded.values())
+
+
+def resolve_selection(root: Path, split_names=None, split_files=None,
+                      scenes=None) -> Selection:
+    """Split files and ``--scenes`` -> a :class:`Selection` (the default splits: the two
+    InsTrack ones, nvs_sem_train and nvs_sem_val; every scene under ``data/`` when neither split
+    file is there). A scene in two splits, an asked-for split without a file, a scene id in no
+    split and not under ``data/``, and a selection with no downloaded scene raise DataError."""
+    root = Path(root)
+    check_root(root)
+    overrides = dict(split_files or {})
+    names = list(split_names or ["nvs_sem_train", "nvs_sem_val"])
+    listed = {}
+    for n in names:
+        p = overrides.get(n)
+        if p is None and not split_path(root, n).is_file():
+            if split_names:  # asked for explicitly
+                raise DataError(f"split {n!r} not found", path=split_path(root, n))
+            continue
+        listed[n] = read_split(root, n, p)
+    owner = {}
+    for n, ids in listed.items():
+        for sid in ids:
+            if sid in owner:
+                raise DataError(f"scene {sid} is in both split {owner[sid]!r} and {n!r}")
+            owner[sid] = n
+    if not listed:
+        listed = {"all": list_scenes(root)}
+    if scenes:
+        present = {sid for sid in scenes if ScenePaths(root, sid).scene_dir.is_dir()}
+        unknown = [sid for sid in scenes if sid not in owner and sid not in present]
+        if unknown:
+            raise DataError(f"unknown scene ids {unknown}: in no split file and not under "
+                            "data/", path=root / "data")
+        chosen = list(dict.fromkeys(scenes))
+        extra = [sid for sid in chosen if sid not in owner and listed.get("all") is None]
+        listed = {n: [sid for sid in ids if sid in set(chosen)] for n, ids in listed.items()}
+        if extra:  # asked for by id but in no split file: their own split, never dropped
+            listed["unsplit"] = extra
+    downloaded = {n: [sid for sid in ids if ScenePaths(root, sid).scene_dir.is_dir()]
+                  for n, ids in listed.items()}
+    missing = {n: [sid for sid in ids if sid not in set(downloaded[n])]
+               for n, ids in listed.items()}
+    scene_ids = [sid for ids in downloaded.values() for sid in ids]
+    if not scene_ids:
+        what = ", ".join(f"{n} ({len(ids)} listed)" for n, ids in listed.items()) or "nothing"
+        raise DataError(f"the selection names no downloaded scene: {what}; none has a "
+                        "folder under data/", path=root / "data")
+    return Selection(scene_ids, downloaded, listed, {n: v for n, v in missing.items() if v})
 
 
 def _read_text(path: Path, scene) -> str:
@@ -306,14 +393,21 @@ def _ply_header_counts(path: Path, scene) -> dict:
 class SegGroup:
     """One annotated object: a segGroup of ``segments_anno.json``.
 
-    obb: dict with ``centroid`` (3,), ``axesLengths`` (3,), ``normalizedAxes`` (9,), or None.
+    group_id: the segGroup's ``id``; object_id: its ``objectId`` (``id`` when absent), the id
+    painted into the maps and named by L3DD / SURPRISE3D. obb: dict with ``centroid`` (3,),
+    ``axesLengths`` (3,), ``normalizedAxes`` (9,), or None.
     """
 
-    id: int
+    group_id: int
     object_id: int
     label: str
     segments: tuple
     obb: dict | None = None
+
+    @property
+    def id(self) -> int:
+        """The object id (``objectId``): what every map, prompt and text record names."""
+        return self.object_id
 
 
 @dataclass(frozen=True)
@@ -336,7 +430,12 @@ class Annotation:
 
     @property
     def labels(self) -> dict:
-        return {g.id: g.label for g in self.groups}
+        return {g.object_id: g.label for g in self.groups}
+
+    def id_mismatches(self) -> list[dict]:
+        """The segGroups whose ``id`` differs from their ``objectId`` (the maps hold objectIds)."""
+        return [{"id": g.group_id, "objectId": g.object_id, "label": g.label}
+                for g in self.groups if g.group_id != g.object_id]
 
     def object_vertex_counts(self) -> dict:
         """object id -> number of vertices assigned to it after overlap resolution."""
@@ -363,9 +462,10 @@ def read_annotation(path: Path, scene: str | None = None,
                     skipped: list | None = None) -> list[SegGroup]:
     """``segments_anno.json`` -> segGroups in file order.
 
-    A group with id <= 0 (0 is background; the release's ids start at 1) is left out and
-    appended to ``skipped`` as ``{"id", "label", "reason"}``; other malformed groups, ids
-    above 65535 and repeated ids raise DataError."""
+    The object id is the group's ``objectId`` (its ``id`` when absent). A group whose objectId
+    is <= 0 (0 is background; the release's ids start at 1) is left out and appended to
+    ``skipped`` as ``{"id", "label", "reason"}``; other malformed groups, ids above 65535 and
+    an objectId used by two groups raise DataError."""
     d = _load_json(Path(path), scene)
     if not isinstance(d, dict) or not isinstance(d.get("segGroups"), list):
         raise DataError("segments_anno.json has no segGroups list", scene=scene, path=path)
@@ -378,19 +478,19 @@ def read_annotation(path: Path, scene: str | None = None,
             label = str(g.get("label", ""))
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"segGroup #{k} is malformed ({exc!r})", scene=scene, path=path)
-        if gid <= 0:
-            log.warning("scene %s: segGroup #%d (%r) has id %d <= 0 (background): skipped",
-                        scene, k, label, gid)
+        if oid <= 0:
+            log.warning("scene %s: segGroup #%d (%r) has objectId %d <= 0 (background): "
+                        "skipped", scene, k, label, oid)
             if skipped is not None:
-                skipped.append({"id": gid, "label": label,
-                                "reason": f"segGroup #{k} has id {gid} <= 0 (0 is background)"})
+                skipped.append({"id": oid, "label": label, "reason":
+                                f"segGroup #{k} has objectId {oid} <= 0 (0 is background)"})
             continue
-        if gid > 65535:
-            raise DataError(f"segGroup #{k} has id {gid}: ids must be 1..65535 (0 is "
+        if oid > 65535:
+            raise DataError(f"segGroup #{k} has objectId {oid}: ids must be 1..65535 (0 is "
                             "background and maps are uint16)", scene=scene, path=path)
-        if gid in seen:
-            raise DataError(f"segGroup id {gid} appears twice", scene=scene, path=path)
-        seen.add(gid)
+        if oid in seen:
+            raise DataError(f"objectId {oid} appears in two segGroups", scene=scene, path=path)
+        seen.add(oid)
         groups.append(SegGroup(gid, oid, label, segs, g.get("obb")))
     return groups
 
@@ -421,8 +521,9 @@ def resolve_objects(groups, seg_indices: np.ndarray, faces: np.ndarray, *,
                             scene=scene, path=path)
         pos = np.unique(pos)
         members.append((g, pos, int(seg_size[pos].sum())))
-    if overlap == "smallest":  # paint largest first so the smallest ends on top
-        order = sorted(range(len(members)), key=lambda k: (-members[k][2], k))
+    if overlap == "smallest":  # paint largest first so the smallest ends on top; among equal
+        # sizes the earlier group is painted last (the toolkit's argmin keeps the first)
+        order = sorted(range(len(members)), key=lambda k: (-members[k][2], -k))
     elif overlap == "last":
         order = list(range(len(members)))
     else:
@@ -431,7 +532,7 @@ def resolve_objects(groups, seg_indices: np.ndarray, faces: np.ndarray, *,
     seg_count = np.zeros(len(seg_ids), np.int32)
     for k in order:
         g, pos, _ = members[k]
-        seg_obj[pos] = g.id
+        seg_obj[pos] = g.object_id
         seg_count[pos] += 1
     vertex_object = seg_obj[seg_inv]
     vertex_groups = seg_count[seg_inv]
@@ -565,10 +666,12 @@ def _image_size(path: Path) -> tuple[int, int] | None:
 
 
 def iphone_rgb_form(paths: ScenePaths, rgb_source: RgbSource = "auto") -> str:
-    """``video`` or ``extracted``: where the iPhone RGB comes from.
+    """``video``, ``extracted`` or ``mixed``: where the iPhone RGB comes from.
 
     ``auto``: extracted ``rgb/frame_%06d.jpg`` when that directory holds JPEGs (the bytes are
-    packed as they are, nothing re-encoded), else ``rgb.mkv`` / ``rgb.mp4``.
+    packed as they are, nothing re-encoded), else ``rgb.mkv`` / ``rgb.mp4``; ``mixed`` when
+    ``rgb/`` holds JPEGs and the video is there too: a frame whose JPEG is absent (the
+    toolkit's COLMAP-only extraction writes the registered subset) is decoded from the video.
     """
     has_dir = paths.iphone_rgb_dir.is_dir() and any(paths.iphone_rgb_dir.glob("*.jpg"))
     has_video = paths.iphone_video.is_file()
@@ -576,7 +679,7 @@ def iphone_rgb_form(paths: ScenePaths, rgb_source: RgbSource = "auto") -> str:
         if not has_dir:
             raise DataError("no extracted RGB frames (rgb/*.jpg)", scene=paths.scene_id,
                             path=paths.iphone_rgb_dir)
-        return "extracted"
+        return "mixed" if rgb_source == "auto" and has_video else "extracted"
     if rgb_source not in ("auto", "video"):
         raise ValueError(f"unknown rgb source {rgb_source!r}")
     if not has_video:
@@ -592,15 +695,21 @@ def frame_number(frame_id: str) -> int | None:
 
 
 def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
-                       rgb_source: RgbSource = "auto") -> list[Frame]:
+                       rgb_source: RgbSource = "auto", distortion: bool = False,
+                       numbering: FrameNumbering = "decode") -> list[Frame]:
     """iPhone frames in the order of ``pose_intrinsic_imu.json`` (positions = key order).
 
     ``aligned`` (default): ``aligned_pose`` (camera-to-world, OpenCV axes, mesh frame) and the
-    3x3 ``intrinsic`` (PINHOLE, at the RGB size). ``colmap``: poses and the OPENCV camera of
+    3x3 ``intrinsic`` (PINHOLE, at the RGB size). ``colmap``: poses and the camera of
     ``iphone/colmap`` for the registered subset; the other frames are kept with the reason
-    "not registered by colmap". RGB from the video or extracted frames (:func:`iphone_rgb_form`);
-    a posed frame past the end of the video keeps an ``image_problem``; video frames without a
-    pose are never listed.
+    "not registered by colmap". The COLMAP camera is OPENCV (k1 k2 p1 p2); the toolkit treats
+    the iPhone as a pinhole everywhere, and so does this reader unless ``distortion`` is set.
+    RGB from the video, the extracted frames or both (:func:`iphone_rgb_form`); a posed frame
+    past the end of the video keeps an ``image_problem``; video frames without a pose are never
+    listed. ``numbering``: which video frame ``frame_%06d`` names: the n-th decoded frame
+    (``decode``, the toolkit's ``extract_rgb_in_colmap``) or the frame of time slot n
+    (``time``, the toolkit's constant-rate ``extract_rgb``; a slot inside a timestamp gap has
+    no frame). Both agree when the video has no timestamp gap; depth.bin is indexed by n.
     """
     scene, pj = paths.scene_id, paths.iphone_poses
     if pose_source not in ("aligned", "colmap"):
@@ -610,14 +719,19 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
         raise DataError("expected a non-empty object of frames", scene=scene, path=pj)
     keys = list(d.keys())
     form = iphone_rgb_form(paths, rgb_source)
-    video, n_video = None, None
-    if form == "video":
+    video, n_video, size, slot_index = None, None, None, None
+    if numbering not in ("decode", "time"):
+        raise ValueError(f"unknown frame numbering {numbering!r} (decode, time)")
+    if form == "mixed" and all(paths.iphone_rgb(k).is_file() for k in keys):
+        form = "extracted"  # every frame extracted: the video is not needed
+    if form in ("video", "mixed"):
         from .streams import video_info
 
         info = video_info(paths.iphone_video, scene)
         video, n_video, size = paths.iphone_video, info.frames, (info.width, info.height)
-    else:
-        size = first_image_size(paths.iphone_rgb(k) for k in keys)
+        slot_index = _slot_index(info, numbering)
+    if form != "video":
+        size = first_image_size(paths.iphone_rgb(k) for k in keys) or size
         if size is None:
             raise DataError("no readable RGB frame in iphone/rgb", scene=scene,
                             path=paths.iphone_rgb_dir)
@@ -627,19 +741,36 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
     def frame(key, i, cam, T, problem):
         idx = frame_number(key)
         idx = i if idx is None else idx
-        if video is not None:
+        from_video = video is not None and (form == "video" or
+                                            not paths.iphone_rgb(key).is_file())
+        if from_video and slot_index is not None:  # time numbering over a video with gaps
+            slot, idx = idx, slot_index.get(idx)
+            img_problem = (None if idx is not None else
+                           f"time slot {slot} has no frame in {video.name} (a timestamp gap, "
+                           "or past the end)")
+            idx = -1 if idx is None else idx
+        elif from_video:
             img_problem = (f"past the end of {video.name} ({n_video} frames)"
                            if idx >= n_video else None)
         else:
             img_problem = None if paths.iphone_rgb(key).is_file() else "missing image"
         return Frame(key, i, paths.iphone_rgb(key), cam, T, problem, False,
-                     paths.iphone_depth(key), video, idx if video is not None else None,
-                     img_problem, paths.iphone_mask(key) if has_masks else None)
+                     paths.iphone_depth(key), video if from_video else None,
+                     idx if from_video else None, img_problem,
+                     paths.iphone_mask(key) if has_masks else None)
 
     if pose_source == "colmap":
-        return _iphone_colmap_frames(paths, keys, frame)
+        return _iphone_colmap_frames(paths, keys, frame, distortion)
     return [frame(key, i, Camera.pinhole(K, w, h), T, problem)
             for i, (key, T, K, problem) in enumerate(_aligned_poses(d, keys, scene, pj))]
+
+
+def _slot_index(info, numbering: FrameNumbering) -> dict | None:
+    """time slot -> decode index (``time`` numbering of a video with timestamp gaps), else
+    None: the frame number is the decode index."""
+    if numbering != "time" or not info.gaps or info.slots is None:
+        return None
+    return {int(t): i for i, t in enumerate(info.slots)}
 
 
 def _aligned_poses(d: dict, keys: list, scene, pj) -> list[tuple]:
@@ -667,10 +798,13 @@ def _aligned_poses(d: dict, keys: list, scene, pj) -> list[tuple]:
     return out
 
 
-def _iphone_colmap_frames(paths: ScenePaths, keys: list, frame) -> list[Frame]:
+def _iphone_colmap_frames(paths: ScenePaths, keys: list, frame, distortion: bool) -> list[Frame]:
     scene = paths.scene_id
     images_txt = paths.iphone_colmap / "images.txt"
     cams = read_colmap_cameras(paths.iphone_colmap / "cameras.txt", scene)
+    if not distortion:  # the toolkit's iPhone camera: fx fy cx cy of cameras.txt, no k1 k2 p1 p2
+        cams = {cid: Camera("PINHOLE", c.width, c.height, (c.fx, c.fy, c.cx, c.cy))
+                for cid, c in cams.items()}
     pos = {k: i for i, k in enumerate(keys)}
     registered = {}
     for name, cid, T, problem in read_colmap_images(images_txt, scene):
@@ -798,10 +932,12 @@ def _nerfstudio_camera(ns: dict, scene, path) -> Camera:
 
 
 def read_frames(paths: ScenePaths, camera: Stream, pose_source: PoseSource = "aligned",
-                rgb_source: RgbSource = "auto") -> list[Frame]:
-    """The frames of one stream (``pose_source`` / ``rgb_source`` apply to the iPhone)."""
+                rgb_source: RgbSource = "auto", distortion: bool = False,
+                numbering: FrameNumbering = "decode") -> list[Frame]:
+    """The frames of one stream (``pose_source``, ``rgb_source``, ``distortion`` and
+    ``numbering`` apply to the iPhone)."""
     if camera == "iphone":
-        return read_iphone_frames(paths, pose_source, rgb_source)
+        return read_iphone_frames(paths, pose_source, rgb_source, distortion, numbering)
     if camera == "dslr":
         return read_dslr_frames(paths)
     raise ValueError(f"unknown camera stream {camera!r}")
@@ -825,15 +961,24 @@ class ScannetppSource:
     own; unregistered frames are dropped)"""
     rgb_source: RgbSource = "auto"
     """iPhone RGB: decoded from rgb.mkv / rgb.mp4, or extracted rgb/*.jpg; auto = extracted
-    frames when rgb/ holds JPEGs, else the video"""
+    frames when rgb/ holds JPEGs, each missing one decoded from the video"""
+    iphone_distortion: bool = False
+    """with --pose-source colmap: apply the k1 k2 p1 p2 of iphone/colmap/cameras.txt (the
+    toolkit treats the iPhone as a pinhole)"""
+    frame_numbering: FrameNumbering = "decode"
+    """which rgb.mkv frame frame_%06d names when the video has timestamp gaps: the n-th decoded
+    frame (decode) or the frame of time slot n (time, the toolkit's constant-rate ffmpeg
+    extraction); frames.json records the gaps and each frame's rgb_fit"""
 
     def open(self, scene_id: str) -> "Scene":
         return Scene(Path(self.root), scene_id, self.overlap, self.face_policy,
-                     self.pose_source, self.rgb_source)
+                     self.pose_source, self.rgb_source, self.iphone_distortion,
+                     self.frame_numbering)
 
     def policies(self) -> dict:
         return {"overlap": self.overlap, "face": self.face_policy, "pose_source": self.pose_source,
-                "rgb_source": self.rgb_source}
+                "rgb_source": self.rgb_source, "iphone_distortion": self.iphone_distortion,
+                "frame_numbering": self.frame_numbering}
 
     def input_bytes(self, scene_id: str) -> int:
         return ScenePaths(Path(self.root), scene_id).mesh.stat().st_size
@@ -849,6 +994,8 @@ class Scene:
     face_policy: FacePolicy = "majority"
     pose_source: PoseSource = "aligned"
     rgb_source: RgbSource = "auto"
+    iphone_distortion: bool = False
+    frame_numbering: FrameNumbering = "decode"
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -876,7 +1023,8 @@ class Scene:
         key = ("frames", camera)
         if key not in self._cache:
             self._cache[key] = read_frames(self.paths, camera, self.pose_source,
-                                           self.rgb_source)
+                                           self.rgb_source, self.iphone_distortion,
+                                           self.frame_numbering)
         return self._cache[key]
 
     def input_files(self, camera: Stream) -> dict[str, Path]:
@@ -885,9 +1033,10 @@ class Scene:
         files = {"mesh": p.mesh, "segments": p.segments, "segments_anno": p.segments_anno}
         if camera == "iphone":
             files["poses"] = p.iphone_poses
-            if iphone_rgb_form(p, self.rgb_source) == "extracted":
+            form = iphone_rgb_form(p, self.rgb_source)
+            if form in ("extracted", "mixed"):
                 files["rgb_listing"] = p.iphone_rgb_dir
-            else:
+            if form in ("video", "mixed"):
                 files["rgb_video"] = p.iphone_video
             if self.pose_source == "colmap":
                 files["colmap_cameras"] = p.iphone_colmap / "cameras.txt"
@@ -963,30 +1112,36 @@ class _Lockstep:
 
 def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, rgb: bool = True,
                     masks: bool = True, depth: bool = True):
-    """Yield a :class:`FrameData` per frame, in video order for the iPhone video form (else the
-    given order). Each video and depth.bin is read in one sequential pass; an unreadable image
-    is a ``problem`` of its frame, never an exception; a broken depth.bin or mask video raises
-    DataError naming the file."""
+    """Yield a :class:`FrameData` per frame, iPhone frames in frame-number order (the order of
+    the video and of depth.bin), DSLR frames in source order. Each video and depth.bin is read
+    in one sequential pass; an unreadable image is a ``problem`` of its frame, never an
+    exception; a broken depth.bin or mask video raises DataError naming the file."""
     import cv2
 
     from . import streams
 
     scene = paths.scene_id
-    frames = sorted(frames, key=lambda f: (f.video_index if f.video_index is not None
-                                           else f.position))
-    key = [f.video_index if f.video_index is not None else (frame_number(f.frame_id) or
-                                                              f.position) for f in frames]
-    video = frames[0].video if frames and rgb else None
-    rgb_stream = (_Lockstep(streams.iter_video_frames(video, key, scene))
-                  if video is not None else None)
+
+    def number(f):
+        n = frame_number(f.frame_id) if camera == "iphone" else None
+        return f.position if n is None else n
+
+    frames = sorted(frames, key=number)  # video indices and depth.bin indices both increase
+    key = [f.video_index if f.video_index is not None else number(f) for f in frames]
+    dkey = [number(f) for f in frames]  # depth.bin is indexed by the frame's own number
+    video = next((f.video for f in frames if f.video is not None), None) if rgb else None
+    rgb_stream = (_Lockstep(streams.iter_video_frames(
+        video, [k for f, k in zip(frames, key) if f.video is not None and k >= 0], scene))
+        if video is not None else None)
     mform = mask_form(paths, camera) if masks else None
-    mask_stream = (_Lockstep(streams.iter_video_frames(paths.iphone_mask_video, key, scene,
+    mask_stream = (_Lockstep(streams.iter_video_frames(paths.iphone_mask_video,
+                                                       [k for k in key if k >= 0], scene,
                                                        gray=True))
                    if mform == "video" else None)
     dform = depth_form(paths) if depth and camera == "iphone" else None
-    depth_stream = (_Lockstep(streams.iter_depth_bin(paths.iphone_depth_bin, key, scene))
+    depth_stream = (_Lockstep(streams.iter_depth_bin(paths.iphone_depth_bin, dkey, scene))
                     if dform == "bin" else None)
-    for f, k in zip(frames, key):
+    for f, k, dk in zip(frames, key, dkey):
         img, problem, sha = (_frame_rgb(f, k, rgb_stream, video) if rgb and f.image_problem is None
                              else (None, f.image_problem, None))
         valid, mask_problem = _frame_mask(f, k, mform, mask_stream, paths)
@@ -996,7 +1151,7 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
             if d is not None and d.dtype != np.uint16:
                 d = None
         elif depth_stream is not None:
-            d = depth_stream.get(k)
+            d = depth_stream.get(dk)
         yield FrameData(f, img, problem or mask_problem, valid, d,
                         sha if img is not None else None)
 
@@ -1006,7 +1161,7 @@ def _frame_rgb(f: Frame, k: int, rgb_stream, video) -> tuple:
     import cv2
 
     img, problem, sha = None, None, None
-    if rgb_stream is not None:
+    if f.video is not None:
         img = rgb_stream.get(k)
         if img is None:
             problem = f"not decoded from {video.name}"

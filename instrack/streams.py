@@ -13,7 +13,9 @@ Conventions (from the toolkit's extraction, ``docs/scannetpp-release.md``):
   in this order: ``deflate-f32`` (the whole file one raw-deflate stream of float32 metres,
   (N, 192, 256)), else per frame a 4-byte little-endian size and that many bytes, either
   ``lz4-u16`` (an lz4 block of uint16 millimetres) or ``deflate-f32-frames`` (a raw-deflate
-  stream of float32 metres). Every reader returns uint16 millimetres.
+  stream of float32 metres). Every reader returns uint16 millimetres; float metres are
+  converted as the toolkit's extraction does (``(depth * 1000).astype(np.uint16)``: float32,
+  truncated), so the bytes equal the toolkit's extracted ``depth/frame_%06d.png``.
 
 Video decoding uses PyAV (FFmpeg's libraries): it counts frames exactly by demuxing packets
 without decoding (OpenCV's ``CAP_PROP_FRAME_COUNT`` is container metadata, an estimate in
@@ -24,13 +26,14 @@ from __future__ import annotations
 
 import struct
 import zlib
-from dataclasses import dataclass
+from fractions import Fraction
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from .codecs import depth_to_mm
+from .codecs import sensor_depth_to_mm
 from .errors import DataError
 
 DEPTH_W, DEPTH_H = 256, 192
@@ -49,17 +52,44 @@ def _av():
 # video
 @dataclass(frozen=True)
 class VideoInfo:
-    """What a video file holds: ``frames`` decoded-frame count (packets with data), size, codec."""
+    """What a video file holds: ``frames`` decoded-frame count (packets with data), size, codec.
+
+    fps: the stream's frame rate; slots: (frames,) int64 time slot of each decoded frame in
+    presentation order, ``round((pts - pts_0) * time_base * fps)`` (None when the packets carry
+    no timestamps); gaps: ``(decode index of the frame before the gap, missing slots)`` per
+    timestamp gap. Without gaps the decode index and the time slot are the same number.
+    """
 
     path: Path
     frames: int
     width: int
     height: int
     codec: str
+    fps: float | None = None
+    gaps: tuple = ()
+    slots: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def missing_slots(self) -> int:
+        return sum(k for _, k in self.gaps)
+
+
+def _slots(pts: list, time_base, fps) -> np.ndarray | None:
+    """Time slot per frame (presentation order) from packet timestamps."""
+    if not pts or any(p is None for p in pts) or not time_base:
+        return None
+    t = np.sort(np.asarray(pts, np.int64))
+    if not fps:  # no declared rate: the median step
+        d = np.diff(t)
+        step = float(np.median(d[d > 0])) * float(time_base) if np.any(d > 0) else 0
+        fps = 1.0 / step if step else None
+    if not fps:
+        return None
+    return np.rint((t - t[0]) * float(time_base) * float(fps)).astype(np.int64)
 
 
 def video_info(path: Path, scene: str | None = None) -> VideoInfo:
-    """Frame count (by demuxing, no decoding), size and codec of a video file."""
+    """Frame count and timestamp gaps (by demuxing, no decoding), size and codec of a video."""
     av = _av()
     path = Path(path)
     try:
@@ -67,9 +97,17 @@ def video_info(path: Path, scene: str | None = None) -> VideoInfo:
             if not c.streams.video:
                 raise DataError("no video stream", scene=scene, path=path)
             st = c.streams.video[0]
-            n = sum(1 for p in c.demux(st) if p.size)
-            return VideoInfo(path, n, st.codec_context.width, st.codec_context.height,
-                             st.codec_context.name)
+            pts = [p.pts for p in c.demux(st) if p.size]
+            rate = st.average_rate or st.guessed_rate
+            fps = float(rate) if rate else None
+            slots = _slots(pts, st.time_base, fps)
+            gaps = ()
+            if slots is not None and len(slots) > 1:
+                step = np.diff(slots)
+                at = np.flatnonzero(step > 1)
+                gaps = tuple((int(i), int(step[i] - 1)) for i in at)
+            return VideoInfo(path, len(pts), st.codec_context.width, st.codec_context.height,
+                             st.codec_context.name, fps, gaps, slots)
     except DataError:
         raise
     except (av.FFmpegError, OSError, ValueError) as exc:
@@ -116,8 +154,8 @@ FRAME_BYTES_F32 = DEPTH_W * DEPTH_H * 4
 
 
 def _m_to_mm(d: np.ndarray) -> np.ndarray:
-    """A sensor's float32 metres (NaN / inf = invalid) -> uint16 mm."""
-    return depth_to_mm(np.nan_to_num(d.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0))
+    """A sensor's float32 metres -> uint16 mm, the toolkit's conversion (truncated)."""
+    return sensor_depth_to_mm(d)
 
 
 def detect_depth_encoding(path: Path, scene: str | None = None) -> str:
@@ -268,22 +306,30 @@ def count_depth_bin(path: Path, scene: str | None = None) -> tuple[str, int]:
 
 
 def write_depth_bin(path: Path, frames_mm: list[np.ndarray], encoding: str = "lz4-u16") -> None:
-    """Write (192, 256) uint16 mm frames as a depth.bin in one of the release encodings."""
+    """Write (192, 256) frames as a depth.bin in one of the release encodings: uint16 mm, or
+    float32 metres (the sensor's values, written as they are in the float encodings and
+    converted as the toolkit converts them for lz4)."""
     import lz4.block
+
+    def f32(m):
+        return m.astype("<f4") if m.dtype == np.float32 else m.astype("<f4") / np.float32(1000)
+
+    def u16(m):
+        return sensor_depth_to_mm(m) if m.dtype == np.float32 else m.astype("<u2")
 
     parts = []
     if encoding == "deflate-f32":
         c = zlib.compressobj(6, zlib.DEFLATED, -15)
         for m in frames_mm:
-            parts.append(c.compress((m.astype("<f4") / np.float32(1000)).tobytes()))
+            parts.append(c.compress(f32(m).tobytes()))
         parts.append(c.flush())
     else:
         for m in frames_mm:
             if encoding == "lz4-u16":
-                payload = lz4.block.compress(m.astype("<u2").tobytes(), store_size=False)
+                payload = lz4.block.compress(u16(m).astype("<u2").tobytes(), store_size=False)
             elif encoding == "deflate-f32-frames":
                 c = zlib.compressobj(6, zlib.DEFLATED, -15)
-                payload = c.compress((m.astype("<f4") / np.float32(1000)).tobytes()) + c.flush()
+                payload = c.compress(f32(m).tobytes()) + c.flush()
             else:
                 raise ValueError(f"unknown depth.bin encoding {encoding!r}")
             parts.append(struct.pack("<I", len(payload)) + payload)
@@ -297,8 +343,12 @@ class VideoWriter:
     def __init__(self, path: Path, fps: int = 60, gray: bool = False, crf: int = 17):
         self.path, self.fps, self.gray, self.crf = Path(path), fps, gray, crf
         self._c = self._st = None
+        self._slot = -1
 
-    def write(self, img: np.ndarray) -> None:
+    def write(self, img: np.ndarray, slot: int | None = None) -> None:
+        """Encode one frame; ``slot``: its time slot (presentation time ``slot / fps``), by
+        default the next one (a skipped slot is a timestamp gap, as a phone that drops frames
+        leaves)."""
         av = _av()
         if self._c is None:
             # bitexact: no random segment UID or date in the Matroska header, so the same
@@ -311,6 +361,9 @@ class VideoWriter:
             st.options = {"crf": str(self.crf), "preset": "veryfast"}
         fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img),
                                         format="gray" if self.gray else "bgr24")
+        self._slot = self._slot + 1 if slot is None else int(slot)
+        fr.pts = self._slot
+        fr.time_base = Fraction(1, self.fps)
         for p in self._st.encode(fr):
             self._c.mux(p)
 

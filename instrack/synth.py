@@ -25,7 +25,7 @@ from .camera import Camera
 from .geometry import cam_to_world_to_colmap, look_at, scannetpp_nerfstudio_from_c2w
 from .scannetpp import ScenePaths, split_path
 from .seeds import derive_rng
-from .codecs import depth_to_mm
+from .codecs import sensor_depth_to_mm
 from .streams import DEPTH_H, DEPTH_W
 
 log = logging.getLogger(__name__)
@@ -66,8 +66,9 @@ class SynthConfig:
     """DSLR width in pixels (the real resized images are 1752)"""
     dslr_height: int = 146
     """DSLR height in pixels (the real resized images are 1168)"""
-    segment_size: int = 3
-    """vertices per segment (the current ScanNet++ release uses 1; >1 checks map reading)"""
+    segment_size: int = 1
+    """vertices per segment: 1 = identity segIndices, one segment per vertex, as the current
+    ScanNet++ release; >1 writes segments with gaps in their ids (checks map reading)"""
     offset_m: tuple = (0.0, 0.0, 0.0)
     """translation of the whole scene (to test float32 precision far from the origin)"""
     depth_noise: float = 0.005
@@ -85,6 +86,18 @@ class SynthConfig:
     read it back to check which video frame landed where)"""
     colmap_unregistered_every: int = 10
     """iphone/colmap registers every frame but every k-th (0 = no iphone/colmap)"""
+    iphone_distortion: tuple = (0.0, 0.0, 0.0, 0.0)
+    """k1 k2 p1 p2 written into iphone/colmap/cameras.txt (OPENCV) while the images stay
+    pinhole, as on real data, where the toolkit ignores them"""
+    aligned_drift_m: float = 0.0
+    """aligned_pose drifts from the COLMAP poses (the images' own) linearly along the walk,
+    this far at the last frame (the real aligned poses are ARKit's, not COLMAP's)"""
+    video_gap: tuple = (0, 0)
+    """A,K: rgb.mkv / rgb_mask.mkv leave out the K time slots after decoded frame A (a
+    timestamp gap; poses and depth.bin keep every slot); 0,0 = none"""
+    object_id_offset: int = 0
+    """each segGroup's id is its objectId + this (real files may have id != objectId; maps,
+    prompts and text name the objectId)"""
 
 
 @dataclass
@@ -314,7 +327,9 @@ def assemble(parts, cfg: SynthConfig, scene_id: str):
         n = len(p.vertices)
         local = np.arange(n) // max(1, cfg.segment_size)
         s = next_seg + local
-        next_seg = int(s.max()) + 1 + int(rng.integers(0, 3))  # gaps: ids are a map
+        next_seg = int(s.max()) + 1  # identity segIndices for segment_size 1
+        if cfg.segment_size > 1:
+            next_seg += int(rng.integers(0, 3))  # gaps: ids are a map
         vs.append(p.vertices)
         fs.append(p.faces + nv)
         cs.append(p.colors)
@@ -335,7 +350,8 @@ def assemble(parts, cfg: SynthConfig, scene_id: str):
     for oid in sorted(seg_by_obj):
         pts = np.concatenate(obb_pts[oid]) + np.asarray(cfg.offset_m)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
-        groups.append({"id": int(oid), "objectId": int(oid), "label": labels[oid],
+        groups.append({"id": int(oid) + cfg.object_id_offset, "objectId": int(oid),
+                       "label": labels[oid],
                        "segments": sorted(set(int(x) for x in seg_by_obj[oid])),
                        "obb": {"centroid": ((lo + hi) / 2).tolist(),
                                "axesLengths": (hi - lo).tolist(),
@@ -518,7 +534,7 @@ def _write_dslr(paths, cfg, dposes, caster, faces, colf, normals, vertices, poin
     _dump_json(paths.dslr_transforms, {
         "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": w, "h": h, "k1": k1, "k2": k2,
         "k3": k3, "k4": k4, "camera_model": "OPENCV_FISHEYE", "frames": frames,
-        "test_frames": test_frames}, indent=1)
+        "test_frames": test_frames, "has_mask": bool(cfg.anonymize_every)}, indent=1)
 
 
 def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, vertices, rng,
@@ -539,12 +555,17 @@ def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, v
     mask_video = (VideoWriter(paths.iphone_dir / "rgb_mask.mkv", gray=True)
                   if cfg.release_form and cfg.anonymize_every else None)
     meta, depth_frames = {}, []
+    gap_at, gap_k = (tuple(cfg.video_gap) + (0, 0))[:2]
+    gap = range(gap_at + 1, gap_at + 1 + gap_k) if gap_k else range(0)
+    drift = np.asarray([1.0, -0.5, 0.25]) / np.linalg.norm([1.0, -0.5, 0.25])
     for i, T in enumerate(poses):
         fid = f"frame_{i:06d}"
+        aligned = T.copy()
+        aligned[:3, 3] += cfg.aligned_drift_m * i / max(1, len(poses) - 1) * drift
         meta[fid] = {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
                      "intrinsic": cam.K.tolist(),
                      "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
-                     "aligned_pose": T.tolist()}
+                     "aligned_pose": aligned.tolist()}
         if not cfg.release_form and i % cfg.image_stride:
             continue  # extracted form: only every k-th frame was extracted
         bgr = render_colours(caster, cam, T, faces, colf, normals)[:, :, ::-1]
@@ -552,14 +573,16 @@ def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, v
             bgr = stamp_number(bgr, i)
         mask = anon_mask(cam.width, cam.height, i, cfg.anonymize_every)
         z = render_depth(depth_caster, dcam, T)
-        z = z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape, np.float32))
-        mm = depth_to_mm(z)
+        z = (z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape, np.float32))
+             ).astype(np.float32)  # the sensor's float32 metres
         if cfg.release_form:
-            rgb_video.write(bgr)
-            if mask_video:
-                mask_video.write(mask)
-            depth_frames.append(mm)
+            if i not in gap:  # the phone dropped these slots; the sensor did not
+                rgb_video.write(bgr, i)
+                if mask_video:
+                    mask_video.write(mask, i)
+            depth_frames.append(z)
             continue
+        mm = sensor_depth_to_mm(z)  # as the toolkit extracts depth.bin
         paths.iphone_rgb_dir.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(paths.iphone_rgb(fid)), bgr, [cv2.IMWRITE_JPEG_QUALITY, 92])
         paths.iphone_depth_dir.mkdir(parents=True, exist_ok=True)
@@ -575,7 +598,8 @@ def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, v
         write_depth_bin(paths.iphone_depth_bin, depth_frames, cfg.depth_encoding)
     _dump_json(paths.iphone_poses, meta)
     if cfg.colmap_unregistered_every:
-        _write_colmap(paths.iphone_colmap, "OPENCV", cam, tuple(cam.params) + (0, 0, 0, 0),
+        _write_colmap(paths.iphone_colmap, "OPENCV", cam,
+                      tuple(cam.params) + tuple(float(k) for k in cfg.iphone_distortion),
                       [(f"frame_{i:06d}.jpg", T) for i, T in enumerate(poses)
                        if i % cfg.colmap_unregistered_every != cfg.colmap_unregistered_every - 3],
                       vertices, points_rng)
@@ -596,6 +620,10 @@ def _write_colmap(directory: Path, model: str, cam: Camera, params: tuple, image
         lines.append(f"{k + 1} {' '.join(f'{x:.17g}' for x in q)} "
                      f"{' '.join(f'{x:.17g}' for x in t)} 1 {name}\n"
                      f"{colmap_points2d(vertices, cam, T, rng)}\n")
+    (directory / "points3D.txt").write_text(  # the release has it; a header is enough here
+        "# 3D point list with one line of data per point:\n"
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+        "# Number of points: 0, mean track length: 0\n")
     (directory / "images.txt").write_text(
         "# Image list with two lines of data per image:\n"
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"

@@ -89,7 +89,7 @@ def _write_report(results: dict, report: Path, title: str) -> None:
 
 
 def cmd_run(a) -> int:
-    from tqdm import tqdm
+    from ..progress import progress
 
     from .models import MODELS
     from ..data import resolve_split
@@ -101,7 +101,7 @@ def cmd_run(a) -> int:
         print(f"error: unknown models {bad} (known: {list(MODELS)})", file=sys.stderr)
         return 2
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
-    bar = tqdm(total=_prompt_count(a.dataset, split), desc="+".join(models), unit="prompt", file=sys.stderr, leave=False)
+    bar = progress(total=_prompt_count(a.dataset, split), desc="+".join(models), unit="prompt")
     if "learned" in models and a.checkpoint is None:
         print("error: --model learned needs --checkpoint CKPT (instrack bench train)",
               file=sys.stderr)

@@ -306,14 +306,14 @@ def _eval_loss(net, dataset, split, cfg: TrainConfig, dataset_root) -> float | N
 
 def _fit(net, opt, ds, loader, cfg: TrainConfig, progress: bool) -> tuple[list, int]:
     """The training loop: (loss per step, prompts seen)."""
-    from tqdm import tqdm
+    from ..progress import progress as progress_bar
 
     losses, n_prompts = [], 0
     for epoch in range(cfg.epochs):
         ds.set_epoch(epoch)
         net.train()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
-                   disable=not progress, leave=False)
+        bar = progress_bar(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                           disable=not progress)
         for b in bar:
             loss = loss_fn(net(b["x"]), b["y"])
             opt.zero_grad()
@@ -321,7 +321,7 @@ def _fit(net, opt, ds, loader, cfg: TrainConfig, progress: bool) -> tuple[list, 
             opt.step()
             losses.append(float(loss.detach()))
             n_prompts += len(b["prompt_ids"])
-            bar.set_postfix(loss=f"{losses[-1]:.3f}")
+            bar.set_postfix_str(f"loss={losses[-1]:.3f}")
             if cfg.max_steps is not None and len(losses) >= cfg.max_steps:
                 return losses, n_prompts
     return losses, n_prompts

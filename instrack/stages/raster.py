@@ -162,6 +162,26 @@ def pose_fit(rendered_m: np.ndarray, sensor_mm: np.ndarray, tol_m: float = 0.05,
             "median_abs_m": round(float(np.median(diff)), 6), "valid_px": n}
 
 
+def rgb_fit(face_id: np.ndarray, face_grey: np.ndarray, image_bgr: np.ndarray) -> float | None:
+    """How well a decoded image shows the mesh from its pose: the normalised cross-correlation
+    of grey levels between the image (resized to the map) and the mesh's face colours rendered
+    into ``face_id`` (hit pixels only; None below 64 hit pixels or on a flat image). A frame
+    taken from the wrong video position (a timestamp gap read with the wrong numbering) drops
+    toward 0; a matching one is well above."""
+    import cv2
+
+    h, w = face_id.shape
+    grey = cv2.cvtColor(cv2.resize(image_bgr, (w, h), interpolation=cv2.INTER_AREA),
+                        cv2.COLOR_BGR2GRAY).astype(np.float64)
+    hit = face_id >= 0
+    if np.count_nonzero(hit) < 64:
+        return None
+    a, b = grey[hit], face_grey[face_id[hit]].astype(np.float64)
+    a, b = a - a.mean(), b - b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return round(float((a * b).sum() / den), 6) if den > 0 else None
+
+
 # ---------------------------------------------------------------------------------------------
 # the unit
 def inputs(ctx) -> dict:
@@ -182,7 +202,9 @@ class SceneRasterizer:
 
         self.cfg, self.out_dir, self.root, self.scene_id = cfg, Path(out_dir), dataset_root, scene_id
         self.backend = resolve_backend(cfg.backend)
-        self.anno = anno
+        self.anno, self.mesh = anno, mesh
+        self.rgb_check = False  # set for a video with timestamp gaps: each fit gets rgb_ncc
+        self._face_grey = None
         self.caster = make_caster(mesh.vertices, mesh.faces, self.backend)
         self.lookup = face_object_lookup(anno.face_object)
         n_ids = int(max(anno.vertex_object.max(), 0)) + 1
@@ -246,8 +268,14 @@ class SceneRasterizer:
         h, w = fd.depth_mm.shape
         maps = rasterize(self.caster, fd.frame.camera.scaled(w, h), fd.frame.cam_to_world,
                          self.lookup, self.cfg.near_m, self.cfg.far_m)
-        return pose_fit(maps.depth, fd.depth_mm, self.cfg.fit_tolerance_m,
-                        self.cfg.fit_tolerance_rel)
+        fit = pose_fit(maps.depth, fd.depth_mm, self.cfg.fit_tolerance_m,
+                       self.cfg.fit_tolerance_rel)
+        if self.rgb_check and fd.rgb is not None:
+            if self._face_grey is None:  # the mesh's colours per face, as grey levels
+                c = self.mesh.colors.astype(np.float32) @ np.float32([0.299, 0.587, 0.114])
+                self._face_grey = c[self.mesh.faces].mean(axis=1).astype(np.float32)
+            fit["rgb_ncc"] = rgb_fit(maps.face_id, self._face_grey, fd.rgb)
+        return fit
 
     def process(self, fd, fit: dict | None = None) -> dict:
         """Rasterize the frame of ``fd`` (a :class:`~instrack.scannetpp.FrameData` with its
@@ -287,21 +315,27 @@ def run(ctx, out_dir: Path) -> dict:
     mesh, anno = ctx.scene.mesh(), ctx.scene.annotation()
     paths, camera = ctx.scene.paths, ctx.run.camera
     if not anno.groups:  # nothing to prompt or track: skipped, not packed as an empty scene
-        raise DataError("no annotated objects (no segGroup with an id > 0): nothing to track",
+        raise DataError("no annotated objects (no segGroup with an objectId > 0): nothing to "
+                        "track",
                         scene=ctx.scene_id, path=paths.segments_anno)
     r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
+    video = _video_record(ctx, kept)
+    r.rgb_check = bool(video and video["gaps"])
     records, dropped = _rasterize_frames(r, paths, kept, camera, cfg)
     if not records:
         raise DataError(f"no kept frame could be rasterized ({len(dropped)} dropped, first: "
                         f"{dropped[0]['reason'] if dropped else 'none kept'})",
                         scene=ctx.scene_id, path=paths.scene_dir / camera)
-    objects = [{"object_id": g.id, "label": g.label,
-                "vertices": int(r.vertex_counts[g.id]) if g.id < len(r.vertex_counts) else 0}
+    objects = [{"object_id": g.object_id, "label": g.label,
+                "vertices": (int(r.vertex_counts[g.object_id])
+                             if g.object_id < len(r.vertex_counts) else 0),
+                **({"group_id": g.group_id} if g.group_id != g.object_id else {})}
                for g in anno.groups]
     doc = {"scene_id": ctx.scene_id, "camera": camera,
            "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
            "skipped_groups": list(anno.skipped_groups),
-           "sources": _sources(ctx, kept, records, r.backend), "objects": objects,
+           "sources": {**_sources(ctx, kept, records, r.backend),
+                       **({"video": video} if video else {})}, "objects": objects,
            "frames": records, "dropped": dropped}
     FRAMES.write(out_dir, doc)
     hs = r.hit_share
@@ -352,6 +386,20 @@ def _rasterize_frames(r: SceneRasterizer, paths, kept, camera, cfg) -> tuple[lis
             sorted(dropped, key=lambda d: d["position"]))
 
 
+def _video_record(ctx, kept) -> dict | None:
+    """The video the RGB is decoded from: frame count, rate, timestamp gaps and the numbering
+    used (None when no kept frame comes from a video)."""
+    video = next((f.video for f in kept if f.video is not None), None)
+    if video is None:
+        return None
+    from ..streams import video_info
+
+    info = video_info(video, ctx.scene_id)
+    return {"file": video.name, "frames": info.frames, "fps": info.fps,
+            "gaps": [{"after_frame": a, "missing_slots": k} for a, k in info.gaps],
+            "numbering": getattr(ctx.scene, "frame_numbering", "decode")}
+
+
 def _sources(ctx, kept, records, backend: str) -> dict:
     """Where the frames came from (frames.json ``sources``)."""
     from ..scannetpp import depth_form, mask_form
@@ -359,7 +407,9 @@ def _sources(ctx, kept, records, backend: str) -> dict:
     paths, camera, cfg = ctx.scene.paths, ctx.run.camera, ctx.config
     video = any(f.video is not None for f in kept)
     reencoded = video or any(not rec["rgb"].startswith(SOURCE_PREFIX) for rec in records)
-    return {"rgb": ("video:" + paths.iphone_video.name) if video else "extracted",
+    extracted = any(f.video is None for f in kept)
+    rgb = ("video:" + paths.iphone_video.name) if video else "extracted"
+    return {"rgb": f"extracted+{rgb}" if video and extracted else rgb,
             "rgb_jpeg_quality": cfg.jpeg_quality if reencoded else None,
             "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
                 depth_form(paths) if camera == "iphone" else None],
