@@ -223,7 +223,8 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
             for k, s in enumerate(complete):
                 records = read_scene_records(run, s, text_docs[s])
                 per_scene[s] = (records["subsample"]["stats"], records["prompts"]["stats"],
-                                pose_fit_summary(records["raster"]))
+                                pose_fit_summary(records["raster"]),
+                                sum("group_id" in o for o in records["raster"]["objects"]))
                 yield from scene_samples(run, s, sp, cfg, prov, records)
                 if progress:
                     progress(sp, k + 1, len(complete))
@@ -235,9 +236,11 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
               "skipped": {s: why[s] for s in sorted(ids) if s not in complete},
               "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
               "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
-              "text": 0, "subsample": {}, "pose_fit": {}}
+              "text": 0, "subsample": {}, "pose_fit": {}, "id_mismatches": {}}
         for s in complete:
-            sub, pr, st["pose_fit"][s] = per_scene[s]
+            sub, pr, st["pose_fit"][s], mismatched = per_scene[s]
+            if mismatched:
+                st["id_mismatches"][s] = mismatched
             st["subsample"][s] = {k: sub[k] for k in ("frames_in", "usable", "kept",
                                                       "keep_ratio", "coverage")}
             st["frames_in"] += sub["frames_in"]
@@ -332,6 +335,10 @@ def _statistics_lines(run, stats) -> list[str]:
         lines.append(f"| {sp} | {scenes} | {st['frames_in']} | {st['frames_kept']} | "
                      f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
                      f"{st['mask']} | {st['text']} | {ref} |")
+    mism = {s: n for st in stats.values() for s, n in st.get("id_mismatches", {}).items()}
+    lines += ["", f"segGroups whose id differs from their objectId: {sum(mism.values())} (in "
+              f"{len(mism)} scenes). Maps, prompts and text name the objectId, as the ScanNet++ "
+              "toolkit paints it; frames.json keeps the id as `group_id`."]
     return lines + ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 "
                     "val scenes); a synthetic run only shows the pipeline works.", ""]
 

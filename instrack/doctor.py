@@ -272,6 +272,25 @@ def add_commands(sub) -> None:
     c.set_defaults(func=cmd_doctor)
 
 
+def _print_reports(reports) -> None:
+    cols = ["scene", "split", "release", "rgb", "video", "gaps", "json", "depth", "masks",
+            "dslr", "colmap", "objects", "faces", "est. s", "status"]
+    rows = [[r.scene_id, r.split, r.release, r.rgb, _cell(r.video_frames),
+             str(len(r.video_gaps)) if r.video_frames is not None else "-", _cell(r.json_frames),
+             r.depth, r.masks, str(r.dslr_images), "yes" if r.iphone_colmap else "no",
+             _cell(r.objects), _cell(r.faces), _cell(r.estimate_s),
+             "ok" if r.ok else "CANNOT RUN"] for r in reports]
+    widths = [max(len(c), *(len(row[k]) for row in rows)) for k, c in enumerate(cols)]
+    print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
+    for row in rows:
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
+    for r in reports:
+        for msg in r.problems:
+            print(f"{r.scene_id}: cannot run: {msg}")
+        for msg in r.notes:
+            print(f"{r.scene_id}: note: {msg}")
+
+
 def _cell(v) -> str:
     return "-" if v is None else str(v)
 
@@ -334,22 +353,7 @@ def cmd_doctor(a) -> int:
     for r in reports:
         est = model.estimate(r) if model else None
         r.estimate_s = round(est, 2) if est else None
-    cols = ["scene", "split", "release", "rgb", "video", "gaps", "json", "depth", "masks",
-            "dslr", "colmap", "objects", "faces", "est. s", "status"]
-    rows = [[r.scene_id, r.split, r.release, r.rgb, _cell(r.video_frames),
-             str(len(r.video_gaps)) if r.video_frames is not None else "-", _cell(r.json_frames),
-             r.depth, r.masks, str(r.dslr_images), "yes" if r.iphone_colmap else "no",
-             _cell(r.objects), _cell(r.faces), _cell(r.estimate_s),
-             "ok" if r.ok else "CANNOT RUN"] for r in reports]
-    widths = [max(len(c), *(len(row[k]) for row in rows)) for k, c in enumerate(cols)]
-    print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
-    for row in rows:
-        print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
-    for r in reports:
-        for msg in r.problems:
-            print(f"{r.scene_id}: cannot run: {msg}")
-        for msg in r.notes:
-            print(f"{r.scene_id}: note: {msg}")
+    _print_reports(reports)
     for line in split_lines(splits, downloaded):
         print(line)
     total = sum(r.estimate_s or 0 for r in reports)

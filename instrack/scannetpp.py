@@ -718,24 +718,7 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
     if not isinstance(d, dict) or not d:
         raise DataError("expected a non-empty object of frames", scene=scene, path=pj)
     keys = list(d.keys())
-    form = iphone_rgb_form(paths, rgb_source)
-    video, n_video, size, slot_index = None, None, None, None
-    if numbering not in ("decode", "time"):
-        raise ValueError(f"unknown frame numbering {numbering!r} (decode, time)")
-    if form == "mixed" and all(paths.iphone_rgb(k).is_file() for k in keys):
-        form = "extracted"  # every frame extracted: the video is not needed
-    if form in ("video", "mixed"):
-        from .streams import video_info
-
-        info = video_info(paths.iphone_video, scene)
-        video, n_video, size = paths.iphone_video, info.frames, (info.width, info.height)
-        slot_index = _slot_index(info, numbering)
-    if form != "video":
-        size = first_image_size(paths.iphone_rgb(k) for k in keys) or size
-        if size is None:
-            raise DataError("no readable RGB frame in iphone/rgb", scene=scene,
-                            path=paths.iphone_rgb_dir)
-    w, h = size
+    form, video, n_video, (w, h), slot_index = _iphone_rgb(paths, keys, rgb_source, numbering)
     has_masks = paths.iphone_mask_dir.is_dir()
 
     def frame(key, i, cam, T, problem):
@@ -763,6 +746,31 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
         return _iphone_colmap_frames(paths, keys, frame, distortion)
     return [frame(key, i, Camera.pinhole(K, w, h), T, problem)
             for i, (key, T, K, problem) in enumerate(_aligned_poses(d, keys, scene, pj))]
+
+
+def _iphone_rgb(paths: ScenePaths, keys: list, rgb_source: RgbSource,
+                numbering: FrameNumbering) -> tuple:
+    """(form, video or None, its frame count, (width, height), time slot -> decode index or
+    None) of the iPhone RGB."""
+    scene = paths.scene_id
+    form = iphone_rgb_form(paths, rgb_source)
+    video, n_video, size, slot_index = None, None, None, None
+    if numbering not in ("decode", "time"):
+        raise ValueError(f"unknown frame numbering {numbering!r} (decode, time)")
+    if form == "mixed" and all(paths.iphone_rgb(k).is_file() for k in keys):
+        form = "extracted"  # every frame extracted: the video is not needed
+    if form in ("video", "mixed"):
+        from .streams import video_info
+
+        info = video_info(paths.iphone_video, scene)
+        video, n_video, size = paths.iphone_video, info.frames, (info.width, info.height)
+        slot_index = _slot_index(info, numbering)
+    if form != "video":
+        size = first_image_size(paths.iphone_rgb(k) for k in keys) or size
+        if size is None:
+            raise DataError("no readable RGB frame in iphone/rgb", scene=scene,
+                            path=paths.iphone_rgb_dir)
+    return form, video, n_video, size, slot_index
 
 
 def _slot_index(info, numbering: FrameNumbering) -> dict | None:

@@ -537,6 +537,19 @@ def _write_dslr(paths, cfg, dposes, caster, faces, colf, normals, vertices, poin
         "test_frames": test_frames, "has_mask": bool(cfg.anonymize_every)}, indent=1)
 
 
+def _pose_record(i: int, T: np.ndarray, n: int, unaligned: np.ndarray, cam: Camera,
+                 cfg: SynthConfig) -> dict:
+    """One frame of pose_intrinsic_imu.json; ``aligned_pose`` drifts from the images' pose T
+    by ``cfg.aligned_drift_m`` at the last frame."""
+    drift = np.asarray([1.0, -0.5, 0.25]) / np.linalg.norm([1.0, -0.5, 0.25])
+    aligned = T.copy()
+    aligned[:3, 3] += cfg.aligned_drift_m * i / max(1, n - 1) * drift
+    return {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
+            "intrinsic": cam.K.tolist(),
+            "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
+            "aligned_pose": aligned.tolist()}
+
+
 def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, vertices, rng,
                   noise_rng, points_rng) -> None:
     """pose_intrinsic_imu.json, the RGB / mask / depth streams (release or extracted form) and
@@ -557,15 +570,9 @@ def _write_iphone(paths, cfg, cam, dcam, poses, casters, faces, colf, normals, v
     meta, depth_frames = {}, []
     gap_at, gap_k = (tuple(cfg.video_gap) + (0, 0))[:2]
     gap = range(gap_at + 1, gap_at + 1 + gap_k) if gap_k else range(0)
-    drift = np.asarray([1.0, -0.5, 0.25]) / np.linalg.norm([1.0, -0.5, 0.25])
     for i, T in enumerate(poses):
         fid = f"frame_{i:06d}"
-        aligned = T.copy()
-        aligned[:3, 3] += cfg.aligned_drift_m * i / max(1, len(poses) - 1) * drift
-        meta[fid] = {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
-                     "intrinsic": cam.K.tolist(),
-                     "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
-                     "aligned_pose": aligned.tolist()}
+        meta[fid] = _pose_record(i, T, len(poses), unaligned, cam, cfg)
         if not cfg.release_form and i % cfg.image_stride:
             continue  # extracted form: only every k-th frame was extracted
         bgr = render_colours(caster, cam, T, faces, colf, normals)[:, :, ::-1]
