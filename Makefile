@@ -32,7 +32,7 @@ demo: setup
 	$(BIN)/instrack run --scannetpp $(DEMO)/scannetpp --out $(DEMO)/instrack --seed $(SEED) \
 	    --workers 2 --l3dd fixtures/l3dd_demo.json
 	$(BIN)/instrack bench run --model copy,flow,lift --dataset $(DEMO)/instrack --split val \
-	    --scannetpp $(DEMO)/scannetpp --report $(DEMO)/bench --workers 2
+	    --report $(DEMO)/bench --workers 2
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --split val --random 3 --out $(DEMO)/sheets
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --stats --out $(DEMO)/instrack/plots
 	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench;" \
@@ -45,11 +45,10 @@ train-demo: setup
 	$(BIN)/instrack run --scannetpp $(TRAIN_DEMO)/scannetpp --out $(TRAIN_DEMO)/instrack \
 	    --seed $(SEED) --workers 2
 	$(BIN)/instrack bench train --dataset $(TRAIN_DEMO)/instrack --split train \
-	    --scannetpp $(TRAIN_DEMO)/scannetpp --out $(TRAIN_DEMO)/learned.pt --workers 2
-	$(BIN)/python benchmarks/loader.py --dataset $(TRAIN_DEMO)/instrack \
-	    --scannetpp $(TRAIN_DEMO)/scannetpp
+	    --out $(TRAIN_DEMO)/learned.pt --workers 2
+	$(BIN)/python benchmarks/loader.py --dataset $(TRAIN_DEMO)/instrack
 	$(BIN)/instrack bench run --model copy,flow,lift,learned --checkpoint $(TRAIN_DEMO)/learned.pt \
-	    --dataset $(TRAIN_DEMO)/instrack --split val --scannetpp $(TRAIN_DEMO)/scannetpp \
+	    --dataset $(TRAIN_DEMO)/instrack --split val \
 	    --report $(TRAIN_DEMO)/bench --workers 2
 
 test: setup

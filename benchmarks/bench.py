@@ -69,7 +69,6 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
 
     from instrack.bench import reference
     from instrack.bench.metrics import aggregate, prompt_scores
-    from instrack.bench.models import faults_default
     from instrack.bench.run import load_prediction, run_models
     from instrack.data import InsTrack
 
@@ -83,10 +82,10 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
     shutil.rmtree(report, ignore_errors=True)
     dirs = {m: report / "predictions" / m for m in models}
     t = time.perf_counter()
-    fast = run_models(dirs, out, "nvs_sem_val", root, workers=workers)
+    fast = run_models(dirs, out, "nvs_sem_val", workers=workers)
     t_fast = time.perf_counter() - t
     t = time.perf_counter()
-    run_models(dirs, out, "nvs_sem_val", root, workers=workers)  # everything predicted: scoring
+    run_models(dirs, out, "nvs_sem_val", workers=workers)  # everything predicted: scoring
     t_score = time.perf_counter() - t
     rows = {m: {"slow": [], "fast": []} for m in models}
     same = {m: 0 for m in models}
@@ -97,7 +96,7 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
         k += 1
         for m in models:
             t = time.perf_counter()
-            masks, _ = reference.predict(m, item, root, faults=faults_default(root))
+            masks, _ = reference.predict(m, item)
             sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], False,
                                item.sample.valid)
             t_slow += time.perf_counter() - t

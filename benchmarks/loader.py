@@ -2,7 +2,7 @@
 ``instrack bench train`` feeds them (``TorchPrompts`` with the learned model's transform:
 decoding, sensor depth, reference mask, lift reprojection, resizing), with 0 and 2 workers.
 
-    python benchmarks/loader.py --dataset out/train-demo/instrack --scannetpp out/train-demo/scannetpp
+    python benchmarks/loader.py --dataset out/train-demo/instrack
 """
 
 from __future__ import annotations
@@ -12,16 +12,15 @@ import time
 from pathlib import Path
 
 
-def throughput(dataset: Path, split: str, workers: int, root, limit: int) -> float:
+def throughput(dataset: Path, split: str, workers: int, limit: int) -> float:
     from torch.utils.data import DataLoader
 
     from instrack.bench.learned import TrainConfig, TrainTransform, collate
-    from instrack.bench.models import faults_default
     from instrack.data import TorchPrompts
 
     cfg = TrainConfig()
     ds = TorchPrompts(dataset, split, shuffle=True, transform=TrainTransform(
-        cfg.resolution, root, cfg.seed, faults_default(root), cfg.frames))
+        cfg.resolution, cfg.seed, cfg.frames))
     loader = DataLoader(ds, batch_size=cfg.batch, num_workers=workers, collate_fn=collate)
     n, t = 0, time.perf_counter()
     for b in loader:
@@ -35,13 +34,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--split", default="nvs_sem_train")
-    ap.add_argument("--scannetpp", type=Path, default=None)
     ap.add_argument("--prompts", type=int, default=400)
     a = ap.parse_args()
     print("| DataLoader workers | prompts per second |")
     print("|---|---|")
     for w in (0, 2):
-        print(f"| {w} | {throughput(a.dataset, a.split, w, a.scannetpp, a.prompts):.1f} |")
+        print(f"| {w} | {throughput(a.dataset, a.split, w, a.prompts):.1f} |")
 
 
 if __name__ == "__main__":

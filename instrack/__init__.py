@@ -8,7 +8,8 @@ Conventions (stated once, used everywhere in the package):
   frame (z up in ScanNet++). COLMAP's ``(q, t)`` are world-to-camera and are inverted on read.
 * Pixels: ``uv`` = (x, y) in pixels with pixel centres at +0.5 (COLMAP convention: pixel
   (row i, col j) has centre ``(j + 0.5, i + 0.5)``); ``ij`` = (row, col) integer indices.
-* Ids: ``object_id`` is the segGroup ``id`` of ``segments_anno.json``; instance id 0 =
+* Ids: ``object_id`` is the segGroup ``objectId`` of ``segments_anno.json`` (as the ScanNet++
+  toolkit paints it; its ``id`` is kept as ``group_id``); instance id 0 =
   background or unannotated; face id -1 = no hit.
 * Depth: camera z in metres (float32 in memory), uint16 millimetres on disk, 0 = invalid.
 * Boxes: tight, inclusive ``xyxy`` pixel indices.

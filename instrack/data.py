@@ -36,8 +36,9 @@ def wds_decoders(depth: str = "mm") -> list:
 
         webdataset.WebDataset(urls).decode(*wds_decoders(), "rgb8")
 
-    ``fNNN.inst.png`` -> (H, W) uint16 object ids; ``fNNN.depth.png`` -> (H, W) uint16 mm, or
-    float32 metres with ``depth="m"``; ``fNNN.valid.png`` -> (H, W) bool; ``fNNN.p2f.zrle`` ->
+    ``fNNN.inst.png`` -> (H, W) uint16 object ids; ``fNNN.depth.png`` and ``fNNN.lidar.png``
+    (the sensor's depth, 256x192 for the iPhone) -> uint16 mm, or float32 metres with
+    ``depth="m"``; ``fNNN.valid.png`` -> (H, W) bool; ``fNNN.p2f.zrle`` ->
     (H, W) int32 pixel-to-face. Stock specs ("rgb8", "pil", "l", "torch") turn the 16-bit maps
     into 8-bit or 0-1 floats: object ids above 255 come out wrong without these handlers.
     """
@@ -47,7 +48,7 @@ def wds_decoders(depth: str = "mm") -> list:
     def handler(key: str, data: bytes):
         if key.endswith(".inst.png"):
             return decode_png16(data)
-        if key.endswith(".depth.png"):
+        if key.endswith(".depth.png") or key.endswith(".lidar.png"):
             d = decode_png16(data)
             return d if depth == "mm" else depth_to_m(d)
         if key.endswith(".valid.png"):
@@ -81,7 +82,10 @@ class Sample:
     rgb: list of (H, W, 3) uint8; depth_m: list of (H, W) float32 metres (0 = invalid);
     instance: list of (H, W) uint16 object ids (0 = background); valid: list of (H, W) bool,
     False on anonymized pixels and outside the source image (scoring ignores them);
-    pix2face: list of (H, W) int32 (-1 = none) or None when the shards have no p2f members.
+    pix2face: list of (H, W) int32 (-1 = none) or None when the shards have no p2f members;
+    lidar_mm / lidar_m: per frame the sensor's depth at its own resolution (192, 256) as uint16
+    mm / float32 metres (0 = invalid), None for a frame without (``meta["sensor_depth"]`` says
+    where it came from and whether simulated faults were added at pack time).
     """
 
     key: str
@@ -127,6 +131,16 @@ class Sample:
         return [depth_to_m(d) for d in self.depth_mm]
 
     @cached_property
+    def lidar_mm(self) -> list:
+        """Per frame the sensor depth, (h, w) uint16 mm at the sensor's resolution, or None."""
+        return [self._decode(i, "lidar.png", decode_png16) if fr.get("lidar") else None
+                for i, fr in enumerate(self.meta["frames"])]
+
+    @cached_property
+    def lidar_m(self) -> list:
+        return [None if d is None else depth_to_m(d) for d in self.lidar_mm]
+
+    @cached_property
     def instance(self) -> list:
         return [self._decode(i, "inst.png", decode_png16) for i in range(self.n_frames)]
 
@@ -144,7 +158,7 @@ class Sample:
 
     def decode_all(self) -> None:
         """Decode every member once (``instrack verify --deep``); DataError on the first bad."""
-        for attr in ("rgb", "depth_m", "instance", "valid", "pix2face"):
+        for attr in ("rgb", "depth_m", "instance", "valid", "pix2face", "lidar_mm"):
             getattr(self, attr)
         for k, fr in enumerate(self.meta["frames"]):
             want = (fr["camera"]["height"], fr["camera"]["width"])

@@ -117,7 +117,8 @@ def _frame_json(fr: dict) -> dict:
     """A shard frame: the raster record's camera as it is (:meth:`Camera.to_json` form)."""
     return {"frame_id": fr["frame_id"], "position": fr["position"],
             "camera": Camera.from_json(fr["camera"]).to_json(),
-            "cam_to_world": fr["cam_to_world"], "pose_fit": fr.get("pose_fit")}
+            "cam_to_world": fr["cam_to_world"], "pose_fit": fr.get("pose_fit"),
+            "lidar": bool(fr.get("lidar"))}
 
 
 def _prompt_json(p: dict) -> dict:
@@ -159,15 +160,19 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
     for p in sorted(prompts_doc["prompts"] + records["text"]["prompts"],
                     key=lambda p: p["prompt_id"]):
         by_clip.setdefault(p["clip"], []).append(_prompt_json(p))
-    wanted = [m for m in raster.MAP_FILES if m != "p2f.zrle" or cfg.with_pix2face]
+    wanted = [m for m in raster.MAP_FILES if m not in raster.OPTIONAL_MAPS and
+              (m != "p2f.zrle" or cfg.with_pix2face)]
     root = Path(run.dataset_root)
+    faults = cfg.faults_for(root)
+    source = frames_doc["sources"]["depth"]
+    sensor = {"source": source, "faults": bool(faults and source)}
     for clip in prompts_doc["clips"]:
         c = clip["clip"]
         key = f"{scene_id}_{c:04d}"
         frames = [by_id[f] for f in clip["frame_ids"]]
         meta = {
             "key": key, "scene_id": scene_id, "split": split, "camera": run.camera,
-            "clip": c, "frames": [_frame_json(f) for f in frames],
+            "clip": c, "frames": [_frame_json(f) for f in frames], "sensor_depth": sensor,
             "objects": [{"object_id": int(o), "label": labels.get(int(o), ""),
                          "visible_px": px} for o, px in clip["objects"].items()],
             "prompts": by_clip.get(c, []),
@@ -180,7 +185,23 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             members[f"f{i:03d}.jpg"] = raster.rgb_file(unit, f, root).read_bytes()
             for m in wanted:
                 members[f"f{i:03d}.{m}"] = raster.map_path(unit, f["frame_id"], m).read_bytes()
+            if f.get("lidar"):
+                members[f"f{i:03d}.lidar.png"] = _lidar_member(unit, f, members[f"f{i:03d}.jpg"],
+                                                              faults, run.seed, key, i)
         yield key, members
+
+
+def _lidar_member(unit: Path, fr: dict, jpg: bytes, faults: bool, seed: int, key: str,
+                  k: int) -> bytes:
+    """The frame's sensor depth as packed: the raster unit's lidar.png, with the simulated
+    faults when the run asks for them (seeded by seed, sample key and frame)."""
+    png = raster.map_path(unit, fr["frame_id"], "lidar.png").read_bytes()
+    if not faults:
+        return png
+    from .lidar import faulted_png
+    from .seeds import derive_rng
+
+    return faulted_png(png, jpg, derive_rng(seed, key, k, "lidar-faults"))
 
 
 def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) -> dict:
@@ -267,6 +288,8 @@ READING_THE_SHARDS = [
     "| `fNNN.inst.png` | (H, W) **uint16** object id, 0 = background | 16-bit PNG |",
     "| `fNNN.depth.png` | (H, W) **uint16** mm, 0 = invalid | 16-bit PNG |",
     "| `fNNN.valid.png` | (H, W) uint8, 255 = usable, 0 = anonymized | |",
+    "| `fNNN.lidar.png` (frames with `lidar: true`) | (192, 256) **uint16** mm sensor depth, "
+    "0 = invalid | 16-bit PNG; `Sample.lidar_mm` / `lidar_m` |",
     "| `fNNN.p2f.zrle` (`--with-pix2face`) | (H, W) int32 face id, -1 = none | P2F1 runs + zlib |",
     "",
     "Object ids go above 255: stock 8-bit image decoders (webdataset's `\"rgb8\"`, `\"pil\"`, "
@@ -335,6 +358,16 @@ def _statistics_lines(run, stats) -> list[str]:
         lines.append(f"| {sp} | {scenes} | {st['frames_in']} | {st['frames_kept']} | "
                      f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
                      f"{st['mask']} | {st['text']} | {ref} |")
+    faults = run.configs["shards"].faults_for(run.dataset_root)
+    lines += ["", "Sensor depth: " + (
+        "none: the DSLR stream has no depth sensor (no `fNNN.lidar.png`; nothing simulated in "
+        "the shards)" if run.camera == "dslr" else
+        "`fNNN.lidar.png`, each frame's LiDAR at 256x192 as read from depth.bin or depth/*.png "
+        "(the toolkit's conversion)" + (
+            "; this root was written by `instrack synth`, whose LiDAR is exact, so the pack "
+            "step added simulated sensor faults (`instrack.lidar.lidar_faults`, seeded by seed, "
+            "sample and frame; `[shards] lidar_faults`)" if faults else "; as recorded, no "
+            "simulated faults") + ". The benchmark and training read it from the shards alone.")]
     mism = {s: n for st in stats.values() for s, n in st.get("id_mismatches", {}).items()}
     lines += ["", f"segGroups whose id differs from their objectId: {sum(mism.values())} (in "
               f"{len(mism)} scenes). Maps, prompts and text name the objectId, as the ScanNet++ "

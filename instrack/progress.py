@@ -32,8 +32,11 @@ class PlainProgress:
     def __init__(self, iterable=None, total=None, desc: str = "", unit: str = "it",
                  stream=None, interval: float | None = None, clock=time.monotonic):
         self.iterable = iterable
-        if total is None and iterable is not None and hasattr(iterable, "__len__"):
-            total = len(iterable)
+        if total is None and iterable is not None:
+            try:
+                total = len(iterable)
+            except TypeError:  # e.g. a DataLoader over an IterableDataset
+                total = None
         self.total, self.desc, self.unit = total, desc, unit
         self.stream = stream if stream is not None else sys.stderr
         self.interval = _interval() if interval is None else interval

@@ -23,6 +23,7 @@ import shutil
 import tarfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -44,6 +45,17 @@ class ShardsConfig:
     with_pix2face: bool = False
     """add ``fNNN.p2f.zrle`` members (int32 pixel-to-face as P2F1 runs + zlib, ~0.7 MB per
     1920x1440 frame at 2M faces)"""
+    lidar_faults: Literal["auto", "on", "off"] = "auto"
+    """simulated LiDAR faults on the fNNN.lidar.png members (auto = on for roots instrack synth
+    wrote, whose LiDAR is exact; recorded in each sample's sensor_depth and the card)"""
+
+    def faults_for(self, dataset_root) -> bool:
+        """Whether packing adds the simulated faults to the sensor depth."""
+        if self.lidar_faults == "auto":
+            from .lidar import faults_default
+
+            return faults_default(dataset_root)
+        return self.lidar_faults == "on"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -343,21 +343,19 @@ def _pose_fit_tile(run, sid: str, fr: dict, agree: float) -> np.ndarray:
     """One frame: caption over image | rendered depth | LiDAR depth | instance overlay."""
     import cv2
 
-    from .scannetpp import iter_frame_data
     from .stages import raster
 
-    scene = run.scene(sid)
-    frame = next(f for f in scene.frames(run.camera) if f.frame_id == fr["frame_id"])
-    fd = next(iter_frame_data(scene.paths, [frame], run.camera, masks=False))
-    unit = run.unit_dir("raster", sid)
+    unit = run.unit_dir("raster", sid)  # everything from the raster unit: no raw scene read
+    lidar = (read_png16(raster.map_path(unit, fr["frame_id"], "lidar.png"))
+             if fr.get("lidar") else None)
     img = cv2.imread(str(raster.rgb_file(unit, fr, run.dataset_root)),
                      cv2.IMREAD_COLOR)[:, :, ::-1]
     h, w = img.shape[:2]
     scale = 320 / w
     size = (320, max(1, round(h * scale)))
     rendered = depth_to_m(read_png16(raster.map_path(unit, fr["frame_id"], "depth.png")))
-    sensor = (np.zeros((h, w), np.float32) if fd.depth_mm is None else
-              cv2.resize(depth_to_m(fd.depth_mm), (w, h), interpolation=cv2.INTER_NEAREST))
+    sensor = (np.zeros((h, w), np.float32) if lidar is None else
+              cv2.resize(depth_to_m(lidar), (w, h), interpolation=cv2.INTER_NEAREST))
     inst = read_png16(raster.map_path(unit, fr["frame_id"], "inst.png"))
     blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST

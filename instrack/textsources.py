@@ -3,7 +3,7 @@
 Parsing is lenient (unknown fields are kept in ``extra``; SURPRISE3D ids may be an int or a
 list), validation strict: a record that cannot be used becomes a :class:`Reject` with its
 reason, never a crash and never a silent drop. Both sources key targets by
-``(scene_id, object_id)`` with object_id the segGroup ``id`` of ``segments_anno.json``.
+``(scene_id, object_id)`` with object_id the segGroup ``objectId`` of ``segments_anno.json``.
 """
 
 from __future__ import annotations

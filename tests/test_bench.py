@@ -11,6 +11,16 @@ from instrack.errors import DataError
 from instrack.masks import encode_rle
 
 
+def r_sensor(report) -> dict:
+    """Samples by where the models' sensor depth came from, as the report says."""
+    r = json.loads((report / "results.json").read_text())
+    return next(iter(r.values()))["sensor_depth"]
+
+
+def r_samples(out) -> int:
+    return json.loads((out / "shards" / "nvs_sem_val.json").read_text())["nsamples"]
+
+
 def _m(h, w, box=None):
     m = np.zeros((h, w), bool)
     if box:
@@ -151,7 +161,9 @@ def test_lift_on_fisheye_frames(tiny_root, tmp_path):
                  "dslr", "--target-keep", "0.6", "--split", "nvs_sem_val",
                  "--prompt-scope", "clip"]) == 0  # a mask prompt per (object, clip)
     assert main(["bench", "run", "--model", "copy,lift", "--dataset", str(out), "--split",
-                 "val", "--report", str(tmp_path / "rep"), "--sensor-faults", "off"]) == 0
+                 "val", "--report", str(tmp_path / "rep")]) == 0
+    # the DSLR stream has no depth sensor: the shards say so and the report names the stand-in
+    assert r_sensor(tmp_path / "rep") == {"simulated": r_samples(out)}
     r = json.loads((tmp_path / "rep" / "results.json").read_text())
     assert r["lift"]["visual"]["n"] > 0
     assert r["lift"]["mask"]["s_miou"] > r["copy"]["mask"]["s_miou"] + 10
@@ -169,7 +181,7 @@ def test_fast_path_matches_the_slow_reference_path(pipeline_out, bench_report):
     n = 0
     for item in InsTrack(pipeline_out, "nvs_sem_val").prompts():
         for m in slow:
-            masks, depths = reference.predict(m, item, faults=True)  # simulated depth
+            masks, depths = reference.predict(m, item)  # the same sensor depth, from the shards
             fast = load_prediction(bench_report / "predictions" / m, item)
             if m != "flow":
                 assert all(np.array_equal(a, b) for a, b in zip(masks, fast)), (m, item.prompt)

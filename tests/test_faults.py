@@ -318,16 +318,16 @@ def test_bench_run_resumes_from_the_predictions_written(pipeline_out, tiny_root,
     root, _ = tiny_root
     pred = tmp_path / "pred"
     calls = []
-    run_model("copy", pipeline_out, "val", pred, root, progress=calls.append)
+    run_model("copy", pipeline_out, "val", pred, progress=calls.append)
     files = sorted((pred / "masks").glob("*.json"))
     first = {p.name: p.read_bytes() for p in files}
     files[0].unlink()  # a stopped run: one prediction missing, one half-written
     (pred / "masks" / f".{files[1].name}.tmp").write_bytes(b"{")
     mtimes = {p.name: p.stat().st_mtime_ns for p in files[1:]}
-    run_model("copy", pipeline_out, "val", pred, root)
+    run_model("copy", pipeline_out, "val", pred)
     assert {p.name: p.read_bytes() for p in sorted((pred / "masks").glob("*.json"))} == first
     assert {p.name: p.stat().st_mtime_ns for p in files[1:]} == mtimes  # not recomputed
-    run_model("copy", pipeline_out, "val", pred, root, seed=5)  # another config: redone
+    run_model("copy", pipeline_out, "val", pred, seed=5)  # another config: redone
     assert all(p.stat().st_mtime_ns != mtimes[p.name] for p in files[1:])
 
 

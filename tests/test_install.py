@@ -75,7 +75,7 @@ def test_installed_package_runs_the_pipeline_and_the_benchmark(installed):
         # the wheel's compiled kernel is what --backend auto picked
         assert json.loads(frames.read_text())["sources"]["backend"] == "embree-packets"
     r = _run(venv, work, "bench", "run", "--model", "copy", "--dataset", "out", "--split", "val",
-             "--scannetpp", "root", "--report", "bench")
+             "--report", "bench")
     assert r.returncode == 0, r.stderr
     r = _run(venv, work, "bench", "score", "--dataset", "out", "--split", "val",
              "--predictions", "bench/predictions/copy")

@@ -20,7 +20,7 @@ def trained(pipeline_out, tmp_path_factory):
 
     work = tmp_path_factory.mktemp("learned")
     cfg = TrainConfig(epochs=3, max_steps=15, eval_prompts=10, resolution=64, frames=6)
-    runs = [train(pipeline_out, "train", work / f"ck{k}.pt", cfg, 0, None, progress=False)
+    runs = [train(pipeline_out, "train", work / f"ck{k}.pt", cfg, 0, progress=False)
             for k in range(2)]
     return work, runs
 

@@ -39,7 +39,7 @@ def big_ids(tmp_path_factory):
     synthesize(base / "root", spec=spec, cfg=replace(TINY, dslr_frames=0))
     out = base / "out"
     assert main(["run", "--scannetpp", str(base / "root"), "--out", str(out), "--quiet",
-                 "--with-pix2face"]) == 0
+                 "--with-pix2face", "--lidar-faults", "off"]) == 0
     return out, base
 
 
@@ -54,7 +54,7 @@ def _truth(out: Path):
     maps = out / "scenes" / meta["scene_id"] / "raster" / "maps"
     rd = lambda n: cv2.imread(str(maps / f"{fid}.{n}"), cv2.IMREAD_UNCHANGED)  # noqa: E731
     return {"inst": rd("inst.png"), "depth_mm": rd("depth.png"), "valid": rd("valid.png") >= 128,
-            "p2f": read_p2f(maps / f"{fid}.p2f.zrle")}
+            "p2f": read_p2f(maps / f"{fid}.p2f.zrle"), "lidar_mm": rd("lidar.png")}
 
 
 def _run(name: str, out: Path, cache: Path) -> dict:
@@ -75,7 +75,8 @@ def test_recipe_decodes_exact_maps(big_ids, name):
     out, base = big_ids
     ns = _run(name, out, base / f"cache-{name}")
     t = _truth(out)
-    for key in ("inst", "depth_mm", "valid", "p2f"):
+    assert t["lidar_mm"].shape == (192, 256) and t["lidar_mm"].dtype == np.uint16
+    for key in ("inst", "depth_mm", "valid", "p2f", "lidar_mm"):
         got = np.asarray(ns[key])
         assert got.dtype == t[key].dtype and np.array_equal(got, t[key]), (name, key)
 

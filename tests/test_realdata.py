@@ -16,7 +16,7 @@ import pytest
 
 from conftest import TINY
 from instrack.cli import main
-from instrack.synth import SynthConfig, read_stamp, synthesize
+from instrack.synth import read_stamp, synthesize
 
 META = Path(__file__).resolve().parents[2] / "shared" / "real" / "scannetpp-meta"
 SPLITS = META / "splits"
@@ -488,3 +488,102 @@ def test_real_metadata_reads_as_opaque_strings():
     types = json.loads((META / "metadata" / "scene_types.json").read_text())
     assert set(types) == {s for n in ("nvs_sem_train", "nvs_sem_val", "nvs_test", "sem_test")
                           for s in got[n]}
+
+
+# ---------------------------------------------------------------------------------------------
+# the shards are the whole product: sensor depth inside, nothing read from the raw root
+@pytest.mark.parametrize("encoding", ["deflate-f32", "lz4-u16", "deflate-f32-frames"])
+def test_lidar_member_is_the_depth_bin_frame_of_its_position(tmp_path, encoding):
+    from instrack.data import InsTrack
+    from instrack.scannetpp import ScenePaths
+    from instrack.streams import iter_depth_bin
+
+    root = tmp_path / "r"
+    synthesize(root, 1, 2, replace(SMALL, frames=90, depth_encoding=encoding))
+    sid = next((root / "data").iterdir()).name
+    out = tmp_path / "out"
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--lidar-faults", "off"]) == 0
+    raw = dict(iter_depth_bin(ScenePaths(root, sid).iphone_depth_bin))
+    n = 0
+    for split in ("nvs_sem_train", "nvs_sem_val"):
+        for s in InsTrack(out, split).samples():
+            assert s.meta["sensor_depth"] == {"source": "depth.bin", "faults": False}
+            for fr, mm in zip(s.meta["frames"], s.lidar_mm):
+                want = raw[int(fr["frame_id"][6:])]  # the toolkit's conversion for floats
+                assert fr["lidar"] and mm.dtype == np.uint16 and mm.shape == (192, 256)
+                assert mm.tobytes() == want.tobytes(), fr["frame_id"]
+                n += 1
+            assert np.array_equal(s.lidar_m[0], mm_to_m(s.lidar_mm[0]))
+    assert n >= 10
+
+
+def mm_to_m(mm):
+    return mm.astype(np.float32) / np.float32(1000)
+
+
+def _bench_outputs(out: Path, work: Path) -> dict:
+    """bench run, bench score, bench train and show over ``out``: their files' bytes."""
+    assert main(["bench", "run", "--model", "copy,lift", "--dataset", str(out), "--split", "val",
+                 "--report", str(work / "rep")]) == 0
+    assert main(["bench", "score", "--dataset", str(out), "--split", "val", "--predictions",
+                 str(work / "rep" / "predictions" / "lift"), "--report", str(work / "score")]) == 0
+    assert main(["bench", "train", "--dataset", str(out), "--split", "train", "--out",
+                 str(work / "ck.pt"), "--epochs", "1", "--eval-prompts", "4",
+                 "--resolution", "48"]) == 0
+    assert main(["show", "--dataset", str(out), "--split", "val", "--random", "2", "--out",
+                 str(work / "sheets")]) == 0
+    files = {}
+    for p in sorted(work.rglob("*")):
+        if p.is_file() and p.suffix in (".json", ".md", ".jpg", ".png") and \
+                "loss" not in p.name and "results.png" != p.name:
+            files[str(p.relative_to(work))] = p.read_bytes()
+    import torch
+
+    files["weights"] = b"".join(v.numpy().tobytes() for v in torch.load(
+        work / "ck.pt", weights_only=True)["state_dict"].values())
+    return files
+
+
+def test_benchmark_training_and_show_need_only_the_shards(tmp_path):
+    """Packed, then the ScanNet++ root moved away: the same outputs as with it there."""
+    root = tmp_path / "r"
+    synthesize(root, 2, 8, replace(SMALL, frames=90))
+    out = tmp_path / "out"
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet"]) == 0
+    card = (out / "README.md").read_text()
+    assert "added simulated sensor faults" in card
+    from instrack.data import InsTrack
+
+    s = next(iter(InsTrack(out, "nvs_sem_val").samples()))
+    assert s.meta["sensor_depth"] == {"source": "depth.bin", "faults": True}
+    with_root = _bench_outputs(out, tmp_path / "a")
+    rep = json.loads((tmp_path / "a" / "rep" / "results.json").read_text())
+    assert set(rep["lift"]["sensor_depth"]) == {"lidar+faults"}
+    root.rename(tmp_path / "moved-away")
+    without = _bench_outputs(out, tmp_path / "b")
+    assert with_root.keys() == without.keys() and len(with_root) > 10
+    differ = [k for k in with_root if with_root[k] != without[k]]
+    assert not differ, differ
+    # the pose-fit sheets come from the raster units too
+    assert main(["show", "--dataset", str(out), "--stats", "--out", str(tmp_path / "plots")]) == 0
+
+
+def test_pack_time_faults_are_seeded_and_recorded(tmp_path):
+    from instrack.data import InsTrack
+
+    root = tmp_path / "r"
+    synthesize(root, 1, 2, replace(SMALL, frames=90))
+    outs = {}
+    for name, flag in (("on", "on"), ("on2", "on"), ("off", "off")):
+        outs[name] = tmp_path / name
+        assert main(["run", "--scannetpp", str(root), "--out", str(outs[name]), "--quiet",
+                     "--lidar-faults", flag]) == 0
+    def lidar(o):
+        return [m for sp in ("nvs_sem_train", "nvs_sem_val")
+                for s in InsTrack(o, sp).samples() for m in s.lidar_mm]
+    a, b, c = lidar(outs["on"]), lidar(outs["on2"]), lidar(outs["off"])
+    assert all(x.tobytes() == y.tobytes() for x, y in zip(a, b))  # seeded: byte-identical
+    holes = [np.count_nonzero((x == 0) & (y > 0)) for x, y in zip(a, c)]
+    assert min(holes) > 0  # faults punch holes into every frame
+    assert "no simulated faults" in (outs["off"] / "README.md").read_text()

@@ -19,8 +19,6 @@ def add_commands(sub) -> None:
     r.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     r.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     r.add_argument("--report", type=Path, required=True, help="report directory")
-    r.add_argument("--scannetpp", type=Path, default=None,
-                   help="dataset root, for the real iPhone sensor depth (default: simulated)")
     r.add_argument("--shuffle", action="store_true",
                    help="feed each clip's frames in a random order (permutation study)")
     r.add_argument("--exclude-reference", action="store_true",
@@ -28,10 +26,6 @@ def add_commands(sub) -> None:
     r.add_argument("--seed", type=int, default=0, help=f"seed of shuffling and noise {d}")
     r.add_argument("--workers", type=int, default=1,
                    help=f"processes the samples are spread over {d}")
-    r.add_argument("--sensor-faults", choices=["auto", "on", "off"], default="auto",
-                   help="LiDAR faults on the sensor depth (noise growing with distance, holes on "
-                        "dark and thin surfaces, depth-RGB pose jitter); auto: on for roots "
-                        f"instrack synth wrote and for simulated depth, off for real LiDAR {d}")
     r.add_argument("--write-depth", action="store_true",
                    help="also write each model's depth PNGs (DIR/depth/; scored either way)")
     r.add_argument("--checkpoint", type=Path, default=None,
@@ -59,8 +53,6 @@ def _add_train(bs, d: str) -> None:
     t.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     t.add_argument("--split", default="train", help=f"split (train = nvs_sem_train) {d}")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
-    t.add_argument("--scannetpp", type=Path, default=None,
-                   help="dataset root, for the real iPhone sensor depth (default: simulated)")
     c = TrainConfig()
     t.add_argument("--epochs", type=int, default=c.epochs, help=f"passes over the split {d}")
     t.add_argument("--workers", type=int, default=0, help=f"DataLoader workers {d}")
@@ -69,8 +61,6 @@ def _add_train(bs, d: str) -> None:
                    help=f"longer side of the training frames, px {d}")
     t.add_argument("--batch", type=int, default=c.batch, help=f"prompts per step {d}")
     t.add_argument("--lr", type=float, default=c.lr, help=f"Adam learning rate {d}")
-    t.add_argument("--sensor-faults", choices=["auto", "on", "off"], default="auto",
-                   help=f"as for bench run {d}")
     t.add_argument("--eval-prompts", type=int, default=64,
                    help=f"the loss over the split's first N prompts, before and after {d}")
     t.set_defaults(func=cmd_train)
@@ -106,10 +96,9 @@ def cmd_run(a) -> int:
         print("error: --model learned needs --checkpoint CKPT (instrack bench train)",
               file=sys.stderr)
         return 2
-    faults = {"auto": None, "on": True, "off": False}[a.sensor_faults]
     results = run_models({m: a.report / "predictions" / m for m in models}, a.dataset, split,
-                         a.scannetpp, a.shuffle, a.seed, a.workers, a.exclude_reference,
-                         progress=bar.update, faults=faults, checkpoint=a.checkpoint,
+                         a.shuffle, a.seed, a.workers, a.exclude_reference,
+                         progress=bar.update, checkpoint=a.checkpoint,
                          write_depth=a.write_depth)
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
@@ -128,12 +117,10 @@ def _prompt_count(dataset: Path, split: str) -> int | None:
 
 def cmd_train(a) -> int:
     from .learned import TrainConfig, train
-    from .models import faults_default
 
-    faults = {"auto": faults_default(a.scannetpp), "on": True, "off": False}[a.sensor_faults]
     cfg = TrainConfig(epochs=a.epochs, resolution=a.resolution, batch=a.batch, lr=a.lr,
-                      seed=a.seed, faults=faults, eval_prompts=a.eval_prompts)
-    r = train(a.dataset, a.split, a.out, cfg, a.workers, a.scannetpp)
+                      seed=a.seed, eval_prompts=a.eval_prompts)
+    r = train(a.dataset, a.split, a.out, cfg, a.workers)
     print(f"trained {r['parameters']} parameters: {r['steps']} steps, {r['prompts']} prompts "
           f"in {r['seconds']:.1f} s ({r['prompts'] / r['seconds']:.1f} prompts/s); loss "
           f"{r['first_loss']:.3f} -> {r['last_loss']:.3f}")

@@ -47,9 +47,7 @@ class TrainConfig:
     lr: float = 2e-3
     """Adam learning rate"""
     seed: int = 0
-    """initialisation, shuffling and sensor faults"""
-    faults: bool = True
-    """LiDAR faults on the sensor depth (as the benchmark of synthetic data has them)"""
+    """initialisation and shuffling"""
     shuffle_buffer: int = 64
     """prompts shuffled together (a sample's prompts come in a row)"""
     max_steps: int | None = None
@@ -126,18 +124,16 @@ class TrainTransform:
     """``TorchPrompts`` transform: a prompt item -> {"x", "y"} arrays (picklable for DataLoader
     workers; the sensor depth of a sample is made once for its consecutive prompts)."""
 
-    def __init__(self, resolution: int, dataset_root=None, seed: int = 0, faults: bool = True,
-                 frames: int | None = None):
-        self.resolution, self.dataset_root = resolution, dataset_root
-        self.seed, self.faults, self.frames = seed, faults, frames
+    def __init__(self, resolution: int, seed: int = 0, frames: int | None = None):
+        self.resolution, self.seed, self.frames = resolution, seed, frames
         self._key, self._depths = None, None
 
     def __call__(self, item) -> dict:
         if item.sample.key != self._key:
             self._key = item.sample.key
-            from .sensor import sample_depths
+            from .models import sample_depths
 
-            self._depths = sample_depths(item.sample, self.dataset_root, self.seed, self.faults)
+            self._depths = sample_depths(item.sample, self.seed)
         ref = item.prompt["ref_frame"]
         ref_mask = M.reference_mask(item, item.sample.rgb[ref])
         n = item.sample.n_frames
@@ -242,7 +238,7 @@ def loss_fn(logits, y):
 # ---------------------------------------------------------------------------------------------
 # training
 def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int = 0,
-          dataset_root=None, progress: bool = True) -> dict:
+          progress: bool = True) -> dict:
     """Train from the split's shards; write the checkpoint (weights, config, seed, the
     training manifest's sha256, the losses) and ``<ckpt>.loss.png``. Same inputs, seed and
     worker count: identical checkpoints."""
@@ -256,19 +252,19 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
     ds = _buffered(TorchPrompts(dataset, split, shuffle=True, seed=cfg.seed,
-                                transform=TrainTransform(cfg.resolution, dataset_root,
-                                                         cfg.seed, cfg.faults, cfg.frames)),
+                                transform=TrainTransform(cfg.resolution, cfg.seed,
+                                                         cfg.frames)),
                    cfg.shuffle_buffer, cfg.seed)
     loader = DataLoader(ds, batch_size=cfg.batch, num_workers=workers, collate_fn=collate)
     net = build_net()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    before = _eval_loss(net, dataset, split, cfg, dataset_root)
+    before = _eval_loss(net, dataset, split, cfg)
     t0 = time.perf_counter()
     losses, n_prompts = _fit(net, opt, ds, loader, cfg, progress)
     if not losses:
         raise DataError(f"split {split} has no prompts to train on", path=dataset)
     seconds = time.perf_counter() - t0
-    after = _eval_loss(net, dataset, split, cfg, dataset_root)
+    after = _eval_loss(net, dataset, split, cfg)
     doc = {"state_dict": net.state_dict(), "config": asdict(cfg), "seed": cfg.seed,
            "split": split, "manifest_sha256": manifest_sha(dataset, split), "losses": losses,
            "parameters": sum(p.numel() for p in net.parameters())}
@@ -283,7 +279,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
             "eval_before": before, "eval_after": after}
 
 
-def _eval_loss(net, dataset, split, cfg: TrainConfig, dataset_root) -> float | None:
+def _eval_loss(net, dataset, split, cfg: TrainConfig) -> float | None:
     """Mean loss over the split's first ``cfg.eval_prompts`` prompts, every frame."""
     import torch
 
@@ -291,7 +287,7 @@ def _eval_loss(net, dataset, split, cfg: TrainConfig, dataset_root) -> float | N
 
     if not cfg.eval_prompts:
         return None
-    tf = TrainTransform(cfg.resolution, dataset_root, cfg.seed, cfg.faults, None)
+    tf = TrainTransform(cfg.resolution, cfg.seed, None)
     net.eval()
     total = []
     with torch.no_grad():
@@ -354,14 +350,17 @@ _LOADED: dict = {}
 
 def load(ckpt) -> tuple:
     """(network in eval mode, checkpoint document), cached per process."""
+    import pickle
+
     torch = require("torch", "pip install 'instrack[torch]'")
     key = str(ckpt)
     if key not in _LOADED:
         try:
-            doc = torch.load(key, map_location="cpu", weights_only=False)
+            doc = torch.load(key, map_location="cpu", weights_only=True)
             net = build_net()
             net.load_state_dict(doc["state_dict"])
-        except (OSError, RuntimeError, KeyError, ValueError, EOFError) as exc:
+        except (OSError, RuntimeError, KeyError, ValueError, EOFError,
+                pickle.UnpicklingError) as exc:
             raise DataError(f"not an instrack checkpoint ({exc})", path=ckpt)
         net.eval()
         _LOADED.clear()

@@ -24,88 +24,43 @@ Trackers:
   every frame with a depth test against that frame's sensor depth, splats closed and holes
   filled (geometry as memory).
 
-Sensor depth: the scene's iPhone LiDAR depth (depth.bin or depth PNGs, low resolution,
-upsampled bilinearly) when the dataset root is given; otherwise a simulated sensor: the
-rendered depth block-averaged to the iPhone depth resolution (2/15 of the image size), 1%
-multiplicative Gaussian noise (seeded per frame), then upsampled bilinearly. Synthetic LiDAR is
-exact, so on synthetic roots and simulated depth the benchmark adds a real sensor's faults
-(:func:`lidar_faults`: distance-dependent noise, holes on dark and thin surfaces, a small
-depth-to-RGB pose jitter; ``--sensor-faults``), and geometry alone is no oracle. The depth each
+Sensor depth: the shards' own (``fNNN.lidar.png``: the iPhone LiDAR at 256x192, upsampled
+bilinearly), read from nothing but the dataset directory. Synthetic LiDAR is nearly exact, so
+the pack step adds a real sensor's faults to it (:func:`instrack.lidar.lidar_faults`:
+distance-dependent noise, holes on dark and thin surfaces, a small depth-to-RGB pose jitter;
+``[shards] lidar_faults``) and geometry alone is no oracle. A stream without sensor depth (DSLR)
+gets a stand-in, reported as ``sensor: simulated``: the rendered depth block-averaged to 2/15 of
+the image size, 1% multiplicative noise and the same faults (seeded per frame). The depth each
 model predicts is that upsampled sensor depth.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from ..codecs import depth_to_m
+from ..lidar import lidar_faults
 from ..masks import decode_rle
 from ..seeds import derive_rng
 
 MODELS = ("copy", "flow", "lift", "learned")
-VERSION = 5
+VERSION = 6
 """bumped when a model's predictions change (a resumed run redoes older predictions)"""
 
 
 # ---------------------------------------------------------------------------------------------
 # sensor depth
-SYNTH_MARKER = "instrack-synth.json"
-"""written by ``instrack synth`` at the root: its LiDAR is exact, so the benchmark adds faults"""
-
-
-def faults_default(dataset_root) -> bool:
-    """``--sensor-faults auto``: on for depth simulated from the ground truth (no dataset root)
-    and for roots ``instrack synth`` wrote; off for real LiDAR, which has its own."""
-    return dataset_root is None or (Path(dataset_root) / SYNTH_MARKER).is_file()
-
-
-def lidar_faults(low: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A LiDAR frame (metres, 0 = none) with the faults of a real one, at its resolution:
-
-    * noise growing with distance: sigma = 0.3% of z + 0.4 cm per m^2 (1 cm at 1.2 m, 4.5 cm
-      at 3 m);
-    * holes on dark surfaces (grey < 40 of 255: 70% of their pixels lose depth) and on thin
-      parts and edges (a depth jump over 8% to a neighbour: 50%), 1% dropout elsewhere;
-    * a small pose jitter between depth and RGB: the depth map shifted by (dx, dy) drawn
-      from N(0, 0.5) LiDAR pixels (about 0.1 degree), nearest neighbour."""
-    import cv2
-
-    h, w = low.shape
-    valid = low > 0
-    z = low + (0.003 * low + 0.004 * low * low) * rng.standard_normal(low.shape)
-    grey = cv2.cvtColor(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA),
-                        cv2.COLOR_RGB2GRAY)
-    pad = np.pad(low, 1, mode="edge")
-    jump = np.zeros(low.shape, bool)
-    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        jump |= np.abs(pad[dy:dy + h, dx:dx + w] - low) > 0.08 * np.maximum(low, 1e-3)
-    u = rng.random(low.shape)
-    drop = ((grey < 40) & (u < 0.7)) | (jump & (u < 0.5)) | (u < 0.01)
-    z = np.where(valid & ~drop & (z > 0), z, 0).astype(np.float32)
-    dx, dy = rng.normal(0, 0.5, 2)
-    return cv2.warpAffine(z, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h),
-                          flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-
-
-def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0,
-                 lidar: dict | None = None, faults: bool = False) -> np.ndarray:
-    """(H, W) float32 metres, 0 = invalid, at the frame's image size.
-
-    iPhone frames with the dataset root at hand: the scene's LiDAR depth (``lidar``, frame id
-    -> uint16 mm, read by :func:`sample_depths`; depth.bin or depth/*.png), upsampled. Else a
-    stand-in: the ground truth averaged down to the LiDAR's resolution with 1% noise.
-    ``faults``: :func:`lidar_faults` applied at the LiDAR's resolution (seeded per frame)."""
+def sensor_depth(sample, k: int, seed: int = 0) -> np.ndarray:
+    """(H, W) float32 metres, 0 = invalid, at the frame's image size: the shards' own sensor
+    depth (``fNNN.lidar.png``, upsampled bilinearly over its valid samples), with whatever
+    faults the pack step recorded in ``sensor_depth``. A frame without one (a DSLR stream)
+    gets a stand-in, said so by :func:`sensor_source`: the rendered depth averaged down to the
+    LiDAR's resolution with 1% noise and :func:`lidar_faults` (seeded per frame)."""
     import cv2
 
     fr = sample.meta["frames"][k]
     w, h = fr["camera"]["width"], fr["camera"]["height"]
-    if lidar is None and dataset_root is not None and sample.meta["camera"] == "iphone":
-        lidar = _lidar(sample, dataset_root)
-    if lidar and fr["frame_id"] in lidar:
-        low = depth_to_m(lidar[fr["frame_id"]])
-    else:
+    low = sample.lidar_m[k]
+    if low is None:
         gt = sample.depth_m[k]
         dw, dh = max(4, round(w * 2 / 15)), max(3, round(h * 2 / 15))
         valid = (gt > 0).astype(np.float32)
@@ -114,16 +69,20 @@ def sensor_depth(sample, k: int, dataset_root: Path | None, seed: int = 0,
         low = np.where(c > 0.5, s / np.maximum(c, 1e-6), 0).astype(np.float32)
         rng = derive_rng(seed, sample.key, k, "sensor-noise")
         low *= (1 + 0.01 * rng.standard_normal(low.shape)).astype(np.float32)
-    if faults:
         low = lidar_faults(low, sample.rgb[k], derive_rng(seed, sample.key, k, "lidar-faults"))
     return _upsample(low, w, h)
 
 
-def _lidar(sample, dataset_root) -> dict:
-    from ..scannetpp import ScenePaths, read_lidar_depth
-
-    paths = ScenePaths(Path(dataset_root), sample.meta["scene_id"])
-    return read_lidar_depth(paths, [f["frame_id"] for f in sample.meta["frames"]])
+def sensor_source(sample) -> str:
+    """What the models' sensor depth is for this sample: ``lidar`` (the shards' sensor depth),
+    ``lidar+faults`` (with the pack step's simulated faults), ``simulated`` (none in the
+    shards: the stand-in of :func:`sensor_depth`) or ``mixed``."""
+    have = [fr.get("lidar", False) for fr in sample.meta["frames"]]
+    if not any(have):
+        return "simulated"
+    if not all(have):
+        return "mixed"
+    return "lidar+faults" if sample.meta.get("sensor_depth", {}).get("faults") else "lidar"
 
 
 def _upsample(d: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -436,9 +395,6 @@ def _fill_holes(m: np.ndarray) -> np.ndarray:
 TRACKERS = {"copy": track_copy, "flow": track_flow, "lift": track_lift}
 
 
-def sample_depths(sample, dataset_root=None, seed: int = 0, faults: bool = False) -> list:
+def sample_depths(sample, seed: int = 0) -> list:
     """The sensor depth of every frame of a sample (shared by all of its prompts)."""
-    lidar = (_lidar(sample, dataset_root) if dataset_root is not None and
-             sample.meta["camera"] == "iphone" else None)
-    return [sensor_depth(sample, k, dataset_root, seed, lidar, faults)
-            for k in range(sample.n_frames)]
+    return [sensor_depth(sample, k, seed) for k in range(sample.n_frames)]

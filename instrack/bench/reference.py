@@ -15,8 +15,7 @@ from . import models as M
 from .metrics import DepthAccumulator, aggregate, prompt_scores
 
 
-def predict(model: str, item, dataset_root=None, seed: int = 0, shuffle: bool = False,
-            faults: bool = False):
+def predict(model: str, item, seed: int = 0, shuffle: bool = False):
     """Masks per frame (clip order) and the depth per frame, from scratch: the sensor depth
     read, the reference mask made and the model run for this prompt alone."""
     sample = item.sample
@@ -24,7 +23,7 @@ def predict(model: str, item, dataset_root=None, seed: int = 0, shuffle: bool = 
     order = list(range(n))
     if shuffle:
         derive_rng(seed, sample.key, "shuffle").shuffle(order)
-    depths = M.sample_depths(sample, dataset_root, seed, faults)
+    depths = M.sample_depths(sample, seed)
     ref = item.prompt["ref_frame"]
     ref_mask = M.reference_mask(item, sample.rgb[ref])
     masks = M.TRACKERS[model](ref_mask, ref, n, rgbs=sample.rgb, order=order, depths=depths,

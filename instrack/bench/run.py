@@ -137,13 +137,10 @@ class Job:
     compute: tuple = ()
     dirs: tuple = ()
     """((name, directory), ...): every directory scored; computed models' are written first"""
-    dataset_root: str | None = None
     seed: int = 0
     shuffle: bool = False
     exclude_reference: bool = False
     allow_missing: bool = False
-    faults: bool = False
-    """LiDAR faults on the sensor depth (:func:`instrack.bench.models.lidar_faults`)"""
     checkpoint: str | None = None
     """the learned model's checkpoint"""
     write_depth: bool = False
@@ -225,11 +222,10 @@ def process_sample(sample, job: Job) -> dict:
     """Predict (``job.compute``) what is not predicted yet, then score every directory."""
     from ..data import PromptItem
     from .engine import SampleWork, frame_order, score_rles
-    from .sensor import sample_depths
+    from .models import sample_depths, sensor_source
 
     dirs = {name: Path(d) for name, d in job.dirs}
-    work = SampleWork(sample, lambda: sample_depths(sample, job.dataset_root, job.seed,
-                                                     job.faults),
+    work = SampleWork(sample, lambda: sample_depths(sample, job.seed),
                       frame_order(sample, job.seed, job.shuffle))
     work.checkpoint = job.checkpoint
     items = [PromptItem(sample, p) for p in sample.meta["prompts"]]
@@ -257,7 +253,8 @@ def process_sample(sample, job: Job) -> dict:
         depth = (_computed_depth_parts(work, depth_cache) if name in preds
                  else _depth_parts(d, sample, depth_cache))
         results[name] = {"rows": rows, "missing": missing, "skipped": skipped, "depth": depth}
-    return {"key": sample.key, "prompts": len(items), "results": results}
+    return {"key": sample.key, "prompts": len(items), "results": results,
+            "sensor": sensor_source(sample)}
 
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -328,6 +325,11 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
     out["missing"] = sum(len(res["results"][name]["missing"]) for res in results)
     out["unscored_one_frame_clips"] = sum(res["results"][name]["skipped"] for res in results)
     out["scenes"] = len({r["scene"] for r in rows})
+    sources: dict = {}
+    for res in results:
+        sources[res.get("sensor", "simulated")] = sources.get(res.get("sensor", "simulated"),
+                                                              0) + 1
+    out["sensor_depth"] = dict(sorted(sources.items()))  # samples by where their depth came from
     out["split"] = split
     out["exclude_reference"] = exclude_reference
     return out
@@ -366,39 +368,35 @@ def _start_or_resume(pred_dir: Path, params: dict) -> None:
     _write_atomic(run_file, (json.dumps(params, sort_keys=True, indent=1) + "\n").encode())
 
 
-def run_models(pred_dirs: dict, dataset: Path, split: str, dataset_root=None,
-               shuffle: bool = False, seed: int = 0, workers: int = 1,
-               exclude_reference: bool = False, progress=None, faults: bool | None = None,
+def run_models(pred_dirs: dict, dataset: Path, split: str, shuffle: bool = False,
+               seed: int = 0, workers: int = 1, exclude_reference: bool = False, progress=None,
                checkpoint=None, write_depth: bool = False) -> dict:
     """Run the reference models ``{model: predictions directory}`` (resuming a stopped run
-    with the same settings) and score them: {model: table row}. ``faults``: None = on for
-    synthetic roots and simulated depth (:func:`instrack.bench.models.faults_default`)."""
-    from .models import VERSION, faults_default
+    with the same settings) and score them: {model: table row}. Everything is read from the
+    dataset directory: the sensor depth is the shards' own."""
+    from .models import VERSION
 
     split = resolve_split(dataset, split)
-    faults = faults_default(dataset_root) if faults is None else faults
     from ..units import sha256_path
 
     ck = sha256_path(checkpoint) if checkpoint else None
     for m, d in pred_dirs.items():
         _start_or_resume(d, {"model": m, "model_version": VERSION, "split": split,
-                             "seed": seed, "shuffle": shuffle, "sensor_faults": faults,
+                             "seed": seed, "shuffle": shuffle,
                              "manifest_sha256": manifest_sha(dataset, split),
-                             "checkpoint_sha256": ck if m == "learned" else None,
-                             "dataset_root": str(dataset_root) if dataset_root else None})
+                             "checkpoint_sha256": ck if m == "learned" else None})
     job = Job(compute=tuple(pred_dirs), dirs=tuple((m, str(d)) for m, d in pred_dirs.items()),
-              dataset_root=str(dataset_root) if dataset_root else None, seed=seed,
-              shuffle=shuffle, exclude_reference=exclude_reference, faults=faults,
+              seed=seed, shuffle=shuffle, exclude_reference=exclude_reference,
               checkpoint=str(checkpoint) if checkpoint else None, write_depth=write_depth)
     results = run_samples(dataset, split, job, workers, progress)
     return {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
 
 
-def run_model(model: str, dataset: Path, split: str, pred_dir: Path, dataset_root=None,
+def run_model(model: str, dataset: Path, split: str, pred_dir: Path,
               shuffle: bool = False, seed: int = 0, progress=None, workers: int = 1) -> dict:
     """One model into ``pred_dir`` (see :func:`run_models`); its table row."""
-    return run_models({model: Path(pred_dir)}, dataset, split, dataset_root, shuffle, seed,
-                      workers, progress=progress)[model]
+    return run_models({model: Path(pred_dir)}, dataset, split, shuffle, seed, workers,
+                      progress=progress)[model]
 
 
 def fmt(x, nd=1):
@@ -443,6 +441,13 @@ def report_markdown(results: dict, title: str) -> str:
               "of the reference models use oracle grounding of the reference view. The "
               "reference frame counts unless --exclude-reference. With one scene the interval "
               "has zero width: there is nothing to resample."]
+    sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
+                   None)
+    if sources:
+        lines += ["", "Sensor depth the models saw (samples): " + ", ".join(
+            f"{k} {v}" for k, v in sources.items()) + " (lidar: the shards' fNNN.lidar.png; "
+            "+faults: simulated faults added when the shards were packed; simulated: the "
+            "shards carry no sensor depth, a stand-in from the rendered depth)."]
     return "\n".join(lines) + "\n"
 
 

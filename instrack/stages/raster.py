@@ -218,10 +218,14 @@ class SceneRasterizer:
         self.records = []
         self.hit_share = []
 
-    def _finish(self, fid, out: FrameOutputs, rgb, valid, rec):
-        """Writer thread: per-object visibility into the record, then deflate and write."""
+    def _finish(self, fid, out: FrameOutputs, rgb, valid, rec, lidar=None):
+        """Writer thread: per-object visibility into the record, then deflate and write
+        (``lidar``: the frame's sensor depth, uint16 mm at the sensor's resolution, as read)."""
         import cv2
 
+        if lidar is not None:
+            map_path(self.out_dir, fid, "lidar.png").write_bytes(
+                encode_png(lidar, self.cfg.deflate_level))
         rec["visibility"] = visibility(out, self.anno.vertex_object, self.vertex_counts)
         level = self.cfg.deflate_level
         u = self.out_dir
@@ -288,13 +292,15 @@ class SceneRasterizer:
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
                "visibility": None, "pose_fit": fit, "anonymized": fd.valid is not None,
-               "visible_min_px": visible_min_px(cam, cfg.min_visible_share)}
+               "visible_min_px": visible_min_px(cam, cfg.min_visible_share),
+               "lidar": fd.depth_mm is not None}
         if rgb is None:  # the source file is packed as it is: the packer checks it is unchanged
             rec["rgb_sha256"] = fd.rgb_sha256
         valid = self._valid(fd, cam)
         while self._pending:  # at most one frame being written behind the cast
             self._pending.pop(0).result()
-        self._pending.append(self._pool.submit(self._finish, f.frame_id, out, rgb, valid, rec))
+        self._pending.append(self._pool.submit(self._finish, f.frame_id, out, rgb, valid, rec,
+                                               fd.depth_mm))
         self.hit_share.append(out.hit_pixels / (out.height * out.width))
         self.records.append(rec)
         return rec
@@ -423,7 +429,9 @@ read_frames_doc = FRAMES.read  # the unit's frames.json
 
 #: the per-frame map files of a unit: shard member suffix -> file name pattern
 MAP_FILES = {"depth.png": "{}.depth.png", "inst.png": "{}.inst.png", "valid.png": "{}.valid.png",
-             "p2f.zrle": "{}.p2f.zrle"}
+             "p2f.zrle": "{}.p2f.zrle", "lidar.png": "{}.lidar.png"}
+#: maps a frame has only sometimes: the sensor depth (iPhone frames with depth.bin or depth/)
+OPTIONAL_MAPS = ("lidar.png",)
 SOURCE_PREFIX = "source:"
 
 

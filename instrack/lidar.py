@@ -1,0 +1,67 @@
+"""Sensor depth: what the shards carry of a frame's LiDAR, and the faults added to a synthetic one.
+
+The raster stage writes each iPhone frame's sensor depth as ``maps/<frame>.lidar.png`` (uint16
+mm at the sensor's 256x192, exactly as read from depth.bin or the extracted PNG) and the pack
+step copies it into the shard as ``fNNN.lidar.png``. A synthetic root's LiDAR is the ground
+truth plus 0.5% noise, on which geometry alone would be an oracle, so for such roots the pack
+step applies :func:`lidar_faults` (``[shards] lidar_faults``, seeded by (seed, sample key,
+frame)) and says so in the sample's ``sensor_depth`` and the card: a score depends on the
+shards alone, never on whether the scorer still has the download.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+SYNTH_MARKER = "instrack-synth.json"
+"""written by ``instrack synth`` at the root: its LiDAR is exact, so packing adds faults"""
+
+
+def faults_default(dataset_root) -> bool:
+    """``[shards] lidar_faults = "auto"``: on for roots ``instrack synth`` wrote (their LiDAR
+    is the ground truth plus 0.5% noise); off for real LiDAR, which has faults of its own."""
+    return dataset_root is not None and (Path(dataset_root) / SYNTH_MARKER).is_file()
+
+
+def lidar_faults(low: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A LiDAR frame (metres, 0 = none) with the faults of a real one, at its resolution:
+
+    * noise growing with distance: sigma = 0.3% of z + 0.4 cm per m^2 (1 cm at 1.2 m, 4.5 cm
+      at 3 m);
+    * holes on dark surfaces (grey < 40 of 255: 70% of their pixels lose depth) and on thin
+      parts and edges (a depth jump over 8% to a neighbour: 50%), 1% dropout elsewhere;
+    * a small pose jitter between depth and RGB: the depth map shifted by (dx, dy) drawn
+      from N(0, 0.5) LiDAR pixels (about 0.1 degree), nearest neighbour."""
+    import cv2
+
+    h, w = low.shape
+    valid = low > 0
+    z = low + (0.003 * low + 0.004 * low * low) * rng.standard_normal(low.shape)
+    grey = cv2.cvtColor(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA),
+                        cv2.COLOR_RGB2GRAY)
+    pad = np.pad(low, 1, mode="edge")
+    jump = np.zeros(low.shape, bool)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        jump |= np.abs(pad[dy:dy + h, dx:dx + w] - low) > 0.08 * np.maximum(low, 1e-3)
+    u = rng.random(low.shape)
+    drop = ((grey < 40) & (u < 0.7)) | (jump & (u < 0.5)) | (u < 0.01)
+    z = np.where(valid & ~drop & (z > 0), z, 0).astype(np.float32)
+    dx, dy = rng.normal(0, 0.5, 2)
+    return cv2.warpAffine(z, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h),
+                          flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def faulted_png(png: bytes, jpg: bytes, rng: np.random.Generator) -> bytes:
+    """A ``lidar.png`` with :func:`lidar_faults` applied (``jpg``: the frame's RGB, whose dark
+    surfaces lose depth); uint16 mm in and out."""
+    import cv2
+
+    from .codecs import depth_to_m, depth_to_mm, encode_png
+
+    mm = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    bgr = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    low = lidar_faults(depth_to_m(mm), bgr[:, :, ::-1], rng)
+    return encode_png(depth_to_mm(low), 1)
