@@ -20,7 +20,8 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
     """The options of ``instrack run`` (and of each stage alone): what to run on, how to run
     it, the reader's policies and every stage setting (generated from the config classes)."""
     from .scannetpp import ScannetppSource
-    from .stages import FINAL_STEPS, STAGES
+    from .final import FINAL_STEPS
+    from .stages import STAGES
 
     _add_scene_options(p, stage)
     _add_execution_options(p)
@@ -319,7 +320,8 @@ def configure(a):
     from .pipeline import load_pipeline
     from .runner import RunContext
     from .scannetpp import ScannetppSource
-    from .stages import FINAL_STEPS, STAGES
+    from .final import FINAL_STEPS
+    from .stages import STAGES
 
     pl = load_pipeline(a.pipeline)
     cfgs = dict(pl.configs)
@@ -386,7 +388,8 @@ def validate_run_inputs(run) -> None:
 
 def cmd_run(a) -> int:
     from .runner import RunLock
-    from .stages import FINAL_STEPS, STAGES
+    from .final import FINAL_STEPS
+    from .stages import STAGES
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
     report_not_downloaded(a.selection, a.scannetpp)
@@ -451,10 +454,11 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
     write_json_atomic(a.out / "run_report.json", summary.to_json())
     print(summary.table(names))
     if status == 0 and finals:
-        from .final import run_final
+        from .final import FINAL_STEPS, run_final
         from .stages import STAGES
 
-        status = run_final(finals, run, splits, summary, a, [STAGES[n] for n in pl.stages])
+        status = run_final({n: FINAL_STEPS[n] for n in finals}, run, splits, summary, a,
+                           [STAGES[n] for n in pl.stages])
     failed = summary.failed_scenes()
     if status in (0, 1) and failed:
         print(f"{len(failed)} scene(s) skipped: {', '.join(sorted(failed))} (reasons above and "

@@ -329,21 +329,37 @@ def paper_key(split: str) -> str | None:
             "val": "val"}.get(split)
 
 
-def write_card(run: RunContext, stats: dict, path: Path) -> str:
-    """The dataset card (Markdown): what was built from what, config, licenses, statistics."""
+def render_card(run: RunContext, stats: dict, plots: dict | None = None,
+                base: Path | None = None) -> str:
+    """The dataset card (Markdown) as a pure function of the run and its statistics: what was
+    built from what, config, licenses, statistics; ``plots``: {section title: [image paths]},
+    linked relative to ``base`` (the card's folder)."""
     lines = [*_statistics_lines(run, stats), *_ratio_lines(stats), *_subsample_lines(stats),
              *_pose_fit_lines(run, stats), *_join_lines(stats), *_tail_lines(run, stats)]
-    text = "\n".join(lines)
-    write_atomic(path, text)  # never a half-written card
+    for title, paths in (plots or {}).items():
+        lines += ["", f"## {title}", "", *(f"![{Path(p).stem}]({_rel(p, base)})" for p in paths)]
+    return "\n".join(lines) + "\n"
+
+
+def _rel(p, base) -> Path:
+    p = Path(p).resolve()
+    return p.relative_to(base.resolve()) if base and p.is_relative_to(base.resolve()) else p
+
+
+def write_card(run: RunContext, stats: dict, path: Path, plots: dict | None = None) -> str:
+    """Render the card once and write it atomically (never a half-written card)."""
+    text = render_card(run, stats, plots, Path(path).parent)
+    write_atomic(path, text)
     return text
 
 
-def _statistics_lines(run, stats) -> list[str]:
-    lines = ["# InsTrack (regenerated with instrack)", "",
-             f"Built by instrack {__version__} from the ScanNet++-layout root "
-             f"`{run.dataset_root}` ({run.camera} stream), seed {run.seed}.", "",
-             "## Statistics", "",
-             "| split | scenes | frames in | kept | clips | objects | point | box | mask | text |"
+def statistics_table(stats: dict) -> str:
+    """The card's statistics table, from the statistics record (printed after a run)."""
+    return "\n".join(_table_rows(stats))
+
+
+def _table_rows(stats) -> list[str]:
+    lines = ["| split | scenes | frames in | kept | clips | objects | point | box | mask | text |"
              " paper: scenes / text / point / box |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for sp, st in stats.items():
@@ -358,6 +374,14 @@ def _statistics_lines(run, stats) -> list[str]:
         lines.append(f"| {sp} | {scenes} | {st['frames_in']} | {st['frames_kept']} | "
                      f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
                      f"{st['mask']} | {st['text']} | {ref} |")
+    return lines
+
+
+def _statistics_lines(run, stats) -> list[str]:
+    lines = ["# InsTrack (regenerated with instrack)", "",
+             f"Built by instrack {__version__} from the ScanNet++-layout root "
+             f"`{run.dataset_root}` ({run.camera} stream), seed {run.seed}.", "",
+             "## Statistics", "", *_table_rows(stats)]
     faults = run.configs["shards"].faults_for(run.dataset_root)
     lines += ["", "Sensor depth: " + (
         "none: the DSLR stream has no depth sensor (no `fNNN.lidar.png`; nothing simulated in "

@@ -1,10 +1,19 @@
-"""Split-level steps that run after the per-scene stages: shards, statistics, dataset card."""
+"""Split-level steps that run after the per-scene stages: shards, statistics, dataset card.
+
+:data:`FINAL_STEPS` is their registry (the per-scene stages' is :mod:`instrack.stages`). It is
+kept out of the stage package on purpose: the packer reads the stages' records, so a
+split-level step registered inside that package would make importing any stage import the
+packer, and the packer import the stages (a cycle).
+"""
 
 from __future__ import annotations
 
 import logging
 import sys
 from pathlib import Path
+
+from .runner import FinalStep
+from .shards import ShardsConfig
 
 
 log = logging.getLogger(__name__)
@@ -30,25 +39,22 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
     stats = build_splits(run, splits, run.configs["shards"], summary, progress, stages)
     out = Path(run.out_root)
     write_json_atomic(out / "stats.json", stats)
-    write_card(run, stats, out / "README.md")
-    from .show import link_plots_in_card, pose_fit_figures
+    from .show import pose_fit_figures  # from the raster units' records and maps
 
     figs = pose_fit_figures(run, stats, out / "plots")
-    if figs:
-        link_plots_in_card(out / "README.md", figs, "Pose fit pictures")
+    write_card(run, stats, out / "README.md", {"Pose fit pictures": figs} if figs else None)
     return stats
 
 
-def run_final(names, run, splits: dict, summary, args, stages=()) -> int:
-    """Run the split-level steps ``names`` (after the per-scene stages); ``stages``: the
-    pipeline's per-scene stages, every one of which a scene must have complete and current
-    for this run to be packed."""
-    status = 0
-    for name in names:
-        from .stages import FINAL_STEPS
+def run_final(steps: dict, run, splits: dict, summary, args, stages=()) -> int:
+    """Run the split-level steps ``steps`` ({name: FinalStep}, after the per-scene stages);
+    ``stages``: the pipeline's per-scene stages, every one of which a scene must have
+    complete and current for this run to be packed."""
+    from .dataset import statistics_table
 
-        stats = FINAL_STEPS[name].run(run, splits, summary, getattr(args, "quiet", False),
-                                      stages)
+    status = 0
+    for name, step in steps.items():
+        stats = step.run(run, splits, summary, getattr(args, "quiet", False), stages)
         if name == "shards":
             failed = summary.failed_scenes()
             left_out = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()
@@ -61,8 +67,10 @@ def run_final(names, run, splits: dict, summary, args, stages=()) -> int:
                     print(f"{sp}: {st['scenes']} scenes, {st['samples']} samples, "
                           f"{st['point']} point / {st['box']} box / {st['mask']} mask / "
                           f"{st['text']} text prompts -> {Path(run.out_root) / 'shards' / sp}")
-            card = (Path(run.out_root) / "README.md").read_text().split("\n## ")
-            table = next((c for c in card if c.startswith("Statistics")), "")
-            print("\n## " + table.strip())
+            print("\n## Statistics\n\n" + statistics_table(stats))
             print(f"\ndataset card: {Path(run.out_root) / 'README.md'}", file=sys.stdout)
     return status
+
+
+#: the split-level steps a pipeline can run after its per-scene stages, by name
+FINAL_STEPS = {"shards": FinalStep("shards", ShardsConfig, run_shards)}

@@ -18,7 +18,8 @@ import pytest
 
 import instrack
 from instrack.cli import build_parser, configure
-from instrack.stages import FINAL_STEPS, STAGES
+from instrack.final import FINAL_STEPS
+from instrack.stages import STAGES
 
 PKG = Path(instrack.__file__).resolve().parent
 REPO = PKG.parent
@@ -144,12 +145,38 @@ def _imports(mod: str, path: Path, known: set) -> set:
     return out
 
 
+def _registry_edges(mods: dict) -> dict:
+    """A package whose __init__ imports its modules by name at run time (importlib over
+    pkgutil.iter_modules: the stage registry) imports every module of the package."""
+    out = {}
+    for m, p in mods.items():
+        text = p.read_text()
+        if p.name == "__init__.py" and "iter_modules" in text and "import_module" in text:
+            out[m] = {d for d in mods if d.startswith(m + ".") and d.count(".") == m.count(".") + 1}
+    return out
+
+
+def _with_parents(names: set, known: set) -> set:
+    """Importing ``a.b.c`` runs ``a.b``'s __init__ first: the parents are imported too."""
+    out = set(names)
+    for n in names:
+        parts = n.split(".")
+        out |= {".".join(parts[:k]) for k in range(2, len(parts))} & known
+    return out
+
+
 def test_no_import_cycle():
-    """Counting imports inside functions too: a cycle deferred to call time is still one."""
+    """Counting imports inside functions too (a cycle deferred to call time is still one), the
+    modules a registry imports with importlib, and the packages an import runs."""
     mods = dict(_modules())
-    graph = {m: _imports(m, p, set(mods)) for m, p in mods.items()}
-    # a package's __init__ importing its own submodules (the stage registry) is not a cycle
-    graph = {m: {d for d in ds if not d.startswith(m + ".")} for m, ds in graph.items()}
+    known = set(mods)
+    graph = {m: _with_parents(_imports(m, p, known), known) - {m} for m, p in mods.items()}
+    # a module's own package __init__ has run before it: not an edge back
+    graph = {m: {d for d in ds if not m.startswith(d + ".")} for m, ds in graph.items()}
+    registry = _registry_edges(mods)
+    assert registry.get("instrack.stages"), "the stage registry is not seen"
+    for m, ds in registry.items():
+        graph[m] |= ds
     state: dict = {}
 
     def visit(m, stack):

@@ -68,6 +68,9 @@ def test_depth_bin_each_encoding_reads_to_the_same_mm(tmp_path, encoding):
     assert count_depth_bin(p) == (encoding, len(frames))
     got = dict(iter_depth_bin(p, [4, 1, 9]))
     assert sorted(got) == [1, 4]  # 9 is past the end: not yielded
+    if encoding != "lz4-u16":  # float metres: the toolkit's extraction, truncated (not rounded)
+        frames = [((f.astype("<f4") / 1000) * 1000).astype(np.uint16) for f in frames]
+        assert any(not np.array_equal(a, b) for a, b in zip(frames, _depth_frames()))
     for k, img in got.items():
         assert img.dtype == np.uint16 and img.shape == (192, 256)
         assert np.array_equal(img, frames[k])
@@ -463,8 +466,8 @@ def test_seg_group_with_id_zero_is_skipped_with_a_reason(tiny_root, tmp_path):
                  "subsample,raster"]) == 0
     doc = json.loads((out / "scenes" / sid / "raster" / "frames.json").read_text())
     assert doc["skipped_groups"] == [{"id": 0, "label": "ghost",
-                                      "reason": f"segGroup #{len(anno['segGroups']) - 1} has id "
-                                                "0 <= 0 (0 is background)"}]
+                                      "reason": f"segGroup #{len(anno['segGroups']) - 1} has "
+                                                "objectId 0 <= 0 (0 is background)"}]
     assert all(o["object_id"] > 0 for o in doc["objects"])
 
 
@@ -526,22 +529,26 @@ def test_truncated_depth_bin_skips_only_that_scene(tiny_root, tmp_path):
     assert done == {s["scene_id"] for s in summaries} - {bad}
 
 
-def test_benchmark_sensor_depth_is_the_lidar_of_depth_bin(pipeline_out, tiny_root):
+def test_benchmark_sensor_depth_is_the_lidar_in_the_shards(pipeline_out, tiny_root):
+    """The models' sensor depth is the sample's own fNNN.lidar.png, upsampled: here with the
+    pack step's simulated faults (a synthetic root), so it is the depth.bin frame with holes."""
     from instrack.bench.models import _upsample, sample_depths
     from instrack.data import InsTrack
 
     root, _ = tiny_root
     s = next(iter(InsTrack(pipeline_out, "nvs_sem_val").samples()))
-    got = sample_depths(s, root)
-    stand_in = sample_depths(s, None)
+    assert s.meta["sensor_depth"] == {"source": "depth.bin", "faults": True}
+    got = sample_depths(s)
     paths = ScenePaths(root, s.meta["scene_id"])
     idx = [int(f["frame_id"][6:]) for f in s.meta["frames"]]
-    lidar = dict(iter_depth_bin(paths.iphone_depth_bin, idx))
+    raw = dict(iter_depth_bin(paths.iphone_depth_bin, idx))
     for k, fr in enumerate(s.meta["frames"]):
-        expect = _upsample(lidar[idx[k]].astype(np.float32) / 1000, fr["camera"]["width"],
-                           fr["camera"]["height"])
-        assert np.array_equal(got[k], expect)
-        assert not np.array_equal(got[k], stand_in[k])
+        low = s.lidar_m[k]
+        assert low.shape == (192, 256)
+        assert np.array_equal(got[k], _upsample(low, fr["camera"]["width"],
+                                                fr["camera"]["height"]))
+        holes = (s.lidar_mm[k] == 0) & (raw[idx[k]] > 0)
+        assert holes.any()
 
 
 def test_both_forms_present_frames_json_says_which(tiny_root, tiny_extracted_root, tmp_path):

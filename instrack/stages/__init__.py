@@ -1,6 +1,7 @@
-"""The registry of what a pipeline can run: every module of this package that defines
-``STAGE`` (a per-scene :class:`~instrack.runner.StageDef`) or ``FINAL`` (a split-level
-:class:`~instrack.runner.FinalStep`) is found here by name.
+"""The registry of the per-scene stages a pipeline can run: every module of this package that
+defines ``STAGE`` (a :class:`~instrack.runner.StageDef`) is found here by name. Split-level
+steps (packing) are registered in :data:`instrack.final.FINAL_STEPS`, outside this package:
+they read the stages' records.
 
 Adding a stage is a module ``instrack/stages/<name>.py`` with its config dataclass, its
 ``run(ctx, out_dir)`` and ``inputs(ctx)``, and ``STAGE = StageDef(...)``, plus its name in the
@@ -13,18 +14,16 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from ..runner import FinalStep, StageDef
+from ..runner import StageDef
 
 
-def _discover() -> tuple[dict, dict]:
-    stages, finals = {}, {}
+def _discover() -> dict:
+    stages = {}
     for m in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         mod = importlib.import_module(f"{__name__}.{m.name}")
         if isinstance(getattr(mod, "STAGE", None), StageDef):
             stages[mod.STAGE.name] = mod.STAGE
-        if isinstance(getattr(mod, "FINAL", None), FinalStep):
-            finals[mod.FINAL.name] = mod.FINAL
-    return _dependency_order(stages), finals
+    return _dependency_order(stages)
 
 
 def _dependency_order(stages: dict) -> dict:
@@ -41,7 +40,4 @@ def _dependency_order(stages: dict) -> dict:
 
 
 #: per-scene stages, in dependency order
-STAGES: dict[str, StageDef]
-#: split-level steps after the per-scene stages
-FINAL_STEPS: dict[str, FinalStep]
-STAGES, FINAL_STEPS = _discover()
+STAGES: dict[str, StageDef] = _discover()
