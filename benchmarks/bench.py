@@ -77,7 +77,7 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
     n = sum(len(s.meta["prompts"]) for s in samples)
     fr = samples[0].meta["frames"][0]
     print(f"validation split: {len(samples)} samples, {n} prompts "
-          f"({n / len(samples):.1f} per sample), {fr['width']}x{fr['height']}, "
+          f"({n / len(samples):.1f} per sample), {fr['camera']['width']}x{fr['camera']['height']}, "
           f"{np.mean([s.n_frames for s in samples]):.1f} frames per sample")
     shutil.rmtree(report, ignore_errors=True)
     dirs = {m: report / "predictions" / m for m in models}

@@ -206,15 +206,42 @@ class InsTrack:
     DataLoader workers). With at least as many shards as consumers, whole shards are dealt
     round-robin; otherwise every consumer reads every shard and keeps every n-th sample.
     Either way each sample, and so each prompt, goes to exactly one consumer.
+
+    handler: what a bad sample does (a member that does not decode, an invalid json, a shard
+    cut short), as webdataset's ``handler=``: None (default) raises the DataError naming the
+    shard, the sample and the member; ``"warn"`` warns, counts it in ``skipped`` (its message
+    in ``errors``) and goes on with the next sample (the rest of the shard after a broken tar
+    stream); a callable ``handler(exc) -> bool`` is told and goes on when it returns True.
+    With a handler every sample is decoded as it is read, so a bad member skips its sample
+    instead of surfacing later in the caller's code.
     """
 
     def __init__(self, root, split: str, shuffle: bool = False, seed: int = 0,
-                 rank: int = 0, world_size: int = 1, types: tuple | None = None):
+                 rank: int = 0, world_size: int = 1, types: tuple | None = None,
+                 handler=None):
         self.root, self.split = Path(root), split
         self.shards = shard_paths(self.root, split)
         self.shuffle, self.seed = shuffle, seed
         self.rank, self.world_size = rank, world_size
         self.types = types
+        if handler not in (None, "warn") and not callable(handler):
+            raise ValueError(f"handler must be None, 'warn' or a callable, not {handler!r}")
+        self.handler = handler
+        self.skipped = 0
+        self.errors: list = []
+
+    def _handle(self, exc: DataError) -> None:
+        """Apply the error policy to one bad sample: raise, or count it and go on."""
+        if self.handler is None:
+            raise exc
+        self.skipped += 1
+        self.errors.append(str(exc))
+        if self.handler == "warn":
+            import warnings
+
+            warnings.warn(f"skipped: {exc}", stacklevel=3)
+        elif not self.handler(exc):
+            raise exc
 
     def __len__(self) -> int:
         return sum(s["nsamples"] for _, s in self.shards)
@@ -241,29 +268,46 @@ class InsTrack:
         paths, stride = self._plan(epoch, rank, world)
         rng = np.random.default_rng([self.seed, epoch, rank, 1])
         expected = {p: s["nsamples"] for p, s in self.shards}
-        index = 0
+        index = [0]
         for path in paths:
             batch, n_read = [], 0
-            for key, members in iter_tar_samples(path):
-                n_read += 1
-                take = stride is None or index % stride[1] == stride[0]
-                index += 1
-                if not take:
-                    continue
-                if "json" not in members:
-                    raise DataError(f"sample {key} has no json member", path=path)
-                try:
-                    meta = json.loads(members["json"])
-                except json.JSONDecodeError as exc:
-                    raise DataError(f"sample {key}: json member is not valid ({exc})", path=path)
-                batch.append(Sample(key, meta, members, path))
-            if n_read != expected[path]:  # e.g. a shard cut exactly at a sample boundary
-                raise DataError(f"shard holds {n_read} samples, the manifest says "
-                                f"{expected[path]} (truncated or replaced: instrack verify)",
-                                path=path)
+            try:
+                for key, members in iter_tar_samples(path):
+                    n_read += 1
+                    s = self._sample(key, members, path, stride, index)
+                    if s is not None:
+                        batch.append(s)
+                if n_read != expected[path]:  # e.g. a shard cut exactly at a sample boundary
+                    raise DataError(f"shard holds {n_read} samples, the manifest says "
+                                    f"{expected[path]} (truncated or replaced: instrack verify)",
+                                    path=path)
+            except DataError as exc:  # the tar stream itself: the rest of this shard is lost
+                self._handle(exc)
             if self.shuffle:
                 rng.shuffle(batch)
             yield from batch
+
+    def _sample(self, key, members, path, stride, index) -> Sample | None:
+        """This consumer's sample of the tar's next one (None: another consumer's, or bad
+        under the error policy)."""
+        take = stride is None or index[0] % stride[1] == stride[0]
+        index[0] += 1
+        if not take:
+            return None
+        try:
+            if "json" not in members:
+                raise DataError(f"sample {key} has no json member", path=path)
+            try:
+                meta = json.loads(members["json"])
+            except json.JSONDecodeError as exc:
+                raise DataError(f"sample {key}: json member is not valid ({exc})", path=path)
+            s = Sample(key, meta, members, path)
+            if self.handler is not None:
+                s.decode_all()
+            return s
+        except DataError as exc:
+            self._handle(exc)
+            return None
 
     def prompts(self, epoch: int = 0, rank: int | None = None, world: int | None = None):
         """Yield one :class:`PromptItem` per prompt of this consumer's samples."""
@@ -284,11 +328,12 @@ def _torch_dataset_base():
 
 
 def TorchPrompts(root, split: str, shuffle: bool = True, seed: int = 0, rank: int | None = None,
-                 world_size: int | None = None, transform=None, types=None):
+                 world_size: int | None = None, transform=None, types=None, handler=None):
     """A torch ``IterableDataset`` of prompt items (``transform(item)`` -> what to yield;
     default: a dict of numpy arrays). Ranks come from torch.distributed when initialised
     unless given; DataLoader workers are detected inside ``__iter__``. Call
-    ``set_epoch(e)`` between epochs to reshuffle."""
+    ``set_epoch(e)`` between epochs to reshuffle. ``handler``: the per-sample error policy
+    of :class:`InsTrack`."""
     base = _torch_dataset_base()
 
     class _TorchPrompts(base):
@@ -311,7 +356,8 @@ def TorchPrompts(root, split: str, shuffle: bool = True, seed: int = 0, rank: in
                     r, w = 0, 1
             info = get_worker_info()
             wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
-            ds = InsTrack(root, split, shuffle=shuffle, seed=seed, types=types)
+            ds = InsTrack(root, split, shuffle=shuffle, seed=seed, types=types,
+                          handler=handler)
             fn = transform or default_transform
             for item in ds.prompts(self.epoch, rank=r * nw + wid, world=w * nw):
                 yield fn(item)

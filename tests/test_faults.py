@@ -281,6 +281,34 @@ def test_flipped_byte_in_a_member_names_shard_and_sample(pipeline_out, tmp_path)
     assert main(["verify", "--dataset", str(out), "--split", "nvs_sem_val"]) == 1
 
 
+def test_loader_error_policy_raises_by_default_or_skips_and_counts(pipeline_out, tmp_path):
+    """webdataset's handler= for the loader: raise (default), warn and go on, or a callable."""
+    from instrack.data import InsTrack
+
+    out = tmp_path / "out"
+    shutil.copytree(pipeline_out, out)
+    shard = sorted((out / "shards" / "nvs_sem_train").glob("*.tar"))[0]
+    bad_key = _flip_inside(shard, ".inst.png").split(".")[0]
+    every = [s.key for s in InsTrack(pipeline_out, "nvs_sem_train").samples()]
+    assert bad_key in every and len(every) >= 2
+    with pytest.raises(DataError, match=bad_key):  # default: the bad member raises when read
+        for it in InsTrack(out, "nvs_sem_train", handler=None).prompts():
+            it.gt_masks
+    ds = InsTrack(out, "nvs_sem_train", handler="warn")
+    with pytest.warns(UserWarning, match=bad_key):
+        got = [s.key for s in ds.samples()]
+    assert got == [k for k in every if k != bad_key]
+    assert ds.skipped == 1 and bad_key in ds.errors[0]
+    told = []
+    ds = InsTrack(out, "nvs_sem_train", handler=lambda e: told.append(e) or True)
+    n = sum(1 for _ in ds.prompts())
+    assert n > 0 and len(told) == 1 and isinstance(told[0], DataError)
+    with pytest.raises(DataError):  # a callable that says no: raised
+        list(InsTrack(out, "nvs_sem_train", handler=lambda e: False).samples())
+    with pytest.raises(ValueError):
+        InsTrack(out, "nvs_sem_train", handler="ignore")
+
+
 def test_verify_deep_decodes_every_member(pipeline_out, tmp_path, capsys):
     """A shard rewritten with a consistent manifest but a broken member: only --deep sees it."""
     from instrack.shards import sha256_path
