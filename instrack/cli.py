@@ -20,7 +20,7 @@ def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> Non
     """The options of ``instrack run`` (and of each stage alone): what to run on, how to run
     it, the reader's policies and every stage setting (generated from the config classes)."""
     from .scannetpp import ScannetppSource
-    from .final import FINAL_STEPS
+    from .pack import FINAL_STEPS
     from .stages import STAGES
 
     _add_scene_options(p, stage)
@@ -320,7 +320,7 @@ def configure(a):
     from .pipeline import load_pipeline
     from .runner import RunContext
     from .scannetpp import ScannetppSource
-    from .final import FINAL_STEPS
+    from .pack import FINAL_STEPS
     from .stages import STAGES
 
     pl = load_pipeline(a.pipeline)
@@ -388,7 +388,7 @@ def validate_run_inputs(run) -> None:
 
 def cmd_run(a) -> int:
     from .runner import RunLock
-    from .final import FINAL_STEPS
+    from .pack import FINAL_STEPS
     from .stages import STAGES
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
@@ -454,7 +454,7 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
     write_json_atomic(a.out / "run_report.json", summary.to_json())
     print(summary.table(names))
     if status == 0 and finals:
-        from .final import FINAL_STEPS, run_final
+        from .pack import FINAL_STEPS, run_final
         from .stages import STAGES
 
         status = run_final({n: FINAL_STEPS[n] for n in finals}, run, splits, summary, a,

@@ -34,7 +34,7 @@ def pipeline_path(name_or_path: str) -> Path:
 
 
 def load_pipeline(name_or_path: str = "default") -> Pipeline:
-    from .final import FINAL_STEPS
+    from .pack import FINAL_STEPS
     from .stages import STAGES
 
     if name_or_path == "default" and not (PIPELINE_DIR / "default.toml").is_file():

@@ -18,7 +18,7 @@ import pytest
 
 import instrack
 from instrack.cli import build_parser, configure
-from instrack.final import FINAL_STEPS
+from instrack.pack import FINAL_STEPS
 from instrack.stages import STAGES
 
 PKG = Path(instrack.__file__).resolve().parent

@@ -1,6 +1,6 @@
 """The registry of the per-scene stages a pipeline can run: every module of this package that
 defines ``STAGE`` (a :class:`~instrack.runner.StageDef`) is found here by name. Split-level
-steps (packing) are registered in :data:`instrack.final.FINAL_STEPS`, outside this package:
+steps (packing) are registered in :data:`instrack.pack.FINAL_STEPS`, outside this package:
 they read the stages' records.
 
 Adding a stage is a module ``instrack/stages/<name>.py`` with its config dataclass, its

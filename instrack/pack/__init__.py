@@ -1,4 +1,6 @@
-"""Split-level steps that run after the per-scene stages: shards, statistics, dataset card.
+"""Packing: the split-level steps after the per-scene stages (shards, statistics, the dataset
+card), in three modules: :mod:`.samples` (units -> samples and statistics), :mod:`.card`
+(the card, rendered once) and this one (the step and its registry).
 
 :data:`FINAL_STEPS` is their registry (the per-scene stages' is :mod:`instrack.stages`). It is
 kept out of the stage package on purpose: the packer reads the stages' records, so a
@@ -12,16 +14,17 @@ import logging
 import sys
 from pathlib import Path
 
-from .runner import FinalStep
-from .shards import ShardsConfig
+from ..runner import FinalStep
+from ..shards import ShardsConfig
 
 
 log = logging.getLogger(__name__)
 
 
 def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> dict:
-    from .dataset import build_splits, write_card
-    from .units import write_json_atomic
+    from ..units import write_json_atomic
+    from .card import write_card
+    from .samples import build_splits
 
     bars = {}
 
@@ -29,7 +32,7 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
         if quiet:
             return
         if sp not in bars:
-            from .progress import progress as progress_bar
+            from ..progress import progress as progress_bar
 
             bars[sp] = progress_bar(total=n, desc=f"shards {sp}", unit="scene")
         bars[sp].update(1)
@@ -39,7 +42,7 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
     stats = build_splits(run, splits, run.configs["shards"], summary, progress, stages)
     out = Path(run.out_root)
     write_json_atomic(out / "stats.json", stats)
-    from .show import pose_fit_figures  # from the raster units' records and maps
+    from ..show import pose_fit_figures  # from the raster units' records and maps
 
     figs = pose_fit_figures(run, stats, out / "plots")
     write_card(run, stats, out / "README.md", {"Pose fit pictures": figs} if figs else None)
@@ -50,7 +53,7 @@ def run_final(steps: dict, run, splits: dict, summary, args, stages=()) -> int:
     """Run the split-level steps ``steps`` ({name: FinalStep}, after the per-scene stages);
     ``stages``: the pipeline's per-scene stages, every one of which a scene must have
     complete and current for this run to be packed."""
-    from .dataset import statistics_table
+    from .card import statistics_table
 
     status = 0
     for name, step in steps.items():
