@@ -298,6 +298,11 @@ def resolve_scenes(a) -> tuple[list[str], dict]:
     written)."""
     from .scannetpp import resolve_selection
 
+    bad = [x for x in a.split_file if "=" not in x or not x.split("=", 1)[1]]
+    if bad:
+        from .errors import DataError
+
+        raise DataError(f"--split-file takes NAME=PATH, got {bad[0]!r}")
     overrides = dict(x.split("=", 1) for x in a.split_file)
     sel = resolve_selection(a.scannetpp, a.split, overrides, a.scenes)
     a.selection = sel

@@ -219,7 +219,8 @@ class InsTrack:
     def __init__(self, root, split: str, shuffle: bool = False, seed: int = 0,
                  rank: int = 0, world_size: int = 1, types: tuple | None = None,
                  handler=None):
-        self.root, self.split = Path(root), split
+        self.root = Path(root)
+        self.split = split = resolve_split(self.root, split)  # val / train: the ScanNet++ names
         self.shards = shard_paths(self.root, split)
         self.shuffle, self.seed = shuffle, seed
         self.rank, self.world_size = rank, world_size
@@ -382,14 +383,17 @@ def default_transform(item: PromptItem) -> dict:
 
 
 def resolve_split(root: Path, split: str) -> str:
-    """``val`` / ``train`` also name the ScanNet++ split files' manifests."""
+    """``val`` / ``train`` also name the ScanNet++ split files' manifests; an unknown split is
+    a DataError naming the splits there are."""
     shards = Path(root) / "shards"
     if (shards / f"{split}.json").is_file():
         return split
     alias = {"val": "nvs_sem_val", "train": "nvs_sem_train"}.get(split)
     if alias and (shards / f"{alias}.json").is_file():
         return alias
-    raise DataError(f"no split {split!r} in the dataset", path=shards)
+    there = sorted(p.stem for p in shards.glob("*.json")) if shards.is_dir() else []
+    raise DataError(f"no split {split!r} in the dataset (there: {', '.join(there) or 'none'})",
+                    path=shards)
 
 
 def manifest_sha(dataset: Path, split: str) -> str:

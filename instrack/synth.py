@@ -701,7 +701,9 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = 
     from dataclasses import asdict
 
     # the marker tools read to know the data is synthetic (its LiDAR exact, for one)
-    (root / "instrack-synth.json").write_text(json.dumps(
+    from .lidar import SYNTH_MARKER
+
+    (root / SYNTH_MARKER).write_text(json.dumps(
         {"generator": "instrack synth", "seed": seed, "config": asdict(cfg),
          "scenes": [sc["scene_id"] for sc in spec]}, indent=1, sort_keys=True, default=str) + "\n")
     return out

@@ -587,3 +587,20 @@ def test_pack_time_faults_are_seeded_and_recorded(tmp_path):
     holes = [np.count_nonzero((x == 0) & (y > 0)) for x, y in zip(a, c)]
     assert min(holes) > 0  # faults punch holes into every frame
     assert "no simulated faults" in (outs["off"] / "README.md").read_text()
+
+
+def test_loader_takes_the_split_aliases_and_names_the_splits_there(partial_root, tmp_path,
+                                                                     capsys):
+    from instrack.data import InsTrack
+    from instrack.errors import DataError
+
+    root, _ = partial_root
+    out = tmp_path / "out"
+    assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--allow-partial", "--split", "nvs_sem_val"]) == 0
+    assert InsTrack(out, "val").split == "nvs_sem_val" and len(InsTrack(out, "val")) >= 1
+    with pytest.raises(DataError, match="there: nvs_sem_val"):
+        InsTrack(out, "nvs_sem_tarin")
+    assert main(["run", "--scannetpp", str(root), "--out", str(tmp_path / "o"), "--quiet",
+                 "--split-file", "nvs_sem_val"]) == 2
+    assert "NAME=PATH" in capsys.readouterr().err
