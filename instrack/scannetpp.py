@@ -1208,24 +1208,3 @@ def _frame_mask(f: Frame, k: int, mform, mask_stream, paths) -> tuple:
         valid = cv2.resize(valid.astype(np.uint8), (f.camera.width, f.camera.height),
                            interpolation=cv2.INTER_NEAREST).astype(bool)
     return valid, problem
-
-
-def read_lidar_depth(paths: ScenePaths, frame_ids) -> dict:
-    """frame id -> (192, 256) uint16 mm LiDAR depth, from ``depth/*.png`` or ``depth.bin`` (one
-    pass); frames without depth are left out."""
-    import cv2
-
-    form = depth_form(paths)
-    out = {}
-    if form == "png":
-        for fid in frame_ids:
-            d = cv2.imread(str(paths.iphone_depth(fid)), cv2.IMREAD_UNCHANGED)
-            if d is not None and d.dtype == np.uint16:
-                out[fid] = d
-    elif form == "bin":
-        from .streams import iter_depth_bin
-
-        by_index = {frame_number(f): f for f in frame_ids if frame_number(f) is not None}
-        for n, d in iter_depth_bin(paths.iphone_depth_bin, by_index, paths.scene_id):
-            out[by_index[n]] = d
-    return out
