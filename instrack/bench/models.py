@@ -29,16 +29,15 @@ bilinearly), read from nothing but the dataset directory. Synthetic LiDAR is nea
 the pack step adds a real sensor's faults to it (:func:`instrack.lidar.lidar_faults`:
 distance-dependent noise, holes on dark and thin surfaces, a small depth-to-RGB pose jitter;
 ``[shards] lidar_faults``) and geometry alone is no oracle. A stream without sensor depth (DSLR)
-gets a stand-in, reported as ``sensor: simulated``: the rendered depth block-averaged to 2/15 of
-the image size, 1% multiplicative noise and the same faults (seeded per frame). The depth each
-model predicts is that upsampled sensor depth.
+gets a stand-in, reported as ``simulated`` in the results: the rendered depth block-averaged to
+2/15 of the image size with 1% multiplicative noise (seeded per frame), no faults. The depth
+each model predicts is that upsampled sensor depth.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..lidar import lidar_faults
 from ..masks import decode_rle
 from ..seeds import derive_rng
 
@@ -54,7 +53,8 @@ def sensor_depth(sample, k: int, seed: int = 0) -> np.ndarray:
     depth (``fNNN.lidar.png``, upsampled bilinearly over its valid samples), with whatever
     faults the pack step recorded in ``sensor_depth``. A frame without one (a DSLR stream)
     gets a stand-in, said so by :func:`sensor_source`: the rendered depth averaged down to the
-    LiDAR's resolution with 1% noise and :func:`lidar_faults` (seeded per frame)."""
+    LiDAR's resolution with 1% noise (seeded per frame), no sensor faults: close to exact, so
+    geometry is near an oracle there (the report says which samples saw it)."""
     import cv2
 
     fr = sample.meta["frames"][k]
@@ -69,7 +69,6 @@ def sensor_depth(sample, k: int, seed: int = 0) -> np.ndarray:
         low = np.where(c > 0.5, s / np.maximum(c, 1e-6), 0).astype(np.float32)
         rng = derive_rng(seed, sample.key, k, "sensor-noise")
         low *= (1 + 0.01 * rng.standard_normal(low.shape)).astype(np.float32)
-        low = lidar_faults(low, sample.rgb[k], derive_rng(seed, sample.key, k, "lidar-faults"))
     return _upsample(low, w, h)
 
 
