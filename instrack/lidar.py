@@ -4,8 +4,9 @@ The raster stage writes each iPhone frame's sensor depth as ``maps/<frame>.lidar
 mm at the sensor's 256x192, exactly as read from depth.bin or the extracted PNG) and the pack
 step copies it into the shard as ``fNNN.lidar.png``. A synthetic root's LiDAR is the ground
 truth plus 0.5% noise, on which geometry alone would be an oracle, so for such roots the pack
-step applies :func:`lidar_faults` (``[shards] lidar_faults``, seeded by (seed, sample key,
-frame)) and says so in the sample's ``sensor_depth`` and the card: a score depends on the
+step applies :func:`lidar_faults` (``[shards] lidar_faults``, seeded by the sample key and the
+frame: the simulated sensor is part of the data, the same for every ``--seed``, which draws
+prompts) and says so in the sample's ``sensor_depth`` and the card: a score depends on the
 shards alone, never on whether the scorer still has the download.
 """
 

@@ -169,8 +169,8 @@ def _statistics_lines(run, stats) -> list[str]:
         "`fNNN.lidar.png`, each frame's LiDAR at 256x192 as read from depth.bin or depth/*.png "
         "(the toolkit's conversion)" + (
             "; this root was written by `instrack synth`, whose LiDAR is exact, so the pack "
-            "step added simulated sensor faults (`instrack.lidar.lidar_faults`, seeded by seed, "
-            "sample and frame; `[shards] lidar_faults`)" if faults else "; as recorded, no "
+            "step added simulated sensor faults (`instrack.lidar.lidar_faults`, seeded by "
+            "sample and frame, the same for every seed; `[shards] lidar_faults`)" if faults else "; as recorded, no "
             "simulated faults") + ". The benchmark and training read it from the shards alone.")]
     mism = {s: n for st in stats.values() for s, n in st.get("id_mismatches", {}).items()}
     lines += ["", f"segGroups whose id differs from their objectId: {sum(mism.values())} (in "

@@ -140,21 +140,21 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
                 members[f"f{i:03d}.{m}"] = raster.map_path(unit, f["frame_id"], m).read_bytes()
             if f.get("lidar"):
                 members[f"f{i:03d}.lidar.png"] = _lidar_member(unit, f, members[f"f{i:03d}.jpg"],
-                                                              faults, run.seed, key, i)
+                                                              faults, key, i)
         yield key, members
 
 
-def _lidar_member(unit: Path, fr: dict, jpg: bytes, faults: bool, seed: int, key: str,
-                  k: int) -> bytes:
+def _lidar_member(unit: Path, fr: dict, jpg: bytes, faults: bool, key: str, k: int) -> bytes:
     """The frame's sensor depth as packed: the raster unit's lidar.png, with the simulated
-    faults when the run asks for them (seeded by seed, sample key and frame)."""
+    faults when the run asks for them (seeded by the sample key and frame, not the run's seed:
+    the simulated sensor is data, the seed draws prompts)."""
     png = raster.map_path(unit, fr["frame_id"], "lidar.png").read_bytes()
     if not faults:
         return png
     from ..lidar import faulted_png
     from ..seeds import derive_rng
 
-    return faulted_png(png, jpg, derive_rng(seed, key, k, "lidar-faults"))
+    return faulted_png(png, jpg, derive_rng(0, key, k, "lidar-faults"))
 
 
 def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) -> dict:
