@@ -38,8 +38,11 @@ def l3dd_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("l3dd_root")
     out = tmp_path_factory.mktemp("l3dd_out")
     spec = spec_from_l3dd(L3DD)
+    # no iphone/colmap (a quarter of the synthesis time of these 5k-11k-frame walks; the join
+    # reads aligned poses), two scenes written at a time
     synthesize(root, spec=spec, cfg=SynthConfig(faces=4000, width=48, height=36, dslr_frames=0,
-                                                release_form=False))
+                                                release_form=False, colmap_unregistered_every=0),
+               workers=2)
     assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet", "--workers",
                  "2", "--l3dd", str(L3DD)]) == 0
     return root, out
