@@ -237,21 +237,20 @@ def resolve_selection(root: Path, split_names=None, split_files=None,
             owner[sid] = n
     if not listed:
         listed = {"all": list_scenes(root)}
+    here = set(list_scenes(root))  # the downloaded scenes: data/ listed once
     if scenes:
-        present = {sid for sid in scenes if ScenePaths(root, sid).scene_dir.is_dir()}
-        unknown = [sid for sid in scenes if sid not in owner and sid not in present]
+        unknown = [sid for sid in scenes if sid not in owner and sid not in here]
         if unknown:
             raise DataError(f"unknown scene ids {unknown}: in no split file and not under "
                             "data/", path=root / "data")
-        chosen = list(dict.fromkeys(scenes))
-        extra = [sid for sid in chosen if sid not in owner and listed.get("all") is None]
-        listed = {n: [sid for sid in ids if sid in set(chosen)] for n, ids in listed.items()}
+        chosen = set(scenes)
+        extra = [sid for sid in dict.fromkeys(scenes)
+                 if sid not in owner and listed.get("all") is None]
+        listed = {n: [sid for sid in ids if sid in chosen] for n, ids in listed.items()}
         if extra:  # asked for by id but in no split file: their own split, never dropped
             listed["unsplit"] = extra
-    downloaded = {n: [sid for sid in ids if ScenePaths(root, sid).scene_dir.is_dir()]
-                  for n, ids in listed.items()}
-    missing = {n: [sid for sid in ids if sid not in set(downloaded[n])]
-               for n, ids in listed.items()}
+    downloaded = {n: [sid for sid in ids if sid in here] for n, ids in listed.items()}
+    missing = {n: [sid for sid in ids if sid not in here] for n, ids in listed.items()}
     scene_ids = [sid for ids in downloaded.values() for sid in ids]
     if not scene_ids:
         what = ", ".join(f"{n} ({len(ids)} listed)" for n, ids in listed.items()) or "nothing"
@@ -718,14 +717,14 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
     if not isinstance(d, dict) or not d:
         raise DataError("expected a non-empty object of frames", scene=scene, path=pj)
     keys = list(d.keys())
-    form, video, n_video, (w, h), slot_index = _iphone_rgb(paths, keys, rgb_source, numbering)
+    form, video, n_video, (w, h), slot_index, jpgs = _iphone_rgb(paths, keys, rgb_source,
+                                                                 numbering)
     has_masks = paths.iphone_mask_dir.is_dir()
 
     def frame(key, i, cam, T, problem):
         idx = frame_number(key)
         idx = i if idx is None else idx
-        from_video = video is not None and (form == "video" or
-                                            not paths.iphone_rgb(key).is_file())
+        from_video = video is not None and (form == "video" or key not in jpgs)
         if from_video and slot_index is not None:  # time numbering over a video with gaps
             slot, idx = idx, slot_index.get(idx)
             img_problem = (None if idx is not None else
@@ -736,7 +735,7 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
             img_problem = (f"past the end of {video.name} ({n_video} frames)"
                            if idx >= n_video else None)
         else:
-            img_problem = None if paths.iphone_rgb(key).is_file() else "missing image"
+            img_problem = None if key in jpgs else "missing image"
         return Frame(key, i, paths.iphone_rgb(key), cam, T, problem, False,
                      paths.iphone_depth(key), video if from_video else None,
                      idx if from_video else None, img_problem,
@@ -751,13 +750,15 @@ def read_iphone_frames(paths: ScenePaths, pose_source: PoseSource = "aligned",
 def _iphone_rgb(paths: ScenePaths, keys: list, rgb_source: RgbSource,
                 numbering: FrameNumbering) -> tuple:
     """(form, video or None, its frame count, (width, height), time slot -> decode index or
-    None) of the iPhone RGB."""
+    None, the frame ids rgb/ holds a JPEG of) of the iPhone RGB."""
     scene = paths.scene_id
     form = iphone_rgb_form(paths, rgb_source)
     video, n_video, size, slot_index = None, None, None, None
     if numbering not in ("decode", "time"):
         raise ValueError(f"unknown frame numbering {numbering!r} (decode, time)")
-    if form == "mixed" and all(paths.iphone_rgb(k).is_file() for k in keys):
+    jpgs = ({p.stem for p in paths.iphone_rgb_dir.glob("*.jpg") if p.is_file()}
+            if form != "video" else set())
+    if form == "mixed" and all(k in jpgs for k in keys):
         form = "extracted"  # every frame extracted: the video is not needed
     if form in ("video", "mixed"):
         from .streams import video_info
@@ -766,11 +767,11 @@ def _iphone_rgb(paths: ScenePaths, keys: list, rgb_source: RgbSource,
         video, n_video, size = paths.iphone_video, info.frames, (info.width, info.height)
         slot_index = _slot_index(info, numbering)
     if form != "video":
-        size = first_image_size(paths.iphone_rgb(k) for k in keys) or size
+        size = first_image_size(paths.iphone_rgb(k) for k in keys if k in jpgs) or size
         if size is None:
             raise DataError("no readable RGB frame in iphone/rgb", scene=scene,
                             path=paths.iphone_rgb_dir)
-    return form, video, n_video, size, slot_index
+    return form, video, n_video, size, slot_index, jpgs
 
 
 def _slot_index(info, numbering: FrameNumbering) -> dict | None:

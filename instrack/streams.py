@@ -88,10 +88,30 @@ def _slots(pts: list, time_base, fps) -> np.ndarray | None:
     return np.rint((t - t[0]) * float(time_base) * float(fps)).astype(np.int64)
 
 
+_INFO: dict = {}
+
+
 def video_info(path: Path, scene: str | None = None) -> VideoInfo:
-    """Frame count and timestamp gaps (by demuxing, no decoding), size and codec of a video."""
-    av = _av()
+    """Frame count and timestamp gaps (by demuxing, no decoding), size and codec of a video;
+    the reader and the raster stage of one scene ask for it in the same process, so the last
+    file's answer is kept (keyed by path, size and mtime: a changed file is read again)."""
     path = Path(path)
+    try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    except OSError:
+        key = None
+    if key is not None and key in _INFO:
+        return _INFO[key]
+    info = _read_video_info(path, scene)
+    if key is not None:
+        _INFO.clear()
+        _INFO[key] = info
+    return info
+
+
+def _read_video_info(path: Path, scene) -> VideoInfo:
+    av = _av()
     try:
         with av.open(str(path)) as c:
             if not c.streams.video:

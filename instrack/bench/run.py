@@ -325,11 +325,10 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
     out["missing"] = sum(len(res["results"][name]["missing"]) for res in results)
     out["unscored_one_frame_clips"] = sum(res["results"][name]["skipped"] for res in results)
     out["scenes"] = len({r["scene"] for r in rows})
-    sources: dict = {}
-    for res in results:
-        sources[res.get("sensor", "simulated")] = sources.get(res.get("sensor", "simulated"),
-                                                              0) + 1
-    out["sensor_depth"] = dict(sorted(sources.items()))  # samples by where their depth came from
+    from collections import Counter
+
+    sources = Counter(res["sensor"] for res in results)  # samples by where their depth came from
+    out["sensor_depth"] = dict(sorted(sources.items()))
     out["split"] = split
     out["exclude_reference"] = exclude_reference
     return out
