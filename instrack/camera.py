@@ -111,7 +111,11 @@ class Camera:
         off the optical axis by its angle, as OpenCV does for z > 0.
         """
         p = np.asarray(points_cam, dtype=np.float64)
-        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        return np.stack(self.project_xyz(p[:, 0], p[:, 1], p[:, 2]), axis=1)
+
+    def project_xyz(self, x: np.ndarray, y: np.ndarray, z: np.ndarray):
+        """:meth:`project` on coordinate arrays (float64, any shape): (u, v), the same values
+        without stacking (the hot path of the ``lift`` model keeps its points as columns)."""
         if self.model == "OPENCV_FISHEYE":
             r = np.hypot(x, y)
             theta = np.arctan2(r, z)
@@ -126,7 +130,7 @@ class Camera:
                 a = np.where(z > 0, x / z, np.nan)
                 b = np.where(z > 0, y / z, np.nan)
             xd, yd = self._distort(a, b)
-        return np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], axis=1)
+        return self.fx * xd + self.cx, self.fy * yd + self.cy
 
     def _distort(self, a: np.ndarray, b: np.ndarray):
         if self.model != "OPENCV":

@@ -38,31 +38,42 @@ def decode_rle(rle: dict) -> np.ndarray:
     return mask_utils.decode({"size": size, "counts": counts}).astype(bool)
 
 
+def rle_runs(counts: bytes) -> np.ndarray:
+    """The run lengths (int64) of pycocotools' compressed counts: 5 bits a character from
+    ``'0'``, a continuation bit 0x20, the last character's 0x10 the sign, and every run from
+    the third on stored as its difference to the run two back. Vectorised: a 1920x1440
+    prediction of 24 frames is checked in well under a millisecond a frame. Malformed
+    strings raise ValueError."""
+    c = np.frombuffer(counts, np.uint8).astype(np.int64) - 48
+    if c.size == 0:
+        return np.zeros(0, np.int64)
+    if c.min() < 0 or c.max() > 63:
+        raise ValueError("RLE counts string has an invalid character")
+    last = (c & 0x20) == 0  # the last character of each number
+    if not last[-1]:
+        raise ValueError("RLE counts string ends inside a number")
+    number = np.concatenate([[0], np.cumsum(last[:-1])])  # which number each character is in
+    first = np.concatenate([[0], np.flatnonzero(last[:-1]) + 1])
+    k = np.arange(c.size) - first[number]  # the character's place in its number
+    if k.max() > 11:  # more than 60 bits: no run of any image is that long
+        raise ValueError("RLE counts string has a number too long")
+    x = np.add.reduceat((c & 0x1F) << (5 * k), first)  # each number's characters, summed
+    lens = np.diff(np.append(first, c.size))
+    neg = (c[last] & 0x10) != 0
+    x[neg] -= np.left_shift(np.int64(1), 5 * lens[neg])
+    # runs[m] = x[m] + runs[m - 2] for m > 2: running sums over each parity from m = 1 and 2
+    runs = x.copy()
+    runs[1::2] = np.cumsum(x[1::2])
+    runs[2::2] = np.cumsum(x[2::2])
+    return runs
+
+
 def _check_total(counts: bytes, size) -> None:
-    """Decode the compressed counts (LEB128-like, 5 bits a char, delta from two back) and
-    check the runs sum to H * W."""
-    runs, p, m = [], 0, 0
-    s = counts
-    while p < len(s):
-        x, k, more = 0, 0, True
-        while more:
-            if p >= len(s):
-                raise ValueError("RLE counts string ends inside a number")
-            c = s[p] - 48
-            if c < 0 or c > 63:
-                raise ValueError("RLE counts string has an invalid character")
-            x |= (c & 0x1F) << (5 * k)
-            more = bool(c & 0x20)
-            p += 1
-            k += 1
-            if not more and (c & 0x10):
-                x |= -1 << (5 * k)
-        if m > 2:
-            x += runs[m - 2]
-        runs.append(x)
-        m += 1
-    if any(r < 0 for r in runs) or sum(runs) != size[0] * size[1]:
-        raise ValueError(f"RLE runs add up to {sum(runs)}, expected {size[0] * size[1]}")
+    """Decode the compressed counts and check the runs are >= 0 and sum to H * W."""
+    runs = rle_runs(counts)
+    total = int(runs.sum())
+    if (runs < 0).any() or total != size[0] * size[1]:
+        raise ValueError(f"RLE runs add up to {total}, expected {size[0] * size[1]}")
 
 
 def tight_box(mask: np.ndarray) -> list[int]:

@@ -22,8 +22,10 @@ def _registry():
     return Registry().with_resources(resources)
 
 
+@lru_cache(maxsize=None)
 def validator(name: str):
-    """A Draft 2020-12 validator for ``schemas/<name>.schema.json``."""
+    """A Draft 2020-12 validator for ``schemas/<name>.schema.json`` (checked and built once
+    per process: the benchmark validates one prediction file per prompt)."""
     from jsonschema import Draft202012Validator
 
     doc = json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())

@@ -242,3 +242,37 @@ def test_rles_from_crops_and_label_runs_equal_pycocotools():
         lab = rng.integers(0, 4, (h, w)).astype(np.uint16)
         ids = {int(v) for v in rng.integers(0, 4, 2)}
         assert LabelRuns(lab).rle(ids) == encode_rle(np.isin(lab, list(ids)))
+
+
+def test_rle_runs_decode_pycocotools_strings_and_reject_malformed_ones():
+    """The vectorised decoder that checks every prediction: its runs are the mask's own
+    column-major runs (from a 0-run), and each kind of damage is refused."""
+    from instrack.masks import _check_total, rle_runs
+
+    rng = np.random.default_rng(2)
+    for t in range(300):
+        h, w = (int(v) for v in rng.integers(1, 50, 2))
+        m = rng.random((h, w)) < rng.random()
+        if t % 5 == 0:
+            m[:] = bool(t % 2)
+        flat = m.T.ravel()
+        edges = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        bounds = np.concatenate([[0], edges, [flat.size]])
+        want = list(np.diff(bounds))
+        if flat[0]:
+            want = [0] + want
+        counts = encode_rle(m)["counts"].encode()
+        assert rle_runs(counts).tolist() == want
+        _check_total(counts, [h, w])
+        with pytest.raises(ValueError, match="add up to"):
+            _check_total(counts, [h + 1, w])
+    big = np.zeros((1440, 1920), bool)
+    big[100:1300, 50:1800] = rng.random((1200, 1750)) < 0.5  # runs whose numbers take 5 chars
+    counts = encode_rle(big)["counts"].encode()
+    assert int(rle_runs(counts).sum()) == 1440 * 1920
+    with pytest.raises(ValueError, match="inside a number"):
+        rle_runs(b"0g")  # 'g' - '0' = 55 has the continuation bit: the string ends mid-number
+    with pytest.raises(ValueError, match="invalid character"):
+        rle_runs(b"0 1")
+    with pytest.raises(ValueError, match="add up to"):
+        _check_total(b"02", [1, 1])  # runs 0 and 2 for a 1-pixel mask

@@ -321,8 +321,8 @@ def frame_camera(fr: dict):
 
 
 def lift_world(ref_mask, ref, depths, frames):
-    """(world points, their median depth in the reference camera) of the mask's pixels with
-    sensor depth, or None when there are none."""
+    """(world points as a (3, N) array of x, y, z rows, their median depth in the reference
+    camera) of the mask's pixels with sensor depth, or None when there are none."""
     cam = frame_camera(frames[ref])
     ys, xs = np.nonzero(ref_mask & (depths[ref] > 0))
     if ys.size == 0:
@@ -331,21 +331,25 @@ def lift_world(ref_mask, ref, depths, frames):
     d = cam.unproject(np.stack([xs + 0.5, ys + 0.5], 1))
     pc = d / d[:, 2:3] * z[:, None]  # depth is camera z
     T = np.asarray(frames[ref]["cam_to_world"])
-    return pc @ T[:3, :3].T + T[:3, 3], float(np.median(z))
+    return np.ascontiguousarray((pc @ T[:3, :3].T + T[:3, 3]).T), float(np.median(z))
 
 
 def lift_project(pw, z_median: float, frame: dict, depth: np.ndarray):
-    """(rows, cols, splat radius) of the lifted points that pass the depth test in a frame."""
+    """(rows, cols, splat radius) of the lifted points (``pw``: (3, N) world x, y, z rows)
+    that pass the depth test in a frame. Every step works on whole coordinate rows (no (N, 3)
+    row gathers): this is the ``lift`` model's hot loop, once per prompt and frame."""
     h, w = depth.shape
     ck = frame_camera(frame)
     w2c = np.linalg.inv(np.asarray(frame["cam_to_world"]))
-    p = pw @ w2c[:3, :3].T
-    p += w2c[:3, 3]
-    p = p[p[:, 2] > 0.05]
-    uv = np.floor(ck.project(p))  # NaN stays NaN and fails every comparison below
-    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
-    iu, iv = uv[inside, 0].astype(np.intp), uv[inside, 1].astype(np.intp)
-    zz = p[inside, 2]
+    p = w2c[:3, :3] @ pw
+    p += w2c[:3, 3:4]
+    front = p[2] > 0.05
+    x, y, z = p[0][front], p[1][front], p[2][front]
+    u, v = ck.project_xyz(x, y, z)
+    u, v = np.floor(u, out=u), np.floor(v, out=v)  # NaN stays NaN and fails every test below
+    inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    iu, iv = u[inside].astype(np.intp), v[inside].astype(np.intp)
+    zz = z[inside]
     dk = depth[iv, iu]
     vis = (dk <= 0) | (zz <= dk * 1.05 + 0.05)  # depth test; holes in the sensor pass
     ratio = float(z_median / max(np.median(zz), 1e-6)) if zz.size else 1.0
