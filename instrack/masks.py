@@ -177,15 +177,17 @@ def encode_rle_crop(crop: np.ndarray, y0: int, x0: int, shape) -> dict:
     """The COCO RLE of an (H, W) mask that is ``crop`` at (y0, x0) and False elsewhere: the
     same string :func:`encode_rle` gives for the full mask, without making it."""
     h, w = int(shape[0]), int(shape[1])
-    col = np.zeros((crop.shape[1], crop.shape[0] + 2), np.int8)
+    ch = crop.shape[0]
+    col = np.zeros((crop.shape[1], ch + 2), np.int8)  # each crop column between two zeros
     col[:, 1:-1] = crop.T
-    d = np.diff(col, axis=1)
-    sx, sy = np.nonzero(d == 1)     # row-major over the transposed crop = column-major order
-    ex, ey = np.nonzero(d == -1)
-    starts = (sx + x0).astype(np.int64) * h + sy + y0
-    ends = (ex + x0).astype(np.int64) * h + ey + y0
+    d = np.diff(col.ravel())  # the zeros keep a change from crossing a column's edge
+    at = np.flatnonzero(d)  # one pass finds both ends of every run: +1 starts, -1 ends
+    rising = d[at] > 0
+    at += 1
+    c, r = np.divmod(at, ch + 2)
+    pos = (c + x0).astype(np.int64) * h + (r - 1 + y0)
     # a run ending at a column's foot and the next starting at the top are one run
-    return _compress(_runs_to_counts(*_merge_touching(starts, ends), h * w), h, w)
+    return _compress(_runs_to_counts(*_merge_touching(pos[rising], pos[~rising]), h * w), h, w)
 
 
 class LabelRuns:

@@ -291,7 +291,7 @@ def instance_colours(inst: np.ndarray) -> np.ndarray:
     return rgb
 
 
-def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
+def pose_fit_figures(run, stats, out: Path, worst: int = 6) -> list[Path]:
     """``pose_fit.png`` (the distribution of the fit per scene) and ``pose_fit_worst.jpg`` (the
     worst frames: image | rendered depth | sensor depth | instance overlay), or [] when no
     scene has a depth stream."""
@@ -299,7 +299,7 @@ def pose_fit_figures(run, stats: dict, out: Path, worst: int = 6) -> list[Path]:
 
     from .stages import raster
 
-    per_scene = {sid: pf for st in stats.values() for sid, pf in st.get("pose_fit", {}).items()
+    per_scene = {sid: pf for _, st in stats for sid, pf in st.pose_fit.items()
                  if pf["depth"] and pf["agree"]}
     if not per_scene:
         return []

@@ -35,3 +35,25 @@ def test_schema_rejects_extra_and_wrong_fields(pipeline_out):
     rec["prompts"][0]["object_ids"] = [0]
     with pytest.raises(ValidationError):
         validate("prompts", rec)
+
+
+def test_run_statistics_are_one_typed_record(pipeline_out):
+    """stats.json is the packer's RunStats: it validates, reads back into the record and
+    writes the same JSON again; the card's table and the printed one come from that record."""
+    from instrack.pack.card import statistics_table
+    from instrack.pack.stats import RunStats, SplitStats
+
+    doc = json.loads((pipeline_out / "stats.json").read_text())
+    validate("stats", doc)
+    stats = RunStats.read(pipeline_out / "stats.json")
+    assert stats.as_json() == doc
+    assert all(isinstance(st, SplitStats) for _, st in stats)
+    table = statistics_table(stats)
+    assert table in (pipeline_out / "README.md").read_text()
+    for sp, st in stats:
+        assert f"| {sp} | {st.scenes} | {st.frames_in} | {st.frames_kept} | {st.samples} |" \
+            in table
+        assert st.prompts == st.point + st.box + st.mask + st.text
+    doc[next(iter(stats.splits))]["samples"] = -1
+    with pytest.raises(ValidationError):
+        validate("stats", doc)

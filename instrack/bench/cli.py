@@ -108,10 +108,15 @@ def cmd_run(a) -> int:
 def _prompt_count(dataset: Path, split: str) -> int | None:
     """The split's prompts from the run's stats.json (the progress bar's total; reading every
     shard to count them would read the split twice), None when it is not there."""
+    from ..errors import DataError
+    from ..pack.stats import RunStats
+
+    path = Path(dataset) / "stats.json"
+    if not path.is_file():
+        return None
     try:
-        st = json.loads((Path(dataset) / "stats.json").read_text())[split]
-        return sum(int(st[k]) for k in ("point", "box", "mask", "text"))
-    except (OSError, ValueError, KeyError, TypeError):
+        return RunStats.read(path).splits[split].prompts
+    except (DataError, KeyError):
         return None
 
 

@@ -2,16 +2,17 @@
 
 What the models of :mod:`instrack.bench.models` compute, computed once where it is shared:
 
-* a sample's frames are decoded once, its sensor depths computed once (the LiDAR stream read
-  forward, scene by scene), for every prompt and model;
+* a sample's frames are decoded once, its sensor depths (the shards' ``fNNN.lidar.png``
+  members, upsampled) computed once, for every prompt and model;
 * a prompt's reference mask (GrabCut for points and boxes) is computed once for every model;
 * the flow fields of a sample are computed once (per ordered frame pair) for all its prompts;
 * ``lift`` splats and closes on a crop around the reprojected points, ``flow`` warps on a
-  crop around the mask grown by the largest flow in the frame, and both write the RLE from the
-  crop: no full-frame pass per prompt and frame. The crops are exact (see
+  window around the mask grown by how far the flow reaches (its full-frame maps made once per
+  frame pair for all the sample's prompts), and both write the RLE from the crop: no
+  full-frame pass per prompt and frame. The crops are exact (see
   :func:`lift_rles`, :func:`flow_rles`): ``copy`` and ``lift`` predictions are identical to
-  the full-frame reference path (:mod:`instrack.bench.reference`), ``flow`` identical up to
-  rounding of the crop offset in the interpolation (``tests/test_bench.py`` measures both);
+  the full-frame reference path (:mod:`instrack.bench.reference`), and so are ``flow``'s
+  (``tests/test_bench.py`` and ``benchmarks/bench.py`` compare them);
 * scoring works on RLEs (pycocotools' merge and area): no mask is decoded;
 * ``--workers N`` spreads samples over N processes.
 """
@@ -156,54 +157,83 @@ def lift_rles(ref_mask, ref_rle, ref: int, work: SampleWork) -> list[dict]:
     return out
 
 
-def flow_rles(ref_mask, ref: int, work: SampleWork) -> list[dict]:
-    """``flow`` as :func:`instrack.bench.models.track_flow`, on crops. A frame pixel takes the
-    previous mask at its position plus the upsampled flow; the crop is the previous mask's box
-    grown to every tile of the frame whose flow could reach it (:class:`FlowReach`), so every
-    pixel outside samples background."""
-    shape = ref_mask.shape
-    h, w = shape
-    box = _bbox(ref_mask)
-    masks = {ref: (ref_mask[box[0]:box[1], box[2]:box[3]], (box[0], box[2])) if box else None}
-    pos = work.order.index(ref)
-    for direction in (1, -1):
-        prev, k = ref, pos + direction
-        while 0 <= k < work.n:
-            cur = work.order[k]
-            masks[cur] = None
-            if masks[prev] is not None:
-                crop, off = masks[prev]
-                flow, reach = work.flow(cur, prev)
-                region = reach.region(off[0], off[0] + crop.shape[0], off[1],
-                                      off[1] + crop.shape[1], shape)
-                mx, my = M.flow_up(flow, shape, region)
-                m = M.warp(crop, off, mx, my)
-                b = _bbox(m)
-                if b:
-                    masks[cur] = (m[b[0]:b[1], b[2]:b[3]], (region[0] + b[0], region[2] + b[2]))
-            prev, k = cur, k + direction
+def flow_rles(refs: list, work: SampleWork) -> list[list[dict]]:
+    """``flow`` as :func:`instrack.bench.models.track_flow` for every prompt of a sample at
+    once (``refs``: [(reference mask, reference frame), ...]), on crops: one list of RLEs per
+    prompt.
+
+    The walk is pair-major: each ordered frame pair's full-frame maps
+    (:func:`instrack.bench.models.flow_maps`) are made once and every prompt whose walk crosses
+    that pair warps its previous mask through them (forward pairs in clip order, then backward
+    ones: a prompt's mask in the previous frame is always ready). A frame pixel takes the
+    previous mask at its source coordinates; the warp covers the previous mask's box grown to
+    every tile of the frame whose flow could reach it (:class:`FlowReach`), so every pixel
+    outside samples background; the previous mask sits in a frame-sized canvas, so the warped
+    window holds exactly the full-frame warp's pixels."""
+    shape = work.sample.rgb[0].shape[:2] if not refs else refs[0][0].shape
+    n, order = work.n, work.order
+    state = []  # per prompt: {frame: (crop, (y, x)) or None}
+    pos = []
+    for ref_mask, ref in refs:
+        box = _bbox(ref_mask)
+        state.append({ref: (ref_mask[box[0]:box[1], box[2]:box[3]], (box[0], box[2]))
+                      if box else None})
+        pos.append(order.index(ref))
+    canvas = np.zeros(shape, np.uint8)
+    steps = [(i, i + 1) for i in range(n - 1)] + [(i, i - 1) for i in range(n - 1, 0, -1)]
+    for i, j in steps:  # from order[i] to order[j]
+        prev, cur = order[i], order[j]
+        forward = j > i
+        walkers = [q for q in range(len(refs)) if (pos[q] <= i if forward else pos[q] >= i)]
+        maps = None
+        for q in walkers:
+            st = state[q]
+            st[cur] = None
+            if st[prev] is None:
+                continue
+            crop, off = st[prev]
+            flow, reach = work.flow(cur, prev)
+            if maps is None:
+                maps = M.flow_maps(flow, shape)
+            y0, y1, x0, x1 = reach.region(off[0], off[0] + crop.shape[0], off[1],
+                                          off[1] + crop.shape[1], shape)
+            cy, cx = off[0] + crop.shape[0], off[1] + crop.shape[1]
+            canvas[off[0]:cy, off[1]:cx] = crop * np.uint8(255)
+            m = M.warp(canvas, maps[0][y0:y1, x0:x1], maps[1][y0:y1, x0:x1])
+            canvas[off[0]:cy, off[1]:cx] = 0
+            b = _bbox(m)
+            if b:
+                st[cur] = (m[b[0]:b[1], b[2]:b[3]], (y0 + b[0], x0 + b[2]))
     empty = encode_rle_crop(np.zeros((0, 0), bool), 0, 0, shape)
-    return [encode_rle_crop(masks[k][0], *masks[k][1], shape) if masks[k] is not None
-            else empty for k in range(work.n)]
+    return [[encode_rle_crop(st[k][0], *st[k][1], shape) if st[k] is not None else empty
+             for k in range(n)] for st in state]
 
 
-def predict_all(models, item, work: SampleWork) -> dict:
-    """{model: [COCO RLE per frame]} for one prompt: the reference mask computed once."""
-    ref = item.prompt["ref_frame"]
-    ref_mask = M.reference_mask(item, work.sample.rgb[ref])
-    ref_rle = encode_rle(ref_mask)
-    out = {}
-    for m in models:
-        if m == "copy":
-            out[m] = [ref_rle] * work.n
-        elif m == "lift":
-            out[m] = lift_rles(ref_mask, ref_rle, ref, work)
-        elif m == "flow":
-            out[m] = flow_rles(ref_mask, ref, work)
-        elif m == "learned":
-            from .learned import predict_rles
+def predict_sample(todo: list, work: SampleWork) -> list[dict]:
+    """[{model: [COCO RLE per frame]}] for ``todo`` = [(prompt item, models), ...] of one
+    sample: each prompt's reference mask computed once for all of its models, ``flow`` for
+    all prompts together (:func:`flow_rles`)."""
+    out, flows = [], []
+    for item, models in todo:
+        ref = item.prompt["ref_frame"]
+        ref_mask = M.reference_mask(item, work.sample.rgb[ref])
+        ref_rle = encode_rle(ref_mask)
+        got = {}
+        for m in models:
+            if m == "copy":
+                got[m] = [ref_rle] * work.n
+            elif m == "lift":
+                got[m] = lift_rles(ref_mask, ref_rle, ref, work)
+            elif m == "flow":
+                flows.append((len(out), ref_mask, ref))
+            elif m == "learned":
+                from .learned import predict_rles
 
-            out[m] = predict_rles(work.checkpoint, item, ref_mask, work.depths)
+                got[m] = predict_rles(work.checkpoint, item, ref_mask, work.depths)
+        out.append(got)
+    if flows:
+        for (i, _, _), rles in zip(flows, flow_rles([(m, r) for _, m, r in flows], work)):
+            out[i]["flow"] = rles
     return out
 
 

@@ -42,7 +42,7 @@ from ..masks import decode_rle
 from ..seeds import derive_rng
 
 MODELS = ("copy", "flow", "lift", "learned")
-VERSION = 6
+VERSION = 7
 """bumped when a model's predictions change (a resumed run redoes older predictions)"""
 
 
@@ -258,45 +258,37 @@ def farneback(cur_gray: np.ndarray, prev_gray: np.ndarray) -> np.ndarray:
     return cv2.calcOpticalFlowFarneback(cur_gray, prev_gray, None, 0.5, 3, 15, 3, 5, 1.2, 0)
 
 
-def flow_up(flow: np.ndarray, shape, region) -> tuple[np.ndarray, np.ndarray]:
-    """Source coordinates (map_x, map_y) for the frame pixels in ``region`` = (y0, y1, x0,
-    x1): the pixel plus the low-resolution flow sampled bilinearly at its position and scaled
-    to the frame (every pixel computed alone: any region gives the same values)."""
+def flow_maps(flow: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+    """Source coordinates (map_x, map_y), float32 (H, W), of every frame pixel: the pixel plus
+    the low-resolution flow upsampled bilinearly (``cv2.resize``: the frame pixel x samples the
+    flow at ``(x + 0.5) * fw / w - 0.5``, clamped at the border) and scaled to the frame. Made
+    once per frame pair and shared by every prompt of the sample."""
     import cv2
 
     h, w = shape
     fh, fw = flow.shape[:2]
-    sx, sy = fw / w, fh / h
-    y0, y1, x0, x1 = region
-    xs = np.arange(x0, x1, dtype=np.float32)
-    ys = np.arange(y0, y1, dtype=np.float32)
-    mx = np.broadcast_to(((xs + 0.5) * sx - 0.5)[None, :], (y1 - y0, x1 - x0))
-    my = np.broadcast_to(((ys + 0.5) * sy - 0.5)[:, None], (y1 - y0, x1 - x0))
-    f = cv2.remap(flow, np.ascontiguousarray(mx), np.ascontiguousarray(my), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_REPLICATE)
-    gx = f[..., 0] / np.float32(sx)
-    gx += xs[None, :]
-    gy = f[..., 1] / np.float32(sy)
-    gy += ys[:, None]
-    return gx, gy
+    f = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+    mx = np.divide(f[..., 0], np.float32(fw / w))
+    mx += np.arange(w, dtype=np.float32)[None, :]
+    my = np.divide(f[..., 1], np.float32(fh / h))
+    my += np.arange(h, dtype=np.float32)[:, None]
+    return mx, my
 
 
-def warp(prev: np.ndarray, off, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    """prev (a mask whose top-left pixel is frame pixel ``off`` = (y, x)) sampled at the
-    frame coordinates of the maps; > 0.5 after bilinear interpolation."""
+def warp(prev: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    """The frame mask ``prev`` (uint8, 255 = in; the whole frame, or a frame-sized canvas
+    holding it) sampled at the maps' coordinates: bilinear on 8 bits (OpenCV's fixed-point
+    remap, per pixel, so any window of the maps gives that window's pixels), > 127."""
     import cv2
 
-    w = cv2.remap(prev.astype(np.float32), map_x - np.float32(off[1]),
-                  map_y - np.float32(off[0]), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return w > 0.5
+    return cv2.remap(prev, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0) > 127
 
 
 def track_flow(ref_mask, ref, n, rgbs, order, **_):
     """Warp along ``order`` (frame indices as the model sees them) outward from ``ref``."""
     pos = order.index(ref)
     out = {ref: ref_mask}
-    h, w = ref_mask.shape
     grays = {}
     for direction in (1, -1):
         prev = ref
@@ -306,8 +298,8 @@ def track_flow(ref_mask, ref, n, rgbs, order, **_):
             for j in (cur, prev):
                 if j not in grays:
                     grays[j] = flow_gray(rgbs[j])
-            mx, my = flow_up(farneback(grays[cur], grays[prev]), (h, w), (0, h, 0, w))
-            out[cur] = warp(out[prev], (0, 0), mx, my)
+            mx, my = flow_maps(farneback(grays[cur], grays[prev]), ref_mask.shape)
+            out[cur] = warp(out[prev].astype(np.uint8) * 255, mx, my)
             prev = cur
             k += direction
     return [out[k] for k in range(n)]
@@ -344,8 +336,18 @@ def lift_project(pw, z_median: float, frame: dict, depth: np.ndarray):
     p = w2c[:3, :3] @ pw
     p += w2c[:3, 3:4]
     front = p[2] > 0.05
-    x, y, z = p[0][front], p[1][front], p[2][front]
-    u, v = ck.project_xyz(x, y, z)
+    if front.all():  # the usual case: every point in front, no gather
+        x, y, z = p
+    else:
+        x, y, z = p[0][front], p[1][front], p[2][front]
+    if ck.model in ("PINHOLE", "SIMPLE_PINHOLE"):  # project_xyz's values, in place (z > 0)
+        u, v = np.divide(x, z, out=x), np.divide(y, z, out=y)
+        u *= ck.fx
+        u += ck.cx
+        v *= ck.fy
+        v += ck.cy
+    else:
+        u, v = ck.project_xyz(x, y, z)
     u, v = np.floor(u, out=u), np.floor(v, out=v)  # NaN stays NaN and fails every test below
     inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
     iu, iv = u[inside].astype(np.intp), v[inside].astype(np.intp)

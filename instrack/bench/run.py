@@ -156,23 +156,25 @@ def _existing(pred_dir, item):
 
 
 def _predict_sample(sample, job: Job, work, items, dirs) -> dict:
-    from .engine import predict_all
+    from .engine import predict_sample
 
     preds = {m: {} for m in job.compute}
+    todo = []
     for it in items:
         pid = it.prompt["prompt_id"]
-        todo = []
+        missing = []
         for m in job.compute:
             r = _existing(dirs[m], it)  # resume: a stopped run keeps what it wrote
             if r is None:
-                todo.append(m)
+                missing.append(m)
             else:
                 preds[m][pid] = r
-        if todo:
-            out = predict_all(todo, it, work)
-            for m in todo:
-                write_prediction_rles(dirs[m], it, out[m])
-                preds[m][pid] = out[m]
+        if missing:
+            todo.append((it, missing))
+    for (it, models), out in zip(todo, predict_sample(todo, work)):
+        for m in models:
+            write_prediction_rles(dirs[m], it, out[m])
+            preds[m][it.prompt["prompt_id"]] = out[m]
     if job.write_depth:
         encoded: dict = {}
         for m in job.compute:  # every reference model predicts the sensor depth: encoded once

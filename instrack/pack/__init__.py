@@ -21,8 +21,9 @@ from ..shards import ShardsConfig
 log = logging.getLogger(__name__)
 
 
-def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> dict:
-    from ..units import write_json_atomic
+def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()):
+    """Pack the splits, write ``stats.json``, the pose-fit pictures and the card (once);
+    returns the run's :class:`~instrack.pack.stats.RunStats`."""
     from .card import write_card
     from .samples import build_splits
 
@@ -41,7 +42,7 @@ def run_shards(run, splits: dict, summary, quiet: bool = False, stages=()) -> di
 
     stats = build_splits(run, splits, run.configs["shards"], summary, progress, stages)
     out = Path(run.out_root)
-    write_json_atomic(out / "stats.json", stats)
+    stats.write(out / "stats.json")
     from ..show import pose_fit_figures  # from the raster units' records and maps
 
     figs = pose_fit_figures(run, stats, out / "plots")
@@ -60,16 +61,14 @@ def run_final(steps: dict, run, splits: dict, summary, args, stages=()) -> int:
         stats = step.run(run, splits, summary, getattr(args, "quiet", False), stages)
         if name == "shards":
             failed = summary.failed_scenes()
-            left_out = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()
-                        if s not in failed}
+            left_out = {s: why for s, why in stats.scenes_skipped().items() if s not in failed}
             for s, why in sorted(left_out.items()):  # reported by no stage of this run
                 print(f"not packed {s}: {why}", file=sys.stderr)
             status = 1 if left_out else status
-            for sp, st in stats.items():
-                if "samples" in st:
-                    print(f"{sp}: {st['scenes']} scenes, {st['samples']} samples, "
-                          f"{st['point']} point / {st['box']} box / {st['mask']} mask / "
-                          f"{st['text']} text prompts -> {Path(run.out_root) / 'shards' / sp}")
+            for sp, st in stats:
+                print(f"{sp}: {st.scenes} scenes, {st.samples} samples, "
+                      f"{st.point} point / {st.box} box / {st.mask} mask / "
+                      f"{st.text} text prompts -> {Path(run.out_root) / 'shards' / sp}")
             print("\n## Statistics\n\n" + statistics_table(stats))
             print(f"\ndataset card: {Path(run.out_root) / 'README.md'}", file=sys.stdout)
     return status

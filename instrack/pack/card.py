@@ -9,9 +9,10 @@ import numpy as np
 
 from .. import __version__
 from ..runner import RunContext
-from ..stages.text import REASONS
+from ..stages.text import NOT_IN_RUN, REASONS
 from ..textsources import SOURCES
 from ..units import write_atomic
+from .stats import RunStats, SplitStats
 
 #: the G2TAM paper's InsTrack figures (docs/paper-counts.md); ``l3dd``: records of the L3DD
 #: ScanNet++ file for those scenes (the validation file holds 3,774; train's is not public)
@@ -25,23 +26,21 @@ def _ratio(a, b, nd=2):
     return "-" if not b or a is None else f"{a / b:.{nd}f}"
 
 
-def prompt_ratios(st: dict) -> dict:
+def prompt_ratios(st: SplitStats) -> dict:
     """The counts the paper's figures imply, for one split's statistics."""
-    j = st["join"]
-    return {"boxes_per_scene": _ratio(st["box"], st["scenes"], 1),
-            "points_per_box": _ratio(st["point"], st["box"]),
-            "text_per_scene": _ratio(st["text"], st["scenes"], 1),
+    j = st.join
+    return {"boxes_per_scene": _ratio(st.box, st.scenes, 1),
+            "points_per_box": _ratio(st.point, st.box),
+            "text_per_scene": _ratio(st.text, st.scenes, 1),
             "text_joined": (f"{100 * j['joined'] / j['read']:.1f}%" if j["read"] else "-")}
 
 
-def _ratio_lines(stats: dict) -> list[str]:
+def _ratio_lines(stats: RunStats) -> list[str]:
     lines = ["## Prompts against the paper", "",
              "| split | boxes per scene | points per box | text prompts per scene | text records "
              "joined | paper: boxes / points per box / text per scene / text joined |",
              "|---|---|---|---|---|---|"]
-    for sp, st in stats.items():
-        if "scenes" not in st:
-            continue
+    for sp, st in stats:
         r = prompt_ratios(st)
         pk = PAPER.get(paper_key(sp) or "")
         ref = "-"
@@ -109,7 +108,7 @@ def paper_key(split: str) -> str | None:
             "val": "val"}.get(split)
 
 
-def render_card(run: RunContext, stats: dict, plots: dict | None = None,
+def render_card(run: RunContext, stats: RunStats, plots: dict | None = None,
                 base: Path | None = None) -> str:
     """The dataset card (Markdown) as a pure function of the run and its statistics: what was
     built from what, config, licenses, statistics; ``plots``: {section title: [image paths]},
@@ -126,14 +125,14 @@ def _rel(p, base) -> Path:
     return p.relative_to(base.resolve()) if base and p.is_relative_to(base.resolve()) else p
 
 
-def write_card(run: RunContext, stats: dict, path: Path, plots: dict | None = None) -> str:
+def write_card(run: RunContext, stats: RunStats, path: Path, plots: dict | None = None) -> str:
     """Render the card once and write it atomically (never a half-written card)."""
     text = render_card(run, stats, plots, Path(path).parent)
     write_atomic(path, text)
     return text
 
 
-def statistics_table(stats: dict) -> str:
+def statistics_table(stats: RunStats) -> str:
     """The card's statistics table, from the statistics record (printed after a run)."""
     return "\n".join(_table_rows(stats))
 
@@ -142,18 +141,15 @@ def _table_rows(stats) -> list[str]:
     lines = ["| split | scenes | frames in | kept | clips | objects | point | box | mask | text |"
              " paper: scenes / text / point / box |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for sp, st in stats.items():
-        if "scenes" not in st:
-            continue
+    for sp, st in stats:
         pk = PAPER.get(paper_key(sp) or "", {})
         ref = (f"{pk['scenes']} / {pk['text']} / {pk['point']} / {pk['box']}" if pk else "-")
-        scenes = str(st["scenes"])
-        if st.get("not_downloaded"):
-            scenes += f" (partial: {st['scenes_listed'] - len(st['not_downloaded'])} of " \
-                      f"{st['scenes_listed']} downloaded)"
-        lines.append(f"| {sp} | {scenes} | {st['frames_in']} | {st['frames_kept']} | "
-                     f"{st['samples']} | {st['objects']} | {st['point']} | {st['box']} | "
-                     f"{st['mask']} | {st['text']} | {ref} |")
+        scenes = str(st.scenes)
+        if st.not_downloaded:
+            scenes += f" (partial: {st.downloaded} of {st.scenes_listed} downloaded)"
+        lines.append(f"| {sp} | {scenes} | {st.frames_in} | {st.frames_kept} | "
+                     f"{st.samples} | {st.objects} | {st.point} | {st.box} | "
+                     f"{st.mask} | {st.text} | {ref} |")
     return lines
 
 
@@ -172,7 +168,7 @@ def _statistics_lines(run, stats) -> list[str]:
             "step added simulated sensor faults (`instrack.lidar.lidar_faults`, seeded by "
             "sample and frame, the same for every seed; `[shards] lidar_faults`)" if faults else "; as recorded, no "
             "simulated faults") + ". The benchmark and training read it from the shards alone.")]
-    mism = {s: n for st in stats.values() for s, n in st.get("id_mismatches", {}).items()}
+    mism = {s: n for _, st in stats for s, n in st.id_mismatches.items()}
     lines += ["", f"segGroups whose id differs from their objectId: {sum(mism.values())} (in "
               f"{len(mism)} scenes). Maps, prompts and text name the objectId, as the ScanNet++ "
               "toolkit paints it; frames.json keeps the id as `group_id`."]
@@ -184,8 +180,8 @@ def _subsample_lines(stats) -> list[str]:
     lines = ["## Frame subsampling", "",
              "| split | scene | frames in | usable | kept | keep ratio (of usable) | coverage |",
              "|---|---|---|---|---|---|---|"]
-    for sp, st in stats.items():
-        for sid, sub in sorted(st.get("subsample", {}).items()):
+    for sp, st in stats:
+        for sid, sub in sorted(st.subsample.items()):
             lines.append(f"| {sp} | {sid} | {sub['frames_in']} | {sub['usable']} | "
                          f"{sub['kept']} | {sub['keep_ratio']:.3f} | {sub['coverage']:.4f} |")
     return lines + ["", "Coverage: area of mesh faces seen by the kept frames / area seen by all "
@@ -201,8 +197,8 @@ def _pose_fit_lines(run, stats) -> list[str]:
              "| split | scene | depth | frames | median fit | min fit | "
              f"< {FIT_FLAG} | dropped | median abs. diff (m) |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for sp, st in stats.items():
-        for sid, pf in sorted(st.get("pose_fit", {}).items()):
+    for sp, st in stats:
+        for sid, pf in sorted(st.pose_fit.items()):
             if not pf["depth"]:
                 lines.append(f"| {sp} | {sid} | none: no depth stream ({run.camera}), "
                              "no fit | - | - | - | - | - | - |")
@@ -217,20 +213,19 @@ def _join_lines(stats) -> list[str]:
     lines = ["## Text join report", "",
              "| split | read | joined | " + " | ".join(REASONS) + " |",
              "|---|---|---|" + "---|" * len(REASONS)]
-    for sp, st in stats.items():
-        j = st["join"]
+    for sp, j in [*((sp, st.join) for sp, st in stats), (NOT_IN_RUN, stats.join_outside)]:
         lines.append(f"| {sp} | {j['read']} | {j['joined']} | " +
                      " | ".join(str(j["rejected"][k]) for k in REASONS) + " |")
     return lines
 
 
 def _tail_lines(run, stats) -> list[str]:
-    skipped = {s: why for st in stats.values() for s, why in st.get("skipped", {}).items()}
+    skipped = stats.scenes_skipped()
     lines = ["", "## Skipped scenes", ""]
     lines += [f"- `{s}`: {why}" for s, why in sorted(skipped.items())] or ["none"]
-    missing = {sp: st["not_downloaded"] for sp, st in stats.items() if st.get("not_downloaded")}
+    missing = {sp: st.not_downloaded for sp, st in stats if st.not_downloaded}
     lines += ["", "## Not downloaded", ""]
-    lines += [f"- {sp}: {len(ids)} of {stats[sp]['scenes_listed']} scenes of the split file "
+    lines += [f"- {sp}: {len(ids)} of {stats.splits[sp].scenes_listed} scenes of the split file "
               f"have no folder under data/: " + ", ".join(f"`{s}`" for s in ids[:20]) +
               (f" and {len(ids) - 20} more (all in run_report.json and stats.json)"
                if len(ids) > 20 else "")

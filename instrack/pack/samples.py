@@ -172,14 +172,17 @@ def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) 
 
 
 def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
-                 progress=None, stages=()) -> dict:
-    """Write every split's shards; returns per-split statistics (and what was skipped).
+                 progress=None, stages=()) -> "RunStats":
+    """Write every split's shards; returns the run's statistics (and what was skipped).
 
     ``progress(split, n_done, n_total)`` is called as scenes are packed."""
     from ..stages.text import split_report
     from .card import pose_fit_summary
 
-    stats = {}
+    from ..stages.text import NOT_IN_RUN
+    from .stats import RunStats, SplitStats
+
+    stats = RunStats()
     text_docs = {}
     failed = summary.failed_scenes()
     if not stages:
@@ -205,29 +208,16 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                     progress(sp, k + 1, len(complete))
 
         manifest = write_split(Path(run.out_root), sp, samples(), cfg)
-        st = {"scenes": len(complete),
-              "scenes_listed": getattr(summary, "listed", {}).get(sp, len(ids)),
-              "not_downloaded": list(getattr(summary, "not_downloaded", {}).get(sp, [])),
-              "skipped": {s: why[s] for s in sorted(ids) if s not in complete},
-              "samples": manifest["nsamples"], "shards": len(manifest["shardlist"]),
-              "frames_in": 0, "frames_kept": 0, "objects": 0, "point": 0, "box": 0, "mask": 0,
-              "text": 0, "subsample": {}, "pose_fit": {}, "id_mismatches": {}}
+        st = SplitStats(scenes=len(complete),
+                        scenes_listed=getattr(summary, "listed", {}).get(sp, len(ids)),
+                        not_downloaded=list(getattr(summary, "not_downloaded", {}).get(sp, [])),
+                        skipped={s: why[s] for s in sorted(ids) if s not in complete},
+                        samples=manifest["nsamples"], shards=len(manifest["shardlist"]))
         for s in complete:
-            sub, pr, st["pose_fit"][s], mismatched = per_scene[s]
-            if mismatched:
-                st["id_mismatches"][s] = mismatched
-            st["subsample"][s] = {k: sub[k] for k in ("frames_in", "usable", "kept",
-                                                      "keep_ratio", "coverage")}
-            st["frames_in"] += sub["frames_in"]
-            st["frames_kept"] += sub["kept"]
-            st["objects"] += pr["prompted_objects"]
-            st["point"] += pr["point_prompts"]
-            st["box"] += pr["box_prompts"]
-            st["mask"] += pr["mask_prompts"]
-            st["text"] += text_docs[s]["report"]["joined"]
-        stats[sp] = st
+            st.add_scene(s, *per_scene[s], text_docs[s]["report"]["joined"])
+        stats.splits[sp] = st
     joins = split_report(run.configs["text"], splits, text_docs)
-    for sp in stats:
-        stats[sp]["join"] = joins[sp]
-    stats["(not in the run)"] = {"join": joins["(not in the run)"]}
+    for sp, st in stats:
+        st.join = joins[sp]
+    stats.join_outside = joins[NOT_IN_RUN]
     return stats

@@ -190,26 +190,30 @@ def run(ctx, out_dir: Path) -> dict:
 read_text = TEXT.read  # the unit's text.json
 
 
+NOT_IN_RUN = "(not in the run)"
+"""the join report's key for records whose scene is in none of the run's splits"""
+
+
 def split_report(cfg: TextConfig, split_scenes: dict, text_docs: dict) -> dict:
     """Join report per split: records read, joined, rejected by reason.
 
     split_scenes: {split: [scene ids]} of the run; text_docs: {scene id: text.json} of the
     scenes whose text unit completed. Records of scenes outside the run count once, under
-    ``"(not in the run)"``; malformed records (which may name no scene) likewise."""
+    :data:`NOT_IN_RUN`; malformed records (which may name no scene) likewise."""
     records, parse_rejects = read_sources(cfg.l3dd, cfg.surprise3d)
     owner = {s: sp for sp, ids in split_scenes.items() for s in ids}
     empty = lambda: {"read": 0, "joined": 0, "rejected": {k: 0 for k in REASONS},  # noqa: E731
                      "by_source": {s: 0 for s in SOURCES}}
     out = {sp: empty() for sp in split_scenes}
-    out["(not in the run)"] = empty()
+    out[NOT_IN_RUN] = empty()
     for r in records:
         sp = owner.get(r.scene_id)
-        rep = out[sp if sp is not None else "(not in the run)"]
+        rep = out[sp if sp is not None else NOT_IN_RUN]
         rep["read"] += 1
         if sp is None or r.scene_id not in text_docs:
             rep["rejected"]["scene not in the run"] += 1
     for rj in parse_rejects:
-        rep = out[owner.get(rj.scene_id, "(not in the run)")]
+        rep = out[owner.get(rj.scene_id, NOT_IN_RUN)]
         rep["read"] += 1
         rep["rejected"]["malformed record"] += 1
     for sid, doc in text_docs.items():

@@ -1,0 +1,114 @@
+"""The split statistics of a packed run, as typed records: computed once by the packer
+(:func:`instrack.pack.samples.build_splits`), written as ``stats.json``
+(``schemas/stats.schema.json``), and read by everything that shows them (the dataset card, the
+table a run prints, the pose-fit pictures, ``bench``'s progress bar) from these records, never
+from the card's Markdown.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from ..stages.text import NOT_IN_RUN
+
+
+
+@dataclass
+class SplitStats:
+    """One split of a packed run."""
+
+    scenes: int = 0
+    """scenes packed"""
+    scenes_listed: int = 0
+    """scenes the split's selection names (the split file's, or the run's own)"""
+    not_downloaded: list = field(default_factory=list)
+    """listed scenes with no ``data/<id>/`` folder"""
+    skipped: dict = field(default_factory=dict)
+    """{scene: why it was not packed}"""
+    samples: int = 0
+    shards: int = 0
+    frames_in: int = 0
+    frames_kept: int = 0
+    objects: int = 0
+    """prompted objects"""
+    point: int = 0
+    box: int = 0
+    mask: int = 0
+    text: int = 0
+    """text prompts (joined referring expressions)"""
+    subsample: dict = field(default_factory=dict)
+    """{scene: {frames_in, usable, kept, keep_ratio, coverage}}"""
+    pose_fit: dict = field(default_factory=dict)
+    """{scene: :func:`instrack.pack.card.pose_fit_summary`}"""
+    id_mismatches: dict = field(default_factory=dict)
+    """{scene: segGroups whose id differs from their objectId}"""
+    join: dict = field(default_factory=dict)
+    """the text join report of the split's scenes (:func:`instrack.stages.text.split_report`)"""
+
+    def add_scene(self, scene: str, subsample: dict, prompts: dict, pose_fit: dict,
+                  mismatched: int, text_joined: int) -> None:
+        """Count one packed scene from its stage records' statistics."""
+        self.subsample[scene] = {k: subsample[k] for k in ("frames_in", "usable", "kept",
+                                                           "keep_ratio", "coverage")}
+        self.pose_fit[scene] = pose_fit
+        if mismatched:
+            self.id_mismatches[scene] = mismatched
+        self.frames_in += subsample["frames_in"]
+        self.frames_kept += subsample["kept"]
+        self.objects += prompts["prompted_objects"]
+        self.point += prompts["point_prompts"]
+        self.box += prompts["box_prompts"]
+        self.mask += prompts["mask_prompts"]
+        self.text += text_joined
+
+    @property
+    def downloaded(self) -> int:
+        return self.scenes_listed - len(self.not_downloaded)
+
+    @property
+    def prompts(self) -> int:
+        return self.point + self.box + self.mask + self.text
+
+
+@dataclass
+class RunStats:
+    """Every split of a packed run, and the text records that matched none of its scenes."""
+
+    splits: dict = field(default_factory=dict)
+    """{split name: SplitStats}, in the run's order"""
+    join_outside: dict = field(default_factory=dict)
+    """the join report of records whose scene is in no split of the run"""
+
+    def __iter__(self):
+        return iter(self.splits.items())
+
+    def scenes_skipped(self) -> dict:
+        return {s: why for st in self.splits.values() for s, why in st.skipped.items()}
+
+    def as_json(self) -> dict:
+        out = {sp: asdict(st) for sp, st in self.splits.items()}
+        out[NOT_IN_RUN] = {"join": self.join_outside}
+        return out
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "RunStats":
+        names = {f.name for f in fields(SplitStats)}
+        splits = {sp: SplitStats(**{k: v for k, v in st.items() if k in names})
+                  for sp, st in doc.items() if sp != NOT_IN_RUN}
+        return cls(splits, doc.get(NOT_IN_RUN, {}).get("join", {}))
+
+    def write(self, path: Path) -> None:
+        from ..units import write_json_atomic
+
+        write_json_atomic(Path(path), self.as_json())
+
+    @classmethod
+    def read(cls, path: Path) -> "RunStats":
+        from ..errors import DataError
+
+        try:
+            return cls.from_json(json.loads(Path(path).read_text()))
+        except (OSError, ValueError, TypeError) as exc:
+            raise DataError(f"run statistics unreadable ({exc})", path=path)
