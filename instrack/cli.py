@@ -265,7 +265,7 @@ def cmd_verify(a) -> int:
 
 
 def cmd_synth(a) -> int:
-    from .synth import SynthConfig, load_spec, synthesize
+    from .synth import SynthConfig, assign_splits, load_spec, synthesize
 
     cfg = SynthConfig(**dataclass_overrides(a, "synth"))
     spec = load_spec(a.spec) if a.spec else None
@@ -273,9 +273,8 @@ def cmd_synth(a) -> int:
         from .l3ddspec import spec_from_l3dd
 
         spec = spec_from_l3dd(a.l3dd)[: a.scenes]
-        n_val = max(1, len(spec) // 4) if len(spec) > 1 else 0
-        for k, sc in enumerate(spec):
-            sc["split"] = "nvs_sem_val" if k < n_val else "nvs_sem_train"
+        for sc, assigned in zip(spec, assign_splits([sc["scene_id"] for sc in spec])):
+            sc["split"] = assigned["split"]
     bar = _bar(len(spec) if spec else a.scenes, "synth")
     out = synthesize(a.root, a.scenes, a.seed, cfg, spec,
                      progress=lambda k, n, sid: bar.update(1), workers=a.workers)

@@ -170,11 +170,28 @@ def encode_png(img: np.ndarray, level: int = 1) -> bytes:
     return encode_png_rows(sub_filter_rows(img), img.shape[1], 8 * img.dtype.itemsize, level)
 
 
-def read_png16(path: Path) -> np.ndarray:
-    """A PNG map as stored (uint8 or uint16), DataError naming the file when unreadable."""
+def decode_png_map(data: bytes, dtype=None) -> np.ndarray:
+    """A greyscale PNG map (instance ids, depth mm, LiDAR mm, valid masks) as stored: uint8
+    or uint16, 2-D. With ``dtype``, a map of another type or shape is a ValueError, as is
+    anything that is not a PNG. The one reader of every PNG map of the package: the raster
+    units', the shards' and the predictions' depth."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise DataError("cannot read PNG", path=path)
+        raise ValueError("not a PNG")
+    if dtype is not None and (img.dtype != dtype or img.ndim != 2):
+        raise ValueError(f"expected a 2-D {np.dtype(dtype).name} PNG, got {img.dtype} "
+                         f"{img.shape}")
     return img
+
+
+def read_png_map(path: Path, dtype=None, scene: str | None = None) -> np.ndarray:
+    """:func:`decode_png_map` of a file; DataError naming the scene and the file when it is
+    missing, unreadable or (with ``dtype``) of another type."""
+    try:
+        return decode_png_map(Path(path).read_bytes(), dtype)
+    except OSError as exc:
+        raise DataError(f"cannot read PNG ({exc.strerror or exc})", scene=scene, path=path)
+    except ValueError as exc:
+        raise DataError(f"cannot read PNG map ({exc})", scene=scene, path=path)

@@ -25,6 +25,7 @@ import numpy as np
 from .codecs import decode_p2f, depth_to_m  # noqa: F401
 from .errors import DataError
 from .masks import decode_rle
+from .codecs import decode_png_map
 from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard_paths,
                      verify_split)
 
@@ -62,17 +63,12 @@ def wds_decoders(depth: str = "mm") -> list:
 
 def decode_png16(data: bytes) -> np.ndarray:
     """A 2-D uint16 PNG (instance ids, depth mm); anything else is a ValueError."""
-    img = decode_png(data)
-    if img.dtype != np.uint16 or img.ndim != 2:
-        raise ValueError(f"expected a 2-D uint16 PNG, got {img.dtype} {img.shape}")
-    return img
+    return decode_png_map(data, np.uint16)
 
 
 def decode_png8(data: bytes) -> np.ndarray:
-    img = decode_png(data)
-    if img.dtype != np.uint8 or img.ndim != 2:
-        raise ValueError(f"expected a 2-D uint8 PNG, got {img.dtype} {img.shape}")
-    return img
+    """A 2-D uint8 PNG (the valid masks); anything else is a ValueError."""
+    return decode_png_map(data, np.uint8)
 
 
 @dataclass

@@ -87,10 +87,10 @@ def inspect_scene(root: Path, scene_id: str) -> SceneReport:
 
 
 def _inspect_scans(p, r: SceneReport) -> None:
-    from .scannetpp import _ply_header_counts
+    from .scannetpp import ply_header_counts
 
     try:
-        counts = _ply_header_counts(p.mesh, r.scene_id) if p.mesh.is_file() else None
+        counts = ply_header_counts(p.mesh, r.scene_id) if p.mesh.is_file() else None
         if counts is None:
             r.problem("mesh not found", p.mesh)
         else:

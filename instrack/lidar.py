@@ -60,9 +60,9 @@ def faulted_png(png: bytes, jpg: bytes, rng: np.random.Generator) -> bytes:
     surfaces lose depth); uint16 mm in and out."""
     import cv2
 
-    from .codecs import depth_to_m, depth_to_mm, encode_png
+    from .codecs import decode_png_map, depth_to_m, depth_to_mm, encode_png
 
-    mm = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    mm = decode_png_map(png, np.uint16)
     bgr = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
     low = lidar_faults(depth_to_m(mm), bgr[:, :, ::-1], rng)
     return encode_png(depth_to_mm(low), 1)

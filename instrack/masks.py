@@ -34,7 +34,7 @@ def decode_rle(rle: dict) -> np.ndarray:
         counts = counts.encode("utf-8")
     if not isinstance(counts, bytes):
         raise ValueError("RLE counts must be a string, bytes or a list of ints")
-    _check_total(counts, size)  # pycocotools does not validate; runs must sum to H * W
+    check_rle_counts(counts, size)  # pycocotools does not validate; runs must sum to H * W
     return mask_utils.decode({"size": size, "counts": counts}).astype(bool)
 
 
@@ -68,7 +68,7 @@ def rle_runs(counts: bytes) -> np.ndarray:
     return runs
 
 
-def _check_total(counts: bytes, size) -> None:
+def check_rle_counts(counts: bytes, size) -> None:
     """Decode the compressed counts and check the runs are >= 0 and sum to H * W."""
     runs = rle_runs(counts)
     total = int(runs.sum())
@@ -146,7 +146,7 @@ def touches_border(box, width: int, height: int) -> bool:
 
 # ---------------------------------------------------------------------------------------------
 # RLE without full frames: the benchmark's masks live in crops of 1920x1440 frames
-def _compress(counts: list[int], h: int, w: int) -> dict:
+def compress_counts(counts: list[int], h: int, w: int) -> dict:
     """Uncompressed column-major run lengths -> COCO RLE with a string ``counts`` (C code)."""
     from pycocotools import mask as mask_utils
 
@@ -187,7 +187,7 @@ def encode_rle_crop(crop: np.ndarray, y0: int, x0: int, shape) -> dict:
     c, r = np.divmod(at, ch + 2)
     pos = (c + x0).astype(np.int64) * h + (r - 1 + y0)
     # a run ending at a column's foot and the next starting at the top are one run
-    return _compress(_runs_to_counts(*_merge_touching(pos[rising], pos[~rising]), h * w), h, w)
+    return compress_counts(_runs_to_counts(*_merge_touching(pos[rising], pos[~rising]), h * w), h, w)
 
 
 class LabelRuns:
@@ -205,7 +205,7 @@ class LabelRuns:
         sel = np.isin(self.values, np.asarray(list(ids), dtype=self.values.dtype))
         # adjacent runs of two ids of the union are one run
         starts, ends = _merge_touching(self.starts[sel], self.ends[sel])
-        return _compress(_runs_to_counts(starts, ends, self.h * self.w), self.h, self.w)
+        return compress_counts(_runs_to_counts(starts, ends, self.h * self.w), self.h, self.w)
 
 
 def _coco(rle: dict) -> dict:

@@ -320,7 +320,7 @@ def read_mesh(path: Path, scene: str | None = None) -> Mesh:
     path = Path(path)
     if not path.is_file():
         raise DataError("mesh file not found", scene=scene, path=path)
-    header_counts = _ply_header_counts(path, scene)
+    header_counts = ply_header_counts(path, scene)
     try:
         m = trimesh.load(str(path), file_type="ply", process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types on corrupt input
@@ -344,7 +344,7 @@ def read_mesh(path: Path, scene: str | None = None) -> Mesh:
     return Mesh(vertices, faces.astype(np.int32), np.asarray(colors)[:, :3].astype(np.uint8))
 
 
-def _ply_header_counts(path: Path, scene) -> dict:
+def ply_header_counts(path: Path, scene) -> dict:
     """Element counts from a PLY header, and a size check for binary files."""
     with open(path, "rb") as f:
         head = f.read(65536)
@@ -1125,9 +1125,8 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
     the video and of depth.bin), DSLR frames in source order. Each video and depth.bin is read
     in one sequential pass; an unreadable image is a ``problem`` of its frame, never an
     exception; a broken depth.bin or mask video raises DataError naming the file."""
-    import cv2
-
     from . import streams
+    from .codecs import read_png_map
 
     scene = paths.scene_id
 
@@ -1156,8 +1155,9 @@ def iter_frame_data(paths: ScenePaths, frames: list[Frame], camera: Stream, *, r
         valid, mask_problem = _frame_mask(f, k, mform, mask_stream, paths)
         d = None
         if dform == "png":
-            d = cv2.imread(str(paths.iphone_depth(f.frame_id)), cv2.IMREAD_UNCHANGED)
-            if d is not None and d.dtype != np.uint16:
+            try:  # an unreadable or 8-bit depth PNG is a frame without depth
+                d = read_png_map(paths.iphone_depth(f.frame_id), np.uint16)
+            except DataError:
                 d = None
         elif depth_stream is not None:
             d = depth_stream.get(dk)

@@ -220,12 +220,10 @@ def iter_tar_samples(shard: Path):
 
 
 def decode_png(data: bytes) -> np.ndarray:
-    import cv2
+    """A PNG member as stored (:func:`instrack.codecs.decode_png_map`)."""
+    from .codecs import decode_png_map
 
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError("not a PNG")
-    return img
+    return decode_png_map(data)
 
 
 def decode_jpg(data: bytes) -> np.ndarray:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .codecs import depth_to_m, read_png16
+from .codecs import depth_to_m, read_png_map
 from .units import write_atomic
 
 GT_COLOUR = (40, 220, 60)      # RGB
@@ -346,17 +346,17 @@ def _pose_fit_tile(run, sid: str, fr: dict, agree: float) -> np.ndarray:
     from .stages import raster
 
     unit = run.unit_dir("raster", sid)  # everything from the raster unit: no raw scene read
-    lidar = (read_png16(raster.map_path(unit, fr["frame_id"], "lidar.png"))
+    lidar = (read_png_map(raster.map_path(unit, fr["frame_id"], "lidar.png"))
              if fr.get("lidar") else None)
     img = cv2.imread(str(raster.rgb_file(unit, fr, run.dataset_root)),
                      cv2.IMREAD_COLOR)[:, :, ::-1]
     h, w = img.shape[:2]
     scale = 320 / w
     size = (320, max(1, round(h * scale)))
-    rendered = depth_to_m(read_png16(raster.map_path(unit, fr["frame_id"], "depth.png")))
+    rendered = depth_to_m(read_png_map(raster.map_path(unit, fr["frame_id"], "depth.png")))
     sensor = (np.zeros((h, w), np.float32) if lidar is None else
               cv2.resize(depth_to_m(lidar), (w, h), interpolation=cv2.INTER_NEAREST))
-    inst = read_png16(raster.map_path(unit, fr["frame_id"], "inst.png"))
+    inst = read_png_map(raster.map_path(unit, fr["frame_id"], "inst.png"))
     blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
     row = np.concatenate([cv2.resize(x, size, interpolation=interp) for x in

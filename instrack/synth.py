@@ -649,19 +649,24 @@ def _write_scene_job(args) -> dict:
     return write_scene(*args)
 
 
+def assign_splits(scene_ids: list) -> list[dict]:
+    """The one rule for which synthetic scenes go to validation: the first quarter (rounded
+    down, at least one when there are two or more scenes), the rest to train."""
+    n = len(scene_ids)
+    n_val = max(1, n // 4) if n > 1 else 0
+    return [{"scene_id": s, "split": "nvs_sem_val" if k < n_val else "nvs_sem_train"}
+            for k, s in enumerate(scene_ids)]
+
+
 def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = SynthConfig(),
-               spec: list[dict] | None = None, val_fraction: float = 0.25,
-               progress=None, workers: int = 1) -> list[dict]:
+               spec: list[dict] | None = None, progress=None, workers: int = 1) -> list[dict]:
     """Write a whole synthetic ScanNet++ root (scenes + split files + metadata); ``workers``
     processes write scenes in parallel."""
     from dataclasses import replace
 
     root = Path(root)
     if spec is None:
-        ids = make_scene_ids(n_scenes, seed)
-        n_val = max(1, int(round(n_scenes * val_fraction))) if n_scenes > 1 else 0
-        spec = [{"scene_id": s, "split": "nvs_sem_val" if k < n_val else "nvs_sem_train"}
-                for k, s in enumerate(ids)]
+        spec = assign_splits(make_scene_ids(n_scenes, seed))
     splits = {"nvs_sem_train": [], "nvs_sem_val": []}
     jobs = []
     for sc in spec:

@@ -268,3 +268,39 @@ def test_synth_options_come_from_synthconfig(tmp_path, monkeypatch):
     untouched = {f.name for f in dataclasses.fields(cfg)} - {
         "n_objects", "release_form", "offset_m", "depth_encoding", "lap_jitter_m", "stamp_frames"}
     assert all(getattr(cfg, k) == getattr(synth.SynthConfig(), k) for k in untouched)
+
+
+def _sources() -> dict:
+    return {p.relative_to(PKG).as_posix(): p.read_text() for p in PKG.rglob("*.py")}
+
+
+@pytest.mark.parametrize("pattern, home", [
+    (r"IMREAD_UNCHANGED", "codecs.py"),  # reading a PNG map: codecs.decode_png_map
+    (r'"nvs_sem_val" if k <', "synth.py"),  # which synthetic scenes go to val: assign_splits
+    (r"frPyObjects", "masks.py"),  # COCO RLE compression: masks.compress_counts
+])
+def test_a_convention_has_one_home(pattern, home):
+    """Each of these is implemented once: the pattern appears in its home module only."""
+    where = sorted(rel for rel, text in _sources().items() if re.search(pattern, text))
+    assert where == [home], where
+
+
+def test_no_module_imports_a_private_helper_of_another():
+    """``from ..masks import _check_total`` and the like: a helper used across modules is
+    public, named so, in its one home."""
+    bad = []
+    for rel, text in _sources().items():
+        for m in re.finditer(r"^\s*from \.+[\w.]* import \(?([^)\n]*)", text, re.M):
+            names = [n.strip().split(" as ")[0] for n in m.group(1).split(",")]
+            bad += [f"{rel}: {n}" for n in names if n.startswith("_") and n != "__version__"]
+    assert not bad, bad
+
+
+def test_the_library_and_the_cli_split_synthetic_scenes_alike(tmp_path):
+    """6 and 14 scenes: ``instrack synth --l3dd`` and ``synthesize`` put the same first quarter
+    (rounded down) in validation (they disagreed there)."""
+    from instrack.synth import assign_splits
+
+    for n, n_val in ((1, 0), (2, 1), (3, 1), (6, 1), (8, 2), (14, 3)):
+        got = assign_splits([f"s{k}" for k in range(n)])
+        assert [g["split"] for g in got] == ["nvs_sem_val"] * n_val + ["nvs_sem_train"] * (n - n_val)

@@ -247,7 +247,7 @@ def test_rles_from_crops_and_label_runs_equal_pycocotools():
 def test_rle_runs_decode_pycocotools_strings_and_reject_malformed_ones():
     """The vectorised decoder that checks every prediction: its runs are the mask's own
     column-major runs (from a 0-run), and each kind of damage is refused."""
-    from instrack.masks import _check_total, rle_runs
+    from instrack.masks import check_rle_counts, rle_runs
 
     rng = np.random.default_rng(2)
     for t in range(300):
@@ -263,9 +263,9 @@ def test_rle_runs_decode_pycocotools_strings_and_reject_malformed_ones():
             want = [0] + want
         counts = encode_rle(m)["counts"].encode()
         assert rle_runs(counts).tolist() == want
-        _check_total(counts, [h, w])
+        check_rle_counts(counts, [h, w])
         with pytest.raises(ValueError, match="add up to"):
-            _check_total(counts, [h + 1, w])
+            check_rle_counts(counts, [h + 1, w])
     big = np.zeros((1440, 1920), bool)
     big[100:1300, 50:1800] = rng.random((1200, 1750)) < 0.5  # runs whose numbers take 5 chars
     counts = encode_rle(big)["counts"].encode()
@@ -275,4 +275,4 @@ def test_rle_runs_decode_pycocotools_strings_and_reject_malformed_ones():
     with pytest.raises(ValueError, match="invalid character"):
         rle_runs(b"0 1")
     with pytest.raises(ValueError, match="add up to"):
-        _check_total(b"02", [1, 1])  # runs 0 and 2 for a 1-pixel mask
+        check_rle_counts(b"02", [1, 1])  # runs 0 and 2 for a 1-pixel mask

@@ -7,7 +7,7 @@ from pycocotools import mask as mask_utils
 from instrack import masks
 from instrack.cli import main
 from instrack.stages.prompts import PromptsConfig, build_prompts, make_clips
-from instrack.codecs import read_png16
+from instrack.codecs import read_png_map
 
 
 def _scene_dirs(out):
@@ -67,7 +67,7 @@ def test_prompts_counted_as_the_paper_counts_them(pipeline_out):
             # visible in >= min(5, clip length) frames of the clip holding the reference
             px = clip["objects"][str(oid)]
             assert sum(v >= 1 for v in px) >= min(5, len(clip["frame_ids"]))
-            inst = read_png16(sd / "raster" / "maps" / f"{p0['ref_frame_id']}.inst.png")
+            inst = read_png_map(sd / "raster" / "maps" / f"{p0['ref_frame_id']}.inst.png")
             for p in ps:
                 _check_visual(p, inst == oid, 1)
             clicks = [tuple(p["points"][0]) for p in ps if p["type"] == "point"]
@@ -93,7 +93,7 @@ def test_clip_scope_prompts(tiny_root, tmp_path):
             assert oid in rec["chosen"] and len(_visible(frames, oid)) >= 5
             clip = rec["clips"][p["clip"]]
             assert clip["frame_ids"][p["ref_frame"]] == p["ref_frame_id"]
-            inst = read_png16(sd / "raster" / "maps" / f"{p['ref_frame_id']}.inst.png")
+            inst = read_png_map(sd / "raster" / "maps" / f"{p['ref_frame_id']}.inst.png")
             _check_visual(p, inst == oid, 5)
             px = clip["objects"][str(oid)]
             assert sum(v >= 1 for v in px) >= min(5, len(clip["frame_ids"]))

@@ -167,7 +167,7 @@ def test_undistorted_maps_match_remapped_distorted_maps(tiny_root, tmp_path):
     import cv2
 
     from instrack.cli import main
-    from instrack.codecs import read_png16
+    from instrack.codecs import read_png_map
 
     root, summaries = tiny_root
     sid = summaries[0]["scene_id"]
@@ -188,8 +188,8 @@ def test_undistorted_maps_match_remapped_distorted_maps(tiny_root, tmp_path):
         Kn[:2, 2] -= 0.5
         m1, m2 = cv2.fisheye.initUndistortRectifyMap(K, cd.distortion.reshape(4, 1), np.eye(3),
                                                      Kn, (cu.width, cu.height), cv2.CV_32FC1)
-        inst_d = read_png16(tmp_path / "d/scenes" / sid / "raster/maps" / f"{fd['frame_id']}.inst.png")
-        inst_u = read_png16(tmp_path / "u/scenes" / sid / "raster/maps" / f"{fu['frame_id']}.inst.png")
+        inst_d = read_png_map(tmp_path / "d/scenes" / sid / "raster/maps" / f"{fd['frame_id']}.inst.png")
+        inst_u = read_png_map(tmp_path / "u/scenes" / sid / "raster/maps" / f"{fu['frame_id']}.inst.png")
         remapped = cv2.remap(inst_d, m1, m2, cv2.INTER_NEAREST)
         agree.append(np.mean(remapped == inst_u))
         rgb = cv2.imread(str(tmp_path / "u/scenes" / sid / "raster" / fu["rgb"]))

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from ..data import InsTrack
 from ..seeds import derive_rng
 from . import models as M
@@ -49,13 +51,10 @@ def score(dataset: Path, split: str, predictions: dict, exclude_reference: bool 
                          "scene": item.sample.meta["scene_id"]})
         if item.sample.key not in seen and depths is not None:
             seen.add(item.sample.key)
-            import cv2
-
-            from ..codecs import depth_to_mm
+            from ..codecs import decode_png_map, depth_to_mm, encode_png
 
             for k, d in enumerate(depths):  # as written to and read back from a PNG
-                mm = cv2.imdecode(cv2.imencode(".png", depth_to_mm(d))[1],
-                                  cv2.IMREAD_UNCHANGED)
+                mm = decode_png_map(encode_png(depth_to_mm(d)), np.uint16)
                 depth.add_parts(*depth.parts_mm(mm, item.sample.depth_mm[k]))
     out = aggregate(rows)
     out["depth"] = depth.result()

@@ -77,7 +77,7 @@ def load_prediction_rles(pred_dir: Path, item) -> list | None:
     file."""
     from jsonschema import ValidationError
 
-    from ..masks import _check_total
+    from ..masks import check_rle_counts
     from ..schemas import validate
 
     pid = item.prompt["prompt_id"]
@@ -107,18 +107,17 @@ def load_prediction_rles(pred_dir: Path, item) -> list | None:
             rle = doc["masks"][k] = _compressed(rle)
             counts = rle["counts"]
         try:
-            _check_total(counts.encode("utf-8"), rle["size"])
+            check_rle_counts(counts.encode("utf-8"), rle["size"])
         except ValueError as exc:
             raise DataError(f"frame {k}: malformed RLE ({exc})", path=p)
     return doc["masks"]
 
 
 def _compressed(rle: dict) -> dict:
-    from pycocotools import mask as mask_utils
+    from ..masks import compress_counts
 
     h, w = rle["size"]
-    c = mask_utils.frPyObjects({"size": [h, w], "counts": rle["counts"]}, h, w)["counts"]
-    return {"size": [h, w], "counts": c.decode("utf-8")}
+    return compress_counts(rle["counts"], h, w)
 
 
 def load_prediction(pred_dir: Path, item) -> list | None:
@@ -187,7 +186,7 @@ def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
     with the same bytes are decoded and scored once."""
     import hashlib
 
-    import cv2
+    from ..codecs import decode_png_map
 
     parts = []
     for k in range(sample.n_frames):
@@ -197,8 +196,11 @@ def _depth_parts(pred_dir: Path, sample, cache: dict) -> list:
         data = p.read_bytes()
         key = (k, hashlib.sha256(data).digest())
         if key not in cache:
-            d = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-            if d is None or d.shape != sample.depth_mm[k].shape or d.dtype != np.uint16:
+            try:
+                d = decode_png_map(data, np.uint16)
+            except ValueError:
+                d = None
+            if d is None or d.shape != sample.depth_mm[k].shape:
                 raise DataError("depth prediction is unreadable, not 16-bit or of the wrong "
                                 "size", path=p)
             cache[key] = DepthAccumulator.parts_mm(d, sample.depth_mm[k])

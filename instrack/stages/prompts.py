@@ -291,24 +291,19 @@ def inputs(ctx) -> dict:
 
 
 def run(ctx, out_dir: Path) -> dict:
-    from ..codecs import read_png16
-    from .raster import read_frames_doc
+    from ..codecs import read_png_map
+    from .raster import map_path, read_frames_doc
 
     raster_dir = ctx.upstream("raster")
     doc = read_frames_doc(raster_dir)
 
     def load_instance(k: int) -> np.ndarray:
-        fid = doc["frames"][k]["frame_id"]
-        p = raster_dir / "maps" / f"{fid}.inst.png"
-        img = read_png16(p)
-        if img.dtype != np.uint16 or img.ndim != 2:
-            raise DataError(f"instance map is {img.dtype} {img.shape}, expected 2-D uint16",
-                            scene=ctx.scene_id, path=p)
-        return img
+        return read_png_map(map_path(raster_dir, doc["frames"][k]["frame_id"], "inst.png"),
+                            np.uint16, ctx.scene_id)
 
     def load_valid(k: int) -> np.ndarray:
-        p = raster_dir / "maps" / f"{doc['frames'][k]['frame_id']}.valid.png"
-        return read_png16(p) >= 128
+        return read_png_map(map_path(raster_dir, doc["frames"][k]["frame_id"], "valid.png"),
+                            np.uint8, ctx.scene_id) >= 128
 
     rec = build_prompts(ctx.scene_id, doc, load_instance, ctx.config, ctx.rng, load_valid)
     PROMPTS.write(out_dir, rec)
