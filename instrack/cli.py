@@ -74,6 +74,12 @@ def _add_execution_options(p) -> None:
     p.add_argument("--on-error", choices=["stop", "skip"], default="skip",
                    help=f"stop at the first failed scene, or record it and go on {d}")
     p.add_argument("--force", action="store_true", help="redo units that are complete")
+    p.add_argument("--schedule", choices=["scene", "stage"], default="scene",
+                   help="scene: each scene runs its stages as one chain, no scene waits for "
+                   "another (its mesh read and its BVH built once); stage: every scene's stage "
+                   "before the next stage starts (the order of earlier releases: for comparing, and to "
+                   "see a whole stage's failures before the next runs); same bytes either way "
+                   f"{d}")
     p.add_argument("--allow-partial", action="store_true",
                    help="a split whose scenes are not all downloaded is a clean run (exit 0, "
                         "not 3); the card still says how many are missing")
@@ -398,10 +404,14 @@ def cmd_run(a) -> int:
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
     report_not_downloaded(a.selection, a.scannetpp)
     try:
-        pl, run = configure(a)
+        pl, run = configure(a)  # the caster resolved here, once; EnvironmentProblem: exit 2
     except (ValueError, FileNotFoundError, TypeError) as exc:
         print(f"error: pipeline: {exc}", file=sys.stderr)
         return 2
+    if run.caster == "embree":
+        from .raster.casters import caster_note
+
+        print(f"note: {caster_note(run.caster)}", file=sys.stderr)
     if a.only_stage:
         names, finals = [a.only_stage], []
     elif a.stages:
@@ -446,7 +456,8 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
 
     status = 0
     try:
-        summary = run_stages(stages, run, scene_ids, ex, a.force, a.on_error, progress)
+        summary = run_stages(stages, run, scene_ids, ex, a.force, a.on_error, progress,
+                             getattr(a, "schedule", "scene"))
     except StopRun as stop:
         summary = stop.summary
         print(f"error: {stop.result.reason}", file=sys.stderr)

@@ -356,6 +356,10 @@ def cmd_doctor(a) -> int:
     _print_reports(reports)
     for line in split_lines(splits, downloaded):
         print(line)
+    from .raster.casters import caster_note, resolve_backend
+
+    print(f"{caster_note(resolve_backend('auto'), where=True)} (what `instrack run` uses with "
+          "--backend auto)")
     total = sum(r.estimate_s or 0 for r in reports)
     if model:
         print(f"estimated `instrack run` time on this machine: {total / 3600:.2f} h "

@@ -26,6 +26,13 @@ class Executor:
     def map(self, fn: Callable, tasks: list, on_failure: Callable) -> Iterable:
         raise NotImplementedError
 
+    def map_chains(self, chains: list, fn: Callable, on_failure: Callable) -> Iterable:
+        """Run chains of dependent tasks (``chain.units()``, in order) with ``fn(chain)``
+        returning the list of its units' results; yields those lists as chains finish. Here:
+        one task per chain (its units in one worker, one after the other); an executor that
+        can chain tasks itself (Ray) overrides this."""
+        yield from self.map(fn, chains, on_failure)
+
     def close(self) -> None:
         pass
 

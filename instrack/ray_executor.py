@@ -38,10 +38,26 @@ class RayExecutor(Executor):
                 os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
             else:
                 kw["address"] = address
-            self.ray.init(**kw)
+            # Ray puts the driver's working directory first on every worker's sys.path: run
+            # from a source checkout, its instrack/ would shadow the package the driver runs
+            # (without the built kernel). Workers see an empty directory instead; every path
+            # a task carries is absolute. (A worker that still imports another instrack stops
+            # the run: runner.worker_problem.)
+            here = os.getcwd()
+            os.chdir(self._neutral_dir())
+            try:
+                self.ray.init(**kw)
+            finally:
+                os.chdir(here)
             self._owns = True
         self._retries = retries
         self._remote = {}
+
+    @staticmethod
+    def _neutral_dir() -> str:
+        import tempfile
+
+        return tempfile.mkdtemp(prefix="instrack-ray-")
 
     def map(self, fn, tasks, on_failure):
         ray = self.ray
@@ -62,6 +78,37 @@ class RayExecutor(Executor):
                 first = str(exc).splitlines()[0] if str(exc) else ""
                 yield on_failure(refs[done[0]], f"Ray task failed ({type(exc).__name__}: "
                                                 f"{first})")
+
+    def map_chains(self, chains, fn, on_failure):
+        """Each unit its own Ray task with its own CPUs and memory, taking the previous
+        unit's result as an argument: Ray starts it when that one is done, so scenes flow
+        through their stages with no barrier and the scheduler packs 1- and 2-CPU units
+        together. (The chain's units run in different worker processes: each opens the scene
+        itself.)"""
+        from .runner import run_after
+
+        ray = self.ray
+        remote = self._remote.get(run_after)
+        if remote is None:
+            remote = self._remote[run_after] = ray.remote(max_retries=self._retries,
+                                                          retry_exceptions=False)(run_after)
+        last = {}
+        for chain in chains:
+            prev = None
+            for t in chain.units():
+                cpus = min(t.cpus, self.cpus) if self.cpus else t.cpus
+                prev = remote.options(num_cpus=cpus, memory=t.memory(), name=t.name).remote(
+                    t, prev)
+            last[prev] = chain
+        pending = list(last)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            chain = last[done[0]]
+            try:
+                yield ray.get(done[0])
+            except Exception as exc:  # a worker died past its retries, or Ray itself failed
+                first = str(exc).splitlines()[0] if str(exc) else ""
+                yield on_failure(chain, f"Ray task failed ({type(exc).__name__}: {first})")
 
     def close(self):
         if self._owns:

@@ -119,13 +119,43 @@ class RunContext:
     after_unit: Callable | None = None
     """``after_unit(stage, scene_id, tmp_dir)``, called when a unit's outputs are written and
     its marker is not: the tests' fault injection (a picklable callable), None in a normal run"""
+    package: str = ""
+    """the directory of the ``instrack`` package the driver runs (set when the context is made;
+    a worker that imports another one stops the run: :func:`run_task`)"""
+
+    def __post_init__(self):
+        # Made once, in the driver; a worker unpickles the result and never runs this. The ray
+        # caster is resolved here ("auto" -> the kernel, or embreex when it is not built) and
+        # required of every worker, so one run never mixes casters (they differ on a few edge
+        # pixels); an explicit backend that this machine cannot provide is an environment
+        # problem before any scene is touched.
+        import instrack
+
+        if not self.package:
+            object.__setattr__(self, "package", str(Path(instrack.__file__).resolve().parent))
+        raster = self.configs.get("raster")
+        if raster is not None and getattr(raster, "backend", None):
+            from .raster.casters import require_backend
+
+            self.configs["raster"] = dataclasses.replace(
+                raster, backend=require_backend(raster.backend))
 
     @property
     def dataset_root(self) -> str:
         return self.source.root
 
+    @property
+    def caster(self) -> str:
+        """The run's ray caster (resolved by the driver; ``auto`` when the run has no raster
+        configuration): the raster stage's and the subsampling stage's visibility pass."""
+        raster = self.configs.get("raster")
+        return getattr(raster, "backend", None) or "auto"
+
     def policies(self) -> dict:
-        return self.source.policies()
+        """What every unit's marker records of the run beyond its own configuration: the
+        source's reading policies and the ray caster (outputs made with another caster are
+        stale)."""
+        return {**self.source.policies(), "caster": self.caster}
 
     def scene(self, scene_id: str):
         return self.source.open(scene_id)
@@ -201,6 +231,14 @@ class UnitResult:
     reason: str = ""
     seconds: float = 0.0
     stats: dict = field(default_factory=dict)
+    started: float = 0.0
+    """when the unit started (seconds since the epoch; 0 for units that never ran)"""
+    ended: float = 0.0
+    worker: str = ""
+    """where it ran: ``host:pid``, with the Ray node id under Ray"""
+    peak_rss_mb: float = 0.0
+    """the worker process's peak resident memory when the unit ended (a process-lifetime
+    high-water mark: an upper bound for this unit)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,8 +288,37 @@ def unit_status(stage: StageDef, run: RunContext, scene_id: str) -> str | None:
     return None
 
 
-def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = False) -> UnitResult:
-    """Run one unit unless complete; never raises for bad input (returns a failed result)."""
+def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = False,
+             scene=None) -> UnitResult:
+    """Run one unit unless complete; never raises for bad input (returns a failed result).
+    ``scene``: the opened scene to use (a chain shares one between its units), else opened.
+    The result says when and where it ran (``run_report.json``)."""
+    import resource
+
+    started = time.time()
+    res = _run_unit(stage, run, scene_id, force, scene)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    return dataclasses.replace(res, started=started, ended=time.time(), worker=_worker_name(),
+                               peak_rss_mb=round(peak, 1))
+
+
+def _worker_name() -> str:
+    import socket
+    import sys
+
+    name = f"{socket.gethostname()}:{os.getpid()}"
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        try:
+            node = ray.get_runtime_context().get_node_id()
+            name += f" ray-node {node[:12]}"
+        except Exception:  # a driver-side call, or an older Ray
+            pass
+    return name
+
+
+def _run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool,
+              scene) -> UnitResult:
     t0 = time.perf_counter()
     final = run.unit_dir(stage.name, scene_id)
     cfg = run.configs.get(stage.name)
@@ -263,7 +330,8 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
         clean_stale(final)
         tmp = temp_dir(final)
         try:
-            ctx = UnitContext(run, run.scene(scene_id), stage.name, cfg, run.seed)
+            ctx = UnitContext(run, scene if scene is not None else run.scene(scene_id),
+                              stage.name, cfg, run.seed)
             stats = stage.run(ctx, tmp) or {}
             if run.after_unit is not None:
                 run.after_unit(stage.name, scene_id, tmp)
@@ -325,9 +393,108 @@ class Task:
         return BASE_MEMORY + MESH_FACTOR * size
 
 
+def worker_problem(run: RunContext) -> str | None:
+    """Why this process cannot run the driver's units, or None: it imports another
+    ``instrack`` than the driver (e.g. a Ray worker started in a source checkout, whose
+    ``instrack/`` shadows the installed package and lacks its built kernel)."""
+    import instrack
+
+    here = str(Path(instrack.__file__).resolve().parent)
+    if run.package and here != run.package:
+        return (f"this worker imports instrack from {here}, the driver runs {run.package}: "
+                "every worker must run the driver's package (start the run outside a source "
+                "checkout, or install the checkout itself: pip install -e .)")
+    return None
+
+
 def run_task(task: Task) -> UnitResult:
-    """The executors' function (module level: picklable by reference)."""
+    """The executors' function (module level: picklable by reference). A worker that cannot
+    run the driver's units returns an environment result, which stops the run."""
+    problem = worker_problem(task.run)
+    if problem is not None:
+        return UnitResult(task.stage.name, task.scene_id, "environment", problem)
     return run_unit(task.stage, task.run, task.scene_id, task.force)
+
+
+@dataclass(frozen=True)
+class Chain:
+    """One scene's units in stage order, run by one task (scene-major scheduling): the scene
+    opened once (its mesh read and its ray caster built once for the stages that share
+    them), and no scene ever waits for another."""
+
+    stages: tuple
+    run: RunContext
+    scene_id: str
+    force: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"scene:{self.scene_id}"
+
+    @property
+    def cpus(self) -> int:
+        return max(s.cpus for s in self.stages)
+
+    def memory(self) -> int:
+        return Task(self.stages[0], self.run, self.scene_id).memory()
+
+    def units(self) -> list:
+        return [Task(s, self.run, self.scene_id, self.force) for s in self.stages]
+
+
+def run_chain(chain: Chain) -> list:
+    """The executors' function for a :class:`Chain`: its units in order, each with its own
+    marker, temporary directory and result exactly as alone; after a failed unit the rest are
+    ``blocked``, after an environment problem nothing more runs."""
+    problem = worker_problem(chain.run)
+    if problem is not None:
+        return [UnitResult(chain.stages[0].name, chain.scene_id, "environment", problem)]
+    scene = None
+    try:
+        scene = chain.run.scene(chain.scene_id)
+    except Exception:  # opening is lazy in practice; a unit reports what is wrong
+        scene = None
+    out = []
+    for k, stage in enumerate(chain.stages):
+        res = run_unit(stage, chain.run, chain.scene_id, chain.force, scene)
+        out.append(res)
+        if res.status == "environment":
+            break
+        if res.status == "failed":
+            out += [UnitResult(later.name, chain.scene_id, "blocked", f"{stage.name} failed")
+                    for later in chain.stages[k + 1:]]
+            break
+    return out
+
+
+def run_after(task: Task, before: list | None) -> list:
+    """A unit of a chain run as its own task (Ray): ``before``, the results of the chain's
+    units so far, is returned with this unit's appended; after a failed or blocked unit this
+    one is ``blocked``, after an environment problem it does not run."""
+    before = list(before or [])
+    last = before[-1] if before else None
+    if last is not None and last.status == "environment":
+        return before
+    if last is not None and last.status in ("failed", "blocked"):
+        why = last.reason if last.status == "blocked" else f"{last.stage} failed"
+        return before + [UnitResult(task.stage.name, task.scene_id, "blocked", why)]
+    return before + [run_task(task)]
+
+
+def chain_failed(chain: Chain, reason: str) -> list:
+    """What a chain whose task never returned becomes: its first unit not complete failed
+    (the worker died in it), the ones after blocked, the ones before as their markers say."""
+    out, failed = [], None
+    for stage in chain.stages:
+        if failed is not None:
+            out.append(UnitResult(stage.name, chain.scene_id, "blocked", f"{failed} failed"))
+        elif unit_status(stage, chain.run, chain.scene_id) is None:
+            out.append(UnitResult(stage.name, chain.scene_id, "complete"))
+        else:
+            failed = stage.name
+            out.append(UnitResult(stage.name, chain.scene_id, "failed",
+                                  f"scene {chain.scene_id}: {reason}"))
+    return out
 
 
 def task_failed(task: Task, reason: str) -> UnitResult:
@@ -395,15 +562,21 @@ class StopRun(Exception):
         super().__init__(result.reason)
 
 
+Schedule = Literal["scene", "stage"]
+
+
 def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
                executor: Executor, force: bool = False, on_error: ErrorPolicy = "skip",
-               progress: Callable | None = None) -> Summary:
-    """Run ``stages`` in order (stage-major) over ``scene_ids``.
+               progress: Callable | None = None, schedule: Schedule = "scene") -> Summary:
+    """Run ``stages`` over ``scene_ids``: scene-major (default: one :class:`Chain` per scene,
+    no barrier between stages) or stage-major (every scene's stage before the next stage).
 
     A scene that fails a stage is ``blocked`` for the stages after it. ``progress(stage, n_done,
     n_total, result)`` is called when a stage starts (``n_done = 0``, ``result = None``) and
-    after each unit.
+    after each unit. Both schedules give the same units, markers and bytes.
     """
+    if schedule == "scene":
+        return _run_scene_major(stages, run, scene_ids, executor, force, on_error, progress)
     summary = Summary()
     alive = list(scene_ids)
     for stage in stages:
@@ -426,6 +599,28 @@ def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
             for later in stages[stages.index(stage) + 1:]:
                 summary.add(UnitResult(later.name, s, "blocked", f"{stage.name} failed"))
         alive = [s for s in alive if s not in failed]
+    return summary
+
+
+def _run_scene_major(stages, run, scene_ids, executor, force, on_error, progress) -> Summary:
+    summary = Summary()
+    chains = [Chain(tuple(stages), run, s, force) for s in scene_ids]
+    done = {st.name: 0 for st in stages}
+    if progress:
+        for st in stages:
+            progress(st.name, 0, len(chains), None)
+    for results in executor.map_chains(chains, run_chain, chain_failed):
+        for res in results:
+            summary.add(res)
+            done[res.stage] += 1
+            if progress:
+                progress(res.stage, done[res.stage], len(chains), res)
+            if res.status == "environment":
+                raise StopRun(res, summary)
+            if res.status == "failed":
+                log.warning("%s failed: %s", res.stage, res.reason)
+                if on_error == "stop":
+                    raise StopRun(res, summary)
     return summary
 
 

@@ -1016,6 +1016,13 @@ class Scene:
             self._cache["mesh"] = read_mesh(self.paths.mesh, self.scene_id)
         return self._cache["mesh"]
 
+    def cached(self, key, make):
+        """``make()``, once per scene object: what stages of one chain share (the mesh's ray
+        caster and its acceleration structure)."""
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
+
     def annotation(self) -> Annotation:
         if "anno" not in self._cache:
             mesh = self.mesh()

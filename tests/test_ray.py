@@ -68,3 +68,29 @@ def test_killed_unit_never_reads_complete(tiny_root, tmp_path, monkeypatch):
     assert not (out / "scenes" / victim / "raster").exists()
     assert _run(root, out) == 0
     assert read_marker(out / "scenes" / victim / "raster") is not None
+
+
+def test_ray_run_from_a_source_checkout_uses_the_drivers_package(tiny_root, pipeline_out,
+                                                                  tmp_path, monkeypatch):
+    """Run from a directory holding an ``instrack/`` checkout without the built kernel (a user
+    who did ``pip install .`` and stayed in the clone): Ray would put that directory first on
+    every worker's path. The workers run the driver's package all the same: same caster
+    (``embree-packets``, resolved once by the driver), shards byte-identical to the local
+    pool's."""
+    import shutil
+
+    import instrack
+
+    root, _ = tiny_root
+    checkout = tmp_path / "clone"
+    shutil.copytree(Path(instrack.__file__).parent, checkout / "instrack",
+                    ignore=shutil.ignore_patterns("*.so", "__pycache__"))
+    monkeypatch.chdir(checkout)
+    out = tmp_path / "ray"
+    assert _run(root, out, "--executor", "ray", "--workers", "2") == 0
+    for doc in out.glob("scenes/*/raster/frames.json"):
+        assert json.loads(doc.read_text())["sources"]["backend"] == "embree-packets"
+    assert tree_digest(out / "scenes") == tree_digest(pipeline_out / "scenes")
+    for sp in ("nvs_sem_train", "nvs_sem_val"):
+        assert (out / "shards" / f"{sp}.json").read_bytes() == \
+            (pipeline_out / "shards" / f"{sp}.json").read_bytes()

@@ -31,11 +31,42 @@ def reference_run(tiny_root, tmp_path_factory):
     return out
 
 
-def test_two_workers_give_identical_bytes(tiny_root, reference_run, tmp_path):
+def _units(out: Path) -> list:
+    return [r for r in json.loads((out / "run_report.json").read_text())["results"]
+            if r["status"] == "done"]
+
+
+def _crosses_a_stage_barrier(units: list, order: list) -> bool:
+    """Whether some scene's later stage started before another scene's earlier stage ended
+    (impossible when every stage waits for the whole previous stage)."""
+    rank = {s: k for k, s in enumerate(order)}
+    return any(rank[a["stage"]] > rank[b["stage"]] and a["started"] < b["ended"]
+               for a in units for b in units if a["scene_id"] != b["scene_id"])
+
+
+def test_two_workers_and_both_schedules_give_identical_bytes(tiny_root, reference_run,
+                                                             tmp_path):
+    """1 worker, 2 workers scene-major (the default: a scene's stages as one chain) and 2
+    workers stage-major write the same bytes. Scene-major has no stage barrier: with 3 scenes
+    on 2 workers, the first scene's raster starts before the third scene's subsampling ends;
+    stage-major never lets that happen. Every unit says when, where and in how much memory it
+    ran."""
     root, _ = tiny_root
-    assert run_cli(root, tmp_path, "--workers", "2") == 0
-    a, b = tree_digest(reference_run / "scenes"), tree_digest(tmp_path / "scenes")
-    assert a == b and len(a) > 50
+    order = ["subsample", "raster", "prompts", "text"]
+    ref = tree_digest(reference_run / "scenes")
+    assert len(ref) > 50
+    for schedule in ("scene", "stage"):
+        out = tmp_path / schedule
+        assert run_cli(root, out, "--workers", "2", "--schedule", schedule) == 0
+        assert tree_digest(out / "scenes") == ref, schedule
+        for sp in ("nvs_sem_train", "nvs_sem_val"):
+            assert (out / "shards" / f"{sp}.json").read_bytes() == \
+                (reference_run / "shards" / f"{sp}.json").read_bytes()
+        units = _units(out)
+        assert len(units) == 12
+        assert all(u["ended"] >= u["started"] > 0 and ":" in u["worker"] and
+                   u["peak_rss_mb"] > 0 for u in units)
+        assert _crosses_a_stage_barrier(units, order) == (schedule == "scene"), schedule
 
 
 def test_rerun_skips_complete_units(tiny_root, reference_run, tmp_path):
@@ -201,3 +232,34 @@ def test_builtin_default_pipeline_matches_the_file(monkeypatch, tmp_path):
     assert (builtin.stages, builtin.final) == (from_file.stages, from_file.final)
     for name in from_file.stages + from_file.final:
         assert dataclasses.asdict(builtin.configs[name]) == dataclasses.asdict(from_file.configs[name])
+
+
+def test_the_caster_is_resolved_once_and_required_of_every_worker(tiny_root, tmp_path,
+                                                                 monkeypatch, capsys):
+    """``auto`` becomes the kernel in the driver; a worker that runs another package, or an
+    explicit caster this machine cannot provide, is an environment problem (exit 2), never a
+    scene failure or a silent fallback."""
+    from instrack.raster import casters
+    from instrack.runner import RunContext, Task, run_task, worker_problem
+    from instrack.stages import STAGES
+    from instrack.stages.raster import RasterConfig
+
+    root, summaries = tiny_root
+    run = RunContext(None, str(tmp_path / "o"), configs={"raster": RasterConfig()})
+    assert run.caster == "embree-packets" and run.configs["raster"].backend == "embree-packets"
+    assert worker_problem(run) is None
+    elsewhere = RunContext(None, str(tmp_path / "o"), package=str(tmp_path / "clone/instrack"))
+    res = run_task(Task(STAGES["raster"], elsewhere, summaries[0]["scene_id"]))
+    assert res.status == "environment" and "clone/instrack" in res.reason
+
+    def not_built():
+        raise OSError("cannot open _packets.so")
+
+    monkeypatch.setattr(casters, "_load_packets", not_built)
+    assert casters.require_backend("auto") == "embree"  # auto falls back, in the driver only
+    out = tmp_path / "out"
+    code = main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--backend", "embree-packets"])
+    err = capsys.readouterr().err
+    assert code == 2 and "packet kernel is not built" in err, err
+    assert not (out / "scenes").exists()  # stopped before any scene

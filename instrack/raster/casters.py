@@ -345,13 +345,57 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
+def caster_note(name: str, where: bool = False) -> str:
+    """One sentence on what the resolved caster ``name`` means for the dataset (the card,
+    ``doctor`` and a run's start say it where ``auto`` was resolved); ``where``: name the
+    package directory holding the kernel (not in the card, whose bytes stay machine-free)."""
+    if name == "embree-packets":
+        return ("ray caster: embree-packets (the compiled packet kernel" +
+                (f", in {Path(__file__).resolve().parent})" if where else ")"))
+    if name == "embree":
+        return ("ray caster: embree (embreex single rays): the packet kernel "
+                + ("is built here but was not chosen" if packets_available() else
+                   "is not built here (pip install . or make build compile it)")
+                + "; maps made with the kernel differ on a few edge pixels, so this dataset is "
+                "not byte-identical to one made with it")
+    return f"ray caster: {name} (the independent cross-check, not for datasets)"
+
+
+def require_backend(backend: str) -> str:
+    """The caster a run uses: ``auto`` resolved (:func:`resolve_backend`), then checked to be
+    usable in this process; :class:`~instrack.errors.EnvironmentProblem` when it is not (the
+    kernel not built, embreex or open3d not installed) or ValueError for an unknown name."""
+    from ..errors import EnvironmentProblem
+
+    name = resolve_backend(backend)
+    if name not in BACKENDS:
+        raise ValueError(f"unknown raster backend {backend!r} (known: auto, "
+                         f"{', '.join(sorted(BACKENDS))})")
+    module = {"embree": "embreex", "open3d": "open3d"}.get(name)
+    try:
+        if name == "embree-packets":
+            _load_packets()
+        else:
+            __import__(module)
+    except (OSError, ImportError) as exc:
+        where = Path(__file__).resolve().parent
+        hint = (f"the packet kernel is not built in {where} (pip install . or make build "
+                "compile it; --backend embree uses embreex)" if module is None else
+                f"{module} is not installed ({exc})")
+        raise EnvironmentProblem(f"raster backend {name}: {hint}")
+    return name
+
+
+def scene_caster(scene, backend: str) -> Caster:
+    """The caster of a scene's mesh, built once per opened scene when the scene can keep it
+    (``scene.cached``: a chain's subsampling and raster stages share one BVH), else built."""
+    mesh = scene.mesh()
+    make = lambda: make_caster(mesh.vertices, mesh.faces, backend)  # noqa: E731
+    cached = getattr(scene, "cached", None)
+    return cached(("caster", require_backend(backend)), make) if cached else make()
+
+
 def make_caster(vertices, faces, backend: str = "auto", threads: int | None = None) -> Caster:
     """A caster of ``backend`` (``auto``, ``embree``, ``embree-packets``, ``open3d``); all give
     the same face ids on the test scenes."""
-    backend = resolve_backend(backend)
-    try:
-        cls = BACKENDS[backend]
-    except KeyError:
-        raise ValueError(f"unknown raster backend {backend!r} (known: auto, "
-                         f"{', '.join(sorted(BACKENDS))})")
-    return cls(vertices, faces, threads=threads)
+    return BACKENDS[require_backend(backend)](vertices, faces, threads=threads)

@@ -197,15 +197,16 @@ class SceneRasterizer:
     """
 
     def __init__(self, mesh, anno, cfg: RasterConfig, out_dir: Path, dataset_root: Path,
-                 scene_id: str = ""):
-        from ..raster.casters import make_caster, resolve_backend
+                 scene_id: str = "", caster=None):
+        """``caster``: the mesh's caster when one is already built (of ``cfg.backend``)."""
+        from ..raster.casters import make_caster, require_backend
 
         self.cfg, self.out_dir, self.root, self.scene_id = cfg, Path(out_dir), dataset_root, scene_id
-        self.backend = resolve_backend(cfg.backend)
+        self.backend = require_backend(cfg.backend)  # resolved by the driver; required here
         self.anno, self.mesh = anno, mesh
         self.rgb_check = False  # set for a video with timestamp gaps: each fit gets rgb_ncc
         self._face_grey = None
-        self.caster = make_caster(mesh.vertices, mesh.faces, self.backend)
+        self.caster = caster or make_caster(mesh.vertices, mesh.faces, self.backend)
         self.lookup = face_object_lookup(anno.face_object)
         n_ids = int(max(anno.vertex_object.max(), 0)) + 1
         self.vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
@@ -324,7 +325,10 @@ def run(ctx, out_dir: Path) -> dict:
         raise DataError("no annotated objects (no segGroup with an objectId > 0): nothing to "
                         "track",
                         scene=ctx.scene_id, path=paths.segments_anno)
-    r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id)
+    from ..raster.casters import scene_caster
+
+    r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id,
+                        scene_caster(ctx.scene, cfg.backend))
     video = _video_record(ctx, kept)
     r.rgb_check = bool(video and video["gaps"])
     records, dropped = _rasterize_frames(r, paths, kept, camera, cfg)

@@ -255,7 +255,7 @@ def inputs(ctx) -> dict:
 
 
 def run(ctx, out_dir: Path) -> dict:
-    from ..raster.casters import make_caster
+    from ..raster.casters import scene_caster
 
     cfg: SubsampleConfig = ctx.config
     frames = ctx.scene.frames(ctx.run.camera)
@@ -270,7 +270,7 @@ def run(ctx, out_dir: Path) -> dict:
         raise DataError(f"no usable {ctx.run.camera} frame of {len(frames)} ({why})",
                         scene=ctx.scene_id, path=path)
     mesh = ctx.scene.mesh()
-    caster = make_caster(mesh.vertices, mesh.faces)
+    caster = scene_caster(ctx.scene, ctx.run.caster)  # the run's one caster, shared with raster
     visible = visibility_pass(caster, mesh.faces, len(mesh.vertices), usable,
                               cfg.visibility_max_side)
     areas = mesh.face_areas()
