@@ -263,3 +263,27 @@ def test_the_caster_is_resolved_once_and_required_of_every_worker(tiny_root, tmp
     err = capsys.readouterr().err
     assert code == 2 and "packet kernel is not built" in err, err
     assert not (out / "scenes").exists()  # stopped before any scene
+
+
+def test_one_or_three_caster_threads_give_identical_bytes(tmp_path, monkeypatch):
+    """The casters cut each frame into chunks per thread (frames over 65,536 pixels): 1, 2
+    (the default) and 3 threads write the same maps, PNG bytes included, for the packet
+    kernel and for embreex."""
+    from dataclasses import replace
+
+    from conftest import TINY
+    from instrack.synth import synthesize
+
+    root = tmp_path / "root"
+    synthesize(root, 1, 3, replace(TINY, width=320, height=240, frames=40, dslr_frames=0))
+    for backend in ("embree-packets", "embree"):
+        digests = set()
+        for n in ("1", "2", "3"):
+            monkeypatch.setenv("INSTRACK_CASTER_THREADS", n)  # spawned workers inherit it
+            out = tmp_path / f"{backend}-{n}"
+            assert run_cli(root, out, "--workers", "2", "--backend", backend,
+                           "--stages", "subsample,raster") == 0
+            maps = tree_digest(next(out.glob("scenes/*/raster")))
+            assert len(maps) > 10
+            digests.add(tuple(sorted(maps.items())))
+        assert len(digests) == 1, backend

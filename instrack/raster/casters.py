@@ -27,6 +27,25 @@ class Hits:
     v: np.ndarray | None = None
 
 
+THREADS_ENV = "INSTRACK_CASTER_THREADS"
+
+
+def default_threads() -> int:
+    """Threads a caster casts on: ``$INSTRACK_CASTER_THREADS``, else min(2, cores). The maps
+    do not depend on it (frames are cut into more or fewer chunks; every byte is the same:
+    ``tests/test_runner.py``)."""
+    env = os.environ.get(THREADS_ENV, "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"{THREADS_ENV}={env!r}: a positive number of threads")
+        return n
+    return min(2, os.cpu_count() or 1)
+
+
 class Caster:
     """Interface: build once per mesh, cast many frames."""
 
@@ -38,7 +57,7 @@ class Caster:
         #: (3,) float64 local origin subtracted before float32 conversion
         self.offset = (lo + hi) / 2.0
         self.n_faces = len(faces)
-        self.threads = threads or min(2, os.cpu_count() or 1)
+        self.threads = threads or default_threads()
         self._build((vertices - self.offset).astype(np.float32),
                     np.ascontiguousarray(faces, dtype=np.int32))
 
