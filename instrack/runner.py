@@ -607,9 +607,12 @@ def _run_scene_major(stages, run, scene_ids, executor, force, on_error, progress
     chains = [Chain(tuple(stages), run, s, force) for s in scene_ids]
     done = {st.name: 0 for st in stages}
     if progress:
+        progress("scenes", 0, len(chains), None)
         for st in stages:
             progress(st.name, 0, len(chains), None)
-    for results in executor.map_chains(chains, run_chain, chain_failed):
+    for n_scenes, results in enumerate(executor.map_chains(chains, run_chain, chain_failed), 1):
+        if progress and results:  # the whole chain first: scenes done / total, with a rate
+            progress("scenes", n_scenes, len(chains), results[-1])
         for res in results:
             summary.add(res)
             done[res.stage] += 1
