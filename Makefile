@@ -6,7 +6,7 @@ DEMO   ?= out/demo
 SCENES ?= 4
 SEED   ?= 0
 
-.PHONY: setup build demo train-demo test bench clean
+.PHONY: setup build demo train-demo test test-fast bench clean
 
 PACKETS := instrack/raster/_packets.so
 
@@ -53,6 +53,10 @@ train-demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# the edit loop: every test that needs no synthesized scene or pipeline run (under a minute)
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: setup
 	$(BIN)/python benchmarks/raster.py

@@ -13,8 +13,21 @@ def spec_from_l3dd(path: Path, split: str = "nvs_sem_val", step: int = 30) -> li
     enough iPhone frames for every ``frames_used`` position, images every ``step`` frames."""
     import json
 
-    raw = json.loads(Path(path).read_text())
-    records, _ = read_source("l3dd", Path(path))
+    from .errors import DataError
+
+    try:
+        raw = json.loads(Path(path).read_text())
+        records, _ = read_source("l3dd", Path(path))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is one
+        raise DataError(f"not a usable L3DD file ({exc})", path=path)
+    try:
+        return _spec(raw, records, split, step)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DataError(f"an L3DD record lacks what the spec needs ({type(exc).__name__}: "
+                        f"{exc})", path=path)
+
+
+def _spec(raw, records, split: str, step: int) -> list[dict]:
     labels: dict = {}
     last: dict = {}
     for r in raw:

@@ -641,8 +641,40 @@ def _write_colmap(directory: Path, model: str, cam: Camera, params: tuple, image
 def load_spec(path: Path) -> list[dict]:
     """A spec: ``{"scenes": [{"scene_id", "split"?, "objects": [{"id", "label"}], "frames"?,
     "image_stride"?}]}``; object ids and labels are used verbatim."""
-    d = json.loads(Path(path).read_text())
-    return d["scenes"] if isinstance(d, dict) else d
+    from .errors import DataError
+
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"not a readable JSON spec ({exc})", path=path)
+    scenes = d.get("scenes") if isinstance(d, dict) else d
+    if not isinstance(scenes, list):
+        raise DataError("a spec is a list of scenes or {\"scenes\": [...]}", path=path)
+    for k, sc in enumerate(scenes):
+        problem = _spec_problem(sc)
+        if problem:
+            raise DataError(f"scene entry {k}: {problem}", path=path)
+    return scenes
+
+
+def _spec_problem(sc) -> str | None:
+    """What is wrong with one spec entry, or None."""
+    if not isinstance(sc, dict):
+        return "not an object"
+    if not isinstance(sc.get("scene_id"), str) or not sc["scene_id"]:
+        return "scene_id must be a non-empty string"
+    if sc.get("split", "nvs_sem_train") not in ("nvs_sem_train", "nvs_sem_val"):
+        return f"split must be nvs_sem_train or nvs_sem_val, not {sc['split']!r}"
+    for key in ("frames", "image_stride", "faces", "n_objects"):
+        v = sc.get(key, 1)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            return f"{key} must be a positive integer, not {v!r}"
+    objs = sc.get("objects", [])
+    if not isinstance(objs, list) or not all(
+            isinstance(o, dict) and isinstance(o.get("id"), int) and o["id"] >= 1 and
+            isinstance(o.get("label", ""), str) for o in objs):
+        return "objects must be [{\"id\": positive int, \"label\": str}, ...]"
+    return None
 
 
 def _write_scene_job(args) -> dict:

@@ -139,22 +139,36 @@ def _json_default(o):
 
 
 def temp_dir(final: Path) -> Path:
-    """A fresh temporary sibling directory of ``final`` to build its new contents in."""
+    """A fresh temporary sibling directory of ``final`` to build its new contents in. A
+    file where one of its parent directories should be (``OUT/scenes/<scene>`` a file) is
+    the output directory's problem, not the scene's: an EnvironmentProblem naming it."""
+    from .errors import EnvironmentProblem
+
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((p for p in reversed(final.parents) if p.exists() and not p.is_dir()),
+                       final.parent)
+        raise EnvironmentProblem("exists and is not a directory: the output directory holds "
+                                 "a file where instrack keeps a folder (move it away)", blocker)
     tmp = _tmp_sibling(final)
     tmp.mkdir()
     return tmp
 
 
 def swap_in(tmp: Path, final: Path) -> None:
-    """Replace ``final`` (if any) by the finished directory ``tmp``."""
+    """Replace ``final`` (if any) by the finished directory ``tmp``: the old one renamed
+    aside, the new one renamed in, and only then the old one deleted (``final`` is missing
+    only between two renames; a killed run's leftovers go with :func:`clean_stale`)."""
     final = Path(final)
+    trash = None
     if final.exists():
         trash = _tmp_sibling(final, "trash")
         os.replace(final, trash)
-        shutil.rmtree(trash, ignore_errors=True)
     os.replace(tmp, final)
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
 
 
 def clean_stale(final: Path) -> None:

@@ -43,3 +43,26 @@ def pipeline_out(tiny_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
     assert main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet"]) == 0
     return out
+
+
+#: fixtures that synthesize scenes or run the pipeline: a test using one is in the full suite
+#: only (``make test``); the rest are the fast tier (``make test-fast``, the edit loop)
+SLOW_FIXTURES = {"tiny_root", "tiny_extracted_root", "pipeline_out", "reference_run",
+                 "bench_report", "l3dd_root", "text_run", "trained", "installed", "dense",
+                 "big_ids", "mixed_lengths"}
+SLOW_MODULES = {"test_install", "test_ray", "test_text", "test_fuzz", "test_learned",
+                "test_realdata", "test_release"}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: synthesizes scenes or runs the pipeline (not in "
+                            "make test-fast)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        uses = set(getattr(item, "fixturenames", ())) | {
+            v for v in params.values() if isinstance(v, str)}  # fixtures named by parameter
+        if SLOW_FIXTURES & uses or item.module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)

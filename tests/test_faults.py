@@ -384,3 +384,36 @@ def test_image_changed_in_place_after_raster_is_not_packed(clean, tmp_path):
     assert sid not in samples_of(out)
     assert run(dst, out, "--force") == 0  # redone from the new bytes, packed again
     assert sid in samples_of(out)
+
+
+@pytest.mark.parametrize("flag, text, says", [
+    ("--spec", "not json", "not a readable JSON spec"),
+    ("--spec", '{"scenes": [{"scene_id": 5}]}', "scene entry 0: scene_id must be"),
+    ("--spec", '[{"scene_id": "a", "frames": -3}]', "frames must be a positive integer"),
+    ("--l3dd", "not json", "not a usable L3DD file"),
+    ("--l3dd", '{"scene_id": "a"}', "not a usable L3DD file"),
+])
+def test_malformed_synth_inputs_are_named_not_tracebacks(tmp_path, capsys, flag, text, says):
+    bad = tmp_path / "bad.json"
+    bad.write_text(text)
+    assert main(["synth", str(tmp_path / "root"), flag, str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and says in err and "Traceback" not in err, err
+    assert not (tmp_path / "root").exists()
+
+
+def test_a_file_where_a_scene_folder_goes_is_the_output_directorys_problem(tiny_root, tmp_path,
+                                                                          capsys):
+    """``OUT/scenes/<scene>`` being a file stops the run (exit 2, the path named), instead of
+    failing that scene with a raw FileExistsError."""
+    root, summaries = tiny_root
+    sid = summaries[0]["scene_id"]
+    out = tmp_path / "out"
+    (out / "scenes").mkdir(parents=True)
+    (out / "scenes" / sid).write_text("not a folder")
+    code = main(["run", "--scannetpp", str(root), "--out", str(out), "--quiet",
+                 "--stages", "subsample"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert f"{out / 'scenes' / sid}: exists and is not a directory" in err
+    assert "FileExistsError" not in err

@@ -265,6 +265,7 @@ def test_the_caster_is_resolved_once_and_required_of_every_worker(tiny_root, tmp
     assert not (out / "scenes").exists()  # stopped before any scene
 
 
+@pytest.mark.slow
 def test_one_or_three_caster_threads_give_identical_bytes(tmp_path, monkeypatch):
     """The casters cut each frame into chunks per thread (frames over 65,536 pixels): 1, 2
     (the default) and 3 threads write the same maps, PNG bytes included, for the packet
