@@ -134,6 +134,14 @@ def write_split(out_root: Path, split: str, samples, cfg: ShardsConfig) -> dict:
         swap_in(tmp, final)
         write_json_atomic(mpath, manifest)
         return manifest
+    except OSError as exc:  # disk full, permissions: the machine's problem, named
+        shutil.rmtree(tmp, ignore_errors=True)
+        from .errors import environment_problem
+
+        env = environment_problem(exc, final)
+        if env is None:
+            raise
+        raise env from exc
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -225,6 +225,30 @@ def test_disk_full_stops_the_run_naming_the_path(clean, tmp_path, capsys, monkey
     assert not list((out / "scenes").glob("*/.raster.tmp-*"))
 
 
+def test_disk_full_while_packing_names_the_shards_path(clean, tmp_path, capsys, monkeypatch):
+    """A write into a shard failing with ENOSPC (no file name on the error, as a full disk
+    gives from a tar member write) stops the run with exit 2 naming the split's shards
+    folder; no manifest and no half-written shard folder is left."""
+    import shutil
+
+    from instrack import shards
+
+    root, _, done = clean
+    out = tmp_path / "out"
+    shutil.copytree(done / "scenes", out / "scenes")  # the stages are complete: only packing
+
+    def full(self, key, members):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(shards.ShardWriter, "write", full)
+    assert run(root, out) == 2
+    err = capsys.readouterr().err
+    assert f"{out / 'shards'}" in err and "No space left on device" in err, err
+    assert "Traceback" not in err
+    assert not list((out / "shards").glob("*.json"))
+    assert not [p for p in (out / "shards").iterdir() if p.is_dir()]
+
+
 def test_out_or_shards_being_a_file_is_exit_2_before_any_stage(clean, tmp_path, capsys):
     root, _, _ = clean
     f = tmp_path / "a_file"
