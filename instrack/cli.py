@@ -405,7 +405,7 @@ def cmd_run(a) -> int:
     report_not_downloaded(a.selection, a.scannetpp)
     try:
         pl, run = configure(a)  # the caster resolved here, once; EnvironmentProblem: exit 2
-    except (ValueError, FileNotFoundError, TypeError) as exc:
+    except (ValueError, FileNotFoundError) as exc:  # the pipeline file's problems, named
         print(f"error: pipeline: {exc}", file=sys.stderr)
         return 2
     if run.caster == "embree":

@@ -46,7 +46,10 @@ def load_pipeline(name_or_path: str = "default") -> Pipeline:
         cfgs = {s: step.config_cls() for s, step in {**STAGES, **FINAL_STEPS}.items()}
         return Pipeline("instrack", tuple(STAGES), tuple(FINAL_STEPS), cfgs)
     path = pipeline_path(name_or_path)
-    d = tomllib.loads(path.read_text())
+    try:
+        d = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})")
     stages = tuple(d.get("stages", []))
     final = tuple(d.get("final", []))
     configs = {}
@@ -64,4 +67,7 @@ def make_config(cls, overrides: dict, where: str = ""):
     if bad:
         raise ValueError(f"{where}: unknown keys {sorted(bad)} (known: {sorted(names)})")
     vals = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-    return cls(**vals)
+    try:
+        return cls(**vals)
+    except TypeError as exc:  # a config's own check of its values
+        raise ValueError(f"{where}: {exc}")

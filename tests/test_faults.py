@@ -441,3 +441,13 @@ def test_a_file_where_a_scene_folder_goes_is_the_output_directorys_problem(tiny_
     assert code == 2, err
     assert f"{out / 'scenes' / sid}: exists and is not a directory" in err
     assert "FileExistsError" not in err
+
+
+def test_a_broken_pipeline_file_is_named(clean, tmp_path, capsys):
+    root, _, _ = clean
+    bad = tmp_path / "bad.toml"
+    bad.write_text('stages = ["subsample"\n')
+    assert run(root, tmp_path / "out", "--pipeline", str(bad)) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: not valid TOML" in err and "Traceback" not in err, err
+    assert not (tmp_path / "out").exists()
