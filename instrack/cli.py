@@ -456,8 +456,8 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
 
     status = 0
     try:
-        summary = run_stages(stages, run, scene_ids, ex, a.force, a.on_error, progress,
-                             getattr(a, "schedule", "scene"))
+        summary = run_stages(stages, run, scene_ids, ex, force=a.force, on_error=a.on_error,
+                             progress=progress, schedule=getattr(a, "schedule", "scene"))
     except StopRun as stop:
         summary = stop.summary
         print(f"error: {stop.result.reason}", file=sys.stderr)

@@ -26,7 +26,7 @@ from .codecs import decode_p2f, depth_to_m  # noqa: F401
 from .errors import DataError
 from .masks import decode_rle
 from .codecs import decode_png_map
-from .shards import (decode_jpg, decode_npy, decode_png, iter_tar_samples, shard_paths,
+from .shards import (decode_jpg, decode_npy, iter_tar_samples, shard_paths,
                      verify_split)
 
 
@@ -212,7 +212,7 @@ class InsTrack:
     instead of surfacing later in the caller's code.
     """
 
-    def __init__(self, root, split: str, shuffle: bool = False, seed: int = 0,
+    def __init__(self, root, split: str, *, shuffle: bool = False, seed: int = 0,
                  rank: int = 0, world_size: int = 1, types: tuple | None = None,
                  handler=None):
         self.root = Path(root)
@@ -324,7 +324,7 @@ def _torch_dataset_base():
     return IterableDataset
 
 
-def TorchPrompts(root, split: str, shuffle: bool = True, seed: int = 0, rank: int | None = None,
+def TorchPrompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, transform=None, types=None, handler=None):
     """A torch ``IterableDataset`` of prompt items (``transform(item)`` -> what to yield;
     default: a dict of numpy arrays). Ranks come from torch.distributed when initialised

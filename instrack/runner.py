@@ -566,7 +566,7 @@ Schedule = Literal["scene", "stage"]
 
 
 def run_stages(stages: list[StageDef], run: RunContext, scene_ids: list[str],
-               executor: Executor, force: bool = False, on_error: ErrorPolicy = "skip",
+               executor: Executor, *, force: bool = False, on_error: ErrorPolicy = "skip",
                progress: Callable | None = None, schedule: Schedule = "scene") -> Summary:
     """Run ``stages`` over ``scene_ids``: scene-major (default: one :class:`Chain` per scene,
     no barrier between stages) or stage-major (every scene's stage before the next stage).

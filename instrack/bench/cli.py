@@ -97,8 +97,8 @@ def cmd_run(a) -> int:
               file=sys.stderr)
         return 2
     results = run_models({m: a.report / "predictions" / m for m in models}, a.dataset, split,
-                         a.shuffle, a.seed, a.workers, a.exclude_reference,
-                         progress=bar.update, checkpoint=a.checkpoint,
+                         shuffle=a.shuffle, seed=a.seed, workers=a.workers,
+                         exclude_reference=a.exclude_reference, progress=bar.update, checkpoint=a.checkpoint,
                          write_depth=a.write_depth)
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))

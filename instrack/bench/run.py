@@ -371,7 +371,7 @@ def _start_or_resume(pred_dir: Path, params: dict) -> None:
     _write_atomic(run_file, (json.dumps(params, sort_keys=True, indent=1) + "\n").encode())
 
 
-def run_models(pred_dirs: dict, dataset: Path, split: str, shuffle: bool = False,
+def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = False,
                seed: int = 0, workers: int = 1, exclude_reference: bool = False, progress=None,
                checkpoint=None, write_depth: bool = False) -> dict:
     """Run the reference models ``{model: predictions directory}`` (resuming a stopped run
@@ -395,10 +395,11 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, shuffle: bool = False
     return {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
 
 
-def run_model(model: str, dataset: Path, split: str, pred_dir: Path,
+def run_model(model: str, dataset: Path, split: str, pred_dir: Path, *,
               shuffle: bool = False, seed: int = 0, progress=None, workers: int = 1) -> dict:
     """One model into ``pred_dir`` (see :func:`run_models`); its table row."""
-    return run_models({model: Path(pred_dir)}, dataset, split, shuffle, seed, workers,
+    return run_models({model: Path(pred_dir)}, dataset, split, shuffle=shuffle, seed=seed,
+                      workers=workers,
                       progress=progress)[model]
 
 

@@ -14,6 +14,7 @@ from ..shards import ShardsConfig, write_split
 from ..stages import prompts, raster, subsample, text
 from ..textsources import SOURCES
 from ..units import read_marker, sha256_path
+from .stats import RunStats, SplitStats
 
 log = logging.getLogger(__name__)
 
@@ -172,7 +173,7 @@ def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) 
 
 
 def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
-                 progress=None, stages=()) -> "RunStats":
+                 progress=None, stages=()) -> RunStats:
     """Write every split's shards; returns the run's statistics (and what was skipped).
 
     ``progress(split, n_done, n_total)`` is called as scenes are packed."""
@@ -180,7 +181,6 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
     from .card import pose_fit_summary
 
     from ..stages.text import NOT_IN_RUN
-    from .stats import RunStats, SplitStats
 
     stats = RunStats()
     text_docs = {}

@@ -35,7 +35,6 @@ from typing import Literal
 import numpy as np
 
 from .. import masks
-from ..errors import DataError
 from ..runner import StageDef
 from ..units import UnitRecord
 
