@@ -63,7 +63,8 @@ def test_installed_package_runs_the_pipeline_and_the_benchmark(installed):
     where = subprocess.run([str(venv / "bin" / "python"), "-c",
                             "import instrack, instrack.schemas as s, instrack.pipeline as p; "
                             "print(instrack.__file__); print(s.SCHEMA_DIR); print(p.PIPELINE_DIR)"],
-                           cwd=work, capture_output=True, text=True, check=True).stdout.split()
+                           cwd=work, capture_output=True, text=True, check=True,
+                           env=dict(os.environ, PYTHONPATH="")).stdout.split()
     assert all(w.startswith(str(venv)) for w in where), where  # the wheel, not the checkout
     r = _run(venv, work, "synth", "root", "--scenes", "2", "--frames", "60", "--width", "64",
              "--height", "48", "--dslr-frames", "0", "--faces", "4000")
