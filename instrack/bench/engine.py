@@ -119,6 +119,20 @@ class SampleWork:
             self._runs[k] = LabelRuns(self.sample.instance[k])
         return self._runs[k]
 
+    def truth(self, k: int, object_ids) -> tuple[dict, int]:
+        """(the prompt's ground truth in frame k over its valid pixels, as an RLE; its area),
+        computed once for every model and directory scored."""
+        from ..masks import rle_area, rle_intersect
+
+        key = ("truth", k, tuple(object_ids))
+        if key not in self._runs:
+            g = self.runs(k).rle(object_ids)
+            v = self.valid_rle(k)
+            if v is not None:
+                g = rle_intersect(g, v)
+            self._runs[key] = (g, rle_area(g))
+        return self._runs[key]
+
     def valid_rle(self, k: int) -> dict | None:
         """The frame's valid pixels as an RLE, None when every pixel is valid."""
         key = ("valid", k)
@@ -258,11 +272,12 @@ def score_rles(preds: list, work: SampleWork, prompt: dict, exclude_reference: b
     for k in range(work.n):
         if exclude_reference and k == prompt["ref_frame"]:
             continue
-        p, g = preds[k], work.runs(k).rle(prompt["object_ids"])
+        p = preds[k]
+        g, ga = work.truth(k, prompt["object_ids"])
         v = work.valid_rle(k)
         if v is not None:
-            p, g = rle_intersect(p, v), rle_intersect(g, v)
-        ga, pa = rle_area(g), rle_area(p)
+            p = rle_intersect(p, v)
+        pa = rle_area(p)
         if ga == 0:
             ious.append(1.0 if pa == 0 else 0.0)
             continue
