@@ -59,25 +59,33 @@ class RayExecutor(Executor):
 
         return tempfile.mkdtemp(prefix="instrack-ray-")
 
-    def map(self, fn, tasks, on_failure):
-        ray = self.ray
-        remote = self._remote.get(fn)
-        if remote is None:
-            remote = self._remote[fn] = ray.remote(max_retries=self._retries,
-                                                   retry_exceptions=False)(fn)
-        refs = {}
-        for t in tasks:
-            cpus = min(t.cpus, self.cpus) if self.cpus else t.cpus
-            refs[remote.options(num_cpus=cpus, memory=t.memory(), name=t.name).remote(t)] = t
+    def _remote_fn(self, fn):
+        """``fn`` as a Ray remote function (made once per function)."""
+        if fn not in self._remote:
+            self._remote[fn] = self.ray.remote(max_retries=self._retries,
+                                               retry_exceptions=False)(fn)
+        return self._remote[fn]
+
+    def _submit(self, remote, t, *args):
+        """One task with its CPUs (capped at a local instance's) and memory reservation."""
+        cpus = min(t.cpus, self.cpus) if self.cpus else t.cpus
+        return remote.options(num_cpus=cpus, memory=t.memory(), name=t.name).remote(t, *args)
+
+    def _results(self, refs: dict, on_failure):
+        """Yield each ref's result as it finishes ({ref: what ``on_failure`` is told of})."""
         pending = list(refs)
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
+            done, pending = self.ray.wait(pending, num_returns=1)
             try:
-                yield ray.get(done[0])
-            except Exception as exc:  # worker died past its retries, or Ray itself failed
+                yield self.ray.get(done[0])
+            except Exception as exc:  # a worker died past its retries, or Ray itself failed
                 first = str(exc).splitlines()[0] if str(exc) else ""
                 yield on_failure(refs[done[0]], f"Ray task failed ({type(exc).__name__}: "
                                                 f"{first})")
+
+    def map(self, fn, tasks, on_failure):
+        remote = self._remote_fn(fn)
+        yield from self._results({self._submit(remote, t): t for t in tasks}, on_failure)
 
     def map_chains(self, chains, fn, on_failure):
         """Each unit its own Ray task with its own CPUs and memory, taking the previous
@@ -87,28 +95,14 @@ class RayExecutor(Executor):
         itself.)"""
         from .runner import run_after
 
-        ray = self.ray
-        remote = self._remote.get(run_after)
-        if remote is None:
-            remote = self._remote[run_after] = ray.remote(max_retries=self._retries,
-                                                          retry_exceptions=False)(run_after)
+        remote = self._remote_fn(run_after)
         last = {}
         for chain in chains:
             prev = None
             for t in chain.units():
-                cpus = min(t.cpus, self.cpus) if self.cpus else t.cpus
-                prev = remote.options(num_cpus=cpus, memory=t.memory(), name=t.name).remote(
-                    t, prev)
+                prev = self._submit(remote, t, prev)
             last[prev] = chain
-        pending = list(last)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            chain = last[done[0]]
-            try:
-                yield ray.get(done[0])
-            except Exception as exc:  # a worker died past its retries, or Ray itself failed
-                first = str(exc).splitlines()[0] if str(exc) else ""
-                yield on_failure(chain, f"Ray task failed ({type(exc).__name__}: {first})")
+        yield from self._results(last, on_failure)
 
     def close(self):
         if self._owns:

@@ -442,43 +442,41 @@ class Chain:
         return [Task(s, self.run, self.scene_id, self.force) for s in self.stages]
 
 
-def run_chain(chain: Chain) -> list:
-    """The executors' function for a :class:`Chain`: its units in order, each with its own
-    marker, temporary directory and result exactly as alone; after a failed unit the rest are
-    ``blocked``, after an environment problem nothing more runs."""
-    problem = worker_problem(chain.run)
-    if problem is not None:
-        return [UnitResult(chain.stages[0].name, chain.scene_id, "environment", problem)]
-    scene = None
-    try:
-        scene = chain.run.scene(chain.scene_id)
-    except Exception:  # opening is lazy in practice; a unit reports what is wrong
-        scene = None
-    out = []
-    for k, stage in enumerate(chain.stages):
-        res = run_unit(stage, chain.run, chain.scene_id, chain.force, scene)
-        out.append(res)
-        if res.status == "environment":
-            break
-        if res.status == "failed":
-            out += [UnitResult(later.name, chain.scene_id, "blocked", f"{stage.name} failed")
-                    for later in chain.stages[k + 1:]]
-            break
-    return out
-
-
-def run_after(task: Task, before: list | None) -> list:
-    """A unit of a chain run as its own task (Ray): ``before``, the results of the chain's
-    units so far, is returned with this unit's appended; after a failed or blocked unit this
-    one is ``blocked``, after an environment problem it does not run."""
-    before = list(before or [])
+def _chain_step(before: list, task: Task, run_one: Callable[[], UnitResult]) -> list:
+    """The chain rule, in one place: ``before`` (the results of a chain's units so far) with
+    ``task``'s appended; after a failed or blocked unit it is ``blocked``, after an
+    environment problem it does not run; otherwise ``run_one()`` runs it."""
     last = before[-1] if before else None
     if last is not None and last.status == "environment":
         return before
     if last is not None and last.status in ("failed", "blocked"):
         why = last.reason if last.status == "blocked" else f"{last.stage} failed"
         return before + [UnitResult(task.stage.name, task.scene_id, "blocked", why)]
-    return before + [run_task(task)]
+    return before + [run_one()]
+
+
+def run_chain(chain: Chain) -> list:
+    """The executors' function for a :class:`Chain`: its units in order (:func:`_chain_step`),
+    each with its own marker, temporary directory and result exactly as alone, all sharing
+    one opened scene."""
+    problem = worker_problem(chain.run)
+    if problem is not None:
+        return [UnitResult(chain.stages[0].name, chain.scene_id, "environment", problem)]
+    try:
+        scene = chain.run.scene(chain.scene_id)
+    except Exception:  # opening is lazy in practice; each unit then opens it and reports
+        scene = None
+    out: list = []
+    for t in chain.units():
+        out = _chain_step(out, t, lambda t=t: run_unit(t.stage, t.run, t.scene_id, t.force,
+                                                       scene))
+    return out
+
+
+def run_after(task: Task, before: list | None) -> list:
+    """A unit of a chain run as its own task (Ray): :func:`_chain_step` after ``before``, the
+    results of the chain's units so far (Ray passes them in when that task is done)."""
+    return _chain_step(list(before or []), task, lambda: run_task(task))
 
 
 def chain_failed(chain: Chain, reason: str) -> list:

@@ -184,7 +184,9 @@ def flow_rles(refs: list, work: SampleWork) -> list[list[dict]]:
     every tile of the frame whose flow could reach it (:class:`FlowReach`), so every pixel
     outside samples background; the previous mask sits in a frame-sized canvas, so the warped
     window holds exactly the full-frame warp's pixels."""
-    shape = work.sample.rgb[0].shape[:2] if not refs else refs[0][0].shape
+    if not refs:
+        return []
+    shape = refs[0][0].shape
     n, order = work.n, work.order
     state = []  # per prompt: {frame: (crop, (y, x)) or None}
     pos = []
