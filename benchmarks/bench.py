@@ -69,7 +69,8 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
 
     from instrack.bench import reference
     from instrack.bench.metrics import aggregate, prompt_scores
-    from instrack.bench.run import load_prediction, run_models
+    from instrack.bench.predictions import load_prediction
+    from instrack.bench.run import run_models
     from instrack.data import InsTrack
 
     models = ("copy", "flow", "lift")

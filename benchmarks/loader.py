@@ -1,5 +1,5 @@
 """Loader throughput: prompts per second from the shards into a torch DataLoader, as
-``instrack bench train`` feeds them (``TorchPrompts`` with the learned model's transform:
+``instrack bench train`` feeds them (``torch_prompts`` with the learned model's transform:
 decoding, sensor depth, reference mask, lift reprojection, resizing), with 0 and 2 workers.
 
     python benchmarks/loader.py --dataset out/train-demo/instrack
@@ -16,10 +16,10 @@ def throughput(dataset: Path, split: str, workers: int, limit: int) -> float:
     from torch.utils.data import DataLoader
 
     from instrack.bench.learned import TrainConfig, TrainTransform, collate
-    from instrack.data import TorchPrompts
+    from instrack.data import torch_prompts
 
     cfg = TrainConfig()
-    ds = TorchPrompts(dataset, split, shuffle=True, transform=TrainTransform(
+    ds = torch_prompts(dataset, split, shuffle=True, transform=TrainTransform(
         cfg.resolution, cfg.seed, cfg.frames))
     loader = DataLoader(ds, batch_size=cfg.batch, num_workers=workers, collate_fn=collate)
     n, t = 0, time.perf_counter()

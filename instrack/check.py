@@ -58,11 +58,10 @@ def check_scene(scene, camera: str = "iphone", n_frames: int = 8, max_side: int 
 
     from .raster.casters import make_caster
     from .raster.frame import render_colours
-    from .scannetpp import iter_frame_data
     from .stages.subsample import usable_frames
 
     mesh = scene.mesh()
-    frames, _ = usable_frames(scene.frames(camera), scene.scene_id)
+    frames, _ = usable_frames(scene.frames(camera))
     if not frames:
         raise ValueError(f"scene {scene.scene_id}: no usable {camera} frame to check")
     pick = [frames[int(k)] for k in np.linspace(0, len(frames) - 1, min(n_frames, len(frames)))]
@@ -70,7 +69,7 @@ def check_scene(scene, camera: str = "iphone", n_frames: int = 8, max_side: int 
     colours = mesh.colors.astype(np.float32)
     per = {c: [] for c in CONVENTIONS}
     pictures = []
-    for fd in iter_frame_data(scene.paths, pick, camera, masks=False, depth=False):
+    for fd in scene.frame_data(pick, camera, masks=False, depth=False):
         f = fd.frame
         if fd.rgb is None:
             continue

@@ -7,6 +7,7 @@ import dataclasses
 import logging
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger("instrack")
@@ -19,8 +20,8 @@ def _csv(s: str) -> list[str]:
 def add_run_options(p: argparse.ArgumentParser, stage: str | None = None) -> None:
     """The options of ``instrack run`` (and of each stage alone): what to run on, how to run
     it, the reader's policies and every stage setting (generated from the config classes)."""
-    from .scannetpp import ScannetppSource
     from .pack import FINAL_STEPS
+    from .scannetpp import ScannetppSource
     from .stages import STAGES
 
     _add_scene_options(p, stage)
@@ -327,10 +328,10 @@ def report_not_downloaded(sel, root: Path) -> None:
 
 def configure(a):
     """Pipeline + command-line overrides -> (Pipeline, RunContext)."""
+    from .pack import FINAL_STEPS
     from .pipeline import load_pipeline
     from .runner import RunContext
     from .scannetpp import ScannetppSource
-    from .pack import FINAL_STEPS
     from .stages import STAGES
 
     pl = load_pipeline(a.pipeline)
@@ -397,9 +398,9 @@ def validate_run_inputs(run) -> None:
 
 
 def cmd_run(a) -> int:
-    from .runner import RunLock
     from .pack import FINAL_STEPS
     from .stages import STAGES
+    from .units import RunLock
 
     scene_ids, splits = resolve_scenes(a)  # a DataError reaches main(): exit 2
     report_not_downloaded(a.selection, a.scannetpp)
@@ -427,12 +428,26 @@ def cmd_run(a) -> int:
     validate_run_inputs(run)  # a DataError reaches main(): exit 2, nothing written
     check_out_dir(a.out)  # an EnvironmentProblem reaches main(): exit 2
     with RunLock(a.out):
-        return _run_locked(a, run, [STAGES[n] for n in names], names, finals, splits,
-                           scene_ids, pl)
+        return _run_locked(a, run, _Plan(names, finals, scene_ids, splits, pl))
 
 
-def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
+@dataclass(frozen=True)
+class _Plan:
+    """What ``instrack run`` is to do: the stages by name, the final steps, the scenes and
+    their splits, the pipeline file's contents."""
+
+    names: list
+    finals: list
+    scene_ids: list
+    splits: dict
+    pipeline: object
+
+
+def _run_locked(a, run, plan: _Plan) -> int:
     from .runner import StopRun, run_stages
+    from .stages import STAGES
+
+    names, finals, pl = plan.names, plan.finals, plan.pipeline
     from .units import write_json_atomic
 
     try:
@@ -456,7 +471,8 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
 
     status = 0
     try:
-        summary = run_stages(stages, run, scene_ids, ex, force=a.force, on_error=a.on_error,
+        summary = run_stages([STAGES[n] for n in names], run, plan.scene_ids, ex,
+                             force=a.force, on_error=a.on_error,
                              progress=progress, schedule=getattr(a, "schedule", "scene"))
     except StopRun as stop:
         summary = stop.summary
@@ -472,7 +488,7 @@ def _run_locked(a, run, stages, names, finals, splits, scene_ids, pl) -> int:
         from .pack import FINAL_STEPS, run_final
         from .stages import STAGES
 
-        status = run_final({n: FINAL_STEPS[n] for n in finals}, run, splits, summary, a,
+        status = run_final({n: FINAL_STEPS[n] for n in finals}, run, plan.splits, summary, a,
                            [STAGES[n] for n in pl.stages])
     failed = summary.failed_scenes()
     if status in (0, 1) and failed:

@@ -7,7 +7,7 @@
     for item in ds.prompts(epoch=0):      # one item per prompt
         item.prompt, item.rgb[i], item.gt_masks[i], item.depth_m[i]
 
-``TorchPrompts`` wraps it as a ``torch.utils.data.IterableDataset`` that splits the work over
+``torch_prompts`` wraps it as a ``torch.utils.data.IterableDataset`` that splits the work over
 DataLoader workers and distributed ranks (each prompt exactly once per epoch). Reading never
 trusts a tar (see :func:`instrack.shards.iter_tar_samples`) and unpickles nothing.
 """
@@ -26,7 +26,7 @@ from .codecs import decode_p2f, depth_to_m  # noqa: F401
 from .errors import DataError
 from .masks import decode_rle
 from .codecs import decode_png_map
-from .shards import (decode_jpg, decode_npy, iter_tar_samples, shard_paths,
+from .shards import (decode_jpg, iter_tar_samples, shard_paths,
                      verify_split)
 
 
@@ -148,8 +148,6 @@ class Sample:
     def pix2face(self):
         if "f000.p2f.zrle" in self.members:
             return [self._decode(i, "p2f.zrle", decode_p2f) for i in range(self.n_frames)]
-        if "f000.p2f.npy" in self.members:  # shards written before instrack 0.2
-            return [self._decode(i, "p2f.npy", decode_npy) for i in range(self.n_frames)]
         return None
 
     def decode_all(self) -> None:
@@ -320,11 +318,11 @@ def _torch_dataset_base():
     except ImportError as exc:  # pragma: no cover - depends on the environment
         from .errors import MissingDependency
 
-        raise MissingDependency("TorchPrompts needs torch: pip install 'instrack[torch]'") from exc
+        raise MissingDependency("torch_prompts needs torch: pip install 'instrack[torch]'") from exc
     return IterableDataset
 
 
-def TorchPrompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank: int | None = None,
+def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, transform=None, types=None, handler=None):
     """A torch ``IterableDataset`` of prompt items (``transform(item)`` -> what to yield;
     default: a dict of numpy arrays). Ranks come from torch.distributed when initialised
@@ -333,7 +331,7 @@ def TorchPrompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank:
     of :class:`InsTrack`."""
     base = _torch_dataset_base()
 
-    class _TorchPrompts(base):
+    class _torch_prompts(base):
         def __init__(self):
             super().__init__()
             self.epoch = 0
@@ -359,7 +357,7 @@ def TorchPrompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank:
             for item in ds.prompts(self.epoch, rank=r * nw + wid, world=w * nw):
                 yield fn(item)
 
-    return _TorchPrompts()
+    return _torch_prompts()
 
 
 def default_transform(item: PromptItem) -> dict:
@@ -378,13 +376,17 @@ def default_transform(item: PromptItem) -> dict:
     return out
 
 
+#: the short split names every command and the loader take: the one alias table
+SPLIT_ALIASES = {"val": "nvs_sem_val", "train": "nvs_sem_train"}
+
+
 def resolve_split(root: Path, split: str) -> str:
     """``val`` / ``train`` also name the ScanNet++ split files' manifests; an unknown split is
     a DataError naming the splits there are."""
     shards = Path(root) / "shards"
     if (shards / f"{split}.json").is_file():
         return split
-    alias = {"val": "nvs_sem_val", "train": "nvs_sem_train"}.get(split)
+    alias = SPLIT_ALIASES.get(split)
     if alias and (shards / f"{alias}.json").is_file():
         return alias
     there = sorted(p.stem for p in shards.glob("*.json")) if shards.is_dir() else []

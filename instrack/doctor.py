@@ -18,6 +18,7 @@ with ``kept = target_keep * usable frames``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -204,7 +205,9 @@ class CostModel:
     visibility_per_frame: float
     raster_per_pixel: float
     decode_per_pixel: float
-    target_keep: float = 0.2
+    target_keep: float = field(default_factory=lambda: _default_keep())
+    """the subsample stage's share of frames kept (the pipeline's ``[subsample] target_keep``:
+    :func:`pipeline_keep`)"""
 
     def estimate(self, r: SceneReport) -> float | None:
         if not r.ok or not r.faces or not r.json_frames or not r.width:
@@ -221,7 +224,7 @@ def calibrate(root: Path, scene_id: str, n_frames: int = 4) -> CostModel:
     """Time the pieces of a run on one scene (a few frames each)."""
     import tempfile
 
-    from .scannetpp import Scene, iter_frame_data
+    from .scannetpp import Scene
     from .stages.raster import RasterConfig, SceneRasterizer
     from .stages.subsample import SubsampleConfig, visibility_pass
 
@@ -239,7 +242,7 @@ def calibrate(root: Path, scene_id: str, n_frames: int = 4) -> CostModel:
         visibility_pass(r.caster, mesh.faces, len(mesh.vertices), pick,
                         SubsampleConfig().visibility_max_side)
         t_vis = (time.perf_counter() - t1) / len(pick)
-        data = list(iter_frame_data(scene.paths, pick, "iphone"))
+        data = list(scene.frame_data(pick, "iphone"))
         t2 = time.perf_counter()
         for fd in data:
             if fd.rgb is not None:
@@ -269,6 +272,9 @@ def add_commands(sub) -> None:
                    help="also write the reports as JSON")
     c.add_argument("--no-estimate", action="store_true",
                    help="skip the calibration and the cost estimate")
+    c.add_argument("--pipeline", type=Path, default=None,
+                   help="the pipeline file the run will use (its subsample keep ratio sizes "
+                        "the estimate; default: the built-in pipeline)")
     c.set_defaults(func=cmd_doctor)
 
 
@@ -323,6 +329,23 @@ def split_lines(splits: dict, downloaded: list[str]) -> list[str]:
     return out
 
 
+def _default_keep() -> float:
+    from .stages.subsample import SubsampleConfig
+
+    return SubsampleConfig().target_keep
+
+
+def pipeline_keep(path: Path | None) -> float:
+    """The share of usable frames the pipeline's subsample stage keeps (``target_keep``; its
+    default when the pipeline leaves it unset)."""
+    from .pipeline import load_pipeline
+    from .stages.subsample import SubsampleConfig
+
+    cfg = load_pipeline(str(path) if path else "default").configs.get("subsample") or SubsampleConfig()
+    keep = cfg.target_keep
+    return SubsampleConfig().target_keep if keep is None else keep
+
+
 def cmd_doctor(a) -> int:
     from .scannetpp import check_root, list_scenes
 
@@ -330,6 +353,11 @@ def cmd_doctor(a) -> int:
         check_root(a.root)
     except DataError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        keep = pipeline_keep(a.pipeline)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: pipeline: {exc}", file=sys.stderr)
         return 2
     splits = split_membership(a.root)
     downloaded = list_scenes(a.root)
@@ -346,7 +374,8 @@ def cmd_doctor(a) -> int:
         for r in reports:
             if r.ok:
                 try:
-                    model = calibrate(a.root, r.scene_id)
+                    model = dataclasses.replace(calibrate(a.root, r.scene_id),
+                                                target_keep=keep)
                     break
                 except DataError as exc:
                     r.problems.append(str(exc))

@@ -13,9 +13,58 @@ from __future__ import annotations
 import logging
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 log = logging.getLogger(__name__)
+
+
+#: thread-count variables a pool's workers get set to 1 (the processes are the parallelism)
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _single_threaded(initializer) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    if initializer is not None:
+        initializer()
+
+
+def pool_map(fn: Callable, items: list, workers: int, *, in_flight: int = 2,
+             initializer: Callable | None = None) -> Iterator[tuple[int, object]]:
+    """``(index, fn(item))`` for every item, in completion order, from ``workers`` spawned
+    processes with at most ``in_flight`` items per worker submitted at once (a bound on memory:
+    items and results of a few hundred MB each); serial in this process when ``workers <= 1``.
+    Workers run single-threaded (OpenCV, BLAS); an exception in ``fn`` is raised here, with
+    its fields. The one bounded pool for jobs outside the runner (``synth``, ``bench run``)."""
+    if workers <= 1 or len(items) <= 1:
+        for i, item in enumerate(items):
+            yield i, fn(item)
+        return
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from functools import partial
+
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update({k: "1" for k in THREAD_VARS})  # inherited by the spawned workers
+    try:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                 initializer=partial(_single_threaded, initializer)) as pool:
+            pending: dict = {}
+            for i, item in enumerate(items):
+                pending[pool.submit(fn, item)] = i
+                while len(pending) >= in_flight * workers or (
+                        pending and i == len(items) - 1):
+                    finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        yield pending.pop(f), f.result()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 class Executor:

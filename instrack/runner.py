@@ -8,7 +8,7 @@ hash), seed, sha256 of every input (raw files and upstream markers) and of every
 
 A unit whose marker matches the current config, seed and inputs is skipped; ``force`` redoes it.
 Stages never see any of this: they get a :class:`UnitContext` and a directory to write into.
-The runner is handed its scenes through a :class:`SceneSource` (ScanNet++:
+The runner is handed its scenes through a :class:`~instrack.scene.SceneSource` (ScanNet++:
 :class:`instrack.scannetpp.ScannetppSource`) and runs its tasks on an
 :class:`~instrack.executors.Executor`; file conventions are :mod:`instrack.units`'.
 """
@@ -16,8 +16,6 @@ The runner is handed its scenes through a :class:`SceneSource` (ScanNet++:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import os
 import shutil
@@ -25,14 +23,15 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Protocol
+from typing import Callable, Literal
 
 from . import __version__
 from .errors import DataError, EnvironmentProblem, environment_problem
 from .executors import Executor
+from .scene import SceneSource
 from .seeds import derive_rng
-from .units import (MARKER, clean_stale, read_marker, sha256_path, swap_in, temp_dir,
-                    unit_dir, write_json_atomic)
+from .units import (MARKER, clean_stale, config_hash, input_checksum, read_marker, sha256_listing,
+                    sha256_path, swap_in, temp_dir, unit_dir, write_json_atomic)
 
 log = logging.getLogger(__name__)
 
@@ -40,66 +39,7 @@ ErrorPolicy = Literal["stop", "skip"]
 
 
 # ---------------------------------------------------------------------------------------------
-# input checksums
-#: inputs larger than this are fingerprinted, not hashed whole (an rgb.mkv is several GB)
-FINGERPRINT_BYTES = 64 << 20
-
-
-def input_checksum(path: Path) -> str:
-    """sha256 of an input file; for files over :data:`FINGERPRINT_BYTES` (the iPhone videos
-    and depth.bin) ``fp:`` + sha256 of its size and its first and last 4 MiB: a re-encoded or
-    replaced video changes both ends, and a rerun over 900 scenes does not read terabytes."""
-    path = Path(path)
-    size = path.stat().st_size
-    if size <= FINGERPRINT_BYTES:
-        return sha256_path(path, cache=True)
-    h = hashlib.sha256(str(size).encode())
-    with open(path, "rb") as f:
-        h.update(f.read(4 << 20))
-        f.seek(size - (4 << 20))
-        h.update(f.read(4 << 20))
-    return "fp:" + h.hexdigest()
-
-
-def sha256_listing(directory: Path) -> str:
-    """sha256 of a directory's (name, size) listing: which images exist, not their pixels
-    (hashing thousands of JPEGs per scene would cost more than the stage)."""
-    h = hashlib.sha256()
-    with os.scandir(directory) as it:
-        for e in sorted(it, key=lambda e: e.name):
-            if e.is_file():
-                h.update(f"{e.name}\0{e.stat().st_size}\n".encode())
-    return h.hexdigest()
-
-
-def config_hash(config) -> str:
-    """Hash of a config's fields, less those named in its ``hash_exclude`` (file paths, whose
-    contents count through the input checksums instead, so outputs do not depend on where
-    the inputs happen to live)."""
-    d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
-    for k in getattr(config, "hash_exclude", ()):
-        d.pop(k, None)
-    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-# ---------------------------------------------------------------------------------------------
 # contexts
-class SceneSource(Protocol):
-    """Where scenes come from (picklable: it travels to the workers). The runner only opens
-    scenes and records ``policies()``; stages use what ``open`` returns."""
-
-    root: str
-
-    def open(self, scene_id: str):
-        """The scene object the stages read (e.g. :class:`instrack.scannetpp.Scene`)."""
-
-    def policies(self) -> dict:
-        """The reader policies every marker records (a change redoes the units)."""
-
-    def input_bytes(self, scene_id: str) -> int:
-        """Size of the scene's largest input that a unit holds in memory (its mesh)."""
-
-
 #: memory a unit needs beyond its mesh (interpreter, libraries, one frame's buffers)
 BASE_MEMORY = 600 * 1024 ** 2
 #: bytes of working memory per byte of binary PLY (vertices, faces, BVH, annotation maps)
@@ -627,39 +567,3 @@ def _run_scene_major(stages, run, scene_ids, executor, force, on_error, progress
 
 # ---------------------------------------------------------------------------------------------
 # one run per output directory
-class RunLock:
-    """An exclusive lock on an output directory (``OUT/.instrack.lock``, ``flock``), held for
-    a whole run: a second run on the same OUT stops at once, naming the first one's pid, and
-    never deletes the first one's temporary directories. The lock goes with the process, so
-    a killed run leaves nothing to clean up."""
-
-    NAME = ".instrack.lock"
-
-    def __init__(self, out_root: Path):
-        self.path = Path(out_root) / self.NAME
-        self._fh = None
-
-    def __enter__(self):
-        import fcntl
-
-        fh = open(self.path, "a+")
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            holder = fh.read().strip() or "unknown"
-            fh.close()
-            raise EnvironmentProblem(f"another instrack run holds this output directory "
-                                     f"(pid {holder}); wait for it or use another --out",
-                                     self.path)
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
-        self._fh = fh
-        return self
-
-    def __exit__(self, *exc):
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None

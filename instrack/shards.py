@@ -243,6 +243,3 @@ def decode_jpg(data: bytes) -> np.ndarray:
         raise ValueError("not a JPEG")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # the same bytes as img[..., ::-1], 10x faster
 
-
-def decode_npy(data: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(data), allow_pickle=False)

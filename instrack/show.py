@@ -229,7 +229,7 @@ def add_commands(sub) -> None:
 
 
 def cmd_show(a) -> int:
-    from .bench.run import load_prediction
+    from .bench.predictions import load_prediction
     from .data import resolve_split
 
     if a.stats:

@@ -12,14 +12,19 @@ Conventions, one place each:
 * :func:`sha256_path`: sha256 of a file (optionally cached by path, size and mtime);
 * :func:`write_atomic` / :func:`write_json_atomic`: a file appears whole or not at all
   (temporary sibling, then rename);
-* :func:`swap_in`: a finished temporary directory replaces the old one (old moved to a trash
-  sibling, new renamed in, trash removed), so a reader sees the old or the new, never half;
+* :func:`swap_in`: a finished temporary directory replaces the old one (old renamed to a trash
+  sibling, new renamed in, only then the trash removed): a reader sees the old or the new
+  whole, and the name is missing only between the two renames;
+* :func:`input_checksum`, :func:`sha256_listing`, :func:`config_hash`: what a marker records
+  of a unit's inputs and config;
+* :class:`RunLock`: one run per output directory;
 * :func:`clean_stale`: leftovers of killed runs (temporary and trash siblings, an unmarked
   directory) are removed before a unit is redone.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -193,3 +198,88 @@ def read_marker(unit: Path) -> dict | None:
         return json.loads(m.read_text())
     except json.JSONDecodeError:
         return None
+
+
+# ---------------------------------------------------------------------------------------------
+# input checksums (what a unit's marker records of its inputs)
+#: inputs larger than this are fingerprinted, not hashed whole (an rgb.mkv is several GB)
+FINGERPRINT_BYTES = 64 << 20
+
+
+def input_checksum(path: Path) -> str:
+    """sha256 of an input file; for files over :data:`FINGERPRINT_BYTES` (the iPhone videos
+    and depth.bin) ``fp:`` + sha256 of its size and its first and last 4 MiB: a re-encoded or
+    replaced video changes both ends, and a rerun over 900 scenes does not read terabytes."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size <= FINGERPRINT_BYTES:
+        return sha256_path(path, cache=True)
+    h = hashlib.sha256(str(size).encode())
+    with open(path, "rb") as f:
+        h.update(f.read(4 << 20))
+        f.seek(size - (4 << 20))
+        h.update(f.read(4 << 20))
+    return "fp:" + h.hexdigest()
+
+
+def sha256_listing(directory: Path) -> str:
+    """sha256 of a directory's (name, size) listing: which images exist, not their pixels
+    (hashing thousands of JPEGs per scene would cost more than the stage)."""
+    h = hashlib.sha256()
+    with os.scandir(directory) as it:
+        for e in sorted(it, key=lambda e: e.name):
+            if e.is_file():
+                h.update(f"{e.name}\0{e.stat().st_size}\n".encode())
+    return h.hexdigest()
+
+
+def config_hash(config) -> str:
+    """Hash of a config's fields, less those named in its ``hash_exclude`` (file paths, whose
+    contents count through the input checksums instead, so outputs do not depend on where
+    the inputs happen to live)."""
+    d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
+    for k in getattr(config, "hash_exclude", ()):
+        d.pop(k, None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------------------
+# the run's lock
+class RunLock:
+    """An exclusive lock on an output directory (``OUT/.instrack.lock``, ``flock``), held for
+    a whole run: a second run on the same OUT stops at once, naming the first one's pid, and
+    never deletes the first one's temporary directories. The lock goes with the process, so
+    a killed run leaves nothing to clean up."""
+
+    NAME = ".instrack.lock"
+
+    def __init__(self, out_root: Path):
+        self.path = Path(out_root) / self.NAME
+        self._fh = None
+
+    def __enter__(self):
+        import fcntl
+
+        from .errors import EnvironmentProblem
+
+        fh = open(self.path, "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise EnvironmentProblem(f"another instrack run holds this output directory "
+                                     f"(pid {holder}); wait for it or use another --out",
+                                     self.path)
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def __exit__(self, *exc):
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None

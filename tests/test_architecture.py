@@ -1,5 +1,6 @@
 """The architecture's promises, checked: a stage is a module plus a pipeline entry, CLI options
-follow the config dataclasses, no import cycle, no function over 60 lines."""
+follow the config dataclasses, no import cycle, no module over 600 lines, no function over 60
+lines or with more than 7 positional parameters, a new data source is the Scene protocol."""
 
 from __future__ import annotations
 
@@ -201,6 +202,26 @@ def test_no_function_over_60_lines():
     assert not long, long
 
 
+def test_no_module_over_600_lines():
+    long = [f"{p.relative_to(REPO)} ({p.read_text().count(chr(10))} lines)"
+            for _, p in _modules() if p.read_text().count("\n") > 600]
+    assert not long, long
+
+
+def test_no_function_with_more_than_7_positional_parameters():
+    """Past seven, a function takes a small record or keyword-only options (self and cls not
+    counted)."""
+    many = []
+    for _, p in _modules():
+        for n in ast.walk(ast.parse(p.read_text())):
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                pos = [x.arg for x in n.args.posonlyargs + n.args.args
+                       if x.arg not in ("self", "cls")]
+                if len(pos) > 7:
+                    many.append(f"{p.relative_to(REPO)}:{n.lineno} {n.name} ({len(pos)})")
+    assert not many, many
+
+
 def test_every_stage_record_is_declared_read_and_valid(pipeline_out):
     """Each stage module declares its JSON record (UnitRecord); a run's records read back
     through it and validate against the schema it names; a missing one is a DataError naming
@@ -276,7 +297,12 @@ def _sources() -> dict:
 
 @pytest.mark.parametrize("pattern, home", [
     (r"IMREAD_UNCHANGED", "codecs.py"),  # reading a PNG map: codecs.decode_png_map
-    (r'"nvs_sem_val" if k <', "synth.py"),  # which synthetic scenes go to val: assign_splits
+    (r'"val": "nvs_sem_val"', "data.py"),  # split-name aliases: data.SPLIT_ALIASES
+    (r'"instrack-synth\.json"', "lidar.py"),  # the synthetic-root marker: lidar.SYNTH_MARKER
+    (r"target_keep[^\n]*= 0\.\d", "stages/subsample.py"),  # the keep ratio: SubsampleConfig
+    (r"ProcessPoolExecutor\(", "executors.py"),  # one bounded process pool
+    (r"def read_colmap_", "colmap.py"),  # the COLMAP text format
+    (r'"nvs_sem_val" if k <', "synth/__init__.py"),  # which synthetic scenes go to val: assign_splits
     (r"frPyObjects", "masks.py"),  # COCO RLE compression: masks.compress_counts
 ])
 def test_a_convention_has_one_home(pattern, home):
@@ -304,3 +330,60 @@ def test_the_library_and_the_cli_split_synthetic_scenes_alike(tmp_path):
     for n, n_val in ((1, 0), (2, 1), (3, 1), (6, 1), (8, 2), (14, 3)):
         got = assign_splits([f"s{k}" for k in range(n)])
         assert [g["split"] for g in got] == ["nvs_sem_val"] * n_val + ["nvs_sem_train"] * (n - n_val)
+
+
+def test_a_new_data_source_implements_the_scene_protocol_and_nothing_else(tmp_path):
+    """A toy source that is not ScanNet++ (tests/toysource.py: a room made in memory, frames
+    rendered on the fly, no file layout) runs through every stage and the packing, and its
+    samples load: the stages call nothing but the Scene protocol."""
+    import argparse
+    import dataclasses as dc
+
+    from instrack.data import InsTrack
+    from instrack.executors import LocalPoolExecutor
+    from instrack.pack import FINAL_STEPS, run_final
+    from instrack.runner import RunContext, run_stages
+    from instrack.stages import STAGES
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from toysource import LABELS, ToySource
+
+    (tmp_path / "toy.txt").write_text("toy\n")
+    names = ["subsample", "raster", "prompts", "text"]
+    configs = {n: STAGES[n].config_cls() for n in names}
+    configs["shards"] = FINAL_STEPS["shards"].config_cls()
+    configs["prompts"] = dc.replace(configs["prompts"], clip_frames=8, clip_stride=8)
+    run = RunContext(ToySource(str(tmp_path)), str(tmp_path / "out"), configs=configs)
+    ex = LocalPoolExecutor(2)
+    try:
+        summary = run_stages([STAGES[n] for n in names], run, ["toy-a", "toy-b"], ex)
+    finally:
+        ex.close()
+    assert not summary.failed_scenes(), summary.failed_scenes()
+    splits = {"nvs_sem_train": ["toy-a"], "nvs_sem_val": ["toy-b"]}
+    assert run_final({"shards": FINAL_STEPS["shards"]}, run, splits, summary,
+                     argparse.Namespace(quiet=True), [STAGES[n] for n in names]) == 0
+    samples = list(InsTrack(tmp_path / "out", "val").samples())
+    assert samples and all(s.meta["scene_id"] == "toy-b" for s in samples)
+    labels = {p["label"] for s in samples for p in s.meta["prompts"]}
+    assert labels and labels <= set(LABELS.values())
+    s = samples[0]
+    assert s.rgb[0].shape == (72, 96, 3) and s.instance[0].max() in LABELS
+
+
+def test_doctor_sizes_the_run_with_the_pipelines_keep_ratio(tmp_path):
+    """The keep ratio is the subsample config's: doctor reads it from the pipeline the run
+    will use, and its estimate grows with it."""
+    from instrack.doctor import CostModel, SceneReport, pipeline_keep
+    from instrack.stages.subsample import SubsampleConfig
+
+    assert pipeline_keep(None) == SubsampleConfig().target_keep
+    p = tmp_path / "half.toml"
+    p.write_text('stages = ["subsample"]\n[subsample]\ntarget_keep = 0.5\n')
+    assert pipeline_keep(p) == 0.5
+    assert CostModel(1, 1, 1, 1).target_keep == SubsampleConfig().target_keep
+    r = SceneReport("s")
+    r.faces, r.json_frames, r.width, r.height, r.rgb = 1000, 100, 192, 144, "extracted"
+    a = CostModel(1e-6, 1e-3, 1e-7, 1e-8, target_keep=0.2).estimate(r)
+    b = CostModel(1e-6, 1e-3, 1e-7, 1e-8, target_keep=0.5).estimate(r)
+    assert b > a

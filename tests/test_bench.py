@@ -174,7 +174,7 @@ def test_fast_path_matches_the_slow_reference_path(pipeline_out, bench_report):
     here too (the tolerance the issue allows is 0.5 S-mIoU); the scores of the RLE scorer equal
     the decoding scorer's."""
     from instrack.bench import reference
-    from instrack.bench.run import load_prediction
+    from instrack.bench.predictions import load_prediction
     from instrack.data import InsTrack
 
     slow = {m: {} for m in ("copy", "flow", "lift")}

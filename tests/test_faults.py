@@ -18,7 +18,7 @@ import pytest
 
 from instrack.cli import main
 from instrack.errors import DataError
-from instrack.runner import RunLock
+from instrack.units import RunLock
 
 
 def digest(d: Path) -> dict:

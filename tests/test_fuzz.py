@@ -205,7 +205,7 @@ def test_fuzz_tar_members(data):
 @FUZZ
 @given(data=st.data())
 def test_fuzz_prediction_files(pipeline_out, data):
-    from instrack.bench.run import load_prediction
+    from instrack.bench.predictions import load_prediction
     from instrack.data import InsTrack
 
     item = next(iter(InsTrack(pipeline_out, "nvs_sem_val").prompts()))

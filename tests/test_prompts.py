@@ -104,9 +104,10 @@ def test_clip_scope_prompts(tiny_root, tmp_path):
 
 
 def test_clips_cover_every_frame():
-    assert make_clips(50, 24, 24) == [(0, 24), (24, 48), (26, 50)]
-    assert make_clips(10, 24, 24) == [(0, 10)]
-    assert make_clips(30, 24, 12) == [(0, 24), (6, 30)]
+    r = lambda a, b: list(range(a, b))  # noqa: E731
+    assert make_clips(50, 24, 24) == [r(0, 24), r(24, 48), r(26, 50)]
+    assert make_clips(10, 24, 24) == [r(0, 10)]
+    assert make_clips(30, 24, 12) == [r(0, 24), r(6, 30)]
     assert make_clips(0, 24, 24) == []
 
 

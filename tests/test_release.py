@@ -532,7 +532,7 @@ def test_truncated_depth_bin_skips_only_that_scene(tiny_root, tmp_path):
 def test_benchmark_sensor_depth_is_the_lidar_in_the_shards(pipeline_out, tiny_root):
     """The models' sensor depth is the sample's own fNNN.lidar.png, upsampled: here with the
     pack step's simulated faults (a synthetic root), so it is the depth.bin frame with holes."""
-    from instrack.bench.models import _upsample, sample_depths
+    from instrack.bench.depth import sample_depths, upsample_depth
     from instrack.data import InsTrack
 
     root, _ = tiny_root
@@ -545,7 +545,7 @@ def test_benchmark_sensor_depth_is_the_lidar_in_the_shards(pipeline_out, tiny_ro
     for k, fr in enumerate(s.meta["frames"]):
         low = s.lidar_m[k]
         assert low.shape == (192, 256)
-        assert np.array_equal(got[k], _upsample(low, fr["camera"]["width"],
+        assert np.array_equal(got[k], upsample_depth(low, fr["camera"]["width"],
                                                 fr["camera"]["height"]))
         holes = (s.lidar_mm[k] == 0) & (raw[idx[k]] > 0)
         assert holes.any()

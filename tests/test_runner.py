@@ -4,7 +4,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -96,23 +95,23 @@ def test_unit_without_marker_is_redone(tiny_root, reference_run, tmp_path):
 
 
 def test_sigkill_then_restart_is_byte_identical(tiny_root, reference_run, tmp_path):
-    root, _ = tiny_root
-    out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "instrack.cli", "run", "--scannetpp", str(root), "--out",
-           str(out), "--quiet", "--workers", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while (time.time() < deadline and proc.poll() is None
-           and not list(out.glob("scenes/*/.raster.tmp-*"))):
-        time.sleep(0.002)
-    killed_running = proc.poll() is None
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert killed_running, "the run ended before it could be killed"
+    """SIGKILL mid-unit, deterministically: the ``KillOnce`` hook kills the run's own process
+    when the second scene's raster unit has written its outputs and not its marker."""
+    root, summaries = tiny_root
+    victim = summaries[1]["scene_id"]
+    out, flag = tmp_path / "killed", tmp_path / "killed.flag"
+    script = ("import sys; sys.path.insert(0, sys.argv[1]); from killhook import KillOnce; "
+              "from instrack.cli import main; sys.exit(main(sys.argv[5:], "
+              "after_unit=KillOnce(sys.argv[2], sys.argv[3], sys.argv[4])))")
+    r = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent), "raster",
+                        victim, str(flag), "run", "--scannetpp", str(root), "--out", str(out),
+                        "--quiet", "--workers", "1"], capture_output=True)
+    assert r.returncode == -signal.SIGKILL and flag.exists(), r.stderr[-2000:]
     # something was left unfinished, and nothing unfinished reads as complete
     units = [p for p in out.glob("scenes/*/*") if not p.name.startswith(".")]
     assert len([u for u in units if read_marker(u)]) < 6
-    assert list(out.glob("scenes/*/.*tmp-*"))
+    assert read_marker(out / "scenes" / victim / "raster") is None
+    assert list(out.glob(f"scenes/{victim}/.raster.tmp-*"))
     assert run_cli(root, out) == 0
     assert not list(out.glob("scenes/*/.*"))
     assert tree_digest(out / "scenes") == tree_digest(reference_run / "scenes")

@@ -138,13 +138,13 @@ def test_torch_workers_and_ranks_yield_each_prompt_once(pipeline_out):
     import torch  # noqa: F401  (the test extra installs it)
     from torch.utils.data import DataLoader
 
-    from instrack.data import TorchPrompts
+    from instrack.data import torch_prompts
 
     expected = sorted(item.prompt["prompt_id"] for item in
                       InsTrack(pipeline_out, "nvs_sem_train").prompts())
     got = []
     for rank in range(2):
-        ds = TorchPrompts(pipeline_out, "nvs_sem_train", shuffle=True, seed=1, rank=rank,
+        ds = torch_prompts(pipeline_out, "nvs_sem_train", shuffle=True, seed=1, rank=rank,
                           world_size=2, transform=lambda it: it.prompt["prompt_id"])
         dl = DataLoader(ds, batch_size=None, num_workers=2)
         got += list(dl)

@@ -123,7 +123,7 @@ def test_blur_filter_drops_flat_frames(tiny_extracted_root, tmp_path):
     from instrack.stages.subsample import usable_frames
 
     frames = Scene(dst, sid).frames()
-    usable, dropped = usable_frames(frames, sid, blur_threshold=1.0, paths=paths)
+    usable, dropped = usable_frames(frames, blur_threshold=1.0, scene=Scene(dst, sid))
     assert [f.frame_id for f, _ in dropped] == ["frame_000002", "frame_000009"]
     assert all(r.startswith("blurry") for _, r in dropped)
-    assert len(usable_frames(frames, sid, blur_threshold=None)[0]) == len(frames)
+    assert len(usable_frames(frames, blur_threshold=None)[0]) == len(frames)

@@ -15,7 +15,8 @@ def add_commands(sub) -> None:
     d = "(default: %(default)s)"
     r = bs.add_parser("run", help="run reference models, write predictions, score, report")
     r.add_argument("--model", default="copy,flow,lift",
-                   help=f"comma-separated models (copy, flow, lift, learned) {d}")
+                   help="comma-separated models: built in (copy, flow, lift, learned) or any "
+                        f"tracker as package.module:Name (instrack.bench.trackers) {d}")
     r.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     r.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     r.add_argument("--report", type=Path, required=True, help="report directory")
@@ -67,7 +68,7 @@ def _add_train(bs, d: str) -> None:
 
 
 def _write_report(results: dict, report: Path, title: str) -> None:
-    from .run import report_chart, report_markdown
+    from .report import report_chart, report_markdown
 
     report.mkdir(parents=True, exist_ok=True)
     write_json_atomic(report / "results.json", results)
@@ -79,27 +80,24 @@ def _write_report(results: dict, report: Path, title: str) -> None:
 
 
 def cmd_run(a) -> int:
-    from ..progress import progress
-
-    from .models import MODELS
     from ..data import resolve_split
+    from ..progress import progress
     from .run import run_models
+    from .trackers import model_name
 
-    models = [m for m in a.model.split(",") if m]
-    bad = [m for m in models if m not in MODELS]
-    if bad:
-        print(f"error: unknown models {bad} (known: {list(MODELS)})", file=sys.stderr)
+    specs = [m for m in a.model.split(",") if m]
+    names = {model_name(m): m for m in specs}  # an unknown model is a DataError: exit 2
+    if len(names) < len(specs):
+        print(f"error: two models of {specs} go by one name", file=sys.stderr)
         return 2
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
-    bar = progress(total=_prompt_count(a.dataset, split), desc="+".join(models), unit="prompt")
-    if "learned" in models and a.checkpoint is None:
-        print("error: --model learned needs --checkpoint CKPT (instrack bench train)",
-              file=sys.stderr)
-        return 2
-    results = run_models({m: a.report / "predictions" / m for m in models}, a.dataset, split,
+    options = {"checkpoint": a.checkpoint}
+    bar = progress(total=_prompt_count(a.dataset, split), desc="+".join(names), unit="prompt")
+    results = run_models({m: a.report / "predictions" / m for m in names}, a.dataset, split,
                          shuffle=a.shuffle, seed=a.seed, workers=a.workers,
-                         exclude_reference=a.exclude_reference, progress=bar.update, checkpoint=a.checkpoint,
-                         write_depth=a.write_depth)
+                         exclude_reference=a.exclude_reference, progress=bar.update,
+                         write_depth=a.write_depth, specs=names,
+                         options={k: str(v) for k, v in options.items() if v is not None})
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
     return 0

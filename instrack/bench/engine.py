@@ -1,6 +1,6 @@
 """The fast path of ``instrack bench run``: every model on a sample's prompts at once.
 
-What the models of :mod:`instrack.bench.models` compute, computed once where it is shared:
+What the trackers of :mod:`instrack.bench.baselines` compute, computed once where it is shared:
 
 * a sample's frames are decoded once, its sensor depths (the shards' ``fNNN.lidar.png``
   members, upsampled) computed once, for every prompt and model;
@@ -19,14 +19,15 @@ What the models of :mod:`instrack.bench.models` compute, computed once where it 
 
 from __future__ import annotations
 
-
 import numpy as np
 
-from ..masks import LabelRuns, encode_rle, encode_rle_crop
-from . import models as M
+from ..masks import LabelRuns, encode_rle_crop
+from .baselines import farneback, flow_gray, flow_maps, lift_project, lift_world, splat, warp
 
 
-def _bbox(m: np.ndarray):
+def _crop_box(m: np.ndarray):
+    """Half-open ``(y0, y1, x0, x1)`` of the mask's pixels (a crop, not the package's
+    inclusive xyxy box: :func:`instrack.masks.tight_box`), None when empty."""
     ys = np.flatnonzero(m.any(axis=1))
     if ys.size == 0:
         return None
@@ -92,7 +93,6 @@ class SampleWork:
         self.sample, self._depths, self.order = sample, depths, order
         self.frames = sample.meta["frames"]
         self.n = sample.n_frames
-        self.checkpoint = None  # the learned model's, when it runs
         self._gray: dict = {}
         self._flow: dict = {}
         self._runs: dict = {}
@@ -109,8 +109,8 @@ class SampleWork:
         if key not in self._flow:
             for j in key:
                 if j not in self._gray:
-                    self._gray[j] = M.flow_gray(self.sample.rgb[j])
-            f = M.farneback(self._gray[cur], self._gray[prev])
+                    self._gray[j] = flow_gray(self.sample.rgb[j])
+            f = farneback(self._gray[cur], self._gray[prev])
             self._flow[key] = (f, FlowReach(f, self.sample.rgb[cur].shape[:2]))
         return self._flow[key]
 
@@ -143,13 +143,13 @@ class SampleWork:
 
 
 def lift_rles(ref_mask, ref_rle, ref: int, work: SampleWork) -> list[dict]:
-    """``lift`` as :func:`instrack.bench.models.track_lift`, on crops. The crop is the
+    """``lift`` as :func:`instrack.bench.baselines.track_lift`, on crops. The crop is the
     reprojected points' box grown by 2r + 1 (r the splat radius): the closing's dilation
     reaches r, so every pixel within r of the crop's edge is background both in the crop and in
     the full frame, and so is its erosion; background touching the crop's edge is connected to
     the frame's outside either way, so the hole filling agrees too."""
     shape = ref_mask.shape
-    lifted = M.lift_world(ref_mask, ref, work.depths, work.frames)
+    lifted = lift_world(ref_mask, ref, work.depths, work.frames)
     empty = encode_rle_crop(np.zeros((0, 0), bool), 0, 0, shape)
     out = []
     for k in range(work.n):
@@ -159,25 +159,25 @@ def lift_rles(ref_mask, ref_rle, ref: int, work: SampleWork) -> list[dict]:
         if lifted is None:
             out.append(empty)
             continue
-        iv, iu, r = M.lift_project(*lifted, work.frames[k], work.depths[k])
+        iv, iu, r = lift_project(*lifted, work.frames[k], work.depths[k])
         if iv.size == 0:
             out.append(empty)
             continue
         g = 2 * r + 1
         y0, y1 = max(0, int(iv.min()) - g), min(shape[0], int(iv.max()) + g + 1)
         x0, x1 = max(0, int(iu.min()) - g), min(shape[1], int(iu.max()) + g + 1)
-        m = M.splat(iv, iu, r, np.zeros((y1 - y0, x1 - x0), np.uint8), (y0, x0))
+        m = splat(iv, iu, r, np.zeros((y1 - y0, x1 - x0), np.uint8), (y0, x0))
         out.append(encode_rle_crop(m, y0, x0, shape))
     return out
 
 
 def flow_rles(refs: list, work: SampleWork) -> list[list[dict]]:
-    """``flow`` as :func:`instrack.bench.models.track_flow` for every prompt of a sample at
+    """``flow`` as :func:`instrack.bench.baselines.track_flow` for every prompt of a sample at
     once (``refs``: [(reference mask, reference frame), ...]), on crops: one list of RLEs per
     prompt.
 
     The walk is pair-major: each ordered frame pair's full-frame maps
-    (:func:`instrack.bench.models.flow_maps`) are made once and every prompt whose walk crosses
+    (:func:`instrack.bench.baselines.flow_maps`) are made once and every prompt whose walk crosses
     that pair warps its previous mask through them (forward pairs in clip order, then backward
     ones: a prompt's mask in the previous frame is always ready). A frame pixel takes the
     previous mask at its source coordinates; the warp covers the previous mask's box grown to
@@ -191,7 +191,7 @@ def flow_rles(refs: list, work: SampleWork) -> list[list[dict]]:
     state = []  # per prompt: {frame: (crop, (y, x)) or None}
     pos = []
     for ref_mask, ref in refs:
-        box = _bbox(ref_mask)
+        box = _crop_box(ref_mask)
         state.append({ref: (ref_mask[box[0]:box[1], box[2]:box[3]], (box[0], box[2]))
                       if box else None})
         pos.append(order.index(ref))
@@ -210,47 +210,19 @@ def flow_rles(refs: list, work: SampleWork) -> list[list[dict]]:
             crop, off = st[prev]
             flow, reach = work.flow(cur, prev)
             if maps is None:
-                maps = M.flow_maps(flow, shape)
+                maps = flow_maps(flow, shape)
             y0, y1, x0, x1 = reach.region(off[0], off[0] + crop.shape[0], off[1],
                                           off[1] + crop.shape[1], shape)
             cy, cx = off[0] + crop.shape[0], off[1] + crop.shape[1]
             canvas[off[0]:cy, off[1]:cx] = crop * np.uint8(255)
-            m = M.warp(canvas, maps[0][y0:y1, x0:x1], maps[1][y0:y1, x0:x1])
+            m = warp(canvas, maps[0][y0:y1, x0:x1], maps[1][y0:y1, x0:x1])
             canvas[off[0]:cy, off[1]:cx] = 0
-            b = _bbox(m)
+            b = _crop_box(m)
             if b:
                 st[cur] = (m[b[0]:b[1], b[2]:b[3]], (y0 + b[0], x0 + b[2]))
     empty = encode_rle_crop(np.zeros((0, 0), bool), 0, 0, shape)
     return [[encode_rle_crop(st[k][0], *st[k][1], shape) if st[k] is not None else empty
              for k in range(n)] for st in state]
-
-
-def predict_sample(todo: list, work: SampleWork) -> list[dict]:
-    """[{model: [COCO RLE per frame]}] for ``todo`` = [(prompt item, models), ...] of one
-    sample: each prompt's reference mask computed once for all of its models, ``flow`` for
-    all prompts together (:func:`flow_rles`)."""
-    out, flows = [], []
-    for item, models in todo:
-        ref = item.prompt["ref_frame"]
-        ref_mask = M.reference_mask(item, work.sample.rgb[ref])
-        ref_rle = encode_rle(ref_mask)
-        got = {}
-        for m in models:
-            if m == "copy":
-                got[m] = [ref_rle] * work.n
-            elif m == "lift":
-                got[m] = lift_rles(ref_mask, ref_rle, ref, work)
-            elif m == "flow":
-                flows.append((len(out), ref_mask, ref))
-            elif m == "learned":
-                from .learned import predict_rles
-
-                got[m] = predict_rles(work.checkpoint, item, ref_mask, work.depths)
-        out.append(got)
-    if flows:
-        for (i, _, _), rles in zip(flows, flow_rles([(m, r) for _, m, r in flows], work)):
-            out[i]["flow"] = rles
-    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Per frame the network sees the RGB, the sensor depth (with its holes), and the ``lift``
 reprojection of the prompt's reference mask into that frame (the mask itself in the reference
-frame; for box and point prompts the GrabCut reference mask of :mod:`instrack.bench.models`,
+frame; for box and point prompts the GrabCut reference mask of :mod:`instrack.bench.prompting`,
 for text prompts the oracle view's ground truth, as the weight-free models get) and of that
 mask dilated by a third of its size, all at the training resolution; it predicts the target's
 mask in that frame. A small U-Net (about 30k
@@ -11,7 +11,7 @@ parameters) whose output adds a learned multiple of the reprojected mask: it sta
 
 Loss: BCE + Dice (over the batch's frames together) against the ground-truth masks of every
 frame of the clip, the reference frame included. ``instrack bench train`` trains it from the
-shards through :func:`instrack.data.TorchPrompts` in a torch DataLoader; ``instrack bench run
+shards through :func:`instrack.data.torch_prompts` in a torch DataLoader; ``instrack bench run
 --model learned --checkpoint CKPT`` predicts.
 """
 
@@ -26,7 +26,8 @@ import numpy as np
 
 from ..errors import DataError, require
 from ..units import write_atomic
-from . import models as M
+from .baselines import lift_project, lift_world, splat
+from .prompting import reference_mask
 
 IN_CHANNELS = 7  # RGB, sensor depth / 4 m, depth valid, reprojected reference mask and region
 
@@ -86,7 +87,7 @@ def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
     d_small = {k: _small(depths[k], size, nearest=True) for k in {ref, *keep}}
     ref_small = _small(ref_mask.astype(np.float32), size) > 0.5
     region = _region(ref_small)
-    lifted = [M.lift_world(m, ref, d_small, frames) for m in (ref_small, region)]
+    lifted = [lift_world(m, ref, d_small, frames) for m in (ref_small, region)]
     x = np.zeros((len(keep), IN_CHANNELS, size[1], size[0]), np.float32)
     for i, k in enumerate(keep):
         x[i, :3] = _small(sample.rgb[k], size).transpose(2, 0, 1) / 255.0
@@ -96,8 +97,8 @@ def prompt_inputs(sample, prompt: dict, ref_mask: np.ndarray, depths: list,
             if k == ref:
                 x[i, c] = m
             elif lf is not None:
-                iv, iu, r = M.lift_project(*lf, frames[k], d_small[k])
-                x[i, c] = M.splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
+                iv, iu, r = lift_project(*lf, frames[k], d_small[k])
+                x[i, c] = splat(iv, iu, r, np.zeros((size[1], size[0]), np.uint8))
     return x
 
 
@@ -121,7 +122,7 @@ def prompt_targets(item, shape, keep: list | None = None) -> np.ndarray:
 
 
 class TrainTransform:
-    """``TorchPrompts`` transform: a prompt item -> {"x", "y"} arrays (picklable for DataLoader
+    """``torch_prompts`` transform: a prompt item -> {"x", "y"} arrays (picklable for DataLoader
     workers; the sensor depth of a sample is made once for its consecutive prompts)."""
 
     def __init__(self, resolution: int, seed: int = 0, frames: int | None = None):
@@ -131,11 +132,11 @@ class TrainTransform:
     def __call__(self, item) -> dict:
         if item.sample.key != self._key:
             self._key = item.sample.key
-            from .models import sample_depths
+            from .depth import sample_depths
 
             self._depths = sample_depths(item.sample, self.seed)
         ref = item.prompt["ref_frame"]
-        ref_mask = M.reference_mask(item, item.sample.rgb[ref])
+        ref_mask = reference_mask(item, item.sample.rgb[ref])
         n = item.sample.n_frames
         keep = None
         if self.frames and self.frames < n:
@@ -171,7 +172,7 @@ def shuffled(items, size: int, rng: np.random.Generator):
 
 
 def _buffered(ds, size: int, seed: int):
-    """``ds`` (a TorchPrompts) behind a shuffle buffer, per DataLoader worker and epoch."""
+    """``ds`` (a torch_prompts) behind a shuffle buffer, per DataLoader worker and epoch."""
     from torch.utils.data import IterableDataset, get_worker_info
 
     class Buffered(IterableDataset):
@@ -190,7 +191,7 @@ def _buffered(ds, size: int, seed: int):
 # ---------------------------------------------------------------------------------------------
 # the network
 def build_net():
-    """A three-level U-Net, 6 -> 1 channels; the output adds a learned multiple of the
+    """A three-level U-Net, ``IN_CHANNELS`` -> 1 channels; the output adds a learned multiple of the
     reprojected mask channel (initialised so that the untrained net is ``lift``)."""
     torch = require("torch", "pip install 'instrack[torch]'")
     nn = torch.nn
@@ -245,13 +246,12 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     torch = require("torch", "pip install 'instrack[torch]'")
     from torch.utils.data import DataLoader
 
-    from ..data import TorchPrompts
-    from ..data import manifest_sha, resolve_split
+    from ..data import torch_prompts, manifest_sha, resolve_split
 
     split = resolve_split(dataset, split)
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
-    ds = _buffered(TorchPrompts(dataset, split, shuffle=True, seed=cfg.seed,
+    ds = _buffered(torch_prompts(dataset, split, shuffle=True, seed=cfg.seed,
                                 transform=TrainTransform(cfg.resolution, cfg.seed,
                                                          cfg.frames)),
                    cfg.shuffle_buffer, cfg.seed)

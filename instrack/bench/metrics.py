@@ -27,7 +27,6 @@ import numpy as np
 
 from ..masks import iou
 
-
 frame_iou = iou  # the per-frame score: IoU over the valid pixels, both empty = 1
 
 

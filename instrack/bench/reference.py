@@ -13,8 +13,10 @@ import numpy as np
 
 from ..data import InsTrack
 from ..seeds import derive_rng
-from . import models as M
+from .depth import sample_depths
 from .metrics import DepthAccumulator, aggregate, prompt_scores
+from .prompting import reference_mask
+from .trackers import BUILTIN
 
 
 def predict(model: str, item, seed: int = 0, shuffle: bool = False):
@@ -25,11 +27,12 @@ def predict(model: str, item, seed: int = 0, shuffle: bool = False):
     order = list(range(n))
     if shuffle:
         derive_rng(seed, sample.key, "shuffle").shuffle(order)
-    depths = M.sample_depths(sample, seed)
+    depths = sample_depths(sample, seed)
     ref = item.prompt["ref_frame"]
-    ref_mask = M.reference_mask(item, sample.rgb[ref])
-    masks = M.TRACKERS[model](ref_mask, ref, n, rgbs=sample.rgb, order=order, depths=depths,
-                              frames=sample.meta["frames"])
+    ref_mask = reference_mask(item, sample.rgb[ref])
+    track = BUILTIN[model]().reference()
+    masks = track(ref_mask, ref, n, rgbs=sample.rgb, order=order, depths=depths,
+                  frames=sample.meta["frames"])
     return masks, depths
 
 

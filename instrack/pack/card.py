@@ -104,8 +104,11 @@ def pose_fit_summary(doc: dict) -> dict:
 
 
 def paper_key(split: str) -> str | None:
-    return {"nvs_sem_train": "train", "nvs_sem_val": "val", "train": "train",
-            "val": "val"}.get(split)
+    """``train`` / ``val`` for the paper's splits (by either name), else None."""
+    from ..data import SPLIT_ALIASES
+
+    short = {full: short for short, full in SPLIT_ALIASES.items()}
+    return split if split in SPLIT_ALIASES else short.get(split)
 
 
 def render_card(run: RunContext, stats: RunStats, plots: dict | None = None,

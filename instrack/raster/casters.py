@@ -239,6 +239,52 @@ def _load_packets():
     return lib
 
 
+@dataclass(frozen=True)
+class PacketRays:
+    """One frame's rays as the kernel takes them: ``origin`` (3,) float64 camera centre,
+    ``d32`` (N, 3) float32 camera-frame directions, ``z32`` (N,) float32 their z (depth per unit
+    ray length), ``valid`` None or (N,) uint8 (0 = no ray), ``rotation`` (3, 3)
+    camera-to-world, ``width`` pixels per row."""
+
+    origin: np.ndarray
+    d32: np.ndarray
+    z32: np.ndarray
+    valid: np.ndarray | None
+    rotation: np.ndarray
+    width: int
+
+
+@dataclass(frozen=True)
+class PacketTable:
+    """What every frame of one scene shares: ``lookup`` (F + 1,) uint16 face -> object id
+    (last entry: no face), ``n_ids`` its max + 1, the depth range, ``faces`` (F, 3) int32
+    contiguous, ``n_vertices``."""
+
+    lookup: np.ndarray
+    n_ids: int
+    near_m: float
+    far_m: float
+    faces: np.ndarray
+    n_vertices: int
+
+
+@dataclass(frozen=True)
+class PacketFrame:
+    """The kernel's outputs of one frame: ``runs`` a list of (values, lengths) per chunk in
+    pixel order (views of scratch buffers, valid until the next call); ``depth_rows`` /
+    ``inst_rows`` (H, 1 + 2W) uint8 PNG scanlines; ``pixels`` (chunks, n_ids) int64 and
+    ``boxes`` (chunks, n_ids, 4) int32 per chunk; ``seen`` (V,) uint8; ``hits`` the pixels with
+    a face."""
+
+    runs: list
+    depth_rows: np.ndarray
+    inst_rows: np.ndarray
+    pixels: np.ndarray
+    boxes: np.ndarray
+    seen: np.ndarray
+    hits: int
+
+
 class EmbreePacketCaster(Caster):
     """Embree 3 (Debian's libembree3) with 16-ray packets and the coherent-rays flag, through a
     small compiled kernel (``_packets.cpp``) called with ctypes, which drops the GIL: the
@@ -291,14 +337,13 @@ class EmbreePacketCaster(Caster):
         self._map_chunks(work, k)
         return Hits(face, t)
 
-    def frame(self, origin, d32, z32, valid, rotation, width, lookup, n_ids, near_m, far_m,
-              faces, n_vertices, face_out=None):
+    def frame(self, rays: "PacketRays", table: "PacketTable", face_out=None) -> "PacketFrame":
         """The fused per-pixel work of one frame (``pk_frame``), in row-aligned chunks on the
-        caster's threads. Returns ``(runs, depth_rows, inst_rows, pixels, boxes, seen,
-        hits)``: ``runs`` a list of (values, lengths) per chunk in pixel order (views, valid
-        until the next call); rows (H, 1 + 2W) uint8 PNG scanlines; ``pixels`` (chunks,
-        n_ids) int64 and ``boxes`` (chunks, n_ids, 4) int32 per chunk; ``seen`` (V,) uint8;
-        ``hits`` the pixels with a face. ``valid``: None or (N,) uint8 (0 = a miss)."""
+        caster's threads (see :class:`PacketFrame`)."""
+        origin, d32, z32, valid, rotation, width = (rays.origin, rays.d32, rays.z32, rays.valid,
+                                                    rays.rotation, rays.width)
+        lookup, n_ids, near_m, far_m = table.lookup, table.n_ids, table.near_m, table.far_m
+        faces, n_vertices = table.faces, table.n_vertices
         n = len(d32)
         height = n // width
         # 16 row chunks per thread (little idle time at a frame's end), fewer when there are
@@ -317,7 +362,6 @@ class EmbreePacketCaster(Caster):
         counts = [0] * k
         hits = np.zeros(k, np.int64)
         ptr = (lambda x: x.ctypes.data if x is not None else None)
-        faces = np.ascontiguousarray(faces, dtype=np.int32)
 
         def work(j):
             a, b = int(rows[j] * width), int(rows[j + 1] * width)
@@ -333,7 +377,7 @@ class EmbreePacketCaster(Caster):
         runs = [(run_val[int(rows[j] * width):int(rows[j] * width) + counts[j]],
                  run_len[int(rows[j] * width):int(rows[j] * width) + counts[j]])
                 for j in range(k)]  # views of scratch buffers: valid until the next call
-        return runs, depth_rows, inst_rows, pixels, boxes, seen, int(hits.sum())
+        return PacketFrame(runs, depth_rows, inst_rows, pixels, boxes, seen, int(hits.sum()))
 
     def _run_buffers(self, n: int):
         """Scratch room for the chunks' runs, kept between frames (a frame's worth of fresh

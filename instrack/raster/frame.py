@@ -155,6 +155,11 @@ class FrameRasterizer:
         self.n_ids = int(self.lookup.max()) + 1
         self.near_m, self.far_m = float(near_m), float(far_m)
         self.fused = hasattr(caster, "frame")
+        if self.fused:
+            from .casters import PacketTable
+
+            self.table = PacketTable(self.lookup, self.n_ids, self.near_m, self.far_m,
+                                     self.faces, self.n_vertices)
 
     def __call__(self, camera: Camera, cam_to_world: np.ndarray) -> FrameOutputs:
         if not self.fused:
@@ -163,16 +168,18 @@ class FrameRasterizer:
             return outputs_from_maps(maps, self.faces, self.n_vertices, self.n_ids)
         d32, z32, valid = camera_rays32(camera)
         valid_u8 = _as_u8(valid)
-        runs, depth_rows, inst_rows, pixels, boxes, seen, hits = self.caster.frame(
-            np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32, z32, valid_u8,
-            cam_to_world[:3, :3], camera.width, self.lookup, self.n_ids, self.near_m,
-            self.far_m, self.faces, self.n_vertices)
-        values, lengths = join_runs(runs)
+        from .casters import PacketRays
+
+        out = self.caster.frame(PacketRays(np.asarray(cam_to_world[:3, 3], dtype=np.float64),
+                                           d32, z32, valid_u8, cam_to_world[:3, :3],
+                                           camera.width), self.table)
+        values, lengths = join_runs(out.runs)
         box = np.empty((self.n_ids, 4), np.int32)
-        box[:, :2] = boxes[:, :, :2].min(axis=0)
-        box[:, 2:] = boxes[:, :, 2:].max(axis=0)
-        return FrameOutputs(camera.height, camera.width, values, lengths, depth_rows,
-                            inst_rows, pixels.sum(axis=0), box, seen.view(bool), hits)
+        box[:, :2] = out.boxes[:, :, :2].min(axis=0)
+        box[:, 2:] = out.boxes[:, :, 2:].max(axis=0)
+        return FrameOutputs(camera.height, camera.width, values, lengths, out.depth_rows,
+                            out.inst_rows, out.pixels.sum(axis=0), box, out.seen.view(bool),
+                            out.hits)
 
 
 def _as_u8(valid: np.ndarray) -> np.ndarray | None:

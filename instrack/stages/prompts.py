@@ -69,16 +69,16 @@ class PromptsConfig:
     """reference masks smaller than this skip the (object, clip)"""
 
 
-def make_clips(n_frames: int, clip_frames: int, stride: int) -> list[tuple[int, int]]:
-    """[start, end) frame ranges covering all n frames."""
+def make_clips(n_frames: int, clip_frames: int, stride: int) -> list[list[int]]:
+    """Consecutive frame indices, ``clip_frames`` per clip, covering all n frames."""
     if n_frames <= 0:
         return []
     if n_frames <= clip_frames:
-        return [(0, n_frames)]
+        return [list(range(n_frames))]
     starts = list(range(0, n_frames - clip_frames + 1, max(1, stride)))
     if starts[-1] + clip_frames < n_frames:
         starts.append(n_frames - clip_frames)
-    return [(s, s + clip_frames) for s in starts]
+    return [list(range(s, s + clip_frames)) for s in starts]
 
 
 def visible_frames(frames_doc: dict) -> dict[int, list[int]]:
@@ -137,8 +137,9 @@ def _qualifying(vis: dict, clips, cfg: PromptsConfig) -> dict[int, list[int]]:
     length)`` frames or more."""
     out: dict[int, list[int]] = {}
     for oid, fr in vis.items():
-        for c, (a, b) in enumerate(clips):
-            if sum(a <= k < b for k in fr) >= min(cfg.min_frames, b - a):
+        seen = set(fr)
+        for c, clip in enumerate(clips):
+            if sum(k in seen for k in clip) >= min(cfg.min_frames, len(clip)):
                 out.setdefault(oid, []).append(c)
     return out
 
@@ -178,72 +179,88 @@ def _visual_prompts(pid: str, base: dict, vp: dict, scope: str) -> list[dict]:
                      dict(base, prompt_id=f"{pid}_mask", type="mask", mask=vp["mask"])]
 
 
-def _prompt_set(scene_id, frames, labels, oid, c, a, ref, mask, valid, cfg, rng) -> list[dict]:
-    vp = visual_prompt(mask, cfg, rng, valid)
-    base = {"clip": c, "object_ids": [oid], "ref_frame": ref - a,
-            "ref_frame_id": frames[ref]["frame_id"], "label": labels.get(oid, ""),
-            "touches_border": vp["touches_border"], "components": vp["components"],
-            "area_px": vp["area_px"]}
-    return _visual_prompts(f"{scene_id}_{c:04d}_o{oid}", base, vp, cfg.scope)
+@dataclass(frozen=True)
+class _Scene:
+    """What drawing one scene's prompts reads: its kept frames (frames.json records), clips
+    (frame indices), per object its visible frames and qualifying clips, labels, the reference
+    frames' maps, the config and the seeded generators."""
+
+    scene_id: str
+    frames: list
+    clips: list
+    vis: dict
+    qual: dict
+    labels: dict
+    refs: _RefFrames
+    cfg: PromptsConfig
+    rng_for: object
+
+    def prompt_set(self, oid: int, c: int, ref: int, rng) -> list[dict]:
+        """The prompts of object ``oid`` at reference frame ``ref`` (a frame index) of clip c."""
+        inst, valid = self.refs(ref)
+        vp = visual_prompt(inst == oid, self.cfg, rng, valid)
+        base = {"clip": c, "object_ids": [oid], "ref_frame": self.clips[c].index(ref),
+                "ref_frame_id": self.frames[ref]["frame_id"], "label": self.labels.get(oid, ""),
+                "touches_border": vp["touches_border"], "components": vp["components"],
+                "area_px": vp["area_px"]}
+        return _visual_prompts(f"{self.scene_id}_{c:04d}_o{oid}", base, vp, self.cfg.scope)
+
+    def usable(self, oid: int, ref: int) -> bool:
+        inst, valid = self.refs(ref)
+        return _usable(inst == oid, valid, self.cfg, self.cfg.n_points)
 
 
-def _scene_scope(scene_id, frames, clips, chosen, vis, qual, labels, refs, cfg, rng_for):
+def _scene_scope(sc: _Scene, chosen) -> tuple[list, int]:
     """One reference frame per chosen object, drawn among its visible frames in the clips
     that qualify (in a seeded order, the first whose mask is usable); the prompts' clip is the
     qualifying clip holding that frame where the object is most visible (the earlier one on
     ties)."""
     prompts, too_small = [], 0
+    members = [set(clip) for clip in sc.clips]
     for oid in chosen:
-        spans = [clips[c] for c in qual.get(oid, [])]
-        pool = sorted({k for k in vis[oid] if any(a <= k < b for a, b in spans)})
+        pool = sorted({k for k in sc.vis[oid]
+                       if any(k in members[c] for c in sc.qual.get(oid, []))})
         if not pool:
             continue
-        rng = rng_for("object", oid, "scene")
+        rng = sc.rng_for("object", oid, "scene")
         order = (int(pool[i]) for i in rng.permutation(len(pool)))
-        ref = next((k for k in order if _usable(refs(k)[0] == oid, refs(k)[1], cfg,
-                                                 cfg.n_points)), None)
+        ref = next((k for k in order if sc.usable(oid, k)), None)
         if ref is None:  # every visible frame's mask is too small
             too_small += 1
             continue
-        holding = [c for c in qual[oid] if clips[c][0] <= ref < clips[c][1]]
-        c = max(holding, key=lambda c: (sum(clips[c][0] <= k < clips[c][1]
-                                            for k in vis[oid]), -c))
-        inst, valid = refs(ref)
-        mask = inst == oid
-        prompts += _prompt_set(scene_id, frames, labels, oid, c, clips[c][0], ref, mask, valid,
-                               cfg, rng)
+        holding = [c for c in sc.qual[oid] if ref in members[c]]
+        c = max(holding, key=lambda c: (sum(k in members[c] for k in sc.vis[oid]), -c))
+        prompts += sc.prompt_set(oid, c, ref, rng)
     return prompts, too_small
 
 
-def _clip_scope(scene_id, frames, clips, chosen, vis, qual, labels, refs, cfg, rng_for):
+def _clip_scope(sc: _Scene, chosen) -> tuple[list, int]:
     """A reference frame per (chosen object, qualifying clip)."""
     prompts, too_small = [], 0
-    for c, (a, b) in enumerate(clips):
+    for c, clip in enumerate(sc.clips):
+        members = set(clip)
         for oid in chosen:
-            if c not in qual.get(oid, []):
+            if c not in sc.qual.get(oid, []):
                 continue
-            fr = [k for k in vis[oid] if a <= k < b]
-            rng = rng_for("object", oid, "clip", c)
+            fr = [k for k in sc.vis[oid] if k in members]
+            rng = sc.rng_for("object", oid, "clip", c)
             ref = int(fr[int(rng.integers(len(fr)))])
-            inst, valid = refs(ref)
-            mask = inst == oid
-            if not _usable(mask, valid, cfg, cfg.n_points):
+            if not sc.usable(oid, ref):
                 too_small += 1
                 continue
-            prompts += _prompt_set(scene_id, frames, labels, oid, c, a, ref, mask, valid, cfg,
-                                   rng)
+            prompts += sc.prompt_set(oid, c, ref, rng)
     return prompts, too_small
 
 
 def clip_docs(frames: list, clips) -> list[dict]:
     """Per clip: its frame ids and the visible pixels of every object per frame."""
     out = []
-    for c, (a, b) in enumerate(clips):
+    for c, clip in enumerate(clips):
         objs: dict[int, list[int]] = {}
-        for k in range(a, b):
+        for j, k in enumerate(clip):
             for v in frames[k]["visibility"]:
-                objs.setdefault(int(v["object_id"]), [0] * (b - a))[k - a] = int(v["pixels"])
-        out.append({"clip": c, "frame_ids": [frames[k]["frame_id"] for k in range(a, b)],
+                objs.setdefault(int(v["object_id"]), [0] * len(clip))[j] = int(v["pixels"])
+        out.append({"clip": c, "frame_ids": [frames[k]["frame_id"] for k in clip],
                     "objects": {str(o): px for o, px in sorted(objs.items())}})
     return out
 
@@ -274,8 +291,9 @@ def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsCo
                                    set(qual) if cfg.scope == "scene" else None)
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     make = _scene_scope if cfg.scope == "scene" else _clip_scope
-    prompts, too_small = make(scene_id, frames, clips, chosen, vis, qual, labels,
-                              _RefFrames(load_instance, load_valid), cfg, rng_for)
+    prompts, too_small = make(_Scene(scene_id, frames, clips, vis, qual, labels,
+                                     _RefFrames(load_instance, load_valid), cfg, rng_for),
+                              chosen)
     return {"scene_id": scene_id, "config": {"clip_frames": cfg.clip_frames,
                                              "clip_stride": cfg.clip_stride, "scope": cfg.scope},
             "candidates": cands, "chosen": chosen, "clips": clip_docs(frames, clips),

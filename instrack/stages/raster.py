@@ -246,7 +246,7 @@ class SceneRasterizer:
     def _rgb(self, fd, cam):
         """The RGB to write (None: pack the source file as it is) and its record path."""
         f = fd.frame
-        if cam == f.camera and f.video is None:
+        if cam == f.camera and fd.rgb_sha256 is not None:  # an image file, read as it is
             return None, SOURCE_PREFIX + str(Path(f.image_path).relative_to(self.root))
         (self.out_dir / "rgb").mkdir(exist_ok=True)
         return (transform_rgb(fd.rgb, f.camera, cam, self.cfg.undistort),
@@ -283,7 +283,7 @@ class SceneRasterizer:
         return fit
 
     def process(self, fd, fit: dict | None = None) -> dict:
-        """Rasterize the frame of ``fd`` (a :class:`~instrack.scannetpp.FrameData` with its
+        """Rasterize the frame of ``fd`` (a :class:`~instrack.scene.FrameData` with its
         decoded RGB); its record's ``visibility`` is filled in by the writer (read the records
         after :meth:`close`)."""
         cfg, f = self.cfg, fd.frame
@@ -319,34 +319,39 @@ class SceneRasterizer:
 def run(ctx, out_dir: Path) -> dict:
     cfg: RasterConfig = ctx.config
     kept = _kept_frames(ctx)
-    mesh, anno = ctx.scene.mesh(), ctx.scene.annotation()
-    paths, camera = ctx.scene.paths, ctx.run.camera
+    scene, camera = ctx.scene, ctx.run.camera
+    mesh, anno = scene.mesh(), scene.annotation()
     if not anno.groups:  # nothing to prompt or track: skipped, not packed as an empty scene
         raise DataError("no annotated objects (no segGroup with an objectId > 0): nothing to "
                         "track",
-                        scene=ctx.scene_id, path=paths.segments_anno)
+                        scene=ctx.scene_id, path=scene.annotation_file())
     from ..raster.casters import scene_caster
 
     r = SceneRasterizer(mesh, anno, cfg, out_dir, Path(ctx.run.dataset_root), ctx.scene_id,
-                        scene_caster(ctx.scene, cfg.backend))
-    video = _video_record(ctx, kept)
+                        scene_caster(scene, cfg.backend))
+    sources = dict(scene.sources(camera, kept))
+    video = sources.pop("video", None)
     r.rgb_check = bool(video and video["gaps"])
-    records, dropped = _rasterize_frames(r, paths, kept, camera, cfg)
+    records, dropped = _rasterize_frames(r, scene, kept, camera, cfg)
     if not records:
-        raise DataError(f"no kept frame could be rasterized ({len(dropped)} dropped, first: "
-                        f"{dropped[0]['reason'] if dropped else 'none kept'})",
-                        scene=ctx.scene_id, path=paths.scene_dir / camera)
+        raise DataError(f"no kept {camera} frame could be rasterized ({len(dropped)} dropped, "
+                        f"first: {dropped[0]['reason'] if dropped else 'none kept'})",
+                        scene=ctx.scene_id)
     objects = [{"object_id": g.object_id, "label": g.label,
                 "vertices": (int(r.vertex_counts[g.object_id])
                              if g.object_id < len(r.vertex_counts) else 0),
                 **({"group_id": g.group_id} if g.group_id != g.object_id else {})}
                for g in anno.groups]
+    reencoded = any(f.video is not None for f in kept) or any(
+        not rec["rgb"].startswith(SOURCE_PREFIX) for rec in records)
     doc = {"scene_id": ctx.scene_id, "camera": camera,
            "policies": {"overlap": anno.overlap_policy, "face": anno.face_policy},
            "skipped_groups": list(anno.skipped_groups),
-           "sources": {**_sources(ctx, kept, records, r.backend),
-                       **({"video": video} if video else {})}, "objects": objects,
-           "frames": records, "dropped": dropped}
+           "sources": {"rgb": sources.pop("rgb"),
+                       "rgb_jpeg_quality": cfg.jpeg_quality if reencoded else None,
+                       **sources, "backend": r.backend,
+                       **({"video": video} if video else {})},
+           "objects": objects, "frames": records, "dropped": dropped}
     FRAMES.write(out_dir, doc)
     hs = r.hit_share
     fits = [rec["pose_fit"]["agree"] for rec in records
@@ -372,13 +377,11 @@ def _kept_frames(ctx) -> list:
     return kept
 
 
-def _rasterize_frames(r: SceneRasterizer, paths, kept, camera, cfg) -> tuple[list, list]:
+def _rasterize_frames(r: SceneRasterizer, scene, kept, camera, cfg) -> tuple[list, list]:
     """(frame records, dropped frames), both in source order."""
-    from ..scannetpp import iter_frame_data
-
     dropped = []
     try:
-        for fd in iter_frame_data(paths, kept, camera):
+        for fd in scene.frame_data(kept, camera):
             if fd.rgb is None:
                 dropped.append({"frame_id": fd.frame.frame_id, "position": fd.frame.position,
                                 "reason": fd.problem})
@@ -394,38 +397,6 @@ def _rasterize_frames(r: SceneRasterizer, paths, kept, camera, cfg) -> tuple[lis
         records = r.close()
     return (sorted(records, key=lambda rec: rec["position"]),
             sorted(dropped, key=lambda d: d["position"]))
-
-
-def _video_record(ctx, kept) -> dict | None:
-    """The video the RGB is decoded from: frame count, rate, timestamp gaps and the numbering
-    used (None when no kept frame comes from a video)."""
-    video = next((f.video for f in kept if f.video is not None), None)
-    if video is None:
-        return None
-    from ..streams import video_info
-
-    info = video_info(video, ctx.scene_id)
-    return {"file": video.name, "frames": info.frames, "fps": info.fps,
-            "gaps": [{"after_frame": a, "missing_slots": k} for a, k in info.gaps],
-            "numbering": getattr(ctx.scene, "frame_numbering", "decode")}
-
-
-def _sources(ctx, kept, records, backend: str) -> dict:
-    """Where the frames came from (frames.json ``sources``)."""
-    from ..scannetpp import depth_form, mask_form
-
-    paths, camera, cfg = ctx.scene.paths, ctx.run.camera, ctx.config
-    video = any(f.video is not None for f in kept)
-    reencoded = video or any(not rec["rgb"].startswith(SOURCE_PREFIX) for rec in records)
-    extracted = any(f.video is None for f in kept)
-    rgb = ("video:" + paths.iphone_video.name) if video else "extracted"
-    return {"rgb": f"extracted+{rgb}" if video and extracted else rgb,
-            "rgb_jpeg_quality": cfg.jpeg_quality if reencoded else None,
-            "depth": {"png": "depth/*.png", "bin": "depth.bin", None: None}[
-                depth_form(paths) if camera == "iphone" else None],
-            "anon_masks": mask_form(paths, camera),
-            "poses": ctx.scene.pose_source if camera == "iphone" else "colmap",
-            "backend": backend}
 
 
 read_frames_doc = FRAMES.read  # the unit's frames.json

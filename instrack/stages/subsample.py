@@ -191,12 +191,12 @@ def select(poses: np.ndarray, visible: list[np.ndarray], areas: np.ndarray,
 
 # ---------------------------------------------------------------------------------------------
 # inputs
-def usable_frames(frames, scene_id: str, blur_threshold: float | None = None, paths=None,
+def usable_frames(frames, blur_threshold: float | None = None, scene=None,
                   camera: str = "iphone"):
     """Split frames into usable ones and [(frame, reason)] dropped, in source order.
 
     Needs no pixels unless ``blur_threshold`` is set; then the candidates are decoded once
-    (``paths``, the scene's :class:`ScenePaths`, is needed for video frames)."""
+    through ``scene`` (an :class:`instrack.scene.Scene`)."""
     usable, dropped = [], []
     for f in frames:
         if f.is_bad:
@@ -209,10 +209,8 @@ def usable_frames(frames, scene_id: str, blur_threshold: float | None = None, pa
             usable.append(f)
     if blur_threshold is None or not usable:
         return usable, dropped
-    from ..scannetpp import iter_frame_data
-
     sharp = []
-    for fd in iter_frame_data(paths, usable, camera, masks=False, depth=False):
+    for fd in scene.frame_data(usable, camera, masks=False, depth=False):
         if fd.rgb is None:
             dropped.append((fd.frame, fd.problem))
         elif blur_score(fd.rgb) < blur_threshold:
@@ -259,8 +257,7 @@ def run(ctx, out_dir: Path) -> dict:
 
     cfg: SubsampleConfig = ctx.config
     frames = ctx.scene.frames(ctx.run.camera)
-    usable, dropped = usable_frames(frames, ctx.scene_id, cfg.blur_threshold,
-                                    ctx.scene.paths, ctx.run.camera)
+    usable, dropped = usable_frames(frames, cfg.blur_threshold, ctx.scene, ctx.run.camera)
     if not usable:
         from collections import Counter
 

@@ -36,8 +36,8 @@ from pathlib import Path
 from typing import ClassVar
 
 from ..runner import StageDef
-from ..units import UnitRecord
 from ..textsources import SOURCES, TextRecord, read_sources, same_label
+from ..units import UnitRecord
 
 TEXT = UnitRecord("text.json", "text")
 REASONS = ("scene not in the run", "object id not in segments_anno",

@@ -1,0 +1,95 @@
+"""The benchmark's report: the Markdown table (with the paper's figures beside ours) and the
+chart.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+#: the G2TAM paper's Table 1 (S-mIoU / S-SR, %) and depth (Abs Rel %, delta < 1.03 %),
+#: measured on real ScanNet++, for reference beside ours
+PAPER_ROWS = {
+    "SAM2 (paper)": {"visual": (47.6, 53.1)},
+    "Cutie-base (paper)": {"visual": (42.7, 51.9)},
+    "ReferDINO (paper)": {"text": (41.7, 48.2)},
+    "ReferFormer (paper)": {"text": (37.6, 43.7)},
+    "Pi3 (paper)": {"depth": (2.54, 86.72)},
+    "G2TAM (paper)": {"overall": (74.3, 80.1), "depth": (2.51, 86.91)},
+}
+
+
+def fmt(x, nd=1):
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _cell(r: dict, g: str) -> str:
+    """``S-mIoU [lo, hi] / S-SR [lo, hi]`` of one group, or -."""
+    x = r[g]
+    if x["s_miou"] is None:
+        return "-"
+    ci = (r.get("intervals") or {}).get(g)
+    if not ci:
+        return f"{fmt(x['s_miou'])} / {fmt(x['s_sr'])}"
+    return (f"{fmt(x['s_miou'])} [{fmt(ci['s_miou'][0])}, {fmt(ci['s_miou'][1])}] / "
+            f"{fmt(x['s_sr'])} [{fmt(ci['s_sr'][0])}, {fmt(ci['s_sr'][1])}]")
+
+
+def report_markdown(results: dict, title: str) -> str:
+    groups = ("text", "visual", "overall", "point", "box", "mask")
+    lines = [f"# {title}", "",
+             "| model | " + " | ".join(f"{g.capitalize()} S-mIoU / S-SR" for g in groups) +
+             " | Abs Rel | delta<1.03 | prompts (T/P/B/M) | scenes |",
+             "|---|" + "---|" * (len(groups) + 4)]
+    for name, r in results.items():
+        lines.append(
+            f"| {name} | " + " | ".join(_cell(r, g) for g in groups) +
+            f" | {fmt(r['depth']['abs_rel'], 2)} | {fmt(r['depth']['delta_1_03'], 2)} | "
+            f"{r['text']['n']}/{r['point']['n']}/{r['box']['n']}/{r['mask']['n']} | "
+            f"{r.get('scenes', '-')} |")
+    lines += ["", "Published rows, measured on REAL ScanNet++ by the G2TAM paper (not comparable "
+              "to a synthetic split):", "",
+              "| model | Text | Visual | Overall | depth (Abs Rel / delta<1.03) |",
+              "|---|---|---|---|---|"]
+    for name, r in PAPER_ROWS.items():
+        cell = lambda k: " / ".join(str(v) for v in r[k]) if k in r else "-"  # noqa: E731
+        lines.append(f"| {name} | {cell('text')} | {cell('visual')} | {cell('overall')} | "
+                     f"{cell('depth')} |")
+    lines += ["", "S-mIoU / S-SR in percent over prompts, [95% bootstrap interval over scenes]; "
+              "Visual = point + box prompts; Overall = text + point + box (means over prompts: "
+              "weighted by prompt count, as the paper's); Point, Box and Mask alone. Text rows "
+              "of the reference models use oracle grounding of the reference view. The "
+              "reference frame counts unless --exclude-reference. With one scene the interval "
+              "has zero width: there is nothing to resample."]
+    sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
+                   None)
+    if sources:
+        lines += ["", "Sensor depth the models saw (samples): " + ", ".join(
+            f"{k} {v}" for k, v in sources.items()) + " (lidar: the shards' fNNN.lidar.png; "
+            "+faults: simulated faults added when the shards were packed; simulated: the "
+            "shards carry no sensor depth, a stand-in from the rendered depth)."]
+    return "\n".join(lines) + "\n"
+
+
+def report_chart(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = ["text", "visual", "overall", "mask"]
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
+    width = 0.8 / max(1, len(results))
+    for i, (name, r) in enumerate(results.items()):
+        vals = [r[g]["s_miou"] or 0 for g in groups]
+        ax.bar(np.arange(len(groups)) + i * width, vals, width, label=name)
+    ax.set_xticks(np.arange(len(groups)) + width * (len(results) - 1) / 2)
+    ax.set_xticklabels([g.capitalize() for g in groups])
+    ax.set_ylabel("S-mIoU (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8)
+    ax.set_title("PIST on the synthetic validation split")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
