@@ -30,14 +30,15 @@ def _single_threaded(initializer) -> None:
         initializer()
 
 
-def pool_map(fn: Callable, items: list, workers: int, *, in_flight: int = 2,
+def pool_map(fn: Callable, items: Iterable, workers: int, *, in_flight: int = 2,
              initializer: Callable | None = None) -> Iterator[tuple[int, object]]:
     """``(index, fn(item))`` for every item, in completion order, from ``workers`` spawned
-    processes with at most ``in_flight`` items per worker submitted at once (a bound on memory:
-    items and results of a few hundred MB each); serial in this process when ``workers <= 1``.
-    Workers run single-threaded (OpenCV, BLAS); an exception in ``fn`` is raised here, with
-    its fields. The one bounded pool for jobs outside the runner (``synth``, ``bench run``)."""
-    if workers <= 1 or len(items) <= 1:
+    processes; ``items`` is consumed lazily, at most ``in_flight`` per worker submitted at once
+    (a bound on memory: items and results of a few hundred MB each); serial in this process
+    when ``workers <= 1``. Workers run single-threaded (OpenCV, BLAS); an exception in ``fn``
+    is raised here, with its fields. The one bounded pool for jobs outside the runner
+    (``synth``, ``bench run``)."""
+    if workers <= 1:
         for i, item in enumerate(items):
             yield i, fn(item)
         return
@@ -54,17 +55,22 @@ def pool_map(fn: Callable, items: list, workers: int, *, in_flight: int = 2,
             pending: dict = {}
             for i, item in enumerate(items):
                 pending[pool.submit(fn, item)] = i
-                while len(pending) >= in_flight * workers or (
-                        pending and i == len(items) - 1):
-                    finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        yield pending.pop(f), f.result()
+                while len(pending) >= in_flight * workers:
+                    yield from _finished(pending, wait, FIRST_COMPLETED)
+            while pending:
+                yield from _finished(pending, wait, FIRST_COMPLETED)
     finally:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def _finished(pending: dict, wait, first) -> Iterator[tuple[int, object]]:
+    done, _ = wait(list(pending), return_when=first)
+    for f in done:
+        yield pending.pop(f), f.result()
 
 
 class Executor:

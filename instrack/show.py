@@ -77,6 +77,12 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
     cols = max(1, min(cols, n)) if per == 1 else max(1, min(cols // 2 or 1, n))
     rows = (n + cols - 1) // cols
     cap_lines = [f"{p['prompt_id']}  [{p['type']}]  objects {p['object_ids']}"]
+    sp = s.meta.get("spread")
+    if sp:
+        own = [sp["objects"].get(str(t)) for t in p["object_ids"]]
+        cap_lines.append(f"spread: views {sp['view_angle_deg']:.0f} deg apart at most, cameras "
+                         f"{sp['baseline_m']:.2f} m; the object's views "
+                         f"{max((x for x in own if x is not None), default=0):.0f} deg")
     if p.get("text"):
         cap_lines += _wrap(f"\"{p['text']}\" ({p.get('source')}, {p.get('category')})",
                            int(tile_width * cols * per / 7))
@@ -87,6 +93,7 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
         _text(sheet, line, (6, 16 + 18 * k), 0.45)
     obj = {o["object_id"]: o for o in s.meta["objects"]}
     vis = [sum(obj[t]["visible_px"][i] for t in p["object_ids"] if t in obj) for i in range(n)]
+    ang = _angles_to_reference(s.meta["frames"], p["ref_frame"])
     tiles = []
     for i in range(n):
         r, c = divmod(i, cols)
@@ -103,10 +110,17 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
                 cv2.rectangle(big, (1, 1), (tile_width - 2, th - 2), REF_COLOUR, 3)
             sheet[y:y + th, x:x + tile_width] = big
             tiles.append(Tile(i, x, y, scale, "gt" if j == 0 else "pred"))
-            label = (f"{s.meta['frames'][i]['frame_id']}  {vis[i]} px" if j == 0 else
+            label = (f"{s.meta['frames'][i]['frame_id']}  {vis[i]} px  {ang[i]:.0f} deg" if j == 0 else
                      f"pred IoU {iou(predictions[i], item.gt_masks[i]):.2f}")
             _text(sheet, label, (x + 4, y + th + 18), 0.4)
     return sheet, tiles
+
+
+def _angles_to_reference(frames: list, ref: int) -> np.ndarray:
+    """Degrees between each frame's viewing direction and the reference frame's."""
+    d = np.asarray([f["cam_to_world"] for f in frames], np.float64)[:, :3, 2]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(d @ d[ref], -1.0, 1.0)))
 
 
 def _draw_prompt(img, p, scale):
@@ -208,7 +222,34 @@ def stats_plots(dataset: Path, out: Path) -> list[Path]:
     ax[1].bar(list(by_source), list(by_source.values()), color="tab:gray")
     ax[1].set_title("prompts by source")
     save(fig, "prompts.png")
+    spread_plot(dataset, save)
     return paths
+
+
+def spread_plot(dataset: Path, save) -> None:
+    """Histograms of the samples' viewpoint spread for both sample-composition policies, from
+    ``stats.json`` (the run's policy and the other, on the same kept frames)."""
+    import matplotlib.pyplot as plt
+
+    import json
+
+    path = Path(dataset) / "stats.json"
+    if not path.is_file():
+        return
+    splits = {sp: st for sp, st in json.loads(path.read_text()).items() if "spread" in st}
+    fig, ax = plt.subplots(1, len(splits) or 1, figsize=(4.5 * max(1, len(splits)), 3), dpi=100,
+                           squeeze=False)
+    for a, (sp, st) in zip(ax[0], splits.items()):
+        for k, (policy, sm) in enumerate(sorted(st["spread"].items())):
+            if sm.get("samples"):
+                width = 180 / len(sm["angle_hist"])  # stats.schema.json: 0 to 180 degrees
+                centres = width * (np.arange(len(sm["angle_hist"])) + 0.5)
+                a.bar(centres + (k - 0.5) * width * 0.4, sm["angle_hist"], width=width * 0.4,
+                      label=policy)
+        a.set_title(f"{sp}: widest angle between two views")
+        a.set_xlabel("degrees")
+        a.legend(fontsize=8)
+    save(fig, "spread.png")
 
 
 def add_commands(sub) -> None:

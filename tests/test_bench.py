@@ -95,6 +95,39 @@ def test_lift_beats_flow_and_copy(bench_report):
     assert "| lift |" in md and "G2TAM (paper)" in md and "REAL ScanNet++" in md
 
 
+def test_scores_by_spread_bucket_add_up_to_the_overall_ones(bench_report):
+    """Per model and group, the buckets' shares add up to 1 and their share-weighted S-mIoU to
+    the group's S-mIoU (each prompt's frames weigh 1 / its frame count in both)."""
+    r = json.loads((bench_report / "results.json").read_text())
+    for m in ("copy", "flow", "lift"):
+        for g in ("text", "visual", "overall"):
+            by = r[m]["by_spread"][g]
+            assert abs(sum(b["share"] for b in by.values()) - 1) < 1e-9
+            total = sum(b["share"] * b["s_miou"] for b in by.values() if b["s_miou"] is not None)
+            assert abs(total - r[m][g]["s_miou"]) < 1e-6, (m, g, total, r[m][g]["s_miou"])
+    assert sum(r["lift"]["by_spread"]["overall"][b]["share"] > 0 for b in ("<30", "30-90")) == 2
+
+
+def test_spread_parts_by_hand():
+    """A prompt over four frames: the reference looks along +x; the others along +x, +y (90
+    degrees: the 30-90 bucket's upper edge belongs to >90) and at 45 degrees."""
+    from instrack.bench.metrics import by_spread, spread_parts
+
+    def T(z):
+        m = np.eye(4)
+        m[:3, 2] = np.asarray(z, float) / np.linalg.norm(z)
+        return m.tolist()
+
+    class S:
+        meta = {"frames": [{"cam_to_world": T(z)} for z in
+                           ([1, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0])]}
+
+    parts = spread_parts(S, 0, {0: 1.0, 1: 0.5, 2: 0.0, 3: 0.25})
+    assert parts == {"<30": [0.375, 0.5], "30-90": [0.0625, 0.25], ">90": [0.0, 0.25]}
+    by = by_spread([{"type": "box", "spread": parts}])["visual"]
+    assert by["<30"] == {"s_miou": 75.0, "share": 0.5} and by[">90"]["s_miou"] == 0.0
+
+
 def test_scoring_a_predictions_dir_reproduces_the_table(pipeline_out, bench_report, tmp_path):
     r = json.loads((bench_report / "results.json").read_text())
     for m in ("copy", "lift"):

@@ -185,3 +185,75 @@ def test_max_objects_and_exclusions():
     assert len(rec["chosen"]) == 20 and 7 not in rec["candidates"]
     again = build_prompts("s", doc, lambda k: inst, cfg, lambda *k: derive_rng(3, *k))
     assert again["chosen"] == rec["chosen"]
+
+
+def _walk_doc(n_frames=96, n_objects=4):
+    """A frames document of a camera walking one loop of a room, looking outward: frame k
+    looks along angle 2 pi k / n; object o is visible in the quarter of the loop that faces
+    it (and the instance maps paint it over the whole frame there)."""
+    doc = _toy_doc(n_frames, {o: [0] * n_frames for o in range(1, n_objects + 1)})
+    for k, fr in enumerate(doc["frames"]):
+        a = 2 * np.pi * k / n_frames
+        z = np.array([np.cos(a), np.sin(a), 0.0])
+        y = np.array([0.0, 0.0, -1.0])
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2] = np.cross(y, z), y, z
+        T[:3, 3] = [np.cos(a), np.sin(a), 1.5]
+        fr["cam_to_world"] = T.tolist()
+        o = 1 + (k * n_objects) // n_frames
+        fr["visibility"] = [{"object_id": o, "pixels": 200, "bbox": [0, 0, 19, 9],
+                             "touches_border": True, "vertex_fraction": 0.5}]
+    return doc
+
+
+def _walk_prompts(frames_policy, seed=0, **kw):
+    from instrack.seeds import derive_rng
+
+    doc = _walk_doc(**kw)
+    n = len(doc["frames"])
+    owner = [1 + (k * 4) // n for k in range(n)]
+    cfg = PromptsConfig(frames=frames_policy, n_points=2, erosion_px=0)
+    return doc, build_prompts("s", doc, lambda k: np.full((10, 20), owner[k], np.uint16), cfg,
+                              lambda *k: derive_rng(seed, *k))
+
+
+def test_view_diverse_samples_spread_wider_and_keep_the_object_in_view():
+    """On the same scene, view-diverse clips span far wider views than contiguous ones; every
+    prompted object is visible in at least min_frames of its sample's frames, and some frames
+    of a sample do not show it; the draw is seeded and deterministic."""
+    doc, ct = _walk_prompts("contiguous")
+    _, vd = _walk_prompts("view-diverse")
+    ang = {k: [c["spread"]["view_angle_deg"] for c in r["clips"]] for k, r in
+           (("ct", ct), ("vd", vd))}
+    assert len(ang["ct"]) == len(ang["vd"]) == 4
+    assert min(ang["vd"]) > 120 > max(ang["ct"]) + 30  # a contiguous clip: a quarter turn
+    assert vd["config"]["frames"] == "view-diverse"
+    for p in vd["prompts"]:
+        clip = vd["clips"][p["clip"]]
+        seen = clip["objects"][str(p["object_ids"][0])]
+        assert sum(px > 0 for px in seen) >= PromptsConfig().min_frames
+        assert 0 in seen  # frames where it is absent are part of the sample
+        assert clip["frame_ids"][p["ref_frame"]] == p["ref_frame_id"]
+    for c in vd["clips"]:
+        ids = [int(f.split("_")[1]) for f in c["frame_ids"]]
+        assert ids == sorted(set(ids)) and len(ids) == 24
+    assert _walk_prompts("view-diverse")[1] == vd
+    assert _walk_prompts("view-diverse", seed=1)[1]["clips"] != vd["clips"]
+
+
+def test_spread_figures_equal_a_hand_computation():
+    """Three frames: looking along +x from (0, 0, 0), along +y from (3, 4, 0), along -x from
+    (0, 0, 0): the widest pair of views is 180 degrees, the baseline 5 m; an object seen in
+    the first two frames spans 90 degrees, one seen in one frame 0."""
+    from instrack.stages.prompts import clip_spread
+
+    def frame(z, c):
+        T = np.eye(4)
+        T[:3, 2], T[:3, 3] = z, c
+        return {"cam_to_world": T.tolist()}
+
+    frames = [frame([1, 0, 0], [0, 0, 0]), frame([0, 1, 0], [3, 4, 0]),
+              frame([-1, 0, 0], [0, 0, 0])]
+    s = clip_spread(frames, [0, 1, 2], {7: [0, 1], 8: [2], 9: [5]})
+    assert s == {"view_angle_deg": 180.0, "baseline_m": 5.0, "objects": {"7": 90.0, "8": 0.0}}
+    assert clip_spread(frames, [0, 1], {})["view_angle_deg"] == 90.0

@@ -237,15 +237,17 @@ def frame_order(sample, seed: int, shuffle: bool) -> list:
 
 
 def score_rles(preds: list, work: SampleWork, prompt: dict, exclude_reference: bool):
-    """(S-mIoU, S-SR) of one prompt from RLEs, as :func:`instrack.bench.metrics.prompt_scores`
-    computes them from masks (IoU over valid pixels; an empty target scores 1 when the
-    prediction is empty too), or None when no frame is left."""
+    """(S-mIoU, S-SR, {frame index: IoU}) of one prompt from RLEs, as
+    :func:`instrack.bench.metrics.prompt_scores` computes them from masks (IoU over valid
+    pixels; an empty target scores 1 when the prediction is empty too), or None when no frame
+    is left."""
     from ..masks import rle_area, rle_intersect
 
-    ious = []
+    ious, frames = [], []
     for k in range(work.n):
         if exclude_reference and k == prompt["ref_frame"]:
             continue
+        frames.append(k)
         p = preds[k]
         g, ga = work.truth(k, prompt["object_ids"])
         v = work.valid_rle(k)
@@ -259,4 +261,4 @@ def score_rles(preds: list, work: SampleWork, prompt: dict, exclude_reference: b
         ious.append(inter / (pa + ga - inter))
     if not ious:
         return None
-    return float(np.mean(ious)), float(all(i > 0.5 for i in ious))
+    return float(np.mean(ious)), float(all(i > 0.5 for i in ious)), dict(zip(frames, ious))

@@ -246,7 +246,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     torch = require("torch", "pip install 'instrack[torch]'")
     from torch.utils.data import DataLoader
 
-    from ..data import torch_prompts, manifest_sha, resolve_split
+    from ..data import manifest_sha, resolve_split, torch_prompts
 
     split = resolve_split(dataset, split)
     torch.manual_seed(cfg.seed)

@@ -61,6 +61,47 @@ def aggregate(rows: list[dict]) -> dict:
     return out
 
 
+#: the spread buckets: degrees between the reference frame's viewing direction and a frame's
+SPREAD_BUCKETS = (("<30", 0.0, 30.0), ("30-90", 30.0, 90.0), (">90", 90.0, 180.1))
+
+
+def spread_parts(sample, ref: int, ious: dict) -> dict:
+    """One prompt's frame IoUs by spread bucket: {bucket: [sum of IoU / n, frames / n]} with n
+    the prompt's scored frames, so that over prompts the parts add up to S-mIoU
+    (:func:`by_spread`). A frame's bucket: the angle between its viewing direction and the
+    reference frame's (from the sample's poses)."""
+    T = np.asarray([sample.meta["frames"][k]["cam_to_world"] for k in ious], np.float64)
+    d = T.reshape(-1, 4, 4)[:, :3, 2]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = np.asarray(sample.meta["frames"][ref]["cam_to_world"], np.float64)[:3, 2]
+    angle = np.degrees(np.arccos(np.clip(d @ (r / np.linalg.norm(r)), -1.0, 1.0)))
+    n = len(ious)
+    out = {}
+    for name, lo, hi in SPREAD_BUCKETS:
+        sel = [iou for iou, a in zip(ious.values(), angle) if lo <= a < hi]
+        if sel:
+            out[name] = [float(np.sum(sel)) / n, len(sel) / n]
+    return out
+
+
+def by_spread(rows: list[dict]) -> dict:
+    """Per group and spread bucket: S-mIoU over the bucket's frames (each prompt's frames
+    weighted 1 / its frame count, as S-mIoU weights them) in percent, and the bucket's share of
+    the group's weight. For each group the shares add up to 1 and sum(share * S-mIoU) is the
+    group's S-mIoU."""
+    out = {}
+    for g, types in GROUPS.items():
+        sel = [r for r in rows if r["type"] in types and "spread" in r]
+        if not sel:
+            continue
+        out[g] = {}
+        for name, _, _ in SPREAD_BUCKETS:
+            num = sum(r["spread"].get(name, (0.0, 0.0))[0] for r in sel)
+            w = sum(r["spread"].get(name, (0.0, 0.0))[1] for r in sel)
+            out[g][name] = {"s_miou": 100 * num / w if w else None, "share": w / len(sel)}
+    return out
+
+
 def bootstrap_intervals(rows: list[dict], n_boot: int = 1000, seed: int = 0) -> dict:
     """95% percentile bootstrap intervals over scenes: {group: {"s_miou": [lo, hi], "s_sr":
     [lo, hi], "scenes": n}} in percent. Each replicate draws the scenes with replacement and

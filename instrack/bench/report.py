@@ -62,6 +62,7 @@ def report_markdown(results: dict, title: str) -> str:
               "of the reference models use oracle grounding of the reference view. The "
               "reference frame counts unless --exclude-reference. With one scene the interval "
               "has zero width: there is nothing to resample."]
+    lines += spread_table(results)
     sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
                    None)
     if sources:
@@ -70,6 +71,27 @@ def report_markdown(results: dict, title: str) -> str:
             "+faults: simulated faults added when the shards were packed; simulated: the "
             "shards carry no sensor depth, a stand-in from the rendered depth)."]
     return "\n".join(lines) + "\n"
+
+
+def spread_table(results: dict) -> list[str]:
+    """Markdown lines: each model's S-mIoU by spread bucket (degrees between the reference
+    view and a frame), per group, with the bucket's share of the frames' weight."""
+    from .metrics import SPREAD_BUCKETS
+
+    rows = [(name, g, r["by_spread"][g]) for name, r in results.items()
+            for g in ("text", "visual", "overall") if g in (r.get("by_spread") or {})]
+    if not rows:
+        return []
+    names = [b for b, _, _ in SPREAD_BUCKETS]
+    out = ["", "S-mIoU by the angle between the reference view and a frame (degrees; a frame "
+           "weighs 1 / its prompt's frame count, as in S-mIoU; share: of that weight; "
+           "sum(share x S-mIoU) = the group's S-mIoU):", "",
+           "| model | group | " + " | ".join(f"{b} S-mIoU (share)" for b in names) + " |",
+           "|---|---|" + "---|" * len(names)]
+    for name, g, by in rows:
+        out.append(f"| {name} | {g} | " + " | ".join(
+            f"{fmt(by[b]['s_miou'])} ({by[b]['share']:.2f})" for b in names) + " |")
+    return out
 
 
 def report_chart(results: dict, path: Path) -> None:

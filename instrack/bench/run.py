@@ -11,7 +11,7 @@ import numpy as np
 
 from ..data import InsTrack, manifest_sha, resolve_split
 from ..errors import DataError
-from .metrics import DepthAccumulator, aggregate, bootstrap_intervals
+from .metrics import DepthAccumulator, aggregate, bootstrap_intervals, by_spread, spread_parts
 from .predictions import (existing_prediction, load_prediction_rles, start_or_resume,
                           write_depths, write_prediction_rles)
 
@@ -152,7 +152,8 @@ def _score_directory(d: Path, preds: dict | None, items: list, work, job: Job) -
         if sc is None:
             skipped += 1
             continue
-        rows.append({"type": it.prompt["type"], "s_miou": sc[0], "s_sr": sc[1], "scene": scene})
+        rows.append({"type": it.prompt["type"], "s_miou": sc[0], "s_sr": sc[1], "scene": scene,
+                     "spread": spread_parts(work.sample, it.prompt["ref_frame"], sc[2])})
     return {"rows": rows, "missing": missing, "skipped": skipped, "depth": []}
 
 
@@ -182,6 +183,7 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
             depth.add_parts(*part)
     out = aggregate(rows)
     out["intervals"] = bootstrap_intervals(rows)
+    out["by_spread"] = by_spread(rows)
     out["depth"] = depth.result()
     out["missing"] = sum(len(res["results"][name]["missing"]) for res in results)
     out["unscored_one_frame_clips"] = sum(res["results"][name]["skipped"] for res in results)

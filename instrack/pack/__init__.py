@@ -17,7 +17,6 @@ from pathlib import Path
 from ..runner import FinalStep
 from ..shards import ShardsConfig
 
-
 log = logging.getLogger(__name__)
 
 

@@ -117,7 +117,7 @@ def render_card(run: RunContext, stats: RunStats, plots: dict | None = None,
     built from what, config, licenses, statistics; ``plots``: {section title: [image paths]},
     linked relative to ``base`` (the card's folder)."""
     lines = [*_statistics_lines(run, stats), *_ratio_lines(stats), *_subsample_lines(stats),
-             *_pose_fit_lines(run, stats), *_join_lines(stats), *_tail_lines(run, stats)]
+             *_spread_lines(run, stats), *_pose_fit_lines(run, stats), *_join_lines(stats), *_tail_lines(run, stats)]
     for title, paths in (plots or {}).items():
         lines += ["", f"## {title}", "", *(f"![{Path(p).stem}]({_rel(p, base)})" for p in paths)]
     return "\n".join(lines) + "\n"
@@ -181,6 +181,28 @@ def _statistics_lines(run, stats) -> list[str]:
               "toolkit paints it; frames.json keeps the id as `group_id`."]
     return lines + ["", "The paper's figures were measured on real ScanNet++ (856 train / 50 "
                     "val scenes); a synthetic run only shows the pipeline works.", ""]
+
+
+def _spread_lines(run, stats) -> list[str]:
+    """The samples' viewpoint spread under both sample-composition policies."""
+    used = run.configs["prompts"].frames
+    lines = ["## Viewpoint spread of the samples", "",
+             "Per sample, the largest angle between two of its frames' viewing directions and "
+             "the largest distance between two camera centres; for the policy this run used "
+             f"(`[prompts] frames = \"{used}\"`) and for the other one, drawn from the same kept "
+             "frames. Histogram: samples per 15-degree bin, 0 to 180.", "",
+             "| split | policy | samples | angle p10 / median / p90 (deg) | baseline median (m) "
+             "| angle histogram |", "|---|---|---|---|---|---|"]
+    for sp, st in stats:
+        for policy, sm in st.spread.items():
+            if not sm.get("samples"):
+                continue
+            a = sm["angle_deg"]
+            lines.append(f"| {sp} | {policy}{' (this run)' if policy == used else ''} | "
+                         f"{sm['samples']} | {a['p10']:.0f} / {a['median']:.0f} / "
+                         f"{a['p90']:.0f} | {sm['baseline_m_median']:.2f} | "
+                         f"{' '.join(map(str, sm['angle_hist']))} |")
+    return lines + [""]
 
 
 def _subsample_lines(stats) -> list[str]:

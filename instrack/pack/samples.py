@@ -14,7 +14,7 @@ from ..shards import ShardsConfig, write_split
 from ..stages import prompts, raster, subsample, text
 from ..textsources import SOURCES
 from ..units import read_marker, sha256_path
-from .stats import RunStats, SplitStats
+from .stats import RunStats, SplitStats, spread_summary
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +130,7 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
             "objects": [{"object_id": int(o), "label": labels.get(int(o), ""),
                          "visible_px": px} for o, px in clip["objects"].items()],
             "prompts": by_clip.get(c, []),
-            "provenance": provenance,
+            "provenance": provenance, "spread": clip["spread"],
         }
         members = {"json": json.dumps(meta, sort_keys=True).encode()}
         for i, f in enumerate(frames):
@@ -172,15 +172,40 @@ def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) 
             "policies": run.policies()}
 
 
+#: the prompts stage's sample-composition policies (``[prompts] frames``)
+SAMPLE_POLICIES = ("contiguous", "view-diverse")
+
+
+def scene_spreads(run: RunContext, scene_id: str, records: dict) -> dict:
+    """{policy: [(view angle, baseline) per sample]}: the run's own samples (their recorded
+    spread) and the samples the other policy draws from the same kept frames (seeded as the
+    stage seeds them), for the card's comparison."""
+    import dataclasses
+
+    from ..seeds import derive_rng
+    from ..stages.prompts import clip_spread, compose_clips, visible_frames
+
+    cfg = run.configs["prompts"]
+    out = {cfg.frames: [(c["spread"]["view_angle_deg"], c["spread"]["baseline_m"])
+                        for c in records["prompts"]["clips"]]}
+    frames = records["raster"]["frames"]
+    for policy in SAMPLE_POLICIES:
+        if policy not in out:
+            clips = compose_clips(frames, visible_frames(records["raster"]),
+                                  dataclasses.replace(cfg, frames=policy),
+                                  lambda *k: derive_rng(run.seed, scene_id, "prompts", *k))
+            out[policy] = [(s["view_angle_deg"], s["baseline_m"])
+                           for s in (clip_spread(frames, c, {}) for c in clips)]
+    return out
+
+
 def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                  progress=None, stages=()) -> RunStats:
     """Write every split's shards; returns the run's statistics (and what was skipped).
 
     ``progress(split, n_done, n_total)`` is called as scenes are packed."""
-    from ..stages.text import split_report
+    from ..stages.text import NOT_IN_RUN, split_report
     from .card import pose_fit_summary
-
-    from ..stages.text import NOT_IN_RUN
 
     stats = RunStats()
     text_docs = {}
@@ -196,6 +221,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
             text_docs[s] = text.read_text(run.unit_dir("text", s))
         prov = provenance_for(run, complete, [st.name for st in stages])
         per_scene = {}  # scene -> its records' statistics, taken while the scene is packed
+        spreads: dict = {}  # scene -> {policy: [(view angle, baseline) per sample]}
 
         def samples():
             for k, s in enumerate(complete):
@@ -203,6 +229,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                 per_scene[s] = (records["subsample"]["stats"], records["prompts"]["stats"],
                                 pose_fit_summary(records["raster"]),
                                 sum("group_id" in o for o in records["raster"]["objects"]))
+                spreads[s] = scene_spreads(run, s, records)
                 yield from scene_samples(run, s, sp, cfg, prov, records)
                 if progress:
                     progress(sp, k + 1, len(complete))
@@ -215,6 +242,8 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                         samples=manifest["nsamples"], shards=len(manifest["shardlist"]))
         for s in complete:
             st.add_scene(s, *per_scene[s], text_docs[s]["report"]["joined"])
+        st.spread = {policy: spread_summary([v for s in complete for v in spreads[s][policy]])
+                     for policy in SAMPLE_POLICIES}
         stats.splits[sp] = st
     joins = split_report(run.configs["text"], splits, text_docs)
     for sp, st in stats:

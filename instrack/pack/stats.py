@@ -14,7 +14,6 @@ from pathlib import Path
 from ..stages.text import NOT_IN_RUN
 
 
-
 @dataclass
 class SplitStats:
     """One split of a packed run."""
@@ -46,6 +45,9 @@ class SplitStats:
     """{scene: segGroups whose id differs from their objectId}"""
     join: dict = field(default_factory=dict)
     """the text join report of the split's scenes (:func:`instrack.stages.text.split_report`)"""
+    spread: dict = field(default_factory=dict)
+    """{policy: :func:`spread_summary`} of the samples' viewpoint spread, for the run's
+    sample-composition policy and for the one it did not use (the same scenes' kept frames)"""
 
     def add_scene(self, scene: str, subsample: dict, prompts: dict, pose_fit: dict,
                   mismatched: int, text_joined: int) -> None:
@@ -70,6 +72,26 @@ class SplitStats:
     @property
     def prompts(self) -> int:
         return self.point + self.box + self.mask + self.text
+
+
+#: the angle histogram's bins: 15 degrees wide, 0 to 180
+ANGLE_BINS = tuple(range(0, 181, 15))
+
+
+def spread_summary(values: list) -> dict:
+    """Per-sample (view angle degrees, baseline metres) -> samples, angle p10 / median / p90,
+    median baseline, and the angle histogram over :data:`ANGLE_BINS`."""
+    import numpy as np
+
+    if not values:
+        return {"samples": 0}
+    a = np.asarray([v[0] for v in values], float)
+    b = np.asarray([v[1] for v in values], float)
+    return {"samples": len(values),
+            "angle_deg": {q: round(float(np.percentile(a, p)), 2)
+                          for q, p in (("p10", 10), ("median", 50), ("p90", 90))},
+            "baseline_m_median": round(float(np.median(b)), 3),
+            "angle_hist": np.histogram(a, bins=ANGLE_BINS)[0].tolist()}
 
 
 @dataclass

@@ -67,6 +67,13 @@ class PromptsConfig:
     """erosion before drawing the clicks (keeps them off the mask's edge)"""
     min_mask_px: int = 5
     """reference masks smaller than this skip the (object, clip)"""
+    frames: Literal["contiguous", "view-diverse"] = "view-diverse"
+    """how a sample's frames are drawn: contiguous (clip_frames consecutive kept frames) or
+    view-diverse (clip_frames of the scene's kept frames spread in pose space around an
+    object: see :func:`view_diverse_clips`)"""
+    view_diverse_visible: float = 0.75
+    """view-diverse: share of a clip's frames drawn among its anchor object's visible frames
+    (at least min_frames); the rest spread over the whole scene, the object mostly absent"""
 
 
 def make_clips(n_frames: int, clip_frames: int, stride: int) -> list[list[int]]:
@@ -79,6 +86,105 @@ def make_clips(n_frames: int, clip_frames: int, stride: int) -> list[list[int]]:
     if starts[-1] + clip_frames < n_frames:
         starts.append(n_frames - clip_frames)
     return [list(range(s, s + clip_frames)) for s in starts]
+
+
+#: view distance: degrees between viewing directions plus this many degrees per metre the
+#: camera moved (a 1 m step counts as much as turning 45 degrees)
+DEG_PER_M = 45.0
+
+
+def view_geometry(frames: list) -> tuple[np.ndarray, np.ndarray]:
+    """(unit viewing directions (N, 3), camera centres (N, 3)) of frames.json records."""
+    T = np.asarray([fr["cam_to_world"] for fr in frames], np.float64).reshape(-1, 4, 4)
+    d = T[:, :3, 2]
+    return d / np.linalg.norm(d, axis=1, keepdims=True), T[:, :3, 3]
+
+
+def view_angles(directions: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Degrees between each of ``directions`` (N, 3) and ``ref`` (3,), all unit vectors."""
+    return np.degrees(np.arccos(np.clip(directions @ ref, -1.0, 1.0)))
+
+
+def _farthest(start: list, pool: np.ndarray, count: int, dirs, centres) -> list:
+    """``start`` grown to ``count`` frames by farthest-point sampling over ``pool`` (frame
+    indices) in view distance; ties to the lower index."""
+    chosen = list(start)
+    if not len(pool):
+        return chosen
+    near = np.full(len(pool), np.inf)
+    for k in chosen:
+        near = np.minimum(near, view_angles(dirs[pool], dirs[k])
+                          + DEG_PER_M * np.linalg.norm(centres[pool] - centres[k], axis=1))
+    while len(chosen) < count and np.isfinite(near).any() and near.max() > 0:
+        j = int(np.argmax(near))
+        k = int(pool[j])
+        chosen.append(k)
+        near = np.minimum(near, view_angles(dirs[pool], dirs[k])
+                          + DEG_PER_M * np.linalg.norm(centres[pool] - centres[k], axis=1))
+        near[j] = -np.inf
+    return chosen
+
+
+def view_diverse_clips(frames: list, vis: dict, cfg: PromptsConfig, rng_for) -> list[list[int]]:
+    """As many clips as the contiguous policy makes, each of ``clip_frames`` kept frames spread
+    in pose space (farthest-point sampling in view distance: degrees between viewing
+    directions + ``DEG_PER_M`` per metre between camera centres). Clip c is drawn around an
+    anchor object (the candidates, visible in >= ``min_frames`` frames, taken in a seeded
+    order, round robin): ``view_diverse_visible`` of its frames (at least ``min_frames``) among
+    the anchor's visible frames, from a seeded first frame; the rest over every kept frame,
+    the anchor mostly absent there. Frames in kept order. Deterministic for a seed."""
+    n = len(frames)
+    count = len(make_clips(n, cfg.clip_frames, cfg.clip_stride))
+    length = min(cfg.clip_frames, n)
+    anchors = sorted(o for o, fr in vis.items() if len(fr) >= cfg.min_frames)
+    if not count or not anchors:
+        return make_clips(n, cfg.clip_frames, cfg.clip_stride)
+    dirs, centres = view_geometry(frames)
+    order = [anchors[i] for i in rng_for("view-diverse", "anchors").permutation(len(anchors))]
+    every = np.arange(n)
+    clips = []
+    for c in range(count):
+        oid = order[c % len(order)]
+        seen = np.asarray(vis[oid])
+        rng = rng_for("view-diverse", "clip", c)
+        first = int(seen[int(rng.integers(len(seen)))])
+        want = min(len(seen), max(cfg.min_frames, round(cfg.view_diverse_visible * length)))
+        chosen = _farthest([first], seen, want, dirs, centres)
+        chosen = _farthest(chosen, np.setdiff1d(every, chosen), length, dirs, centres)
+        clips.append(sorted(chosen))
+    return clips
+
+
+def compose_clips(frames: list, vis: dict, cfg: PromptsConfig, rng_for) -> list[list[int]]:
+    """The scene's clips (frame indices) under ``cfg.frames``: the one place the policy is
+    applied."""
+    if cfg.frames == "view-diverse":
+        return view_diverse_clips(frames, vis, cfg, rng_for)
+    return make_clips(len(frames), cfg.clip_frames, cfg.clip_stride)
+
+
+def clip_spread(frames: list, clip: list, vis: dict) -> dict:
+    """A clip's viewpoint spread: the largest angle between two of its frames' viewing
+    directions, the largest distance between two camera centres, and per object visible in
+    it the largest angle between two of the frames where it is visible (degrees, metres)."""
+    dirs, centres = view_geometry([frames[k] for k in clip])
+
+    def widest(idx):
+        if len(idx) < 2:
+            return 0.0
+        d = dirs[idx]
+        return float(np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0))).max())
+
+    gap = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    pos = {k: j for j, k in enumerate(clip)}
+    objects = {}
+    for oid, fr in sorted(vis.items()):
+        idx = [pos[k] for k in fr if k in pos]
+        if idx:
+            objects[str(oid)] = round(widest(idx), 3)
+    return {"view_angle_deg": round(widest(list(range(len(clip)))), 3),
+            "baseline_m": round(float(gap.max()) if len(clip) else 0.0, 4),
+            "objects": objects}
 
 
 def visible_frames(frames_doc: dict) -> dict[int, list[int]]:
@@ -252,8 +358,9 @@ def _clip_scope(sc: _Scene, chosen) -> tuple[list, int]:
     return prompts, too_small
 
 
-def clip_docs(frames: list, clips) -> list[dict]:
-    """Per clip: its frame ids and the visible pixels of every object per frame."""
+def clip_docs(frames: list, clips, vis: dict | None = None) -> list[dict]:
+    """Per clip: its frame ids, the visible pixels of every object per frame and (given
+    ``vis``) its viewpoint spread (:func:`clip_spread`)."""
     out = []
     for c, clip in enumerate(clips):
         objs: dict[int, list[int]] = {}
@@ -261,7 +368,8 @@ def clip_docs(frames: list, clips) -> list[dict]:
             for v in frames[k]["visibility"]:
                 objs.setdefault(int(v["object_id"]), [0] * len(clip))[j] = int(v["pixels"])
         out.append({"clip": c, "frame_ids": [frames[k]["frame_id"] for k in clip],
-                    "objects": {str(o): px for o, px in sorted(objs.items())}})
+                    "objects": {str(o): px for o, px in sorted(objs.items())},
+                    **({"spread": clip_spread(frames, clip, vis)} if vis is not None else {})})
     return out
 
 
@@ -284,8 +392,8 @@ def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsCo
     ``rng_for(*keys) -> Generator`` (seeded by scene, object, clip); ``load_valid(frame_index)
     -> (H, W) bool`` usable pixels (None: all)."""
     frames = frames_doc["frames"]
-    clips = make_clips(len(frames), cfg.clip_frames, cfg.clip_stride)
     vis = visible_frames(frames_doc)
+    clips = compose_clips(frames, vis, cfg, rng_for)
     qual = _qualifying(vis, clips, cfg)
     cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"),
                                    set(qual) if cfg.scope == "scene" else None)
@@ -295,8 +403,9 @@ def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsCo
                                      _RefFrames(load_instance, load_valid), cfg, rng_for),
                               chosen)
     return {"scene_id": scene_id, "config": {"clip_frames": cfg.clip_frames,
-                                             "clip_stride": cfg.clip_stride, "scope": cfg.scope},
-            "candidates": cands, "chosen": chosen, "clips": clip_docs(frames, clips),
+                                             "clip_stride": cfg.clip_stride, "scope": cfg.scope,
+                                             "frames": cfg.frames},
+            "candidates": cands, "chosen": chosen, "clips": clip_docs(frames, clips, vis),
             "prompts": prompts, "stats": _stats(frames, clips, cands, chosen, prompts,
                                                 too_small)}
 
