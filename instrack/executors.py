@@ -31,12 +31,15 @@ def _single_threaded(initializer) -> None:
 
 
 def pool_map(fn: Callable, items: Iterable, workers: int, *, in_flight: int = 2,
-             initializer: Callable | None = None) -> Iterator[tuple[int, object]]:
+             initializer: Callable | None = None,
+             single_thread: bool = True) -> Iterator[tuple[int, object]]:
     """``(index, fn(item))`` for every item, in completion order, from ``workers`` spawned
     processes; ``items`` is consumed lazily, at most ``in_flight`` per worker submitted at once
     (a bound on memory: items and results of a few hundred MB each); serial in this process
-    when ``workers <= 1``. Workers run single-threaded (OpenCV, BLAS); an exception in ``fn``
-    is raised here, with its fields. The one bounded pool for jobs outside the runner
+    when ``workers <= 1``. ``single_thread``: workers run OpenCV and BLAS on one thread (the
+    processes are the parallelism); off where the bytes written must not depend on the worker
+    count (BLAS's threaded sums round differently: ``synth``). An exception in ``fn`` is
+    raised here, with its fields. The one bounded pool for jobs outside the runner
     (``synth``, ``bench run``)."""
     if workers <= 1:
         for i, item in enumerate(items):
@@ -48,10 +51,12 @@ def pool_map(fn: Callable, items: Iterable, workers: int, *, in_flight: int = 2,
     from functools import partial
 
     saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update({k: "1" for k in THREAD_VARS})  # inherited by the spawned workers
+    if single_thread:
+        os.environ.update({k: "1" for k in THREAD_VARS})  # inherited by the spawned workers
+    init = partial(_single_threaded, initializer) if single_thread else initializer
     try:
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                 initializer=partial(_single_threaded, initializer)) as pool:
+                                 initializer=init) as pool:
             pending: dict = {}
             for i, item in enumerate(items):
                 pending[pool.submit(fn, item)] = i

@@ -117,7 +117,8 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = 
     from ..executors import pool_map
 
     out: list = [None] * len(jobs)
-    for k, (i, summary) in enumerate(pool_map(_write_scene_job, jobs, workers)):
+    for k, (i, summary) in enumerate(pool_map(_write_scene_job, jobs, workers,
+                                              single_thread=False)):
         out[i] = summary  # scenes are independent: the same bytes in any order
         if progress:
             progress(k + 1, len(jobs), summary["scene_id"])
