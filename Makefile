@@ -24,6 +24,8 @@ $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,ray]'
+	# the sam2 extra: a source distribution built against the torch installed above
+	SAM2_BUILD_CUDA=0 $(BIN)/pip install -q --no-build-isolation 'sam2==1.1.0' 'torchvision==0.28.0'
 	touch $@
 
 demo: setup

@@ -378,7 +378,10 @@ class VideoWriter:
             st = self._st = self._c.add_stream("libx264", rate=self.fps)
             st.height, st.width = img.shape[:2]
             st.pix_fmt = "gray" if self.gray else "yuv420p"
-            st.options = {"crf": str(self.crf), "preset": "veryfast"}
+            # one encoder thread: with x264's threads the first GOP's bytes were seen to
+            # differ between runs of the same frames (a synthetic root must be byte-identical)
+            st.options = {"crf": str(self.crf), "preset": "veryfast", "threads": "1"}
+            st.codec_context.thread_count = 1
         fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img),
                                         format="gray" if self.gray else "bgr24")
         self._slot = self._slot + 1 if slot is None else int(slot)

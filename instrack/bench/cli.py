@@ -30,7 +30,16 @@ def add_commands(sub) -> None:
     r.add_argument("--write-depth", action="store_true",
                    help="also write each model's depth PNGs (DIR/depth/; scored either way)")
     r.add_argument("--checkpoint", type=Path, default=None,
-                   help="the learned model's checkpoint (instrack bench train)")
+                   help="the model's weights: learned (instrack bench train), sam2 (Meta's .pt)")
+    r.add_argument("--sam2-config", default="sam2.1_hiera_t",
+                   help=f"sam2: the package's config name (sam2.1_hiera_t/s/b+/l) {d}")
+    r.add_argument("--random-weights", action="store_true",
+                   help="sam2 without --checkpoint: random weights (checks the wiring only)")
+    r.add_argument("--sam2-image-size", type=int, default=None,
+                   help="sam2: the model's input size (default: the config's, 1024)")
+    r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
+    r.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="only the split's first N samples (a smoke run; the report says so)")
     r.set_defaults(func=cmd_run)
     _add_train(bs, d)
     s = bs.add_parser("score", help="score a predictions directory")
@@ -44,6 +53,8 @@ def add_commands(sub) -> None:
     s.add_argument("--report", type=Path, default=None, help="also write the tables here")
     s.add_argument("--workers", type=int, default=1,
                    help=f"processes the samples are spread over {d}")
+    s.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="only the split's first N samples (as bench run --samples)")
     s.set_defaults(func=cmd_score)
 
 
@@ -91,15 +102,19 @@ def cmd_run(a) -> int:
         print(f"error: two models of {specs} go by one name", file=sys.stderr)
         return 2
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
-    options = {"checkpoint": a.checkpoint}
+    options = {"checkpoint": a.checkpoint, "sam2_config": a.sam2_config, "device": a.device,
+               "random_weights": a.random_weights or None,
+               "sam2_image_size": a.sam2_image_size}
     bar = progress(total=_prompt_count(a.dataset, split), desc="+".join(names), unit="prompt")
     results = run_models({m: a.report / "predictions" / m for m in names}, a.dataset, split,
                          shuffle=a.shuffle, seed=a.seed, workers=a.workers,
                          exclude_reference=a.exclude_reference, progress=bar.update,
                          write_depth=a.write_depth, specs=names,
-                         options={k: str(v) for k, v in options.items() if v is not None})
+                         options={k: str(v) for k, v in options.items() if v is not None},
+                         samples=a.samples)
     bar.close()
-    _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else ""))
+    _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else "")
+                  + (f" (first {a.samples} samples only)" if a.samples else ""))
     return 0
 
 
@@ -138,7 +153,7 @@ def cmd_score(a) -> int:
     from .run import score
 
     r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing,
-              a.workers)
+              a.workers, a.samples)
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)
     name = a.name or a.predictions.name

@@ -34,6 +34,8 @@ class Job:
     allow_missing: bool = False
     options: tuple = ()
     """((key, value), ...): the trackers' options (``checkpoint``, ``device``, ...)"""
+    samples: int | None = None
+    """only the split's first N samples (a smoke run; None: all)"""
     write_depth: bool = False
     """write the computed models' depth PNGs (scored in memory either way, with the values
     the PNGs would hold)"""
@@ -164,7 +166,9 @@ def run_samples(dataset: Path, split: str, job: Job, workers: int = 1, progress=
 
     from ..executors import pool_map
 
-    samples = InsTrack(dataset, split).samples()
+    import itertools
+
+    samples = itertools.islice(InsTrack(dataset, split).samples(), job.samples)
     done = {}
     for i, result in pool_map(partial(process_sample, job=job), samples, workers):
         done[i] = result
@@ -198,19 +202,22 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
 
 
 def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = False,
-          allow_missing: bool = False, workers: int = 1) -> dict:
-    """Score a predictions directory on a split; returns the aggregate table row."""
+          allow_missing: bool = False, workers: int = 1, samples: int | None = None) -> dict:
+    """Score a predictions directory on a split (its first ``samples`` only, when given);
+    returns the aggregate table row."""
     split = resolve_split(dataset, split)
     job = Job(dirs=(("pred", str(pred_dir)),), exclude_reference=exclude_reference,
-              allow_missing=allow_missing)
-    return summarize(run_samples(dataset, split, job, workers), "pred", split,
-                     exclude_reference)
+              allow_missing=allow_missing, samples=samples)
+    row = summarize(run_samples(dataset, split, job, workers), "pred", split, exclude_reference)
+    if samples is not None:
+        row["first_samples"] = samples
+    return row
 
 
 def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = False,
                seed: int = 0, workers: int = 1, exclude_reference: bool = False, progress=None,
                checkpoint=None, write_depth: bool = False, specs: dict | None = None,
-               options: dict | None = None) -> dict:
+               options: dict | None = None, samples: int | None = None) -> dict:
     """Run the models ``{name: predictions directory}`` (resuming a stopped run with the same
     settings) and score them: {name: table row}. ``specs``: {name: model spec} where a name
     is not itself the spec (``package.module:Name`` trackers); ``options``: the trackers'
@@ -233,9 +240,14 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = Fa
     job = Job(compute=tuple(specs.items()),
               dirs=tuple((m, str(d)) for m, d in pred_dirs.items()), seed=seed,
               shuffle=shuffle, exclude_reference=exclude_reference,
-              options=tuple(sorted(options.items())), write_depth=write_depth)
+              options=tuple(sorted(options.items())), write_depth=write_depth,
+              samples=samples)
     results = run_samples(dataset, split, job, workers, progress)
-    return {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
+    out = {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
+    if samples is not None:
+        for row in out.values():
+            row["first_samples"] = samples  # a subset: said in the results and the report
+    return out
 
 
 def run_model(model: str, dataset: Path, split: str, pred_dir: Path, *,

@@ -268,14 +268,19 @@ class Learned(Copy):
 BUILTIN: dict[str, type[Tracker]] = {t.name: t for t in (Copy, Flow, Lift, Learned)}
 
 
+#: trackers in the package that need an extra (their module imported only when named)
+OPTIONAL = {"sam2": "instrack.bench.sam2:SAM2"}
+
+
 def tracker_class(spec: str) -> type[Tracker]:
-    """A built-in tracker's class by name, or ``package.module:Name`` imported (a class, or a
-    function returning a tracker); a DataError naming what is wrong otherwise."""
+    """A built-in tracker's class by name, or ``package.module:Name`` imported (a subclass of
+    :class:`Tracker`); a DataError naming what is wrong otherwise."""
     if spec in BUILTIN:
         return BUILTIN[spec]
+    spec = OPTIONAL.get(spec, spec)
     if ":" not in spec:
-        raise DataError(f"unknown model {spec!r} (built in: {', '.join(BUILTIN)}; any other "
-                        "as package.module:Name)")
+        raise DataError(f"unknown model {spec!r} (built in: {', '.join([*BUILTIN, *OPTIONAL])};"
+                        " any other as package.module:Name)")
     module, _, attr = spec.partition(":")
     try:
         obj = getattr(importlib.import_module(module), attr)

@@ -1,0 +1,134 @@
+"""SAM 2 as a benchmark tracker (``bench run --model sam2``): Meta's video predictor over a
+sample's frames, the prompt added at its reference frame, propagated forward and backward.
+
+* frames: the shard's JPEGs as they are, written once per sample as ``00000.jpg ...`` (the
+  layout SAM 2's video loader reads); SAM 2 resizes them to its ``image_size`` square;
+* the prompt at the reference frame (which can be anywhere in the clip): clicks (and a
+  clip-scope prompt's centre point) as positive points, the box (inclusive pixel box ->
+  SAM 2's corner coordinates ``[x0, y0, x1 + 1, y1 + 1]``), the mask (``add_new_mask``); a
+  text prompt uses the oracle reference mask as the other reference trackers do. Clicks and
+  boxes are given in the frame's pixel coordinates (SAM 2 normalises them by the frame's size);
+* propagation from the reference frame to the clip's end, then from it back to the start: every
+  frame gets a mask (SAM 2's logits > 0, at the frame's resolution).
+
+Configs are the package's own names (``sam2.1_hiera_t``, ``_s``, ``_b+``, ``_l``; ``sam2_hiera_*``
+for SAM 2.0); ``--checkpoint FILE`` is the matching ``.pt`` Meta publishes. Without a checkpoint
+the model is built with random weights, only with ``--random-weights`` (a wiring check, no
+quality). ``sam2`` is an extra: ``pip install 'instrack[sam2]'``.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError, require
+from .trackers import Tracker
+
+
+def config_file(name: str) -> str:
+    """The hydra config path of a SAM 2 config name (``sam2.1_hiera_t`` ->
+    ``configs/sam2.1/sam2.1_hiera_t.yaml``); a path ending in .yaml is taken as it is."""
+    if name.endswith(".yaml"):
+        return name
+    folder = "sam2.1" if name.startswith("sam2.1") else "sam2"
+    return f"configs/{folder}/{name}.yaml"
+
+
+def prompt_inputs(prompt: dict) -> dict:
+    """The SAM 2 inputs of a visual prompt: ``points`` (N, 2) float32 pixel coordinates with
+    ``labels`` (all positive), or ``box`` [x0, y0, x1, y1] in SAM 2's corner coordinates, or
+    ``mask`` (the RLE decoded)."""
+    if prompt["type"] == "point":
+        pts = list(prompt["points"]) + ([prompt["centre_point"]] if "centre_point" in prompt
+                                        else [])
+        return {"points": np.asarray(pts, np.float32),
+                "labels": np.ones(len(pts), np.int32)}
+    if prompt["type"] == "box":
+        x0, y0, x1, y1 = prompt["box"]
+        return {"box": np.asarray([x0, y0, x1 + 1, y1 + 1], np.float32)}
+    raise ValueError(f"no point or box in a {prompt['type']} prompt")
+
+
+class SAM2(Tracker):
+    """SAM 2's video predictor (see the module docstring)."""
+
+    name = "sam2"
+    version = 1
+
+    def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
+                 device: str = "auto", image_size: int | None = None):
+        self.config, self.checkpoint = config, checkpoint
+        self.device, self.image_size = device, image_size
+        self._predictor = None
+
+    @classmethod
+    def from_options(cls, options: dict) -> "SAM2":
+        ck = options.get("checkpoint")
+        if ck is None and str(options.get("random_weights", "")).lower() not in ("1", "true"):
+            raise DataError("sam2 needs --checkpoint FILE (Meta's released weights: see the "
+                            "README), or --random-weights to check the wiring without them")
+        size = options.get("sam2_image_size")
+        return cls(options.get("sam2_config", "sam2.1_hiera_t"), ck,
+                   options.get("device", "auto"), int(size) if size else None)
+
+    def run_record(self) -> dict:
+        from ..units import sha256_path
+
+        return {"checkpoint_sha256": sha256_path(self.checkpoint) if self.checkpoint else None,
+                "sam2_config": self.config, "sam2_image_size": self.image_size,
+                "random_weights": self.checkpoint is None}
+
+    @property
+    def predictor(self):
+        if self._predictor is None:
+            torch = require("torch", "pip install 'instrack[sam2]'")
+            build = require("sam2.build_sam", "pip install 'instrack[sam2]'")
+            device = self.device
+            if device == "auto":
+                device = "cuda" if torch.cuda.is_available() else "cpu"
+            extra = [f"++model.image_size={self.image_size}"] if self.image_size else []
+            video = require("sam2.sam2_video_predictor", "pip install 'instrack[sam2]'")
+            video.tqdm = lambda it, **_: it  # no progress bar per prompt and direction
+            if self.checkpoint is None:
+                torch.manual_seed(0)  # random weights, the same in every process
+            self._predictor = build.build_sam2_video_predictor(
+                config_file(self.config), self.checkpoint, device=device,
+                hydra_overrides_extra=extra)
+        return self._predictor
+
+    def predict_rles(self, inputs, work):
+        from .trackers import check_masks
+
+        if not inputs:
+            return []
+        with tempfile.TemporaryDirectory(prefix="instrack-sam2-") as tmp:
+            for k, data in enumerate(inputs[0].jpeg):
+                (Path(tmp) / f"{k:05d}.jpg").write_bytes(data)
+            state = self.predictor.init_state(tmp, offload_video_to_cpu=True)
+            return [check_masks(self.track_in(state, inp), inp, self.name) for inp in inputs]
+
+    def track(self, inp):
+        return self.predict_rles([inp], None)  # pragma: no cover - predict_rles is the path
+
+    def track_in(self, state, inp) -> list[np.ndarray]:
+        """One prompt over an initialised video state: its masks, clip order."""
+        torch = require("torch", "pip install 'instrack[sam2]'")
+        p = self.predictor
+        p.reset_state(state)
+        ref = inp.ref_frame
+        with torch.inference_mode():
+            if inp.prompt["type"] in ("point", "box"):
+                p.add_new_points_or_box(state, ref, 1, **prompt_inputs(inp.prompt))
+            else:  # the mask prompt; a text prompt's oracle reference view
+                p.add_new_mask(state, ref, 1, inp.reference_mask)
+            h, w = inp.rgb[ref].shape[:2]
+            masks: list = [None] * inp.n_frames
+            for reverse in (False, True):
+                for k, _, logits in p.propagate_in_video(state, start_frame_idx=ref,
+                                                         reverse=reverse):
+                    masks[k] = (logits[0, 0] > 0).cpu().numpy()
+        empty = np.zeros((h, w), bool)
+        return [m if m is not None else empty for m in masks]

@@ -1,0 +1,191 @@
+"""The tracker interface: an external tracker through ``bench run --model module:Name``, and
+SAM 2 through it (random weights at a reduced size: wiring, not quality)."""
+
+import json
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from instrack.bench.trackers import Tracker, TrackInput, make_tracker, model_name
+from instrack.cli import main
+from instrack.data import Sample
+from instrack.errors import DataError
+from instrack.masks import encode_rle
+
+N, H, W, REF = 5, 72, 96, 2
+
+
+class Centre(Tracker):
+    """An external tracker defined here: the middle of every frame, whatever the prompt."""
+
+    name = "centre"
+    version = 3
+
+    def track(self, inp):
+        m = np.zeros(inp.rgb[0].shape[:2], bool)
+        m[H // 4: 3 * H // 4, W // 4: 3 * W // 4] = True
+        return [m] * inp.n_frames
+
+
+def test_an_external_tracker_runs_through_the_benchmark(pipeline_out, tmp_path):
+    """``--model test_trackers:Centre``: predictions written, resumed and scored like the
+    built-in models', the row named by the tracker, its version in run.json."""
+    report = tmp_path / "r"
+    args = ["bench", "run", "--dataset", str(pipeline_out), "--split", "val", "--report",
+            str(report), "--model", "test_trackers:Centre,copy", "--workers", "2"]
+    assert main(args) == 0
+    res = json.loads((report / "results.json").read_text())
+    assert set(res) == {"centre", "copy"} and res["centre"]["overall"]["n"] > 10
+    run = json.loads((report / "predictions" / "centre" / "run.json").read_text())
+    assert run["model"] == "test_trackers:Centre" and run["model_version"] == 3
+    pred = sorted((report / "predictions" / "centre" / "masks").glob("*.json"))
+    assert pred and json.loads(pred[0].read_text())["masks"][0]["size"] == [H, W]
+    assert main(["bench", "score", "--dataset", str(pipeline_out), "--split", "val",
+                 "--predictions", str(report / "predictions" / "centre"), "--report",
+                 str(tmp_path / "s")]) == 0
+    again = json.loads((tmp_path / "s" / "results.json").read_text())["centre"]
+    assert again["overall"] == res["centre"]["overall"]
+    assert main(args) == 0  # resumed: every prediction already there
+    assert json.loads((report / "results.json").read_text()) == res
+
+
+def test_the_readmes_tracker_recipe_runs(pipeline_out, tmp_path, monkeypatch):
+    """The README's worked example, saved as mytrackers.py on the path, through bench run."""
+    import re
+    import sys
+    from pathlib import Path
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S)
+                 if b.startswith("# recipe: tracker\n"))
+    (tmp_path / "mytrackers.py").write_text(block)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path) + ":" + ":".join(sys.path))
+    assert main(["bench", "run", "--model", "mytrackers:Centre", "--dataset", str(pipeline_out),
+                 "--split", "val", "--report", str(tmp_path / "r"), "--samples", "2"]) == 0
+    res = json.loads((tmp_path / "r" / "results.json").read_text())
+    assert res["centre"]["first_samples"] == 2 and res["centre"]["overall"]["n"] > 0
+
+
+def test_bad_model_specs_are_named():
+    for spec, msg in (("nosuch", "unknown model 'nosuch'"),
+                      ("no_such_module:X", "does not load"),
+                      ("test_trackers:N", "not a subclass")):
+        with pytest.raises(DataError, match=msg):
+            model_name(spec)
+    with pytest.raises(DataError, match="needs --checkpoint"):
+        make_tracker("learned", {})
+
+
+def test_a_tracker_returning_the_wrong_masks_is_named():
+    class Short(Tracker):
+        name = "short"
+
+        def track(self, inp):
+            return [np.zeros((H, W), bool)] * (inp.n_frames - 1)
+
+    inp = TrackInput(_sample(), _prompts()[0], SimpleNamespace(n=N))
+    with pytest.raises(DataError, match="returned 4 masks for prompt p_mask of a 5-frame"):
+        Short().predict_rles([inp], None)
+
+
+# ---------------------------------------------------------------------------------------------
+# SAM 2 (the sam2 extra)
+def _sample() -> Sample:
+    """Five frames of a bright box moving right on a dark background, as a shard sample."""
+    members, frames = {}, []
+    for k in range(N):
+        img = np.full((H, W, 3), 30, np.uint8)
+        img[20:50, 10 + 6 * k:40 + 6 * k] = (220, 180, 60)
+        members[f"f{k:03d}.jpg"] = cv2.imencode(".jpg", img)[1].tobytes()
+        frames.append({"frame_id": f"frame_{k:06d}", "cam_to_world": np.eye(4).tolist(),
+                       "camera": {"model": "PINHOLE", "width": W, "height": H,
+                                  "params": [80.0, 80.0, 48.0, 36.0]}})
+    return Sample("s_0000", {"frames": frames, "prompts": [], "objects": []}, members)
+
+
+def _prompts():
+    m = np.zeros((H, W), bool)
+    m[20:50, 22:52] = True
+    base = {"ref_frame": REF, "object_ids": [1], "clip": 0}
+    return [dict(base, prompt_id="p_mask", type="mask", mask=encode_rle(m)),
+            dict(base, prompt_id="p_box", type="box", box=[22, 20, 51, 49]),
+            dict(base, prompt_id="p_point", type="point", points=[[30.5, 35.5], [40.5, 25.5]])]
+
+
+@pytest.fixture(scope="module")
+def sam2_tracker():
+    import sam2  # noqa: F401 - the sam2 extra: make setup installs it (a failure, never a skip)
+
+    return make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
+                                 "device": "cpu"})
+
+
+def test_sam2_is_refused_without_weights_unless_asked():
+    with pytest.raises(DataError, match="needs --checkpoint FILE .* or --random-weights"):
+        make_tracker("sam2", {"sam2_config": "sam2.1_hiera_t"})
+
+
+def test_sam2_wiring_with_random_weights(sam2_tracker, monkeypatch):
+    """What SAM 2's architecture guarantees with any weights: the mask prompt comes back on
+    the reference frame (it is used as that frame's output); clicks and boxes reach the
+    predictor in the frame's pixel coordinates and, after SAM 2's own normalisation, at the
+    model's input size; every frame gets a mask, the frames before the reference included."""
+    p = sam2_tracker.predictor
+    calls, visited = [], []
+    add, propagate = p.add_new_points_or_box, p.propagate_in_video
+
+    def spy_add(state, frame_idx, obj_id, **kw):
+        calls.append((frame_idx, kw))
+        out = add(state, frame_idx, obj_id, **kw)
+        calls[-1] += (state["point_inputs_per_obj"][0][frame_idx]["point_coords"].numpy(),)
+        return out
+
+    def spy_propagate(state, **kw):
+        for k, ids, logits in propagate(state, **kw):
+            visited.append(k)
+            yield k, ids, logits
+
+    monkeypatch.setattr(p, "add_new_points_or_box", spy_add)
+    monkeypatch.setattr(p, "propagate_in_video", spy_propagate)
+    sample, prompts = _sample(), _prompts()
+    inputs = [TrackInput(sample, pr, SimpleNamespace(n=N, depths=None)) for pr in prompts]
+    rles = sam2_tracker.predict_rles(inputs, None)
+    assert [len(r) for r in rles] == [N] * 3 and all(r["size"] == [H, W] for rl in rles
+                                                      for r in rl)
+    from instrack.masks import decode_rle
+
+    got = decode_rle(rles[0][REF])
+    want = decode_rle(prompts[0]["mask"])
+    assert (got & want).sum() / (got | want).sum() >= 0.95
+    for p_ in range(3):  # forward from the reference, then back to the first frame
+        assert sorted(set(visited[p_ * (N + 1):(p_ + 1) * (N + 1)])) == list(range(N))
+    (f_box, kw_box, coords_box), (f_pt, kw_pt, coords_pt) = calls
+    assert f_box == f_pt == REF
+    np.testing.assert_array_equal(kw_box["box"], [22, 20, 52, 50])
+    np.testing.assert_array_equal(kw_pt["points"], [[30.5, 35.5], [40.5, 25.5]])
+    np.testing.assert_array_equal(kw_pt["labels"], [1, 1])
+    scale = np.array([128 / W, 128 / H], np.float32)
+    np.testing.assert_allclose(coords_box[0], np.array([[22, 20], [52, 50]]) * scale, rtol=1e-6)
+    np.testing.assert_allclose(coords_pt[0], np.array(kw_pt["points"]) * scale, rtol=1e-6)
+
+
+def test_sam2_through_bench_run_and_score(sam2_tracker, pipeline_out, tmp_path):
+    """``bench run --model sam2 --random-weights`` writes predictions that ``bench score``
+    scores the same (the first sample of the split: random weights are slow on a CPU)."""
+    report = tmp_path / "r"
+    common = ["--dataset", str(pipeline_out), "--split", "val", "--samples", "1"]
+    assert main(["bench", "run", "--model", "sam2", "--sam2-config", "sam2.1_hiera_t"]
+                + common + ["--report", str(report)]) == 2  # no weights, no --random-weights
+    assert main(["bench", "run", "--model", "sam2", "--random-weights", "--sam2-image-size",
+                 "128", "--device", "cpu", "--report", str(report)] + common) == 0
+    res = json.loads((report / "results.json").read_text())["sam2"]
+    assert res["first_samples"] == 1 and res["overall"]["n"] > 0
+    run = json.loads((report / "predictions" / "sam2" / "run.json").read_text())
+    assert run["random_weights"] is True and run["sam2_config"] == "sam2.1_hiera_t"
+    assert main(["bench", "score", "--predictions", str(report / "predictions" / "sam2"),
+                 "--report", str(tmp_path / "s")] + common) == 0
+    again = json.loads((tmp_path / "s" / "results.json").read_text())["sam2"]
+    assert again["overall"] == res["overall"]
