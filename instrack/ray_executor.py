@@ -13,6 +13,7 @@ Install with ``pip install 'instrack[ray]'``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 
@@ -20,6 +21,25 @@ from .errors import require
 from .executors import Executor
 
 log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _loopback_kept(keep: bool):
+    """Ray turns a bootstrap address of 127.0.0.1 into this machine's interface address before
+    connecting (``resolve_ip_for_localhost``); for a loopback cluster (nodes started with
+    ``--node-ip-address 127.0.0.1``, the same rewrite undone: ``tests/raynode.py``) the driver
+    keeps the loopback address instead."""
+    if not keep:
+        yield
+        return
+    from ray._private import services
+
+    saved = services.resolve_ip_for_localhost
+    services.resolve_ip_for_localhost = lambda host: host
+    try:
+        yield
+    finally:
+        services.resolve_ip_for_localhost = saved
 
 
 class RayExecutor(Executor):
@@ -38,6 +58,10 @@ class RayExecutor(Executor):
                 os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
             else:
                 kw["address"] = address
+                if address.split(":")[0] in ("127.0.0.1", "localhost"):
+                    # a loopback cluster: the driver on loopback too (Ray would take the
+                    # interface address and the nodes could not reach it)
+                    kw["_node_ip_address"] = "127.0.0.1"
             # Ray puts the driver's working directory first on every worker's sys.path: run
             # from a source checkout, its instrack/ would shadow the package the driver runs
             # (without the built kernel). Workers see an empty directory instead; every path
@@ -46,7 +70,8 @@ class RayExecutor(Executor):
             here = os.getcwd()
             os.chdir(self._neutral_dir())
             try:
-                self.ray.init(**kw)
+                with _loopback_kept(kw.get("_node_ip_address") == "127.0.0.1"):
+                    self.ray.init(**kw)
             finally:
                 os.chdir(here)
             self._owns = True
