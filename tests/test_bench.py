@@ -100,8 +100,8 @@ def test_scores_by_spread_bucket_add_up_to_the_overall_ones(bench_report):
     the group's S-mIoU (each prompt's frames weigh 1 / its frame count in both)."""
     r = json.loads((bench_report / "results.json").read_text())
     for m in ("copy", "flow", "lift"):
-        for g in ("text", "visual", "overall"):
-            by = r[m]["by_spread"][g]
+        assert {"visual", "overall"} <= set(r[m]["by_spread"])
+        for g, by in r[m]["by_spread"].items():
             assert abs(sum(b["share"] for b in by.values()) - 1) < 1e-9
             total = sum(b["share"] * b["s_miou"] for b in by.values() if b["s_miou"] is not None)
             assert abs(total - r[m][g]["s_miou"]) < 1e-6, (m, g, total, r[m][g]["s_miou"])

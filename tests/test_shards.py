@@ -214,3 +214,66 @@ def test_corrupt_pix2face_payload_is_rejected():
         decode_p2f(zlib.compress(good[:-4]))
     with pytest.raises(ValueError, match="P2F1"):
         decode_p2f(zlib.compress(b"XXXX" + good[4:]))
+
+
+def test_many_shards_roll_and_are_dealt_whole_across_ranks(tmp_path):
+    """Twenty samples at three per shard roll into seven shards; four ranks get whole shards
+    (no shard read by two ranks) and every sample exactly once, in any epoch's shuffle."""
+    import json as _json
+
+    from instrack.data import InsTrack
+    from instrack.shards import ShardsConfig, write_split
+
+    def samples():
+        for k in range(20):
+            meta = {"key": f"s_{k:04d}", "scene_id": "s", "frames": [], "prompts": []}
+            yield f"s_{k:04d}", {"json": _json.dumps(meta).encode()}
+
+    manifest = write_split(tmp_path, "val", samples(), ShardsConfig(max_count=3))
+    assert len(manifest["shardlist"]) == 7 and manifest["nsamples"] == 20
+    for epoch in (0, 1):
+        seen, shards = [], []
+        for rank in range(4):
+            ds = InsTrack(tmp_path, "val", shuffle=True, seed=5, rank=rank, world_size=4)
+            keys = [s.key for s in ds.samples(epoch)]
+            seen += keys
+            shards.append({int(k[2:]) // 3 for k in keys})
+        assert sorted(seen) == [f"s_{k:04d}" for k in range(20)]
+        assert all(not (a & b) for i, a in enumerate(shards) for b in shards[i + 1:])
+
+
+def test_inputs_over_64_mib_are_fingerprinted_by_their_ends(tmp_path):
+    """A file over FINGERPRINT_BYTES (an rgb.mkv) is checksummed by its size and its first and
+    last 4 MiB: a change at either end or in its size shows, one in the middle does not (the
+    documented trade: a rerun over 900 scenes does not read terabytes)."""
+    import hashlib
+
+    from instrack.units import FINGERPRINT_BYTES, input_checksum
+
+    small = tmp_path / "small.bin"
+    small.write_bytes(b"x" * 1000)
+    assert input_checksum(small) == hashlib.sha256(b"x" * 1000).hexdigest()
+    big = tmp_path / "big.bin"
+    n = FINGERPRINT_BYTES + (9 << 20)
+    with open(big, "wb") as f:
+        f.truncate(n)
+    base = input_checksum(big)
+    assert base.startswith("fp:")
+
+    def poke(offset):
+        with open(big, "r+b") as f:
+            f.seek(offset)
+            old = f.read(1)
+            f.seek(offset)
+            f.write(b"\x01")
+        got = input_checksum(big)
+        with open(big, "r+b") as f:
+            f.seek(offset)
+            f.write(old)
+        return got
+
+    assert poke(10) != base and poke(n - 10) != base
+    assert poke(n // 2) == base
+    with open(big, "ab") as f:
+        f.write(b"\0")
+    assert input_checksum(big) != base

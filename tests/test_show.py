@@ -54,5 +54,6 @@ def test_show_cli_writes_sheets_and_plots(pipeline_out, tmp_path, capsys):
     assert main(["show", "--dataset", str(pipeline_out), "--stats", "--out",
                  str(tmp_path / "plots")]) == 0
     plots = sorted((tmp_path / "plots").glob("*.png"))
-    assert [p.name for p in plots] == ["per_scene.png", "prompts.png", "visibility.png"]
+    assert [p.name for p in plots] == ["per_scene.png", "prompts.png", "spread.png",
+                                       "visibility.png"]
     assert all(p.stat().st_size > 5000 for p in plots)

@@ -63,8 +63,13 @@ def test_every_l3dd_record_joined_or_rejected_for_visibility(l3dd_run):
                        if v["object_id"] in targets) >= thr
 
         by_id = {f["frame_id"]: f for f in frames}
+        held = {f for c in clips for f in c["frame_ids"]}
         for rj in text["rejects"]:  # the default joins a target visible in one kept frame
             t = set(rj["object_ids"])
+            if rj["reason"] == "target visible only in kept frames no sample holds":
+                assert any(visible_in(f, t) for f in frames)  # view-diverse samples
+                assert not any(visible_in(by_id[f], t) for f in held)
+                continue
             assert rj["reason"] == "target never visible in a kept frame"
             assert not any(visible_in(f, t) for f in frames)
         for p in text["prompts"]:

@@ -65,16 +65,11 @@ def _add_train(bs, d: str) -> None:
     t.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     t.add_argument("--split", default="train", help=f"split (train = nvs_sem_train) {d}")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
-    c = TrainConfig()
-    t.add_argument("--epochs", type=int, default=c.epochs, help=f"passes over the split {d}")
+    from ..cli import add_dataclass_options
+
+    add_dataclass_options(t.add_argument_group("training (TrainConfig)"), "train", TrainConfig,
+                          skip=("max_steps",))
     t.add_argument("--workers", type=int, default=0, help=f"DataLoader workers {d}")
-    t.add_argument("--seed", type=int, default=c.seed, help=f"seed {d}")
-    t.add_argument("--resolution", type=int, default=c.resolution,
-                   help=f"longer side of the training frames, px {d}")
-    t.add_argument("--batch", type=int, default=c.batch, help=f"prompts per step {d}")
-    t.add_argument("--lr", type=float, default=c.lr, help=f"Adam learning rate {d}")
-    t.add_argument("--eval-prompts", type=int, default=64,
-                   help=f"the loss over the split's first N prompts, before and after {d}")
     t.set_defaults(func=cmd_train)
 
 
@@ -136,14 +131,15 @@ def _prompt_count(dataset: Path, split: str) -> int | None:
 def cmd_train(a) -> int:
     from .learned import TrainConfig, train
 
-    cfg = TrainConfig(epochs=a.epochs, resolution=a.resolution, batch=a.batch, lr=a.lr,
-                      seed=a.seed, eval_prompts=a.eval_prompts)
+    from ..cli import dataclass_overrides
+
+    cfg = TrainConfig(**dataclass_overrides(a, "train"))
     r = train(a.dataset, a.split, a.out, cfg, a.workers)
     print(f"trained {r['parameters']} parameters: {r['steps']} steps, {r['prompts']} prompts "
           f"in {r['seconds']:.1f} s ({r['prompts'] / r['seconds']:.1f} prompts/s); loss "
           f"{r['first_loss']:.3f} -> {r['last_loss']:.3f}")
     if r["eval_before"] is not None:
-        print(f"loss over the first {a.eval_prompts} prompts (all frames): "
+        print(f"loss over the first {cfg.eval_prompts} prompts (all frames): "
               f"{r['eval_before']:.3f} before training, {r['eval_after']:.3f} after")
     print(f"checkpoint: {a.out}; loss curve: {a.out.with_suffix('.loss.png')}")
     return 0

@@ -53,7 +53,7 @@ class TrainConfig:
     """prompts shuffled together (a sample's prompts come in a row)"""
     max_steps: int | None = None
     """stop after this many steps (tests)"""
-    eval_prompts: int = 0
+    eval_prompts: int = 64
     """the loss over the split's first N prompts (in order, all frames) is measured before and
     after training (0: not measured)"""
 

@@ -43,7 +43,7 @@ TEXT = UnitRecord("text.json", "text")
 REASONS = ("scene not in the run", "object id not in segments_anno",
            "label differs from the annotation", "frames_used outside the pose list",
            "target never visible in a kept frame", "no clip with enough visibility",
-           "malformed record")
+           "target visible only in kept frames no sample holds", "malformed record")
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,8 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
             stats, ever = _clip_visibility(r, clips, frames_doc, cfg, use_frames_used)
             if not stats:
                 why = {"reason": "no clip with enough visibility" if ever
+                       else "target visible only in kept frames no sample holds"
+                       if _visible_anywhere(r.targets, frames_doc)
                        else "target never visible in a kept frame"}
         if why is not None:
             rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
@@ -133,6 +135,13 @@ def _record_problem(r: TextRecord, known, local_label, use_frames_used, n_poses)
     return None
 
 
+def _visible_anywhere(targets, frames_doc) -> bool:
+    """Whether the targets are visible in some kept frame (view-diverse samples need not hold
+    every kept frame)."""
+    return any(sum(v["pixels"] for v in f["visibility"] if v["object_id"] in targets)
+               >= f["visible_min_px"] for f in frames_doc["frames"])
+
+
 def _clip_visibility(r: TextRecord, clips, frames_doc, cfg, use_frames_used):
     """([(clip index, visible frames, total pixels, frames_used overlap, px per frame)] of the
     clips the target qualifies in, whether it is visible in any kept frame at all)."""
@@ -147,10 +156,9 @@ def _clip_visibility(r: TextRecord, clips, frames_doc, cfg, use_frames_used):
         if sum(vis) < min(cfg.min_frames, n):
             continue
         overlap = 0
-        if r.frames_used and use_frames_used:
+        if r.frames_used and use_frames_used:  # the clip's frames inside frames_used's span
             lo, hi = min(r.frames_used), max(r.frames_used)
-            a, b = positions[c["frame_ids"][0]], positions[c["frame_ids"][-1]]
-            overlap = max(0, min(hi, b) - max(lo, a) + 1)
+            overlap = sum(lo <= positions[f] <= hi for f in c["frame_ids"])
         stats.append((c["clip"], sum(vis), sum(px), overlap, px))
     return stats, ever
 
