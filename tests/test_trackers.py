@@ -174,15 +174,18 @@ def test_sam2_wiring_with_random_weights(sam2_tracker, monkeypatch):
 
 def test_sam2_through_bench_run_and_score(sam2_tracker, pipeline_out, tmp_path):
     """``bench run --model sam2 --random-weights`` writes predictions that ``bench score``
-    scores the same (the first sample of the split: random weights are slow on a CPU)."""
+    scores the same (the box prompts of the split's first sample: random weights are slow on a
+    CPU)."""
     report = tmp_path / "r"
-    common = ["--dataset", str(pipeline_out), "--split", "val", "--samples", "1"]
+    common = ["--dataset", str(pipeline_out), "--split", "val", "--samples", "1", "--types",
+              "box"]
     assert main(["bench", "run", "--model", "sam2", "--sam2-config", "sam2.1_hiera_t"]
                 + common + ["--report", str(report)]) == 2  # no weights, no --random-weights
     assert main(["bench", "run", "--model", "sam2", "--random-weights", "--sam2-image-size",
                  "128", "--device", "cpu", "--report", str(report)] + common) == 0
     res = json.loads((report / "results.json").read_text())["sam2"]
-    assert res["first_samples"] == 1 and res["overall"]["n"] > 0
+    assert res["first_samples"] == 1 and res["box"]["n"] == res["overall"]["n"] > 0
+    assert res["point"]["n"] == res["text"]["n"] == res["mask"]["n"] == 0
     run = json.loads((report / "predictions" / "sam2" / "run.json").read_text())
     assert run["random_weights"] is True and run["sam2_config"] == "sam2.1_hiera_t"
     assert main(["bench", "score", "--predictions", str(report / "predictions" / "sam2"),

@@ -40,6 +40,8 @@ def add_commands(sub) -> None:
     r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
     r.add_argument("--samples", type=int, default=None, metavar="N",
                    help="only the split's first N samples (a smoke run; the report says so)")
+    r.add_argument("--types", default=None, metavar="T,T",
+                   help="only prompts of these types (text, point, box, mask)")
     r.set_defaults(func=cmd_run)
     _add_train(bs, d)
     s = bs.add_parser("score", help="score a predictions directory")
@@ -55,6 +57,8 @@ def add_commands(sub) -> None:
                    help=f"processes the samples are spread over {d}")
     s.add_argument("--samples", type=int, default=None, metavar="N",
                    help="only the split's first N samples (as bench run --samples)")
+    s.add_argument("--types", default=None, metavar="T,T",
+                   help="only prompts of these types (as bench run --types)")
     s.set_defaults(func=cmd_score)
 
 
@@ -100,17 +104,30 @@ def cmd_run(a) -> int:
     options = {"checkpoint": a.checkpoint, "sam2_config": a.sam2_config, "device": a.device,
                "random_weights": a.random_weights or None,
                "sam2_image_size": a.sam2_image_size}
-    bar = progress(total=_prompt_count(a.dataset, split), desc="+".join(names), unit="prompt")
+    bar = progress(total=None if a.samples or a.types else _prompt_count(a.dataset, split),
+                   desc="+".join(names), unit="prompt")
     results = run_models({m: a.report / "predictions" / m for m in names}, a.dataset, split,
                          shuffle=a.shuffle, seed=a.seed, workers=a.workers,
                          exclude_reference=a.exclude_reference, progress=bar.update,
                          write_depth=a.write_depth, specs=names,
                          options={k: str(v) for k, v in options.items() if v is not None},
-                         samples=a.samples)
+                         samples=a.samples, types=_types(a.types))
     bar.close()
     _write_report(results, a.report, f"PIST, split {split}" + (" (shuffled)" if a.shuffle else "")
                   + (f" (first {a.samples} samples only)" if a.samples else ""))
     return 0
+
+
+def _types(spec: str | None) -> tuple | None:
+    from ..errors import DataError
+
+    if not spec:
+        return None
+    types = tuple(t for t in spec.split(",") if t)
+    bad = [t for t in types if t not in ("text", "point", "box", "mask")]
+    if bad:
+        raise DataError(f"unknown prompt types {bad} (text, point, box, mask)")
+    return types
 
 
 def _prompt_count(dataset: Path, split: str) -> int | None:
@@ -149,7 +166,7 @@ def cmd_score(a) -> int:
     from .run import score
 
     r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing,
-              a.workers, a.samples)
+              a.workers, a.samples, _types(a.types))
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)
     name = a.name or a.predictions.name

@@ -36,6 +36,8 @@ class Job:
     """((key, value), ...): the trackers' options (``checkpoint``, ``device``, ...)"""
     samples: int | None = None
     """only the split's first N samples (a smoke run; None: all)"""
+    types: tuple | None = None
+    """only prompts of these types (e.g. a tracker without language: point, box, mask)"""
     write_depth: bool = False
     """write the computed models' depth PNGs (scored in memory either way, with the values
     the PNGs would hold)"""
@@ -120,7 +122,8 @@ def process_sample(sample, job: Job) -> dict:
     dirs = {name: Path(d) for name, d in job.dirs}
     work = SampleWork(sample, lambda: sample_depths(sample, job.seed),
                       frame_order(sample, job.seed, job.shuffle))
-    items = [PromptItem(sample, p) for p in sample.meta["prompts"]]
+    items = [PromptItem(sample, p) for p in sample.meta["prompts"]
+             if job.types is None or p["type"] in job.types]
     preds, depth_models = _predict_sample(sample, job, work, items, dirs)
     results, depth_cache = {}, {}
     for name, d in dirs.items():
@@ -202,12 +205,14 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
 
 
 def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = False,
-          allow_missing: bool = False, workers: int = 1, samples: int | None = None) -> dict:
+          allow_missing: bool = False, workers: int = 1, samples: int | None = None,
+          types: tuple | None = None) -> dict:
     """Score a predictions directory on a split (its first ``samples`` only, when given);
     returns the aggregate table row."""
     split = resolve_split(dataset, split)
     job = Job(dirs=(("pred", str(pred_dir)),), exclude_reference=exclude_reference,
-              allow_missing=allow_missing, samples=samples)
+              allow_missing=allow_missing, samples=samples,
+              types=tuple(types) if types else None)
     row = summarize(run_samples(dataset, split, job, workers), "pred", split, exclude_reference)
     if samples is not None:
         row["first_samples"] = samples
@@ -217,7 +222,8 @@ def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = F
 def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = False,
                seed: int = 0, workers: int = 1, exclude_reference: bool = False, progress=None,
                checkpoint=None, write_depth: bool = False, specs: dict | None = None,
-               options: dict | None = None, samples: int | None = None) -> dict:
+               options: dict | None = None, samples: int | None = None,
+               types: tuple | None = None) -> dict:
     """Run the models ``{name: predictions directory}`` (resuming a stopped run with the same
     settings) and score them: {name: table row}. ``specs``: {name: model spec} where a name
     is not itself the spec (``package.module:Name`` trackers); ``options``: the trackers'
@@ -241,7 +247,7 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = Fa
               dirs=tuple((m, str(d)) for m, d in pred_dirs.items()), seed=seed,
               shuffle=shuffle, exclude_reference=exclude_reference,
               options=tuple(sorted(options.items())), write_depth=write_depth,
-              samples=samples)
+              samples=samples, types=tuple(types) if types else None)
     results = run_samples(dataset, split, job, workers, progress)
     out = {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
     if samples is not None:
