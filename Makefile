@@ -24,8 +24,11 @@ $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,ray]'
-	# the sam2 extra: a source distribution built against the torch installed above
-	SAM2_BUILD_CUDA=0 $(BIN)/pip install -q --no-build-isolation 'sam2==1.1.0' 'torchvision==0.28.0'
+	# the sam2 extra: a source distribution built against the torch installed above, without
+	# its torchvision (PyPI's is a CUDA build that cannot load beside the CPU torch; the video
+	# predictor does not import it)
+	SAM2_BUILD_CUDA=0 $(BIN)/pip install -q --no-build-isolation --no-deps 'sam2==1.1.0'
+	$(BIN)/pip install -q 'hydra-core==1.3.8' 'iopath==0.1.10'
 	touch $@
 
 demo: setup
