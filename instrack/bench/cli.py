@@ -166,7 +166,7 @@ def cmd_score(a) -> int:
     from .run import score
 
     r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing,
-              a.workers, a.samples, _types(a.types))
+              a.workers, samples=a.samples, types=_types(a.types))
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)
     name = a.name or a.predictions.name

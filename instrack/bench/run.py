@@ -205,7 +205,7 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
 
 
 def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = False,
-          allow_missing: bool = False, workers: int = 1, samples: int | None = None,
+          allow_missing: bool = False, workers: int = 1, *, samples: int | None = None,
           types: tuple | None = None) -> dict:
     """Score a predictions directory on a split (its first ``samples`` only, when given);
     returns the aggregate table row."""
