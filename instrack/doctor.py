@@ -342,8 +342,7 @@ def pipeline_keep(path: Path | None) -> float:
     from .stages.subsample import SubsampleConfig
 
     cfg = load_pipeline(str(path) if path else "default").configs.get("subsample") or SubsampleConfig()
-    keep = cfg.target_keep
-    return SubsampleConfig().target_keep if keep is None else keep
+    return _default_keep() if cfg.target_keep is None else cfg.target_keep
 
 
 def cmd_doctor(a) -> int:

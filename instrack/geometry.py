@@ -130,3 +130,16 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
     return T
+
+
+def view_geometry(frames: list) -> tuple[np.ndarray, np.ndarray]:
+    """(unit viewing directions (N, 3), camera centres (N, 3)) of frame records holding a
+    ``cam_to_world`` (frames.json, a shard sample's json)."""
+    T = np.asarray([fr["cam_to_world"] for fr in frames], np.float64).reshape(-1, 4, 4)
+    d = T[:, :3, 2]
+    return d / np.linalg.norm(d, axis=1, keepdims=True), T[:, :3, 3]
+
+
+def view_angles(directions: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Degrees between each of ``directions`` (N, 3) and ``ref`` (3,), all unit vectors."""
+    return np.degrees(np.arccos(np.clip(directions @ ref, -1.0, 1.0)))

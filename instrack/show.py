@@ -93,7 +93,10 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
         _text(sheet, line, (6, 16 + 18 * k), 0.45)
     obj = {o["object_id"]: o for o in s.meta["objects"]}
     vis = [sum(obj[t]["visible_px"][i] for t in p["object_ids"] if t in obj) for i in range(n)]
-    ang = _angles_to_reference(s.meta["frames"], p["ref_frame"])
+    from .geometry import view_angles, view_geometry
+
+    dirs, _ = view_geometry(s.meta["frames"])
+    ang = view_angles(dirs, dirs[p["ref_frame"]])
     tiles = []
     for i in range(n):
         r, c = divmod(i, cols)
@@ -114,13 +117,6 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
                      f"pred IoU {iou(predictions[i], item.gt_masks[i]):.2f}")
             _text(sheet, label, (x + 4, y + th + 18), 0.4)
     return sheet, tiles
-
-
-def _angles_to_reference(frames: list, ref: int) -> np.ndarray:
-    """Degrees between each frame's viewing direction and the reference frame's."""
-    d = np.asarray([f["cam_to_world"] for f in frames], np.float64)[:, :3, 2]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return np.degrees(np.arccos(np.clip(d @ d[ref], -1.0, 1.0)))
 
 
 def _draw_prompt(img, p, scale):

@@ -70,11 +70,11 @@ def spread_parts(sample, ref: int, ious: dict) -> dict:
     the prompt's scored frames, so that over prompts the parts add up to S-mIoU
     (:func:`by_spread`). A frame's bucket: the angle between its viewing direction and the
     reference frame's (from the sample's poses)."""
-    T = np.asarray([sample.meta["frames"][k]["cam_to_world"] for k in ious], np.float64)
-    d = T.reshape(-1, 4, 4)[:, :3, 2]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    r = np.asarray(sample.meta["frames"][ref]["cam_to_world"], np.float64)[:3, 2]
-    angle = np.degrees(np.arccos(np.clip(d @ (r / np.linalg.norm(r)), -1.0, 1.0)))
+    from ..geometry import view_angles, view_geometry
+
+    frames = sample.meta["frames"]
+    d, _ = view_geometry([frames[k] for k in ious])
+    angle = view_angles(d, view_geometry([frames[ref]])[0][0])
     n = len(ious)
     out = {}
     for name, lo, hi in SPREAD_BUCKETS:

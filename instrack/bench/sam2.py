@@ -102,16 +102,20 @@ class SAM2(Tracker):
     def predict_rles(self, inputs, work):
         from .trackers import check_masks
 
+        return [check_masks(m, inp, self.name) for m, inp in zip(self._masks(inputs), inputs)]
+
+    def track(self, inp):
+        return self._masks([inp])[0]
+
+    def _masks(self, inputs) -> list:
+        """Every input's masks, the sample's frames written and loaded once."""
         if not inputs:
             return []
         with tempfile.TemporaryDirectory(prefix="instrack-sam2-") as tmp:
             for k, data in enumerate(inputs[0].jpeg):
                 (Path(tmp) / f"{k:05d}.jpg").write_bytes(data)
             state = self.predictor.init_state(tmp, offload_video_to_cpu=True)
-            return [check_masks(self.track_in(state, inp), inp, self.name) for inp in inputs]
-
-    def track(self, inp):
-        return self.predict_rles([inp], None)  # pragma: no cover - predict_rles is the path
+            return [self.track_in(state, inp) for inp in inputs]
 
     def track_in(self, state, inp) -> list[np.ndarray]:
         """One prompt over an initialised video state: its masks, clip order."""

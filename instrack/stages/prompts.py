@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 
 from .. import masks
+from ..geometry import view_angles, view_geometry
 from ..runner import StageDef
 from ..units import UnitRecord
 
@@ -93,34 +94,24 @@ def make_clips(n_frames: int, clip_frames: int, stride: int) -> list[list[int]]:
 DEG_PER_M = 45.0
 
 
-def view_geometry(frames: list) -> tuple[np.ndarray, np.ndarray]:
-    """(unit viewing directions (N, 3), camera centres (N, 3)) of frames.json records."""
-    T = np.asarray([fr["cam_to_world"] for fr in frames], np.float64).reshape(-1, 4, 4)
-    d = T[:, :3, 2]
-    return d / np.linalg.norm(d, axis=1, keepdims=True), T[:, :3, 3]
-
-
-def view_angles(directions: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Degrees between each of ``directions`` (N, 3) and ``ref`` (3,), all unit vectors."""
-    return np.degrees(np.arccos(np.clip(directions @ ref, -1.0, 1.0)))
-
-
 def _farthest(start: list, pool: np.ndarray, count: int, dirs, centres) -> list:
     """``start`` grown to ``count`` frames by farthest-point sampling over ``pool`` (frame
     indices) in view distance; ties to the lower index."""
     chosen = list(start)
     if not len(pool):
         return chosen
+    def distance(k):  # view distance of every pool frame to frame k
+        return (view_angles(dirs[pool], dirs[k])
+                + DEG_PER_M * np.linalg.norm(centres[pool] - centres[k], axis=1))
+
     near = np.full(len(pool), np.inf)
     for k in chosen:
-        near = np.minimum(near, view_angles(dirs[pool], dirs[k])
-                          + DEG_PER_M * np.linalg.norm(centres[pool] - centres[k], axis=1))
+        near = np.minimum(near, distance(k))
     while len(chosen) < count and np.isfinite(near).any() and near.max() > 0:
         j = int(np.argmax(near))
         k = int(pool[j])
         chosen.append(k)
-        near = np.minimum(near, view_angles(dirs[pool], dirs[k])
-                          + DEG_PER_M * np.linalg.norm(centres[pool] - centres[k], axis=1))
+        near = np.minimum(near, distance(k))
         near[j] = -np.inf
     return chosen
 
