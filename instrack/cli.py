@@ -176,7 +176,7 @@ def dataclass_overrides(a, step: str) -> dict:
 #: the command line's one registry: modules whose ``add_commands(subparsers)`` adds their
 #: commands (this module: synth, run, one command per stage, verify)
 COMMANDS = ("instrack.cli", "instrack.bench.cli", "instrack.show", "instrack.check",
-            "instrack.doctor")
+            "instrack.doctor", "instrack.browse")
 
 
 def build_parser() -> argparse.ArgumentParser:

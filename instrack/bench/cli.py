@@ -59,6 +59,8 @@ def add_commands(sub) -> None:
                    help="only the split's first N samples (as bench run --samples)")
     s.add_argument("--types", default=None, metavar="T,T",
                    help="only prompts of these types (as bench run --types)")
+    s.add_argument("--per-prompt", type=Path, default=None, metavar="FILE",
+                   help="also write every prompt's S-mIoU, S-SR and frame IoUs here (JSON)")
     s.set_defaults(func=cmd_score)
 
 
@@ -166,7 +168,7 @@ def cmd_score(a) -> int:
     from .run import score
 
     r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing,
-              a.workers, samples=a.samples, types=_types(a.types))
+              a.workers, samples=a.samples, types=_types(a.types), per_prompt=a.per_prompt)
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)
     name = a.name or a.predictions.name

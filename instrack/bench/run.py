@@ -4,6 +4,7 @@ scored, in worker processes, and the per-model summary with bootstrap intervals 
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,13 +152,16 @@ def _score_directory(d: Path, preds: dict | None, items: list, work, job: Job) -
                 raise DataError(f"no prediction for prompt {pid} (--allow-missing scores "
                                 "it 0)", path=d / "masks")
             missing.append(pid)
-            rows.append({"type": it.prompt["type"], "s_miou": 0.0, "s_sr": 0.0, "scene": scene})
+            rows.append({"type": it.prompt["type"], "s_miou": 0.0, "s_sr": 0.0, "scene": scene,
+                         "prompt_id": pid, "sample": work.sample.key, "frame_iou": None})
             continue
         sc = score_rles(r, work, it.prompt, job.exclude_reference)
         if sc is None:
             skipped += 1
             continue
         rows.append({"type": it.prompt["type"], "s_miou": sc[0], "s_sr": sc[1], "scene": scene,
+                     "prompt_id": pid, "sample": work.sample.key,
+                     "frame_iou": {str(k): v for k, v in sc[2].items()},
                      "spread": spread_parts(work.sample, it.prompt["ref_frame"], sc[2])})
     return {"rows": rows, "missing": missing, "skipped": skipped, "depth": []}
 
@@ -206,17 +210,32 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
 
 def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = False,
           allow_missing: bool = False, workers: int = 1, *, samples: int | None = None,
-          types: tuple | None = None) -> dict:
+          types: tuple | None = None, per_prompt: Path | None = None) -> dict:
     """Score a predictions directory on a split (its first ``samples`` only, when given);
-    returns the aggregate table row."""
+    returns the aggregate table row. ``per_prompt``: also write every prompt's scores there
+    (:func:`prompt_rows`)."""
     split = resolve_split(dataset, split)
     job = Job(dirs=(("pred", str(pred_dir)),), exclude_reference=exclude_reference,
               allow_missing=allow_missing, samples=samples,
               types=tuple(types) if types else None)
-    row = summarize(run_samples(dataset, split, job, workers), "pred", split, exclude_reference)
+    results = run_samples(dataset, split, job, workers)
+    row = summarize(results, "pred", split, exclude_reference)
     if samples is not None:
         row["first_samples"] = samples
+    if per_prompt is not None:
+        from ..units import write_atomic
+
+        doc = {"split": split, "predictions": str(pred_dir), "prompts": prompt_rows(results)}
+        write_atomic(Path(per_prompt), (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
     return row
+
+
+def prompt_rows(results: list, name: str = "pred") -> list[dict]:
+    """Every scored prompt of one directory: prompt_id, sample, type, s_miou and s_sr in
+    [0, 1], frame_iou {frame index: IoU} (None for a prompt without a prediction), in sample
+    order: the numbers the summary is made of."""
+    keep = ("prompt_id", "sample", "type", "s_miou", "s_sr", "frame_iou")
+    return [{k: r[k] for k in keep} for res in results for r in res["results"][name]["rows"]]
 
 
 def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = False,

@@ -234,16 +234,30 @@ def blur_score(img: np.ndarray) -> float:
 def visibility_pass(caster, faces: np.ndarray, n_vertices: int, frames,
                     max_side: int) -> list[np.ndarray]:
     """Per frame, the sorted unique face indices a low-resolution cast sees (through the raster
-    stage's :class:`~instrack.raster.frame.FrameRasterizer`: the fused kernel when built)."""
-    from ..raster.frame import FrameRasterizer
+    stage's :class:`~instrack.raster.frame.FrameRasterizer`: the fused kernel when built).
+
+    A 96x72 frame is one chunk (a single call of the kernel), so the frames themselves are
+    spread over the caster's threads; each frame's result depends on that frame alone, so the
+    output is the same for any thread count."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ..raster.frame import FrameRasterizer, camera_rays32
 
     frame = FrameRasterizer(caster, faces, n_vertices, np.zeros(len(faces) + 1, np.uint16),
                             near_m=0.0, far_m=np.inf)
-    out = []
-    for f in frames:
-        values = frame(f.camera.scaled_to_max_side(max_side), f.cam_to_world).run_values
-        out.append(np.unique(values[values >= 0]).astype(np.int32))
-    return out
+    cameras = [f.camera.scaled_to_max_side(max_side) for f in frames]
+    for cam in dict.fromkeys(cameras):  # fill the per-camera ray cache before the threads
+        camera_rays32(cam)
+
+    def faces_seen(i: int) -> np.ndarray:
+        values = frame(cameras[i], frames[i].cam_to_world).run_values
+        return np.unique(values[values >= 0]).astype(np.int32)
+
+    threads = getattr(caster, "threads", 1)
+    if threads <= 1 or len(frames) < 2:
+        return [faces_seen(i) for i in range(len(frames))]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(faces_seen, range(len(frames)), chunksize=8))
 
 
 # ---------------------------------------------------------------------------------------------
