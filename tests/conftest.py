@@ -49,7 +49,7 @@ def pipeline_out(tiny_root, tmp_path_factory):
 #: only (``make test``); the rest are the fast tier (``make test-fast``, the edit loop)
 SLOW_FIXTURES = {"tiny_root", "tiny_extracted_root", "pipeline_out", "reference_run",
                  "bench_report", "l3dd_root", "text_run", "trained", "installed", "dense",
-                 "big_ids", "mixed_lengths"}
+                 "big_ids", "mixed_lengths", "browse_dataset"}
 SLOW_MODULES = {"test_install", "test_ray", "test_text", "test_fuzz", "test_learned",
                 "test_realdata", "test_release"}
 

@@ -46,6 +46,7 @@ var InsTrackBrowse = (function () {
   function index() {
     var D = window.INSTRACK_INDEX;
     var st = {sort: "key", dir: 1, page: 0};
+    var per = Number(new URLSearchParams(window.location.search).get("per_page")) || PAGE;
     var cols = columns(D.models);
     $("title").textContent = "InsTrack samples: " + D.split + " (" + D.samples.length + ")";
     var sources = {};
@@ -77,12 +78,16 @@ var InsTrackBrowse = (function () {
     }
     function render() {
       var rows = D.samples.filter(keep);
-      rows.sort(function (a, b) { return st.dir * compare(value(a, st.sort), value(b, st.sort)) || compare(a.key, b.key); });
-      var pages = Math.max(1, Math.ceil(rows.length / PAGE));
+      rows.sort(function (a, b) {  /* a sample without the value ("-") last either way */
+        var va = value(a, st.sort), vb = value(b, st.sort), na = va === null || va === undefined, nb = vb === null || vb === undefined;
+        if (na !== nb) return na ? 1 : -1;
+        return st.dir * compare(va, vb) || compare(a.key, b.key);
+      });
+      var pages = Math.max(1, Math.ceil(rows.length / per));
       st.page = Math.min(st.page, pages - 1);
       var body = $("rows");
       body.textContent = "";
-      rows.slice(st.page * PAGE, (st.page + 1) * PAGE).forEach(function (r) {
+      rows.slice(st.page * per, (st.page + 1) * per).forEach(function (r) {
         var tr = el("tr", {"data-key": r.key});
         cols.forEach(function (c) {
           var v = value(r, c[0]);
@@ -100,7 +105,9 @@ var InsTrackBrowse = (function () {
       });
     }
     ["f-type", "f-label", "f-source", "f-fit"].concat(D.models.map(function (m, i) { return "f-miou-" + i; }))
-      .forEach(function (id) { $(id).addEventListener("input", function () { st.page = 0; render(); }); });
+      .forEach(function (id) {
+        ["input", "change"].forEach(function (ev) { $(id).addEventListener(ev, function () { st.page = 0; render(); }); });
+      });
     $("prev").addEventListener("click", function () { st.page -= 1; render(); });
     $("next").addEventListener("click", function () { st.page += 1; render(); });
     render();
@@ -223,12 +230,12 @@ var InsTrackBrowse = (function () {
     }
     function caption(i) {
       var f = S.frames[i], p = S.prompts[st.prompt], fit = f.pose_fit || {};
+      var cap = [el("div", {text: f.frame_id + (p && i === p.ref_frame ? " (reference)" : "")}),
+                 el("div", {text: "pose fit " + fixed(fit.agree, 3) + ", " + fixed(fit.median_abs_m, 3) + " m"})];
+      if (!p) return cap;
       var vis = 0;
       S.objects.forEach(function (o) { if (p.object_ids.indexOf(o.object_id) >= 0) vis += o.visible_px[i]; });
-      var parts = [f.frame_id + (i === p.ref_frame ? " (reference)" : ""),
-        "pose fit " + fixed(fit.agree, 3) + ", " + fixed(fit.median_abs_m, 3) + " m",
-        "target " + vis + " px, " + p.angles[i] + " deg from the reference"];
-      var cap = [el("div", {text: parts[0]}), el("div", {text: parts[1]}), el("div", {text: parts[2]})];
+      cap.push(el("div", {text: "target " + vis + " px, " + p.angles[i] + " deg from the reference"}));
       st.picked.forEach(function (m) {
         var r = (S.predictions[m] || {})[p.prompt_id];
         var v = r && r.frame_iou ? r.frame_iou[String(i)] : undefined;
@@ -243,7 +250,7 @@ var InsTrackBrowse = (function () {
         paintRuns(tile.querySelector("canvas"), f.width, f.height, f.runs, instColour);
         var cap = tile.querySelector(".cap"); cap.textContent = "";
         caption(i).forEach(function (c) { cap.appendChild(c); });
-        tile.className = "tile" + (i === S.prompts[st.prompt].ref_frame ? " ref" : "");
+        tile.className = "tile" + (S.prompts.length && i === S.prompts[st.prompt].ref_frame ? " ref" : "");
       });
       if (st.frame !== null) drawViewer();
     }
@@ -260,6 +267,10 @@ var InsTrackBrowse = (function () {
       $("viewer").hidden = false;
       $("viewer-title").textContent = f.frame_id + " (" + f.full_width + "x" + f.full_height + " in the shard, shown at " + f.width + "x" + f.height + ")";
       var box = $("panels"); box.textContent = "";
+      if (!p) {
+        box.appendChild(panel("ground truth", i, function (cv) { paintRuns(cv, f.width, f.height, f.runs, instColour); }, null));
+        return;
+      }
       var layer = i === p.ref_frame ? promptLayer(p, f.width, f.height) : null;
       box.appendChild(panel("ground truth" + (layer ? ", the prompt on its reference frame" : ""), i,
         function (cv) { paintRuns(cv, f.width, f.height, f.runs, instColour); }, layer));
