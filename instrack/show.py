@@ -258,9 +258,17 @@ def add_commands(sub) -> None:
     g.add_argument("--prompt", default=None, help="one prompt id")
     g.add_argument("--random", type=int, default=None, metavar="N", help="N random prompts")
     g.add_argument("--stats", action="store_true", help="statistics plots of the whole dataset")
+    g.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
+                   help="one scene (--scene) in 3D for the Rerun viewer: the mesh by instance, "
+                        "each kept frame's camera, image, instance map, depth and prompts")
+    s.add_argument("--scene", default=None, help="--rerun: the scene id")
+    s.add_argument("--scannetpp", type=Path, default=None, metavar="ROOT",
+                   help="--rerun: the ScanNet++ root the run read (the mesh is there)")
+    s.add_argument("--rerun-side", type=int, default=480,
+                   help=f"--rerun: longer side of the logged images, pixels {d}")
     s.add_argument("--predictions", type=Path, default=None,
                    help="a predictions directory: draw them beside the ground truth")
-    s.add_argument("--out", type=Path, required=True, help="where the PNGs go")
+    s.add_argument("--out", type=Path, default=None, help="where the PNGs go")
     s.add_argument("--seed", type=int, default=0, help=f"seed of --random {d}")
     s.set_defaults(func=cmd_show)
 
@@ -269,6 +277,11 @@ def cmd_show(a) -> int:
     from .bench.predictions import load_prediction
     from .data import resolve_split
 
+    if a.rerun:
+        return _cmd_rerun(a)
+    if a.out is None:
+        print("error: --out is needed (where the PNGs go)", file=sys.stderr)
+        return 2
     if a.stats:
         plots = stats_plots(a.dataset, a.out)
         card = a.dataset / "README.md"
@@ -290,6 +303,25 @@ def cmd_show(a) -> int:
         p = a.out / f"{it.prompt['prompt_id']}.png"
         write_sheet(p, sheet)
         print(p)
+    return 0
+
+
+def _cmd_rerun(a) -> int:
+    from .browse.recording import write_recording
+    from .progress import progress
+
+    if not a.scene or not a.scannetpp:
+        print("error: --rerun needs --scene ID and --scannetpp ROOT (the mesh is read from the "
+              "ScanNet++ root)", file=sys.stderr)
+        return 2
+    bar = progress(desc="rerun", unit="frame")
+    try:
+        r = write_recording(a.dataset, a.scene, a.rerun, a.scannetpp, a.rerun_side,
+                            progress=bar.update)
+    finally:
+        bar.close()
+    print(f"{a.rerun}: scene {a.scene}, {r['frames']} kept frames, {r['objects']} objects, "
+          f"{r['prompts']} prompts (open it with: rerun {a.rerun})")
     return 0
 
 

@@ -307,3 +307,73 @@ def test_label_runs_and_markdown_by_hand():
                     "<tbody><tr><td><code>x</code></td><td>&lt;y&gt;</td></tr></tbody></table>\n"
                     "<ul><li>one</li><li>two</li></ul>\n<p>text</p>")
     assert web_size(1440, 1920, 640) == (480, 640) and web_size(72, 96, 640) == (72, 96)
+
+
+# ---------------------------------------------------------------------------------------------
+# the scene in 3D for Rerun, read back with Rerun's own reader
+def _rrd_columns(path: Path) -> dict:
+    """{(entity, column): [values in time order]} of every chunk in a .rrd (rerun.chunk)."""
+    from rerun.chunk import RrdReader
+
+    out: dict = {}
+    for ch in RrdReader(str(path)).store().stream():
+        rb = ch.to_record_batch()
+        order = (np.argsort(rb.column("frame").to_numpy(zero_copy_only=False), kind="stable")
+                 if "frame" in rb.schema.names else np.arange(ch.num_rows))
+        for name in rb.schema.names:
+            if name.startswith("rerun.controls"):
+                continue
+            vals = rb.column(name).to_pylist()
+            out.setdefault((ch.entity_path, name), []).extend(vals[i] for i in order)
+    return out
+
+
+def test_the_rerun_recording_holds_mesh_cameras_images_and_labelled_segmentation(
+        browse_dataset, tmp_path):
+    import cv2
+
+    from instrack.browse import object_colour
+    from instrack.codecs import read_png_map
+    from instrack.scannetpp import Scene
+
+    root = browse_dataset.parent / "root"
+    sid = next(InsTrack(browse_dataset, SPLIT).samples()).meta["scene_id"]
+    rrd = tmp_path / "scene.rrd"
+    assert main(["show", "--dataset", str(browse_dataset), "--rerun", str(rrd), "--scene", sid,
+                 "--scannetpp", str(root), "--rerun-side", "32"]) == 0
+    cols = _rrd_columns(rrd)
+    frames = json.loads((browse_dataset / "scenes" / sid / "raster" / "frames.json")
+                        .read_text())["frames"]
+    n = len(frames)
+    scene = Scene(root, sid)
+    mesh, anno = scene.mesh(), scene.annotation()
+    (pos,) = cols[("/world/mesh", "Mesh3D:vertex_positions")]
+    (tri,) = cols[("/world/mesh", "Mesh3D:triangle_indices")]
+    (rgba,) = cols[("/world/mesh", "Mesh3D:vertex_colors")]
+    assert len(pos) == len(mesh.vertices) and len(tri) == len(mesh.faces)
+    np.testing.assert_allclose(np.array(pos), mesh.vertices, atol=1e-5)
+    v = int(np.flatnonzero(anno.vertex_object)[0])
+    r, g, b = object_colour(int(anno.vertex_object[v]))
+    assert rgba[v] == (r << 24) | (g << 16) | (b << 8) | 255
+    # one camera (pose + intrinsics), image, instance map and depth per kept frame, in order
+    for col in ("Transform3D:translation", "Pinhole:image_from_camera"):
+        assert len(cols[("/world/camera", col)]) == n
+    np.testing.assert_allclose(np.array(cols[("/world/camera", "Transform3D:translation")]).reshape(n, 3),
+                               [np.array(f["cam_to_world"])[:3, 3] for f in frames], atol=1e-5)
+    assert len(cols[("/world/camera/rgb", "EncodedImage:blob")]) == n
+    assert len(cols[("/world/camera/depth", "DepthImage:buffer")]) == n
+    segs = cols[("/world/camera/instance", "SegmentationImage:buffer")]
+    assert len(segs) == n
+    # the segmentation is the run's instance map (scaled to 32 px, nearest)
+    k = n // 2
+    inst = read_png_map(browse_dataset / "scenes" / sid / "raster" / "maps" /
+                        f"{frames[k]['frame_id']}.inst.png")
+    h, w = web_size(*inst.shape, 32)
+    want = cv2.resize(inst, (w, h), interpolation=cv2.INTER_NEAREST)
+    got = np.frombuffer(bytes(segs[k][0]), np.uint16).reshape(h, w)  # one image per row
+    assert np.array_equal(got, want) and got.any()
+    # its labels: the annotation's objects
+    (ctx,) = cols[("/world", "AnnotationContext:context")]
+    labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in ctx[0]}
+    assert labels == {int(o): lab for o, lab in anno.labels.items()}
+    assert set(np.unique(got)) - {0} <= set(labels)

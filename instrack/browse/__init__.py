@@ -27,7 +27,7 @@ import numpy as np
 
 from ..data import InsTrack, resolve_split
 from ..errors import DataError
-from ..units import write_atomic
+from ..units import swap_in, temp_dir, write_atomic
 
 ASSETS = Path(__file__).with_name("assets")
 
@@ -238,13 +238,31 @@ def build_site(dataset: Path, split: str, out: Path, pred_dirs: list[Path] = (),
     split = resolve_split(dataset, split)
     names_dirs = model_names(pred_dirs)
     scores = score_predictions(dataset, split, names_dirs, cfg.workers)
-    tmp = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = temp_dir(out)
+    try:
+        _write_site(tmp, dataset, split, names_dirs, scores, cfg, progress)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    size = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file())
+    rows = _index(tmp)["samples"]
+    swap_in(tmp, out)
+    return {"samples": len(rows), "prompts": sum(sum(r["types"].values()) for r in rows),
+            "bytes": size, "models": list(names_dirs), "split": split}
+
+
+def _index(site: Path) -> dict:
+    text = (site / "data" / "index.js").read_text()
+    return json.loads(text[text.index("=") + 1:].strip().rstrip(";"))
+
+
+def _write_site(tmp: Path, dataset: Path, split: str, names_dirs: dict, scores: dict,
+                cfg: SiteConfig, progress) -> None:
     (tmp / "data" / "s").mkdir(parents=True)
     shutil.copytree(ASSETS, tmp / "assets", ignore=shutil.ignore_patterns("*.html"))
     for page in ("index.html", "sample.html"):
         shutil.copy2(ASSETS / page, tmp / page)
-    rows, n_prompts = [], 0
+    rows = []
     for sample in InsTrack(dataset, split).samples():
         def hw_of(k, s=sample):
             return web_size(*s.rgb[k].shape[:2], cfg.image_side)
@@ -253,7 +271,6 @@ def build_site(dataset: Path, split: str, out: Path, pred_dirs: list[Path] = (),
         rec = sample_record(sample, cfg, tmp / "img" / sample.key, preds)
         _write_js(tmp / "data" / "s" / f"{sample.key}.js", "INSTRACK_SAMPLE", rec)
         rows.append(index_row(sample, preds))
-        n_prompts += len(sample.meta["prompts"])
         if progress:
             progress(1)
     _write_js(tmp / "data" / "index.js", "INSTRACK_INDEX",
@@ -262,12 +279,6 @@ def build_site(dataset: Path, split: str, out: Path, pred_dirs: list[Path] = (),
     from .stats import write_stats_page
 
     write_stats_page(dataset, tmp)
-    size = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file())
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return {"samples": len(rows), "prompts": n_prompts, "bytes": size,
-            "models": list(names_dirs), "split": split}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,152 @@
+"""``instrack show --rerun FILE.rrd``: one scene in 3D for the Rerun viewer (``rerun FILE.rrd``).
+
+Entities (world: the scene's metres, z up; cameras: OpenCV axes, x right, y down, z forward)::
+
+    world                      AnnotationContext: object id -> label and colour (the site's)
+    world/mesh                 Mesh3D, vertex colours by instance (grey: no object)
+    world/camera               Transform3D (camera to world) and Pinhole, per kept frame
+    world/camera/rgb           EncodedImage (JPEG) of the kept frame
+    world/camera/instance      SegmentationImage: the instance map (labels from the context)
+    world/camera/depth         DepthImage: the rendered depth, millimetres
+    world/camera/prompts       Points2D (clicks) and Boxes2D (boxes) of the prompts whose
+                               reference is this frame, labelled with their object
+
+One time step per kept frame on the ``frame`` timeline (and ``position``, the frame's place in
+the stream). The images are scaled to ``max_side`` (the maps with nearest neighbour); a
+fisheye frame is shown through a pinhole of its focal lengths and principal point (Rerun has
+no fisheye camera), so its image does not line up with the mesh at the borders.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError
+from . import object_colour, web_size
+
+UNLABELLED_GREY = (110, 110, 110)
+
+
+def _read(path: Path):
+    if not path.is_file():
+        raise DataError("missing", path=path)
+    return json.loads(path.read_text())
+
+
+def _scaled_maps(raster: Path, fr: dict, hw: tuple[int, int]):
+    """(rgb JPEG bytes or None, instance uint16, depth uint16 mm) of one kept frame at hw."""
+    import cv2
+
+    from ..codecs import read_png_map
+
+    stem = fr["frame_id"]
+    inst = read_png_map(raster / "maps" / f"{stem}.inst.png")
+    depth = read_png_map(raster / "maps" / f"{stem}.depth.png")
+    size = (hw[1], hw[0])
+    inst = cv2.resize(inst, size, interpolation=cv2.INTER_NEAREST)
+    depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+    jpeg = None
+    if fr.get("rgb") and (raster / fr["rgb"]).is_file():
+        img = cv2.imread(str(raster / fr["rgb"]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DataError("does not decode as an image", path=raster / fr["rgb"])
+        ok, buf = cv2.imencode(".jpg", cv2.resize(img, size, interpolation=cv2.INTER_AREA),
+                               [cv2.IMWRITE_JPEG_QUALITY, 90])
+        jpeg = buf.tobytes()
+    return jpeg, inst, depth
+
+
+def _log_mesh(rr, rec, scene) -> dict:
+    mesh, anno = scene.mesh(), scene.annotation()
+    labels = anno.labels
+    colours = np.tile(np.array(UNLABELLED_GREY, np.uint8), (len(mesh.vertices), 1))
+    for oid in np.unique(anno.vertex_object):
+        if oid:
+            colours[anno.vertex_object == oid] = object_colour(int(oid))
+    rec.log("world/mesh", rr.Mesh3D(vertex_positions=np.asarray(mesh.vertices, np.float32),
+                                    triangle_indices=np.asarray(mesh.faces, np.uint32),
+                                    vertex_colors=colours), static=True)
+    return labels
+
+
+def _log_prompts(rr, rec, prompts: list, scale: float, labels: dict) -> None:
+    pts, pt_labels, boxes, box_labels = [], [], [], []
+    for p in prompts:
+        name = f"{p['object_ids'][0]} {labels.get(p['object_ids'][0], '?')} ({p['type']})"
+        for x, y in p.get("points", []):
+            pts.append([(x + 0.5) * scale, (y + 0.5) * scale])
+            pt_labels.append(name)
+        if "box" in p:
+            x0, y0, x1, y1 = p["box"]
+            boxes.append([x0 * scale, y0 * scale, (x1 + 1) * scale, (y1 + 1) * scale])
+            box_labels.append(name)
+    if pts:
+        rec.log("world/camera/prompts/points", rr.Points2D(pts, labels=pt_labels, radii=3))
+    else:
+        rec.log("world/camera/prompts/points", rr.Clear(recursive=False))
+    if boxes:
+        rec.log("world/camera/prompts/boxes", rr.Boxes2D(array=boxes, labels=box_labels,
+                                                         array_format=rr.Box2DFormat.XYXY))
+    else:
+        rec.log("world/camera/prompts/boxes", rr.Clear(recursive=False))
+
+
+def write_recording(dataset: Path, scene_id: str, path: Path, scannetpp_root: Path,
+                    max_side: int = 480, progress=None) -> dict:
+    """Write ``path`` (.rrd) for one scene of a run; returns {frames, prompts, objects}."""
+    import rerun as rr
+
+    from ..scannetpp import Scene
+
+    sd = Path(dataset) / "scenes" / scene_id
+    raster = sd / "raster"
+    if not (raster / "_SUCCESS.json").is_file():
+        raise DataError(f"scene {scene_id} has no finished raster stage in this run",
+                        path=raster)
+    frames = _read(raster / "frames.json")["frames"]
+    prompts_doc = _read(sd / "prompts" / "prompts.json") if (sd / "prompts").is_dir() else {}
+    by_ref: dict = {}
+    for p in prompts_doc.get("prompts", []):
+        by_ref.setdefault(p.get("ref_frame_id"), []).append(p)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial")  # renamed into place when complete
+    try:
+        rec = rr.RecordingStream("instrack", recording_id=f"instrack-{scene_id}")
+        rec.save(str(tmp))
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        labels = _log_mesh(rr, rec, Scene(scannetpp_root, scene_id))
+        rec.log("world", rr.AnnotationContext(
+            [rr.AnnotationInfo(id=int(o), label=str(lab), color=object_colour(int(o)))
+             for o, lab in sorted(labels.items())]), static=True)
+        for k, fr in enumerate(frames):
+            cam = fr["camera"]
+            h, w = web_size(cam["height"], cam["width"], max_side)
+            s = w / cam["width"]
+            fx, fy, cx, cy = cam["params"][:4]
+            rec.set_time("frame", sequence=k)
+            rec.set_time("position", sequence=int(fr.get("position", k)))
+            T = np.asarray(fr["cam_to_world"], np.float64)
+            rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+            rec.log("world/camera", rr.Pinhole(
+                image_from_camera=[[fx * s, 0, cx * s], [0, fy * s, cy * s], [0, 0, 1]],
+                resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF))
+            jpeg, inst, depth = _scaled_maps(raster, fr, (h, w))
+            if jpeg is not None:
+                rec.log("world/camera/rgb", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+            rec.log("world/camera/instance", rr.SegmentationImage(inst))
+            rec.log("world/camera/depth", rr.DepthImage(depth, meter=1000.0))
+            _log_prompts(rr, rec, by_ref.get(fr["frame_id"], []), s, labels)
+            if progress:
+                progress(1)
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return {"frames": len(frames), "prompts": sum(len(v) for v in by_ref.values()),
+            "objects": len(labels)}
