@@ -23,7 +23,7 @@ $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test,ray]'
+	$(BIN)/pip install -q -e '.[test,ray,viz]'
 	# the sam2 extra: a source distribution built against the torch installed above, without
 	# its torchvision (PyPI's is a CUDA build that cannot load beside the CPU torch; the video
 	# predictor does not import it)
@@ -40,8 +40,11 @@ demo: setup
 	    --report $(DEMO)/bench --workers 2
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --split val --random 3 --out $(DEMO)/sheets
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --stats --out $(DEMO)/instrack/plots
+	$(BIN)/instrack browse --dataset $(DEMO)/instrack --split val --out $(DEMO)/site \
+	    --predictions $(DEMO)/bench/predictions/copy $(DEMO)/bench/predictions/flow \
+	    $(DEMO)/bench/predictions/lift --workers 2
 	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench;" \
-	    "contact sheets: $(DEMO)/sheets"
+	    "contact sheets: $(DEMO)/sheets; browse the validation split: $(DEMO)/site/index.html"
 
 # the learned reference model: synthetic scenes to train on, training, the benchmark with it
 TRAIN_DEMO ?= out/train-demo

@@ -27,7 +27,7 @@ def faults_default(dataset_root) -> bool:
     return dataset_root is not None and (Path(dataset_root) / SYNTH_MARKER).is_file()
 
 
-def lidar_faults(low: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def lidar_faults(low: np.ndarray, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A LiDAR frame (metres, 0 = none) with the faults of a real one, at its resolution:
 
     * noise growing with distance: sigma = 0.3% of z + 0.4 cm per m^2 (1 cm at 1.2 m, 4.5 cm
@@ -41,8 +41,9 @@ def lidar_faults(low: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> 
     h, w = low.shape
     valid = low > 0
     z = low + (0.003 * low + 0.004 * low * low) * rng.standard_normal(low.shape)
-    grey = cv2.cvtColor(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA),
-                        cv2.COLOR_RGB2GRAY)
+    if image.ndim == 3:  # RGB
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    grey = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
     pad = np.pad(low, 1, mode="edge")
     jump = np.zeros(low.shape, bool)
     for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
@@ -55,14 +56,33 @@ def lidar_faults(low: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> 
                           flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+def _reduced_grey(jpg: bytes, shape) -> np.ndarray:
+    """The JPEG's grey image decoded at the largest DCT reduction (1/2, 1/4, 1/8) that keeps it
+    at least as large as ``shape`` (h, w)."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    w, h = Image.open(io.BytesIO(jpg)).size
+    flag = cv2.IMREAD_GRAYSCALE
+    for f, reduced in ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+                       (2, cv2.IMREAD_REDUCED_GRAYSCALE_2)):
+        if h // f >= shape[0] and w // f >= shape[1]:
+            flag = reduced
+            break
+    return cv2.imdecode(np.frombuffer(jpg, np.uint8), flag)
+
+
 def faulted_png(png: bytes, jpg: bytes, rng: np.random.Generator) -> bytes:
     """A ``lidar.png`` with :func:`lidar_faults` applied (``jpg``: the frame's RGB, whose dark
     surfaces lose depth); uint16 mm in and out."""
-    import cv2
-
     from .codecs import decode_png_map, depth_to_m, depth_to_mm, encode_png
 
     mm = decode_png_map(png, np.uint16)
-    bgr = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
-    low = lidar_faults(depth_to_m(mm), bgr[:, :, ::-1], rng)
+    # the grey image decoded at a reduced size (JPEG's DCT scaling, a quarter of each side and
+    # no colour conversion: a sixteenth of the work of a full decode), area-averaged to the
+    # LiDAR's resolution from there; only "dark" (grey < 40) is read from it
+    grey = _reduced_grey(jpg, mm.shape)
+    low = lidar_faults(depth_to_m(mm), grey, rng)
     return encode_png(depth_to_mm(low), 1)
