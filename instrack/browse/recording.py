@@ -73,6 +73,29 @@ def _log_mesh(rr, rec, scene) -> dict:
     return labels
 
 
+def _blueprint(vertices: np.ndarray):
+    """The default layout: the scene in 3D, seen from inside its bounding box (a scan's
+    ceiling hides it from above), beside the current camera's image with the instance map
+    and prompts over it, and its depth."""
+    import rerun.blueprint as rrb
+
+    lo, hi = np.asarray(vertices).min(axis=0), np.asarray(vertices).max(axis=0)
+    eye = lo + (hi - lo) * np.array([0.1, 0.1, 0.8])
+    target = lo + (hi - lo) * np.array([0.7, 0.7, 0.1])
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Spatial3DView(origin="world", name="scene",
+                          eye_controls=rrb.EyeControls3D(position=eye.tolist(),
+                                                         look_target=target.tolist(),
+                                                         eye_up=[0.0, 0.0, 1.0])),
+        rrb.Vertical(
+            rrb.Spatial2DView(origin="world/camera", name="frame: image, instances, prompts",
+                              contents=["$origin/rgb", "$origin/instance",
+                                        "$origin/prompts/**"]),
+            rrb.Spatial2DView(origin="world/camera", name="depth",
+                              contents=["$origin/depth"])),
+        column_shares=[3, 2]), collapse_panels=True)
+
+
 def _log_prompts(rr, rec, prompts: list, scale: float, labels: dict) -> None:
     pts, pt_labels, boxes, box_labels = [], [], [], []
     for p in prompts:
@@ -119,7 +142,9 @@ def write_recording(dataset: Path, scene_id: str, path: Path, scannetpp_root: Pa
         rec = rr.RecordingStream("instrack", recording_id=f"instrack-{scene_id}")
         rec.save(str(tmp))
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        labels = _log_mesh(rr, rec, Scene(scannetpp_root, scene_id))
+        scene = Scene(scannetpp_root, scene_id)
+        labels = _log_mesh(rr, rec, scene)
+        rec.send_blueprint(_blueprint(scene.mesh().vertices))
         rec.log("world", rr.AnnotationContext(
             [rr.AnnotationInfo(id=int(o), label=str(lab), color=object_colour(int(o)))
              for o, lab in sorted(labels.items())]), static=True)
