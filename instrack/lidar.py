@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 SYNTH_MARKER = "instrack-synth.json"
 """written by ``instrack synth`` at the root: its LiDAR is exact, so packing adds faults"""
 

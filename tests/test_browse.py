@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from browser import Browser
+
 from instrack.browse import label_runs, web_size
 from instrack.browse.stats import markdown_html
 from instrack.cli import main

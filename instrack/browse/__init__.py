@@ -154,9 +154,9 @@ def sample_record(sample, cfg: SiteConfig, img_dir: Path, predictions: dict) -> 
 
 def prediction_records(sample, hw_of, names_dirs: dict, scores: dict) -> dict:
     """{model: {prompt_id: {s_miou, s_sr, frame_iou, masks: [binary runs per frame]}}}."""
+    from ..bench.predictions import load_prediction_rles
     from ..data import PromptItem
     from ..masks import decode_rle
-    from ..bench.predictions import load_prediction_rles
 
     out = {}
     for name, d in names_dirs.items():

@@ -69,7 +69,7 @@ def markdown_html(md: str) -> str:
 
 def write_stats_page(dataset: Path, site: Path) -> Path:
     """SITE/stats.html and SITE/stats/*.png (``instrack show --stats``'s plots)."""
-    from ..show import stats_plots
+    from ..plots import stats_plots
 
     card = Path(dataset) / "README.md"
     body = markdown_html(card.read_text()) if card.is_file() else "<p>No dataset card.</p>"
