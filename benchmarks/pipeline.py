@@ -7,7 +7,8 @@ One synthetic scene in the release form (rgb.mkv, depth.bin, rgb_mask.mkv) at th
 directory (every stage and the shards), its time per kept frame and per stage (from
 ``run_report.json``); then, in the same process, the straightforward open3d implementation of
 the raster stage (``benchmarks/raster.py``) on kept frames of the same scene, and the ratio of
-the two (the issue's target: the pipeline at most half the straightforward stage per frame).
+the two (issue #27's target: the pipeline at most a quarter of the straightforward stage per
+frame).
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ def main_bench() -> None:
     print(f"| straightforward open3d raster stage ({a.plain_frames} kept frames) | | "
           f"{t_plain:.3f} |")
     print(f"\npipeline per kept frame / straightforward stage per frame: {per_kept / t_plain:.2f} "
-          "(target <= 0.5)")
+          "(issue #27's target: <= 0.25)")
     if a.keep is None:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -1,15 +1,16 @@
-// Packet ray casting with Embree 3 (rtcIntersect16, coherent rays), called through ctypes.
+// Packet ray casting with Embree 3 (rtcIntersect8, coherent rays), called through ctypes.
 //
 // The Python side (instrack.raster.casters.EmbreePacketCaster) owns the threads: ctypes drops
 // the GIL during a foreign call, so two Python threads casting two halves of a frame run on
 // both cores. Rays arrive as camera-frame unit directions (float32, N x 3, row-major pixels)
-// plus a camera-to-world rotation; 16 consecutive rays form one packet (adjacent pixels of a
-// row: coherent). Build: see the Makefile (g++ -O3 -shared -fPIC ... -lembree3).
+// plus a camera-to-world rotation; an image's rays go in packets of 2 x 4 neighbouring pixels
+// (coherent: see TILE_W, TILE_H). Build: see the Makefile (g++ -O3 -shared -fPIC ... -lembree3).
 #include <embree3/rtcore.h>
 
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <vector>
 
 extern "C" {
 
@@ -51,13 +52,14 @@ void pk_free(void* handle) {
   delete s;
 }
 
-// One packet: rays base .. base + n - 1 (n <= 16; unused lanes masked off and given ray base)
-// from origin o, directions d (camera frame) rotated by R into the world.
-static inline void fill_packet(RTCRayHit16& rh, int* valid, const float* o, const float* d,
-                               const float* R, int64_t base, int n) {
+// Packets of 8 rays (Embree's native width on AVX2; Debian's Embree 3 has no native 16-wide
+// packets), filled from the ray indices idx[0..n) (n <= 8; unused lanes masked off and given
+// ray idx[0]), from origin o, directions d (camera frame) rotated by R into the world.
+static inline void fill_packet(RTCRayHit8& rh, int* valid, const float* o, const float* d,
+                               const float* R, const int64_t* idx, int n) {
   const float inf = std::numeric_limits<float>::infinity();
-  for (int k = 0; k < 16; ++k) {
-    const int64_t i = base + (k < n ? k : 0);
+  for (int k = 0; k < 8; ++k) {
+    const int64_t i = idx[k < n ? k : 0];
     const float x = d[3 * i], y = d[3 * i + 1], z = d[3 * i + 2];
     valid[k] = k < n ? -1 : 0;
     rh.ray.org_x[k] = o[0];
@@ -78,26 +80,74 @@ static inline void fill_packet(RTCRayHit16& rh, int* valid, const float* o, cons
   }
 }
 
+// Image rays go in tiles of TILE_W x TILE_H pixels (2 x 4: more coherent than 8 of a row, about
+// a quarter faster at 1920x1440 on a 2M-face scan), in bands of TILE_H rows counted from the
+// image's first row; which rays share a packet can move a hit on an edge shared by two faces, so
+// callers cut frames into chunks on band boundaries (pk_tile_rows) and every byte stays the same
+// for any chunking and thread count.
+static const int TILE_W = 2, TILE_H = 4;
+
+int pk_tile_rows() { return TILE_H; }
+
+static inline void put_hits(const RTCRayHit8& rh, int n, const int64_t* loc, int32_t* face,
+                            float* t) {
+  const float inf = std::numeric_limits<float>::infinity();
+  for (int k = 0; k < n; ++k) {
+    const bool hit = rh.hit.geomID[k] != RTC_INVALID_GEOMETRY_ID;
+    face[loc[k]] = hit ? static_cast<int32_t>(rh.hit.primID[k]) : -1;
+    t[loc[k]] = hit ? rh.ray.tfar[k] : inf;
+  }
+}
+
+// The pixels of rows [y0, y1) (y1 - y0 <= TILE_H), all columns, into face / t laid out
+// row-major from row y0 (face[(y - y0) * width + x]).
+static void cast_band(PkScene* s, RTCIntersectContext* ctx, const float* o, const float* d,
+                      const float* R, int64_t y0, int64_t y1, int64_t width, int32_t* face,
+                      float* t) {
+  alignas(32) RTCRayHit8 rh;
+  alignas(32) int valid[8];
+  int64_t idx[8], loc[8];
+  for (int64_t x0 = 0; x0 < width; x0 += TILE_W) {
+    int n = 0;
+    for (int64_t y = y0; y < y1; ++y)
+      for (int64_t x = x0; x < x0 + TILE_W && x < width; ++x) {
+        idx[n] = y * width + x;
+        loc[n++] = (y - y0) * width + x;
+      }
+    fill_packet(rh, valid, o, d, R, idx, n);
+    rtcIntersect8(valid, s->scene, ctx, &rh);
+    put_hits(rh, n, loc, face, t);
+  }
+}
+
 // Cast rays [a, b): origin o (3), directions d (N x 3, camera frame), rotation R (3 x 3,
 // row-major, world = R @ d). Writes face ids (-1 = miss) and t (inf = miss) for [a, b).
+// width > 0: the rays are an image's pixels, row-major, cast in tiles; [a, b) then starts on a
+// band boundary (a multiple of TILE_H rows) and ends on one or at the image's end. width = 0:
+// any rays, 8 consecutive ones a packet.
 void pk_cast(void* handle, const float* o, const float* d, const float* R, int64_t a, int64_t b,
-             int32_t* face, float* t) {
+             int64_t width, int32_t* face, float* t) {
   PkScene* s = static_cast<PkScene*>(handle);
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
   ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
-  const float inf = std::numeric_limits<float>::infinity();
-  alignas(64) RTCRayHit16 rh;
-  alignas(64) int valid[16];
-  for (int64_t base = a; base < b; base += 16) {
-    const int n = static_cast<int>((b - base) < 16 ? (b - base) : 16);
-    fill_packet(rh, valid, o, d, R, base, n);
-    rtcIntersect16(valid, s->scene, &ctx, &rh);
-    for (int k = 0; k < n; ++k) {
-      const bool hit = rh.hit.geomID[k] != RTC_INVALID_GEOMETRY_ID;
-      face[base + k] = hit ? static_cast<int32_t>(rh.hit.primID[k]) : -1;
-      t[base + k] = hit ? rh.ray.tfar[k] : inf;
+  if (width > 0) {
+    const int64_t rows_end = (b + width - 1) / width;
+    for (int64_t y0 = a / width; y0 < rows_end; y0 += TILE_H) {
+      const int64_t y1 = y0 + TILE_H < rows_end ? y0 + TILE_H : rows_end;
+      cast_band(s, &ctx, o, d, R, y0, y1, width, face + y0 * width, t + y0 * width);
     }
+    return;
+  }
+  alignas(32) RTCRayHit8 rh;
+  alignas(32) int valid[8];
+  int64_t idx[8], loc[8];
+  for (int64_t base = a; base < b; base += 8) {
+    const int n = static_cast<int>((b - base) < 8 ? (b - base) : 8);
+    for (int k = 0; k < n; ++k) idx[k] = loc[k] = base + k;
+    fill_packet(rh, valid, o, d, R, idx, n);
+    rtcIntersect8(valid, s->scene, &ctx, &rh);
+    put_hits(rh, n, loc, face, t);
   }
 }
 
@@ -111,7 +161,8 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
 //   millimetres rounded half to even (numpy's rint) and clipped to 0..65535;
 // * instance id = lookup[face + 1] (lookup[0] = 0: misses are background);
 // * both as PNG scanlines (1 filter byte + 2W bytes of big-endian uint16 per row, filter
-//   "sub"), [a, b) must then start and end on row boundaries (b may be the last pixel);
+//   "sub"); [a, b) starts on a band boundary (a multiple of TILE_H rows) and ends on one or
+//   at the frame's last pixel;
 // * per instance id: pixel count and inclusive box (x0, y0, x1, y1) into obj_px / obj_box
 //   (this chunk's own arrays, merged by the caller);
 // * seen_vertex[v] = 1 for the three vertices of every face some pixel hits (stores of the
@@ -145,8 +196,8 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
   rtcInitIntersectContext(&ctx);
   ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
   const int64_t stride = 1 + 2 * width;
-  alignas(64) RTCRayHit16 rh;
-  alignas(64) int mask[16];
+  std::vector<int32_t> band_face(static_cast<size_t>(TILE_H * width));
+  std::vector<float> band_t(static_cast<size_t>(TILE_H * width));
   int64_t n_runs = 0;
   int32_t cur_face = 0;
   int64_t run_start = a, hits = 0;
@@ -163,14 +214,16 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
     if (x_end - 1 > bx[2]) bx[2] = static_cast<int32_t>(x_end - 1);
     if (y > bx[3]) bx[3] = static_cast<int32_t>(y);
   };
-  for (int64_t base = a; base < b; base += 16) {
-    const int n = static_cast<int>((b - base) < 16 ? (b - base) : 16);
-    fill_packet(rh, mask, o, d, R, base, n);
-    rtcIntersect16(mask, s->scene, &ctx, &rh);
+  const int64_t rows_end = (b + width - 1) / width;
+  for (int64_t y0 = a / width; y0 < rows_end; y0 += TILE_H) {  // a band: cast, then each pixel
+    const int64_t y1 = y0 + TILE_H < rows_end ? y0 + TILE_H : rows_end;
+    cast_band(s, &ctx, o, d, R, y0, y1, width, band_face.data(), band_t.data());
+    const int64_t base = y0 * width;
+    const int n = static_cast<int>((y1 * width < b ? y1 * width : b) - base);
     for (int k = 0; k < n; ++k) {
       const int64_t i = base + k;
-      const bool hit = rh.hit.geomID[k] != RTC_INVALID_GEOMETRY_ID && (!valid || valid[i]);
-      const int32_t f = hit ? static_cast<int32_t>(rh.hit.primID[k]) : -1;
+      const bool hit = band_face[k] >= 0 && (!valid || valid[i]);
+      const int32_t f = hit ? band_face[k] : -1;
       hits += hit;
       if (face_out) face_out[i] = f;
       if (f != cur_face || i == a) {  // a new pixel-to-face run (its instance id with it)
@@ -186,7 +239,7 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
       }
       uint16_t mm = 0;
       if (hit) {
-        const float dep = rh.ray.tfar[k] * z[i];
+        const float dep = band_t[k] * z[i];
         if (dep >= near_m && dep <= far_m) mm = to_mm(dep);
       }
       const uint16_t id = cur_id;

@@ -61,12 +61,16 @@ class Caster:
         self._build((vertices - self.offset).astype(np.float32),
                     np.ascontiguousarray(faces, dtype=np.int32))
 
+    #: whether ``cast`` may be called from several threads at once (the packet kernel keeps
+    #: no state between calls; embreex's and open3d's Python objects are not promised to)
+    concurrent_calls = False
+
     def _build(self, vertices32: np.ndarray, faces32: np.ndarray) -> None:
         raise NotImplementedError
 
     def cast(self, origin: np.ndarray, directions: np.ndarray, barycentrics: bool = False,
              check_finite: bool = True, rotation: np.ndarray | None = None,
-             post=None) -> Hits:
+             post=None, width: int | None = None) -> Hits:
         """origin: (3,) float64 world point shared by all rays; directions: (N, 3).
 
         rotation: optional (3, 3); the rays are then ``directions @ rotation.T`` (camera-frame
@@ -74,6 +78,8 @@ class Caster:
         post: optional ``post(a, b, face_id[a:b], t[a:b])`` run on each finished chunk (on the
         backend's threads, so per-ray post-processing runs in parallel too; it may modify
         ``face_id`` in place).
+        width: the rays are an image's pixels in row-major order, ``width`` to a row (the packet
+        caster then casts them in tiles, as its fused frame does; others ignore it).
         Rays with non-finite directions are reported as misses (``check_finite=False`` skips
         the check for callers that guarantee finite directions).
         """
@@ -125,7 +131,7 @@ class EmbreeCaster(Caster):
         mc.TriangleMesh(self._scene, vertices32, faces32)
 
     def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
-             post=None):
+             post=None, width=None):
         d = np.ascontiguousarray(directions, dtype=np.float32)
         Rt = None if rotation is None else np.ascontiguousarray(
             np.asarray(rotation, dtype=np.float32).T)
@@ -182,7 +188,7 @@ class Open3dCaster(Caster):
                                   o3d.core.Tensor(faces32.astype(np.uint32)))
 
     def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
-             post=None):
+             post=None, width=None):
         d = np.asarray(directions, dtype=np.float32)
         if rotation is not None:
             d = d @ np.asarray(rotation, dtype=np.float32).T
@@ -232,7 +238,8 @@ def _load_packets():
     lib.pk_build.restype = P
     lib.pk_build.argtypes = [P, i64, P, i64, ctypes.c_int]
     lib.pk_free.argtypes = [P]
-    lib.pk_cast.argtypes = [P, P, P, P, i64, i64, P, P]
+    lib.pk_cast.argtypes = [P, P, P, P, i64, i64, i64, P, P]
+    lib.pk_tile_rows.restype = ctypes.c_int
     lib.pk_frame.restype = i64
     lib.pk_frame.argtypes = [P, P, P, P, P, P, i64, i64, i64, P, ctypes.c_float, ctypes.c_float,
                              P, P, P, P, P, P, P, P, P, P]
@@ -286,14 +293,17 @@ class PacketFrame:
 
 
 class EmbreePacketCaster(Caster):
-    """Embree 3 (Debian's libembree3) with 16-ray packets and the coherent-rays flag, through a
-    small compiled kernel (``_packets.cpp``) called with ctypes, which drops the GIL: the
-    frame is split over ``threads`` Python threads. Scene flag ROBUST, as embreex uses."""
+    """Embree 3 (Debian's libembree3) with 8-ray packets of 2 x 4 neighbouring pixels and the
+    coherent-rays flag, through a small compiled kernel (``_packets.cpp``) called with ctypes,
+    which drops the GIL: the frame is split over ``threads`` Python threads, in chunks of whole
+    bands of ``tile_rows`` rows. Scene flag ROBUST, as embreex uses."""
 
     name = "embree-packets"
+    concurrent_calls = True
 
     def _build(self, vertices32, faces32):
         self._lib = _load_packets()
+        self.tile_rows = int(self._lib.pk_tile_rows())
         self._v, self._f = np.ascontiguousarray(vertices32), np.ascontiguousarray(faces32)
         self._h = self._lib.pk_build(self._v.ctypes.data, len(self._v), self._f.ctypes.data,
                                      len(self._f), 1)
@@ -307,7 +317,7 @@ class EmbreePacketCaster(Caster):
             self._h = None
 
     def cast(self, origin, directions, barycentrics=False, check_finite=True, rotation=None,
-             post=None):
+             post=None, width=None):
         if barycentrics:
             raise NotImplementedError("embree-packets returns face ids and t only")
         d = np.ascontiguousarray(directions, dtype=np.float32)
@@ -319,15 +329,19 @@ class EmbreePacketCaster(Caster):
         face = np.empty(n, np.int32)
         t = np.empty(n, np.float32)
         k = max(1, self.threads * 4) if n > 65536 else 1
-        bounds = (np.linspace(0, n // 16, k + 1).astype(np.int64) * 16)
+        if width:  # an image: chunks on band boundaries (rows in tiles, pk_tile_rows)
+            bounds = band_bounds(n // width, k, self.tile_rows) * width
+        else:
+            bounds = (np.linspace(0, n // 16, k + 1).astype(np.int64) * 16)
         bounds[-1] = n
+        k = len(bounds) - 1
 
         def work(j):
             a, b = int(bounds[j]), int(bounds[j + 1])
             if a == b:
                 return
             self._lib.pk_cast(self._h, o.ctypes.data, d.ctypes.data, R.ctypes.data, a, b,
-                              face.ctypes.data, t.ctypes.data)
+                              width or 0, face.ctypes.data, t.ctypes.data)
             if bad.size:
                 face[a:b][bad[a:b]] = -1
                 t[a:b][bad[a:b]] = np.inf
@@ -349,7 +363,8 @@ class EmbreePacketCaster(Caster):
         # 16 row chunks per thread (little idle time at a frame's end), fewer when there are
         # so many object ids that the chunks' own counts and boxes would cost more than that
         k = max(1, min(height, self.threads * 16, (1 << 20) // n_ids)) if n > 65536 else 1
-        rows = np.linspace(0, height, k + 1).astype(np.int64)
+        rows = band_bounds(height, k, self.tile_rows)
+        k = len(rows) - 1
         o = self._local_origin(origin)
         R = np.ascontiguousarray(rotation, dtype=np.float32)
         depth_rows = np.empty((height, 1 + 2 * width), np.uint8)
@@ -387,6 +402,15 @@ class EmbreePacketCaster(Caster):
         if buf is None or len(buf[0]) < n:
             buf = self._runs = (np.empty(n, np.int32), np.empty(n, np.uint32))
         return buf
+
+
+def band_bounds(height: int, k: int, band: int) -> np.ndarray:
+    """Row bounds of at most ``k`` chunks of an image ``height`` rows high, each a whole number
+    of ``band``-row bands (the last may end at the image's end): (m + 1,) int64, 0 .. height."""
+    n_bands = -(-height // band)
+    b = np.unique(np.linspace(0, n_bands, min(k, n_bands) + 1).astype(np.int64)) * band
+    b[-1] = height
+    return b
 
 
 def packets_available() -> bool:

@@ -79,7 +79,8 @@ def rasterize(caster: Caster, camera: Camera, cam_to_world: np.ndarray,
         inst[a:b] = face_object_ext[face + 1]
 
     hits = caster.cast(np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32,
-                       check_finite=False, rotation=cam_to_world[:3, :3], post=post)
+                       check_finite=False, rotation=cam_to_world[:3, :3], post=post,
+                       width=camera.width)
     h, w = camera.height, camera.width
     return RasterMaps(hits.face_id.reshape(h, w), inst.reshape(h, w), depth.reshape(h, w))
 

@@ -233,27 +233,29 @@ def blur_score(img: np.ndarray) -> float:
 
 def visibility_pass(caster, faces: np.ndarray, n_vertices: int, frames,
                     max_side: int) -> list[np.ndarray]:
-    """Per frame, the sorted unique face indices a low-resolution cast sees (through the raster
-    stage's :class:`~instrack.raster.frame.FrameRasterizer`: the fused kernel when built).
+    """Per frame, the sorted unique face indices a low-resolution cast sees (the raster
+    stage's cast: :func:`~instrack.raster.frame.rasterize`, whose face ids the fused kernel's
+    equal).
 
-    A 96x72 frame is one chunk (a single call of the kernel), so the frames themselves are
-    spread over the caster's threads; each frame's result depends on that frame alone, so the
-    output is the same for any thread count."""
+    A 96x72 frame is one chunk (a single call of the kernel), so with a caster that takes
+    concurrent calls (the packet kernel) the frames themselves are spread over its threads,
+    each into arrays of its own (the fused frame's scratch
+    buffers are the caster's, so it is not used here); each frame's result depends on that
+    frame alone, so the output is the same for any thread count."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from ..raster.frame import FrameRasterizer, camera_rays32
+    from ..raster.frame import camera_rays32, rasterize
 
-    frame = FrameRasterizer(caster, faces, n_vertices, np.zeros(len(faces) + 1, np.uint16),
-                            near_m=0.0, far_m=np.inf)
+    lookup = np.zeros(len(faces) + 1, np.uint16)
     cameras = [f.camera.scaled_to_max_side(max_side) for f in frames]
     for cam in dict.fromkeys(cameras):  # fill the per-camera ray cache before the threads
         camera_rays32(cam)
 
     def faces_seen(i: int) -> np.ndarray:
-        values = frame(cameras[i], frames[i].cam_to_world).run_values
-        return np.unique(values[values >= 0]).astype(np.int32)
+        face = rasterize(caster, cameras[i], frames[i].cam_to_world, lookup, 0.0, np.inf).face_id
+        return np.unique(face[face >= 0]).astype(np.int32)
 
-    threads = getattr(caster, "threads", 1)
+    threads = getattr(caster, "threads", 1) if caster.concurrent_calls else 1
     if threads <= 1 or len(frames) < 2:
         return [faces_seen(i) for i in range(len(frames))]
     with ThreadPoolExecutor(threads) as pool:

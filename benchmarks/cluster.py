@@ -1,0 +1,121 @@
+"""Sizing a full regeneration (1,006 scenes) on N nodes x C cores, from measured per-scene costs.
+
+    python benchmarks/cluster.py [--keep DIR] [--scenes 1006] [--seed 0]
+
+The costs come from one release-form synthetic scene at the iPhone's 1920x1440 with a 2.1M-face
+mesh, run with the default flags (``benchmarks/pipeline.py``'s scene and run; ``--keep DIR``
+reuses one it kept): per unit its wall seconds and peak memory (``run_report.json``), per stage
+the bytes it wrote, and the shards' bytes. A scene's cost is modelled as a fixed part (reading
+the mesh and building its BVH, measured here) plus a part proportional to its iPhone frames;
+the frame counts of the 1,006 scenes are drawn (seeded) from the real L3DD validation file's
+50 scenes (the last frame each scene's records use: a lower bound of its video's length).
+Scenes are scheduled scene-major (one chain per scene, as ``instrack run`` does), longest
+first, on N x C / 2 slots (a task casts on 2 threads); the table gives the hours to the last
+scene, the idle share of the slots (the tail, where slots wait for the last long scenes), the
+memory a node needs, and the disk for units and shards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from instrack.l3ddspec import spec_from_l3dd  # noqa: E402
+
+L3DD = Path(__file__).resolve().parents[1] / "fixtures" / "l3dd_val_scannetpp.json"
+THREADS_PER_TASK = 2
+
+
+def measured_run(keep: Path | None) -> tuple[Path, Path]:
+    """(root, out) of a pipeline.py run at full size: reused from ``keep`` when it has one."""
+    import subprocess
+
+    work = keep or Path("/tmp/instrack-cluster")
+    if not (work / "out" / "run_report.json").is_file():
+        subprocess.run([sys.executable, str(Path(__file__).with_name("pipeline.py")), "--keep",
+                        str(work)], check=True)
+    return work / "root", work / "out"
+
+
+def fixed_seconds(root: Path) -> float:
+    """Reading a scene's mesh and annotation and building the packet caster's BVH."""
+    from instrack.raster.casters import make_caster, resolve_backend
+    from instrack.scannetpp import Scene
+
+    sid = next((root / "data").iterdir()).name
+    t0 = time.perf_counter()
+    scene = Scene(root, sid)
+    mesh = scene.mesh()
+    scene.annotation()
+    make_caster(mesh.vertices, mesh.faces, resolve_backend("auto"))
+    return time.perf_counter() - t0
+
+
+def du(path: Path) -> int:
+    return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
+
+
+def schedule(costs: np.ndarray, slots: int) -> tuple[float, float]:
+    """(makespan, idle share) of longest-first list scheduling of ``costs`` on ``slots``."""
+    heap = [0.0] * min(slots, len(costs))
+    heapq.heapify(heap)
+    for c in sorted(costs, reverse=True):
+        heapq.heappush(heap, heapq.heappop(heap) + c)
+    makespan = max(heap)
+    return makespan, 1.0 - costs.sum() / (slots * makespan)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--keep", type=Path, default=None, help="a pipeline.py --keep directory")
+    ap.add_argument("--scenes", type=int, default=1006)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    root, out = measured_run(a.keep)
+    rep = json.loads((out / "run_report.json").read_text())
+    units = [r for r in rep["results"] if r["status"] == "done"]
+    sid = units[0]["scene_id"]
+    frames_in = json.loads((out / "scenes" / sid / "subsample" / "subsample.json")
+                           .read_text())["stats"]["frames_in"]
+    wall = sum(r["seconds"] for r in units)
+    peak = max(r["peak_rss_mb"] for r in units)
+    fixed = fixed_seconds(root)
+    per_frame = max(0.0, wall - fixed) / frames_in
+    unit_bytes = du(out / "scenes" / sid) / frames_in
+    shard_bytes = du(out / "shards") / frames_in
+    lengths = np.array([s["frames"] for s in spec_from_l3dd(L3DD)], np.float64)
+    rng = np.random.default_rng(a.seed)
+    frames = rng.choice(lengths, size=a.scenes, replace=True)
+    costs = fixed + per_frame * frames
+    parts = ", ".join(f"{r['stage']} {r['seconds']:.1f}" for r in units)
+    print(f"measured on scene {sid}: {frames_in} iPhone frames at full size, units "
+          f"{wall:.1f} s in all ({parts}), "
+          f"fixed part {fixed:.1f} s, {per_frame * 1000:.1f} ms per frame in; peak memory of "
+          f"a unit {peak:.0f} MB; units {unit_bytes / 1e6:.2f} MB and shards "
+          f"{shard_bytes / 1e6:.2f} MB per frame in")
+    print(f"{a.scenes} scenes with {frames.sum():,.0f} frames (per scene {np.median(frames):,.0f} "
+          f"median, {frames.min():,.0f} to {frames.max():,.0f}; L3DD val lengths): "
+          f"{costs.sum() / 3600:.0f} core-pair hours of work; units "
+          f"{unit_bytes * frames.sum() / 1e12:.2f} TB, shards "
+          f"{shard_bytes * frames.sum() / 1e12:.2f} TB\n")
+    print("| nodes x cores | tasks at once | hours | idle share (tail) | memory per node |")
+    print("|---|---|---|---|---|")
+    for nodes, cores in ((1, 2), (1, 8), (1, 32), (4, 8), (4, 32), (16, 32), (64, 32)):
+        slots = nodes * max(1, cores // THREADS_PER_TASK)
+        span, idle = schedule(costs, slots)
+        mem = max(1, cores // THREADS_PER_TASK) * peak / 1024
+        print(f"| {nodes} x {cores} | {slots} | {span / 3600:.1f} | {100 * idle:.1f}% | "
+              f"{mem:.1f} GB |")
+
+
+if __name__ == "__main__":
+    main()
