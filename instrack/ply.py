@@ -12,23 +12,26 @@ from .scene import Mesh
 
 
 def read_mesh(path: Path, scene: str | None = None) -> Mesh:
-    """Read a PLY triangle mesh with trimesh (``process=False`` keeps per-vertex arrays aligned).
+    """Read a PLY triangle mesh with trimesh's PLY parser (``trimesh.exchange.ply.load_ply``:
+    the arrays as stored, no ``Trimesh`` built: building one, and the scene-to-mesh copy
+    ``trimesh.load`` makes, took 2 s of a 2.1M-face scan's 2.05 s; the parser alone 0.055 s).
 
     Truncated or corrupt files, non-triangle faces, out-of-range indices and non-finite
     vertices raise :class:`DataError`.
     """
-    import trimesh
+    from trimesh.exchange.ply import load_ply
 
     path = Path(path)
     if not path.is_file():
         raise DataError("mesh file not found", scene=scene, path=path)
     header_counts = ply_header_counts(path, scene)
     try:
-        m = trimesh.load(str(path), file_type="ply", process=False, force="mesh")
+        with open(path, "rb") as f:
+            m = load_ply(f)
+        vertices = np.asarray(m["vertices"], dtype=np.float64).reshape(-1, 3)
+        faces = np.asarray(m.get("faces") if m.get("faces") is not None else np.zeros((0, 3)))
     except Exception as exc:  # trimesh raises many types on corrupt input
         raise DataError(f"cannot read PLY ({type(exc).__name__}: {exc})", scene=scene, path=path)
-    vertices = np.asarray(m.vertices, dtype=np.float64)
-    faces = np.asarray(m.faces)
     nv, nf = header_counts.get("vertex"), header_counts.get("face")
     if nv is not None and len(vertices) != nv or nf is not None and len(faces) != nf:
         raise DataError(f"PLY is truncated or corrupt: header says {nv} vertices / {nf} faces, "
@@ -40,7 +43,7 @@ def read_mesh(path: Path, scene: str | None = None) -> Mesh:
         raise DataError("face indices out of range", scene=scene, path=path)
     if not np.all(np.isfinite(vertices)):
         raise DataError("mesh has non-finite vertex coordinates", scene=scene, path=path)
-    colors = getattr(m.visual, "vertex_colors", None)
+    colors = m.get("vertex_colors")
     if colors is None or len(colors) != len(vertices):
         colors = np.zeros((len(vertices), 3), np.uint8)
     return Mesh(vertices, faces.astype(np.int32), np.asarray(colors)[:, :3].astype(np.uint8))

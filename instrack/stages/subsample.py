@@ -134,7 +134,7 @@ def select_by_coverage(visible: list[np.ndarray], areas: np.ndarray, budget: int
                        min_gain: float) -> np.ndarray:
     """Lazy greedy weighted set cover. visible: per frame, (m,) int face indices it sees."""
     covered = np.zeros(len(areas), bool)
-    total = float(areas[np.unique(np.concatenate(visible))].sum()) if visible else 0.0
+    total = float(areas[_seen(visible, len(areas))].sum()) if visible else 0.0
     if total <= 0:
         return np.zeros(0, np.int64)
     heap = [(-float(areas[v].sum()), i) for i, v in enumerate(visible)]
@@ -158,14 +158,21 @@ def coverage(visible: list[np.ndarray], kept: np.ndarray, areas: np.ndarray) -> 
     """Area seen by the kept frames / area seen by all frames (1.0 when nothing is seen)."""
     if not visible:
         return 1.0
-    all_f = np.unique(np.concatenate(visible))
-    total = float(areas[all_f].sum())
+    total = float(areas[_seen(visible, len(areas))].sum())
     if total <= 0:
         return 1.0
     if len(kept) == 0:
         return 0.0
-    kept_f = np.unique(np.concatenate([visible[i] for i in kept]))
-    return float(areas[kept_f].sum()) / total
+    return float(areas[_seen([visible[i] for i in kept], len(areas))].sum()) / total
+
+
+def _seen(visible: list[np.ndarray], n_faces: int) -> np.ndarray:
+    """(F,) bool: the faces some frame sees (a mask, not np.unique of the concatenation: the
+    same faces in the same ascending order, so the same sums, without the sort)."""
+    seen = np.zeros(n_faces, bool)
+    for v in visible:
+        seen[v] = True
+    return seen
 
 
 def select(poses: np.ndarray, visible: list[np.ndarray], areas: np.ndarray,
