@@ -19,10 +19,12 @@ struct PkScene {
   RTCScene scene;
 };
 
+// config: Embree's device configuration ("isa=avx2": the caller pins the instruction set,
+// since which one runs can move a hit on a shared edge; nullptr: Embree's choice).
 void* pk_build(const float* vertices, int64_t nv, const int32_t* faces, int64_t nf,
-               int robust) {
+               int robust, const char* config) {
   PkScene* s = new PkScene();
-  s->device = rtcNewDevice(nullptr);
+  s->device = rtcNewDevice(config);
   if (!s->device) {
     delete s;
     return nullptr;

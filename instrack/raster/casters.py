@@ -236,7 +236,7 @@ def _load_packets():
     lib = ctypes.CDLL(str(PACKETS_LIB))
     P, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.pk_build.restype = P
-    lib.pk_build.argtypes = [P, i64, P, i64, ctypes.c_int]
+    lib.pk_build.argtypes = [P, i64, P, i64, ctypes.c_int, ctypes.c_char_p]
     lib.pk_free.argtypes = [P]
     lib.pk_cast.argtypes = [P, P, P, P, i64, i64, i64, P, P]
     lib.pk_tile_rows.restype = ctypes.c_int
@@ -305,8 +305,10 @@ class EmbreePacketCaster(Caster):
         self._lib = _load_packets()
         self.tile_rows = int(self._lib.pk_tile_rows())
         self._v, self._f = np.ascontiguousarray(vertices32), np.ascontiguousarray(faces32)
+        self.isa = embree_isa()
         self._h = self._lib.pk_build(self._v.ctypes.data, len(self._v), self._f.ctypes.data,
-                                     len(self._f), 1)
+                                     len(self._f), 1, f"isa={self.isa}".encode() if self.isa
+                                     else None)
         if not self._h:
             raise RuntimeError("Embree could not create a device")
 
@@ -402,6 +404,23 @@ class EmbreePacketCaster(Caster):
         if buf is None or len(buf[0]) < n:
             buf = self._runs = (np.empty(n, np.int32), np.empty(n, np.uint32))
         return buf
+
+
+def embree_isa() -> str | None:
+    """The instruction set the packet kernel pins Embree to: "avx2" on every CPU that has it
+    (an AVX-512 machine then runs the same code as an AVX2 one: Embree's hits on an edge two
+    faces share differ between its ISA code paths, 20 pixels in 1.7 million between AVX2 and
+    SSE4.2 measured here, so machines of one cluster write the same bytes); None (Embree's own
+    choice) on CPUs without AVX2 or where the flags cannot be read. Asking Embree for an ISA
+    the CPU lacks crashes it, so the CPU's flags are checked first."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx2" if " avx2" in line else None
+    except OSError:
+        pass
+    return None
 
 
 def band_bounds(height: int, k: int, band: int) -> np.ndarray:
