@@ -209,7 +209,7 @@ def _tile_pixel(browser, frame: int, xy) -> np.ndarray:
 def test_the_overlay_toggle_changes_the_pixels_on_the_object(site, browse_dataset, browser):
     import cv2
 
-    s = next(iter(InsTrack(browse_dataset, SPLIT).samples()))
+    s = next(s for s in InsTrack(browse_dataset, SPLIT).samples() if s.meta["prompts"])
     # the object with the most pixels in one frame, and a pixel deep inside it (web scale)
     k, oid = max(((i, o["object_id"]) for o in s.meta["objects"]
                   for i in range(s.n_frames)),
@@ -238,6 +238,16 @@ def test_the_overlay_toggle_changes_the_pixels_on_the_object(site, browse_datase
     d.find_element("id", "overlay").click()  # the master switch too
     assert np.abs(_tile_pixel(browser, k, at) - off).max() < 2
     d.find_element("id", "overlay").click()
+    # "only the target": the object's overlay goes when the selected prompt is about another
+    other = [p for p in s.meta["prompts"] if oid not in p["object_ids"]]
+    mine = [p for p in s.meta["prompts"] if oid in p["object_ids"]]
+    assert other
+    d.find_element("id", "target-only").click()
+    for group, same_as in ((other, off), (mine, on)):
+        if group:
+            d.find_element("css selector", f"tr[data-pid='{group[0]['prompt_id']}']").click()
+            assert np.abs(_tile_pixel(browser, k, at) - same_as).max() < 2
+    d.find_element("id", "target-only").click()
     assert browser.errors() == []
 
 

@@ -302,6 +302,7 @@ def cmd_browse(a) -> int:
 
     cfg = SiteConfig(image_side=a.image_side, workers=a.workers)
     n = len(InsTrack(a.dataset, resolve_split(a.dataset, a.split)))
+    model_names(a.predictions)  # a wrong directory is said before any work starts
     bar = progress(total=n, desc="browse", unit="sample")
     try:
         r = build_site(a.dataset, a.split, a.out, a.predictions, cfg, progress=bar.update)

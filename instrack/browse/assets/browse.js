@@ -185,6 +185,7 @@ var InsTrackBrowse = (function () {
     $("all-on").addEventListener("click", function () { setAll(true); });
     $("all-off").addEventListener("click", function () { setAll(false); });
     $("overlay").addEventListener("change", drawAll);
+    $("target-only").addEventListener("change", drawAll);
     models.forEach(function (m, i) {
       if (i > 1) return;
       var sel = el("select", {id: "model-" + "ab"[i]});
@@ -226,6 +227,7 @@ var InsTrackBrowse = (function () {
 
     function instColour(v) {
       if (!$("overlay").checked || v === 0 || !on[v] || !colour[v]) return null;
+      if ($("target-only").checked && !(S.prompts.length && S.prompts[st.prompt].object_ids.indexOf(v) >= 0)) return null;
       var c = colour[v]; return [c[0], c[1], c[2], 150];
     }
     function caption(i) {
