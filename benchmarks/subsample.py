@@ -39,8 +39,7 @@ def main():
         for s in synthesize(root, a.scenes, a.seed, cfg):
             sc = Scene(root, s["scene_id"])
             mesh, frames = sc.mesh(), sc.frames()
-            vis = visibility_pass(EmbreeCaster(mesh.vertices, mesh.faces), mesh.faces,
-                                  len(mesh.vertices), frames, 96)
+            vis = visibility_pass(EmbreeCaster(mesh.vertices, mesh.faces), frames, 96)
             areas = mesh.face_areas()
             poses = np.stack([f.cam_to_world for f in frames])
             pose = select(poses, vis, areas, SubsampleConfig(target_keep=a.target_keep))

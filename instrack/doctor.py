@@ -239,8 +239,7 @@ def calibrate(root: Path, scene_id: str, n_frames: int = 4) -> CostModel:
         r = SceneRasterizer(mesh, anno, RasterConfig(), Path(tmp), Path(root), scene_id)
         t_mesh = time.perf_counter() - t0
         t1 = time.perf_counter()
-        visibility_pass(r.caster, mesh.faces, len(mesh.vertices), pick,
-                        SubsampleConfig().visibility_max_side)
+        visibility_pass(r.caster, pick, SubsampleConfig().visibility_max_side)
         t_vis = (time.perf_counter() - t1) / len(pick)
         data = list(scene.frame_data(pick, "iphone"))
         t2 = time.perf_counter()

@@ -26,7 +26,7 @@ def faults_default(dataset_root) -> bool:
     return dataset_root is not None and (Path(dataset_root) / SYNTH_MARKER).is_file()
 
 
-def lidar_faults(low: np.ndarray, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def lidar_faults(low: np.ndarray, grey: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A LiDAR frame (metres, 0 = none) with the faults of a real one, at its resolution:
 
     * noise growing with distance: sigma = 0.3% of z + 0.4 cm per m^2 (1 cm at 1.2 m, 4.5 cm
@@ -40,9 +40,7 @@ def lidar_faults(low: np.ndarray, image: np.ndarray, rng: np.random.Generator) -
     h, w = low.shape
     valid = low > 0
     z = low + (0.003 * low + 0.004 * low * low) * rng.standard_normal(low.shape)
-    if image.ndim == 3:  # RGB
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    grey = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)  # the frame's grey image
     pad = np.pad(low, 1, mode="edge")
     jump = np.zeros(low.shape, bool)
     for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):

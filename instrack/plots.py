@@ -8,6 +8,10 @@ from pathlib import Path
 import numpy as np
 
 
+#: the files :func:`stats_plots` writes (spread.png only when the run has ``stats.json``)
+STATS_PLOTS = ("per_scene.png", "visibility.png", "prompts.png", "spread.png")
+
+
 def stats_plots(dataset: Path, out: Path) -> list[Path]:
     """PNG plots of the dataset (all splits with a manifest)."""
     import matplotlib

@@ -25,8 +25,7 @@ def dense(tmp_path_factory):
     for s in synthesize(root, 2, 11, DENSE):
         sc = Scene(root, s["scene_id"])
         mesh, frames = sc.mesh(), sc.frames()
-        vis = visibility_pass(EmbreeCaster(mesh.vertices, mesh.faces), mesh.faces,
-                              len(mesh.vertices), frames, 96)
+        vis = visibility_pass(EmbreeCaster(mesh.vertices, mesh.faces), frames, 96)
         out.append((np.stack([f.cam_to_world for f in frames]), vis, mesh.face_areas()))
     return root, out
 

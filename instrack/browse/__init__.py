@@ -96,7 +96,7 @@ def mask_outline(mask: np.ndarray, scale: float) -> list[list[float]]:
     return out
 
 
-def _prompt_record(p: dict, sample, scale: float, angles: np.ndarray) -> dict:
+def _prompt_record(p: dict, scale: float, angles: np.ndarray) -> dict:
     from ..masks import decode_rle
 
     rec = {k: p[k] for k in ("prompt_id", "type", "object_ids", "ref_frame", "source",
@@ -131,10 +131,10 @@ def sample_record(sample, cfg: SiteConfig, img_dir: Path, predictions: dict) -> 
     for i, fr in enumerate(meta["frames"]):
         rgb = sample.rgb[i]
         h, w = web_size(*rgb.shape[:2], cfg.image_side)
-        (img_dir / f"f{i:03d}.jpg").write_bytes(_jpeg(_resize(rgb, (h, w), False),
-                                                      cfg.jpeg_quality))
-        (img_dir / f"f{i:03d}.t.jpg").write_bytes(_jpeg(
-            _resize(rgb, web_size(*rgb.shape[:2], cfg.thumb_side), False), cfg.jpeg_quality))
+        web = _resize(rgb, (h, w), False)
+        (img_dir / f"f{i:03d}.jpg").write_bytes(_jpeg(web, cfg.jpeg_quality))
+        (img_dir / f"f{i:03d}.t.jpg").write_bytes(_jpeg(  # from the web frame: a ninth the work
+            _resize(web, web_size(h, w, cfg.thumb_side), False), cfg.jpeg_quality))
         inst = _resize(sample.instance[i], (h, w), True)
         frames.append({"frame_id": fr["frame_id"], "position": fr.get("position"),
                        "width": w, "height": h, "full_width": int(rgb.shape[1]),
@@ -144,7 +144,7 @@ def sample_record(sample, cfg: SiteConfig, img_dir: Path, predictions: dict) -> 
     objects = [{"object_id": o["object_id"], "label": o["label"], "visible_px": o["visible_px"],
                 "colour": object_colour(o["object_id"])}
                for o in sorted(meta["objects"], key=lambda o: o["object_id"])]
-    prompts = [_prompt_record(p, sample, scale, view_angles(dirs, dirs[p["ref_frame"]]))
+    prompts = [_prompt_record(p, scale, view_angles(dirs, dirs[p["ref_frame"]]))
                for p in meta["prompts"]]
     return {"key": sample.key, "scene_id": meta["scene_id"], "clip": meta.get("clip"),
             "split": meta.get("split"), "camera": meta.get("camera"),
@@ -240,24 +240,19 @@ def build_site(dataset: Path, split: str, out: Path, pred_dirs: list[Path] = (),
     scores = score_predictions(dataset, split, names_dirs, cfg.workers)
     tmp = temp_dir(out)
     try:
-        _write_site(tmp, dataset, split, names_dirs, scores, cfg, progress)
+        rows = _write_site(tmp, dataset, split, names_dirs, scores, cfg, progress)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     size = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file())
-    rows = _index(tmp)["samples"]
     swap_in(tmp, out)
     return {"samples": len(rows), "prompts": sum(sum(r["types"].values()) for r in rows),
             "bytes": size, "models": list(names_dirs), "split": split}
 
 
-def _index(site: Path) -> dict:
-    text = (site / "data" / "index.js").read_text()
-    return json.loads(text[text.index("=") + 1:].strip().rstrip(";"))
-
-
 def _write_site(tmp: Path, dataset: Path, split: str, names_dirs: dict, scores: dict,
-                cfg: SiteConfig, progress) -> None:
+                cfg: SiteConfig, progress) -> list[dict]:
+    """The site's files under ``tmp``; returns the index rows."""
     (tmp / "data" / "s").mkdir(parents=True)
     shutil.copytree(ASSETS, tmp / "assets", ignore=shutil.ignore_patterns("*.html"))
     for page in ("index.html", "sample.html"):
@@ -279,6 +274,7 @@ def _write_site(tmp: Path, dataset: Path, split: str, names_dirs: dict, scores: 
     from .stats import write_stats_page
 
     write_stats_page(dataset, tmp)
+    return rows
 
 
 # ---------------------------------------------------------------------------------------------

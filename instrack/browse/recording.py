@@ -19,22 +19,16 @@ no fisheye camera), so its image does not line up with the mesh at the borders.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DataError
-from . import object_colour, web_size
+from ..inputs import load_json
+from . import _jpeg, object_colour
 
 UNLABELLED_GREY = (110, 110, 110)
-
-
-def _read(path: Path):
-    if not path.is_file():
-        raise DataError("missing", path=path)
-    return json.loads(path.read_text())
 
 
 def _scaled_maps(raster: Path, fr: dict, hw: tuple[int, int]):
@@ -54,19 +48,18 @@ def _scaled_maps(raster: Path, fr: dict, hw: tuple[int, int]):
         img = cv2.imread(str(raster / fr["rgb"]), cv2.IMREAD_COLOR)
         if img is None:
             raise DataError("does not decode as an image", path=raster / fr["rgb"])
-        ok, buf = cv2.imencode(".jpg", cv2.resize(img, size, interpolation=cv2.INTER_AREA),
-                               [cv2.IMWRITE_JPEG_QUALITY, 90])
-        jpeg = buf.tobytes()
+        jpeg = _jpeg(cv2.resize(img, size, interpolation=cv2.INTER_AREA)[:, :, ::-1], 90)
     return jpeg, inst, depth
 
 
 def _log_mesh(rr, rec, scene) -> dict:
     mesh, anno = scene.mesh(), scene.annotation()
     labels = anno.labels
-    colours = np.tile(np.array(UNLABELLED_GREY, np.uint8), (len(mesh.vertices), 1))
-    for oid in np.unique(anno.vertex_object):
-        if oid:
-            colours[anno.vertex_object == oid] = object_colour(int(oid))
+    ids = np.unique(anno.vertex_object)
+    lut = np.tile(np.array(UNLABELLED_GREY, np.uint8), (int(ids.max()) + 1, 1))
+    for oid in ids[ids > 0]:
+        lut[oid] = object_colour(int(oid))
+    colours = lut[anno.vertex_object]
     rec.log("world/mesh", rr.Mesh3D(vertex_positions=np.asarray(mesh.vertices, np.float32),
                                     triangle_indices=np.asarray(mesh.faces, np.uint32),
                                     vertex_colors=colours), static=True)
@@ -123,6 +116,7 @@ def write_recording(dataset: Path, scene_id: str, path: Path, scannetpp_root: Pa
     """Write ``path`` (.rrd) for one scene of a run; returns {frames, prompts, objects}."""
     import rerun as rr
 
+    from ..camera import Camera
     from ..scannetpp import Scene
 
     sd = Path(dataset) / "scenes" / scene_id
@@ -130,8 +124,9 @@ def write_recording(dataset: Path, scene_id: str, path: Path, scannetpp_root: Pa
     if not (raster / "_SUCCESS.json").is_file():
         raise DataError(f"scene {scene_id} has no finished raster stage in this run",
                         path=raster)
-    frames = _read(raster / "frames.json")["frames"]
-    prompts_doc = _read(sd / "prompts" / "prompts.json") if (sd / "prompts").is_dir() else {}
+    frames = load_json(raster / "frames.json", scene_id)["frames"]
+    prompts_doc = (load_json(sd / "prompts" / "prompts.json", scene_id)
+                   if (sd / "prompts").is_dir() else {})
     by_ref: dict = {}
     for p in prompts_doc.get("prompts", []):
         by_ref.setdefault(p.get("ref_frame_id"), []).append(p)
@@ -149,17 +144,15 @@ def write_recording(dataset: Path, scene_id: str, path: Path, scannetpp_root: Pa
             [rr.AnnotationInfo(id=int(o), label=str(lab), color=object_colour(int(o)))
              for o, lab in sorted(labels.items())]), static=True)
         for k, fr in enumerate(frames):
-            cam = fr["camera"]
-            h, w = web_size(cam["height"], cam["width"], max_side)
-            s = w / cam["width"]
-            fx, fy, cx, cy = cam["params"][:4]
+            full = Camera.from_json(fr["camera"])
+            cam = full.scaled_to_max_side(max_side)
+            h, w, s = cam.height, cam.width, cam.width / full.width
             rec.set_time("frame", sequence=k)
             rec.set_time("position", sequence=int(fr.get("position", k)))
             T = np.asarray(fr["cam_to_world"], np.float64)
             rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-            rec.log("world/camera", rr.Pinhole(
-                image_from_camera=[[fx * s, 0, cx * s], [0, fy * s, cy * s], [0, 0, 1]],
-                resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF))
+            rec.log("world/camera", rr.Pinhole(image_from_camera=cam.K, resolution=[w, h],
+                                               camera_xyz=rr.ViewCoordinates.RDF))
             jpeg, inst, depth = _scaled_maps(raster, fr, (h, w))
             if jpeg is not None:
                 rec.log("world/camera/rgb", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))

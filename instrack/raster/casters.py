@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -406,6 +407,7 @@ class EmbreePacketCaster(Caster):
         return buf
 
 
+@functools.lru_cache(maxsize=1)
 def embree_isa() -> str | None:
     """The instruction set the packet kernel pins Embree to: "avx2" on every CPU that has it
     (an AVX-512 machine then runs the same code as an AVX2 one: Embree's hits on an edge two

@@ -238,8 +238,7 @@ def blur_score(img: np.ndarray) -> float:
     return float(cv2.Laplacian(img, cv2.CV_64F).var())
 
 
-def visibility_pass(caster, faces: np.ndarray, n_vertices: int, frames,
-                    max_side: int) -> list[np.ndarray]:
+def visibility_pass(caster, frames, max_side: int) -> list[np.ndarray]:
     """Per frame, the sorted unique face indices a low-resolution cast sees (the raster
     stage's cast: :func:`~instrack.raster.frame.rasterize`, whose face ids the fused kernel's
     equal).
@@ -253,7 +252,7 @@ def visibility_pass(caster, faces: np.ndarray, n_vertices: int, frames,
 
     from ..raster.frame import camera_rays32, rasterize
 
-    lookup = np.zeros(len(faces) + 1, np.uint16)
+    lookup = np.zeros(caster.n_faces + 1, np.uint16)
     cameras = [f.camera.scaled_to_max_side(max_side) for f in frames]
     for cam in dict.fromkeys(cameras):  # fill the per-camera ray cache before the threads
         camera_rays32(cam)
@@ -291,8 +290,7 @@ def run(ctx, out_dir: Path) -> dict:
                         scene=ctx.scene_id, path=path)
     mesh = ctx.scene.mesh()
     caster = scene_caster(ctx.scene, ctx.run.caster)  # the run's one caster, shared with raster
-    visible = visibility_pass(caster, mesh.faces, len(mesh.vertices), usable,
-                              cfg.visibility_max_side)
+    visible = visibility_pass(caster, usable, cfg.visibility_max_side)
     areas = mesh.face_areas()
     poses = np.stack([f.cam_to_world for f in usable])
     sel = select(poses, visible, areas, cfg)
