@@ -75,7 +75,7 @@ def _resize(img: np.ndarray, hw: tuple[int, int], nearest: bool) -> np.ndarray:
                       interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
 
-def _jpeg(img_rgb: np.ndarray, quality: int) -> bytes:
+def encode_jpeg(img_rgb: np.ndarray, quality: int) -> bytes:
     import cv2
 
     ok, buf = cv2.imencode(".jpg", img_rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
@@ -132,9 +132,9 @@ def sample_record(sample, cfg: SiteConfig, img_dir: Path, predictions: dict) -> 
         rgb = sample.rgb[i]
         h, w = web_size(*rgb.shape[:2], cfg.image_side)
         web = _resize(rgb, (h, w), False)
-        (img_dir / f"f{i:03d}.jpg").write_bytes(_jpeg(web, cfg.jpeg_quality))
-        (img_dir / f"f{i:03d}.t.jpg").write_bytes(_jpeg(  # from the web frame: a ninth the work
-            _resize(web, web_size(h, w, cfg.thumb_side), False), cfg.jpeg_quality))
+        (img_dir / f"f{i:03d}.jpg").write_bytes(encode_jpeg(web, cfg.jpeg_quality))
+        thumb = _resize(web, web_size(h, w, cfg.thumb_side), False)  # from the web frame
+        (img_dir / f"f{i:03d}.t.jpg").write_bytes(encode_jpeg(thumb, cfg.jpeg_quality))
         inst = _resize(sample.instance[i], (h, w), True)
         frames.append({"frame_id": fr["frame_id"], "position": fr.get("position"),
                        "width": w, "height": h, "full_width": int(rgb.shape[1]),

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..inputs import load_json
-from . import _jpeg, object_colour
+from . import encode_jpeg, object_colour
 
 UNLABELLED_GREY = (110, 110, 110)
 
@@ -48,7 +48,7 @@ def _scaled_maps(raster: Path, fr: dict, hw: tuple[int, int]):
         img = cv2.imread(str(raster / fr["rgb"]), cv2.IMREAD_COLOR)
         if img is None:
             raise DataError("does not decode as an image", path=raster / fr["rgb"])
-        jpeg = _jpeg(cv2.resize(img, size, interpolation=cv2.INTER_AREA)[:, :, ::-1], 90)
+        jpeg = encode_jpeg(cv2.resize(img, size, interpolation=cv2.INTER_AREA)[:, :, ::-1], 90)
     return jpeg, inst, depth
 
 
