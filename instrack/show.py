@@ -330,15 +330,26 @@ def _pose_fit_tile(run, sid: str, fr: dict, agree: float) -> np.ndarray:
     unit = run.unit_dir("raster", sid)  # everything from the raster unit: no raw scene read
     lidar = (read_png_map(raster.map_path(unit, fr["frame_id"], "lidar.png"))
              if fr.get("lidar") else None)
-    img = cv2.imread(str(raster.rgb_file(unit, fr, run.dataset_root)),
-                     cv2.IMREAD_COLOR)[:, :, ::-1]
+    # the image decoded at the largest JPEG reduction still at least 320 wide, and the maps
+    # taken to that size (nearest) before anything is coloured: a tile is 320 wide
+    cam_w = fr["camera"]["width"]
+    reduce = next((f for f in (8, 4, 2) if cam_w // f >= 320), 1)
+    flag = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            2: cv2.IMREAD_REDUCED_COLOR_2, 1: cv2.IMREAD_COLOR}[reduce]
+    img = cv2.imread(str(raster.rgb_file(unit, fr, run.dataset_root)), flag)[:, :, ::-1]
     h, w = img.shape[:2]
     scale = 320 / w
     size = (320, max(1, round(h * scale)))
-    rendered = depth_to_m(read_png_map(raster.map_path(unit, fr["frame_id"], "depth.png")))
+
+    def at_image_size(m):
+        return m if m.shape == (h, w) else cv2.resize(m, (w, h),
+                                                      interpolation=cv2.INTER_NEAREST)
+
+    rendered = depth_to_m(at_image_size(
+        read_png_map(raster.map_path(unit, fr["frame_id"], "depth.png"))))
     sensor = (np.zeros((h, w), np.float32) if lidar is None else
-              cv2.resize(depth_to_m(lidar), (w, h), interpolation=cv2.INTER_NEAREST))
-    inst = read_png_map(raster.map_path(unit, fr["frame_id"], "inst.png"))
+              at_image_size(depth_to_m(lidar)))
+    inst = at_image_size(read_png_map(raster.map_path(unit, fr["frame_id"], "inst.png")))
     blend = (0.5 * img + 0.5 * instance_colours(inst)).astype(np.uint8)
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
     row = np.concatenate([cv2.resize(x, size, interpolation=interp) for x in

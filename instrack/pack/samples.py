@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
+from itertools import repeat
 from pathlib import Path
 
 from .. import __version__
@@ -120,29 +123,37 @@ def scene_samples(run: RunContext, scene_id: str, split: str, cfg: ShardsConfig,
     faults = cfg.faults_for(root)
     source = frames_doc["sources"]["depth"]
     sensor = {"source": source, "faults": bool(faults and source)}
-    for clip in prompts_doc["clips"]:
-        c = clip["clip"]
-        key = f"{scene_id}_{c:04d}"
-        frames = [by_id[f] for f in clip["frame_ids"]]
-        meta = {
-            "key": key, "scene_id": scene_id, "split": split, "camera": run.camera,
-            "clip": c, "frames": [_frame_json(f) for f in frames], "sensor_depth": sensor,
-            "objects": [{"object_id": int(o), "label": labels.get(int(o), ""),
-                         "visible_px": px} for o, px in clip["objects"].items()],
-            "prompts": by_clip.get(c, []),
-            "provenance": provenance, "spread": clip["spread"],
-        }
-        members = {"json": json.dumps(meta, sort_keys=True).encode()}
-        for i, f in enumerate(frames):
+    # the packer's threads (one per core up to two) for the synthetic LiDAR faults
+    with ThreadPoolExecutor(max(1, min(2, os.cpu_count() or 1))) as pool:
+        for clip in prompts_doc["clips"]:
+            c = clip["clip"]
+            key = f"{scene_id}_{c:04d}"
+            frames = [by_id[f] for f in clip["frame_ids"]]
+            meta = {
+                "key": key, "scene_id": scene_id, "split": split, "camera": run.camera,
+                "clip": c, "frames": [_frame_json(f) for f in frames], "sensor_depth": sensor,
+                "objects": [{"object_id": int(o), "label": labels.get(int(o), ""),
+                             "visible_px": px} for o, px in clip["objects"].items()],
+                "prompts": by_clip.get(c, []),
+                "provenance": provenance, "spread": clip["spread"],
+            }
             # the source image is checked unchanged by changed_source_image; the maps are the
             # raster unit's bytes as they are
-            members[f"f{i:03d}.jpg"] = raster.rgb_file(unit, f, root).read_bytes()
-            for m in wanted:
-                members[f"f{i:03d}.{m}"] = raster.map_path(unit, f["frame_id"], m).read_bytes()
-            if f.get("lidar"):
-                members[f"f{i:03d}.lidar.png"] = _lidar_member(unit, f, members[f"f{i:03d}.jpg"],
-                                                              faults, key, i)
-        yield key, members
+            jpgs = [raster.rgb_file(unit, f, root).read_bytes() for f in frames]
+            # the frames' sensor depths side by side (each its own seed: the same bytes in any
+            # order; the faults' JPEG decode and numpy work release the GIL)
+            at = [i for i, f in enumerate(frames) if f.get("lidar")]
+            lidar = dict(zip(at, pool.map(_lidar_member, repeat(unit), [frames[i] for i in at],
+                                          [jpgs[i] for i in at], repeat(faults), repeat(key),
+                                          at)))
+            members = {"json": json.dumps(meta, sort_keys=True).encode()}
+            for i, f in enumerate(frames):
+                members[f"f{i:03d}.jpg"] = jpgs[i]
+                for m in wanted:
+                    members[f"f{i:03d}.{m}"] = raster.map_path(unit, f["frame_id"], m).read_bytes()
+                if i in lidar:
+                    members[f"f{i:03d}.lidar.png"] = lidar[i]
+            yield key, members
 
 
 def _lidar_member(unit: Path, fr: dict, jpg: bytes, faults: bool, key: str, k: int) -> bytes:

@@ -301,6 +301,10 @@ class EmbreePacketCaster(Caster):
 
     name = "embree-packets"
     concurrent_calls = True
+    #: ``cast`` splits more rays than this over its threads (the pose fit's 256x192 frames do:
+    #: they were a single-threaded 17 ms a frame); fewer go in one call (the visibility pass's
+    #: 96x72 frames, which it spreads over the threads itself, a frame a call)
+    min_chunked_rays = 16384
 
     def _build(self, vertices32, faces32):
         self._lib = _load_packets()
@@ -331,7 +335,7 @@ class EmbreePacketCaster(Caster):
         o = self._local_origin(origin)
         face = np.empty(n, np.int32)
         t = np.empty(n, np.float32)
-        k = max(1, self.threads * 4) if n > 65536 else 1
+        k = max(1, self.threads * 4) if n > self.min_chunked_rays else 1
         if width:  # an image: chunks on band boundaries (rows in tiles, pk_tile_rows)
             bounds = band_bounds(n // width, k, self.tile_rows) * width
         else:

@@ -259,7 +259,8 @@ def visibility_pass(caster, frames, max_side: int) -> list[np.ndarray]:
 
     def faces_seen(i: int) -> np.ndarray:
         face = rasterize(caster, cameras[i], frames[i].cam_to_world, lookup, 0.0, np.inf).face_id
-        return np.unique(face[face >= 0]).astype(np.int32)
+        s = np.sort(face[face >= 0])  # np.unique's values, without its overhead (1 ms a frame)
+        return s[np.concatenate(([True], s[1:] != s[:-1]))].astype(np.int32)
 
     threads = getattr(caster, "threads", 1) if caster.concurrent_calls else 1
     if threads <= 1 or len(frames) < 2:
