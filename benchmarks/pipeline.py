@@ -5,9 +5,9 @@
 One synthetic scene in the release form (rgb.mkv, depth.bin, rgb_mask.mkv) at the iPhone's
 1920x1440 with a 2.1M-face mesh; ``instrack run`` with the default flags from an empty output
 directory (every stage and the shards), its time per kept frame and per stage (from
-``run_report.json``); then, in the same process, the straightforward open3d implementation of
-the raster stage (``benchmarks/raster.py``) on kept frames of the same scene, and the ratio of
-the two (issue #27's target: the pipeline at most a quarter of the straightforward stage per
+``run_report.json``); in the same process, the straightforward open3d implementation of the
+raster stage (``benchmarks/raster.py``) on frames of the same scene, half of them before the
+run and half after, and the ratio of the two (issue #27's target: the pipeline at most a quarter of the straightforward stage per
 frame).
 """
 
@@ -40,15 +40,33 @@ def run_pipeline(root: Path, out: Path) -> float:
     return time.perf_counter() - t0
 
 
-def plain_stage_per_frame(scene: Scene, kept: list, n: int) -> float:
+def kept_frames(root: Path, scene: Scene, out: Path) -> list:
+    """The frames the pipeline will keep: the subsample stage alone, into ``out``."""
+    shutil.rmtree(out, ignore_errors=True)
+    assert main(["subsample", "--scannetpp", str(root), "--out", str(out), "--quiet"]) == 0
+    sel = json.loads((out / "scenes" / scene.scene_id / "subsample" / "subsample.json")
+                     .read_text())
+    ids = {k["frame_id"] for k in sel["kept"]}
+    return [f for f in scene.frames("iphone") if f.frame_id in ids]
+
+
+def plain_stage(scene: Scene, kept: list, n: int) -> tuple[float, float]:
+    """The straightforward stage on ``n`` of the frames ``kept``: (seconds of its set-up, the
+    caster built and its first frame beyond a steady one: open3d builds its BVH at the first
+    cast; seconds per frame after it)."""
     mesh, anno = scene.mesh(), scene.annotation()
-    o3d = Open3dCaster(mesh.vertices, mesh.faces)
-    frames = kept[:: max(1, len(kept) // n)][:n]
+    frames = kept[:: max(1, len(kept) // (n + 1))][:n + 1]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        for f in frames:
+        o3d = Open3dCaster(mesh.vertices, mesh.faces)
+        straightforward_open3d_stage(o3d, frames[0].camera, frames[0], anno.face_object,
+                                     Path(tmp))
+        t_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for f in frames[1:]:
             straightforward_open3d_stage(o3d, f.camera, f, anno.face_object, Path(tmp))
-        return (time.perf_counter() - t0) / len(frames)
+        steady = (time.perf_counter() - t0) / len(frames[1:])
+    return max(0.0, t_first - steady), steady
 
 
 def main_bench() -> None:
@@ -58,7 +76,8 @@ def main_bench() -> None:
     ap.add_argument("--width", type=int, default=1920)
     ap.add_argument("--height", type=int, default=1440)
     ap.add_argument("--plain-frames", type=int, default=8,
-                    help="kept frames the straightforward stage is timed on")
+                    help="frames the straightforward stage is timed on (half before the run, "
+                    "half after)")
     ap.add_argument("--keep", type=Path, default=None, help="work here and keep the files")
     a = ap.parse_args()
     work = a.keep or Path(tempfile.mkdtemp(prefix="instrack-pipeline-"))
@@ -70,17 +89,24 @@ def main_bench() -> None:
         print(f"synthetic scene written in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     sid = next((root / "data").iterdir()).name
     out = work / "out"
+    scene = Scene(root, sid)
+    # the peer on kept frames (the subsample stage alone first: its selection is the run's),
+    # half of them before the run and half after it, so a drift of the machine's speed during
+    # the measurement (a third within an hour on this VM) weighs on both sides alike
+    kept = kept_frames(root, scene, work / "selection")
+    half = max(1, a.plain_frames // 2)
+    setup_before, steady_before = plain_stage(scene, kept[0::2], half)
     t_run = run_pipeline(root, out)
-    sel = json.loads((out / "scenes" / sid / "subsample" / "subsample.json").read_text())
-    kept_ids = {k["frame_id"] for k in sel["kept"]}
+    setup_after, steady_after = plain_stage(scene, kept[1::2], half)
+    steady, setup = (steady_before + steady_after) / 2, (setup_before + setup_after) / 2
     rep = json.loads((out / "run_report.json").read_text())
     stages = {r["stage"]: r["seconds"] for r in rep["results"] if r["scene_id"] == sid}
     frames_doc = json.loads((out / "scenes" / sid / "raster" / "frames.json").read_text())
     n_kept = len(frames_doc["frames"])
-    scene = Scene(root, sid)
-    kept = [f for f in scene.frames("iphone") if f.frame_id in kept_ids]
-    t_plain = plain_stage_per_frame(scene, kept, a.plain_frames)
     per_kept = t_run / n_kept
+    # the stage as a scene's run has it: its one BVH build spread over the scene's kept frames,
+    # as the pipeline's own set-up (mesh, BVH, every stage, the shards) is
+    t_plain = steady + setup / n_kept
     print(f"scene {sid}: {a.frames} frames {a.width}x{a.height}, {scene.mesh().n_faces:,} faces; "
           f"{n_kept} kept frames rasterized; backend {frames_doc['sources']['backend']} "
           f"(auto = {resolve_backend('auto')})")
@@ -89,10 +115,14 @@ def main_bench() -> None:
           f"{per_kept:.3f} |")
     for name, s in stages.items():
         print(f"| stage {name} | {s:.1f} | {s / n_kept:.3f} |")
-    print(f"| straightforward open3d raster stage ({a.plain_frames} kept frames) | | "
-          f"{t_plain:.3f} |")
-    print(f"\npipeline per kept frame / straightforward stage per frame: {per_kept / t_plain:.2f} "
-          "(issue #27's target: <= 0.25)")
+    print(f"| straightforward open3d raster stage: a frame ({half} timed before the run, {half} "
+          f"after) | | {steady:.3f} ({steady_before:.3f} before, {steady_after:.3f} after) |")
+    print(f"| its set-up (caster and BVH, at the first cast), over the {n_kept} kept frames | "
+          f"{setup:.1f} | {setup / n_kept:.3f} |")
+    print(f"| straightforward stage per kept frame | | {t_plain:.3f} |")
+    print(f"\npipeline per kept frame / straightforward stage per kept frame: "
+          f"{per_kept / t_plain:.2f} (issue #27's target: <= 0.25; against a frame of it alone, "
+          f"its set-up left out: {per_kept / steady:.2f})")
     if a.keep is None:
         shutil.rmtree(work, ignore_errors=True)
 

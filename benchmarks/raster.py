@@ -119,7 +119,7 @@ def main():
     t_o3d = median_time(lambda: o3d.cast(origin, dirs))
     t_pk = median_time(lambda: pk.cast(origin, dirs))
     lookup = face_object_lookup(anno.face_object)
-    fused = FrameRasterizer(pk, mesh.faces, len(mesh.vertices), lookup)
+    fused = FrameRasterizer(pk, lookup)
     t_fused = median_time(lambda: fused(cam, frames[0].cam_to_world))
     out0 = fused(cam, frames[0].cam_to_world)
 

@@ -245,7 +245,7 @@ def calibrate(root: Path, scene_id: str, n_frames: int = 4) -> CostModel:
         t2 = time.perf_counter()
         for fd in data:
             if fd.rgb is not None:
-                r.process(fd, r.fit(fd))
+                r.process(fd)
         r.close()
         t_raster = (time.perf_counter() - t2) / len(data)
     px = pick[0].camera.width * pick[0].camera.height

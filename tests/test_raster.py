@@ -233,13 +233,13 @@ def test_packet_kernel_gives_embreex_ids(scene):
         assert np.max(np.abs(ma.depth[same] - mb.depth[same])) < 1e-5
 
 
-FIELDS = ["run_values", "run_lengths", "depth_rows", "inst_rows", "pixels", "seen_vertex"]
+FIELDS = ["run_values", "run_lengths", "depth_rows", "inst_rows", "pixels", "seen_face"]
 
 
 @pytest.mark.parametrize("size", [None, (97, 61), (800, 600)])
 def test_fused_kernel_equals_the_numpy_outputs(scene, size):
     """The kernel's fused per-pixel work (runs, depth mm, instance ids, PNG scanlines, per-object
-    pixels and boxes, seen vertices) equals the same outputs computed in numpy from the maps of
+    pixels and boxes, seen faces) equals the same outputs computed in numpy from the maps of
     the same caster: fisheye frames (invalid pixels), a width that is no multiple of 16, frames
     split into 8 row chunks, a near/far window that clips, a frame seeing nothing."""
     mesh = scene.mesh()
@@ -252,10 +252,10 @@ def test_fused_kernel_equals_the_numpy_outputs(scene, size):
                                  + [(frames[0].camera, away)]):
         cam = cam if size is None else cam.scaled(*size)
         near, far = (0.05, 20.0) if k % 2 else (1.0, 2.5)
-        fr = FrameRasterizer(pk, mesh.faces, len(mesh.vertices), lookup, near, far)
+        fr = FrameRasterizer(pk, lookup, near, far)
         got = fr(cam, T)
-        ref = outputs_from_maps(rasterize(pk, cam, T, lookup, near, far), fr.faces,
-                                fr.n_vertices, fr.n_ids)
+        ref = outputs_from_maps(rasterize(pk, cam, T, lookup, near, far), fr.n_ids,
+                                mesh.n_faces)
         for name in FIELDS:
             a, b = getattr(got, name), getattr(ref, name)
             assert a.dtype == b.dtype and np.array_equal(a, b), (k, name)

@@ -385,6 +385,65 @@ def test_dslr_frames_have_no_fit_and_the_card_says_so(tiny_root, tmp_path):
     assert "none: no depth stream (dslr)" in card
 
 
+def test_pose_fit_read_from_the_maps_at_full_size(tmp_path):
+    """Maps at least as large as the LiDAR (the real 1920x1440 against 256x192; 320x240 here):
+    the fit is read from the frame's own depth map, not cast again. The depth read there
+    equals depth.png's pixels at the sensor's pixel centres; the fits agree with a cast at the
+    sensor's resolution; the 2-degree perturbed poses are exactly the frames flagged, and
+    --min-fit drops exactly them (through the maps path: the frames are rasterized first)."""
+    import cv2
+
+    from instrack.codecs import encode_png_rows
+    from instrack.raster.frame import sampled_depth_m
+    from instrack.scannetpp import Scene
+    from instrack.stages.raster import RasterConfig, SceneRasterizer
+
+    root = tmp_path / "root"
+    synthesize(root, 1, 3, replace(TINY, width=320, height=240, frames=50, dslr_frames=0))
+    sid = next((root / "data").iterdir()).name
+    args = ["run", "--scannetpp", str(root), "--quiet", "--mode", "uniform", "--stages",
+            "subsample,raster"]
+    assert main(args + ["--out", str(tmp_path / "before")]) == 0  # uniform: the same frames
+    before = json.loads((tmp_path / "before" / "scenes" / sid / "raster" / "frames.json")
+                        .read_text())
+    ids = [f["frame_id"] for f in before["frames"]][1::3]
+    assert before["frames"][0]["camera"]["width"] == 320 and len(ids) >= 2
+    _rotate_poses(ScenePaths(root, sid).iphone_poses, ids)
+    scene = Scene(root, sid)
+    r = SceneRasterizer(scene.mesh(), scene.annotation(), RasterConfig(), tmp_path / "u", root,
+                        sid)
+    frames = scene.frames("iphone")[::4]
+    for fd in scene.frame_data(frames, "iphone"):
+        cam = fd.frame.camera
+        assert r.fits_from_maps(fd, cam)
+        out = r.rasterize(cam, fd.frame.cam_to_world)
+        d = sampled_depth_m(out, 192, 256)
+        png = encode_png_rows(out.depth_rows, out.width, 16, 1)  # depth.png's bytes
+        depth = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+        ys = np.floor((np.arange(192) + 0.5) * 240 / 192).astype(int)
+        xs = np.floor((np.arange(256) + 0.5) * 320 / 256).astype(int)
+        np.testing.assert_array_equal(d, depth[np.ix_(ys, xs)].astype(np.float32) / 1000)
+        a, b = r.fit(fd, out), r.fit(fd)  # from the maps; from a cast at 256x192
+        assert abs(a["agree"] - b["agree"]) < 0.01, (a, b)
+        assert abs(a["median_abs_m"] - b["median_abs_m"]) <= 0.001, (a, b)
+        assert abs(a["valid_px"] - b["valid_px"]) <= 0.01 * b["valid_px"]
+    r.close()
+    assert main(args + ["--out", str(tmp_path / "report")]) == 0
+    assert main(args + ["--out", str(tmp_path / "drop"), "--min-fit", "0.99"]) == 0
+    doc = json.loads((tmp_path / "report" / "scenes" / sid / "raster" / "frames.json")
+                     .read_text())
+    kept = {f["frame_id"] for f in doc["frames"]}
+    assert set(ids) <= kept
+    assert {f["frame_id"] for f in doc["frames"] if f["pose_fit"]["agree"] < 0.99} == set(ids)
+    drop = json.loads((tmp_path / "drop" / "scenes" / sid / "raster" / "frames.json")
+                      .read_text())
+    assert {f["frame_id"] for f in drop["frames"]} == kept - set(ids)
+    assert {d["frame_id"] for d in drop["dropped"]} == set(ids)
+    maps = {p.name.split(".")[0] for p in (tmp_path / "drop" / "scenes" / sid / "raster" /
+                                           "maps").iterdir()}
+    assert maps == kept - set(ids)  # a dropped frame writes nothing
+
+
 def test_card_has_pose_fit_pictures(pipeline_out, tiny_root):
     card = (pipeline_out / "README.md").read_text()
     assert "## Pose fit" in card and "plots/pose_fit_worst.jpg" in card

@@ -91,6 +91,10 @@ static const int TILE_W = 2, TILE_H = 4;
 
 int pk_tile_rows() { return TILE_H; }
 
+// The version of this file's C interface: the loader refuses a kernel built from another one
+// (a stale build beside newer Python code would be called with the wrong arguments).
+int pk_abi() { return 2; }
+
 static inline void put_hits(const RTCRayHit8& rh, int n, const int64_t* loc, int32_t* face,
                             float* t) {
   const float inf = std::numeric_limits<float>::infinity();
@@ -167,8 +171,9 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
 //   at the frame's last pixel;
 // * per instance id: pixel count and inclusive box (x0, y0, x1, y1) into obj_px / obj_box
 //   (this chunk's own arrays, merged by the caller);
-// * seen_vertex[v] = 1 for the three vertices of every face some pixel hits (stores of the
-//   same value from both threads: relaxed atomics);
+// * seen_face[f] = 1 for every face some pixel hits (stores of the same value from both
+//   threads: relaxed atomics; one store a run: marking the face's three vertices here instead
+//   cost a load and three stores at random places a run, 11% of the frame's time);
 // * the number of pixels with a hit into n_hits.
 // Metres -> uint16 mm, rounded half to even like numpy's rint (adding and subtracting 2^23 rounds
 // a float in [0, 2^23) in the default rounding mode; no SSE4.1 or libm call), clipped at 65535.
@@ -190,8 +195,7 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
                  int64_t b, int64_t width, const uint16_t* __restrict lookup, float near_m,
                  float far_m, int32_t* __restrict face_out, uint8_t* __restrict depth_rows,
                  uint8_t* __restrict inst_rows, int32_t* __restrict run_val,
-                 uint32_t* __restrict run_len, const int32_t* __restrict faces,
-                 uint8_t* seen_vertex, int64_t* __restrict obj_px,
+                 uint32_t* __restrict run_len, uint8_t* seen_face, int64_t* __restrict obj_px,
                  int32_t* __restrict obj_box, int64_t* n_hits) {
   PkScene* s = static_cast<PkScene*>(handle);
   RTCIntersectContext ctx;
@@ -234,10 +238,7 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
         run_start = i;
         cur_face = f;
         cur_id = lookup[f + 1];
-        if (f >= 0 && seen_vertex) {
-          const int32_t* tri = faces + 3 * static_cast<int64_t>(f);
-          for (int c = 0; c < 3; ++c) __atomic_store_n(seen_vertex + tri[c], 1, __ATOMIC_RELAXED);
-        }
+        if (f >= 0 && seen_face) __atomic_store_n(seen_face + f, 1, __ATOMIC_RELAXED);
       }
       uint16_t mm = 0;
       if (hit) {

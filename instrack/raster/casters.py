@@ -222,6 +222,8 @@ def _packets_lib() -> Path:
 
 
 PACKETS_LIB = _packets_lib()
+#: the kernel's C interface this code calls (``pk_abi()`` in ``_packets.cpp``)
+PACKETS_ABI = 2
 
 
 def _load_packets():
@@ -235,6 +237,17 @@ def _load_packets():
             "libembree-dev, then make build (g++ -O3 -shared -fPIC -o "
             "instrack/raster/_packets.so instrack/raster/_packets.cpp -lembree3)")
     lib = ctypes.CDLL(str(PACKETS_LIB))
+    try:
+        lib.pk_abi.restype = ctypes.c_int
+        abi = int(lib.pk_abi())
+    except AttributeError:
+        abi = 1
+    if abi != PACKETS_ABI:
+        from ..errors import MissingDependency
+
+        raise MissingDependency(
+            f"the embree-packets kernel {PACKETS_LIB} is a stale build (interface {abi}, this "
+            f"code needs {PACKETS_ABI}): rebuild it (make build, or pip install . again)")
     P, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.pk_build.restype = P
     lib.pk_build.argtypes = [P, i64, P, i64, ctypes.c_int, ctypes.c_char_p]
@@ -243,7 +256,7 @@ def _load_packets():
     lib.pk_tile_rows.restype = ctypes.c_int
     lib.pk_frame.restype = i64
     lib.pk_frame.argtypes = [P, P, P, P, P, P, i64, i64, i64, P, ctypes.c_float, ctypes.c_float,
-                             P, P, P, P, P, P, P, P, P, P]
+                             P, P, P, P, P, P, P, P, P]
     return lib
 
 
@@ -265,15 +278,12 @@ class PacketRays:
 @dataclass(frozen=True)
 class PacketTable:
     """What every frame of one scene shares: ``lookup`` (F + 1,) uint16 face -> object id
-    (last entry: no face), ``n_ids`` its max + 1, the depth range, ``faces`` (F, 3) int32
-    contiguous, ``n_vertices``."""
+    (``[0]``: no face), ``n_ids`` its max + 1, the depth range."""
 
     lookup: np.ndarray
     n_ids: int
     near_m: float
     far_m: float
-    faces: np.ndarray
-    n_vertices: int
 
 
 @dataclass(frozen=True)
@@ -281,8 +291,8 @@ class PacketFrame:
     """The kernel's outputs of one frame: ``runs`` a list of (values, lengths) per chunk in
     pixel order (views of scratch buffers, valid until the next call); ``depth_rows`` /
     ``inst_rows`` (H, 1 + 2W) uint8 PNG scanlines; ``pixels`` (chunks, n_ids) int64 and
-    ``boxes`` (chunks, n_ids, 4) int32 per chunk; ``seen`` (V,) uint8; ``hits`` the pixels with
-    a face."""
+    ``boxes`` (chunks, n_ids, 4) int32 per chunk; ``seen`` (F,) uint8, 1 = a face some pixel
+    hits; ``hits`` the pixels with a face."""
 
     runs: list
     depth_rows: np.ndarray
@@ -364,7 +374,6 @@ class EmbreePacketCaster(Caster):
         origin, d32, z32, valid, rotation, width = (rays.origin, rays.d32, rays.z32, rays.valid,
                                                     rays.rotation, rays.width)
         lookup, n_ids, near_m, far_m = table.lookup, table.n_ids, table.near_m, table.far_m
-        faces, n_vertices = table.faces, table.n_vertices
         n = len(d32)
         height = n // width
         # 16 row chunks per thread (little idle time at a frame's end), fewer when there are
@@ -379,7 +388,7 @@ class EmbreePacketCaster(Caster):
         pixels = np.zeros((k, n_ids), np.int64)
         boxes = np.empty((k, n_ids, 4), np.int32)
         boxes[..., :2], boxes[..., 2:] = np.int32([width, height]), -1
-        seen = np.zeros(n_vertices, np.uint8)
+        seen = np.zeros(self.n_faces, np.uint8)
         run_val, run_len = self._run_buffers(n)
         counts = [0] * k
         hits = np.zeros(k, np.int64)
@@ -392,7 +401,7 @@ class EmbreePacketCaster(Caster):
                     self._h, o.ctypes.data, d32.ctypes.data, R.ctypes.data, z32.ctypes.data,
                     ptr(valid), a, b, width, lookup.ctypes.data, near_m, far_m, ptr(face_out),
                     depth_rows.ctypes.data, inst_rows.ctypes.data, run_val[a:].ctypes.data,
-                    run_len[a:].ctypes.data, faces.ctypes.data, seen.ctypes.data,
+                    run_len[a:].ctypes.data, seen.ctypes.data,
                     pixels[j].ctypes.data, boxes[j].ctypes.data, hits[j:].ctypes.data)
 
         self._map_chunks(work, k)

@@ -124,7 +124,7 @@ class FrameOutputs:
     neighbour, byte-wise modulo 256), ready for deflate.
     pixels: (n_ids,) int64 pixel count per instance id; boxes: (n_ids, 4) int32 inclusive
     (x0, y0, x1, y1) per id (x0 = W, x1 = -1 when absent).
-    seen_vertex: (V,) bool, vertices of faces some pixel hits.
+    seen_face: (F,) bool, faces some pixel hits (:func:`seen_vertices` gives their vertices).
     hit_pixels: pixels with a face.
     """
 
@@ -136,7 +136,7 @@ class FrameOutputs:
     inst_rows: np.ndarray
     pixels: np.ndarray
     boxes: np.ndarray
-    seen_vertex: np.ndarray
+    seen_face: np.ndarray
     hit_pixels: int
 
 
@@ -148,10 +148,9 @@ class FrameRasterizer:
     outputs from :func:`rasterize`'s maps in numpy (:func:`outputs_from_maps`; the tests hold
     the two equal)."""
 
-    def __init__(self, caster: Caster, faces: np.ndarray, n_vertices: int,
-                 face_object_ext: np.ndarray, near_m: float = 0.05, far_m: float = 20.0):
-        self.caster, self.n_vertices = caster, int(n_vertices)
-        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
+    def __init__(self, caster: Caster, face_object_ext: np.ndarray, near_m: float = 0.05,
+                 far_m: float = 20.0):
+        self.caster = caster
         self.lookup = np.ascontiguousarray(face_object_ext, dtype=np.uint16)
         self.n_ids = int(self.lookup.max()) + 1
         self.near_m, self.far_m = float(near_m), float(far_m)
@@ -159,14 +158,13 @@ class FrameRasterizer:
         if self.fused:
             from .casters import PacketTable
 
-            self.table = PacketTable(self.lookup, self.n_ids, self.near_m, self.far_m,
-                                     self.faces, self.n_vertices)
+            self.table = PacketTable(self.lookup, self.n_ids, self.near_m, self.far_m)
 
     def __call__(self, camera: Camera, cam_to_world: np.ndarray) -> FrameOutputs:
         if not self.fused:
             maps = rasterize(self.caster, camera, cam_to_world, self.lookup, self.near_m,
                              self.far_m)
-            return outputs_from_maps(maps, self.faces, self.n_vertices, self.n_ids)
+            return outputs_from_maps(maps, self.n_ids, self.caster.n_faces)
         d32, z32, valid = camera_rays32(camera)
         valid_u8 = _as_u8(valid)
         from .casters import PacketRays
@@ -197,6 +195,27 @@ def _as_u8(valid: np.ndarray) -> np.ndarray | None:
 _VALID_U8: dict = {}
 
 
+def sampled_depth_m(out: FrameOutputs, h: int, w: int) -> np.ndarray:
+    """(h, w) float32 metres (0 = none) of the frame's depth map at the map pixels holding the
+    centres of an (h, w) grid over the same image (a sensor's pixels: x = floor((u + 0.5) W /
+    w)), read from the PNG scanlines: only the h rows read are unfiltered ("sub" undone by a
+    byte-wise running sum modulo 256)."""
+    ys = ((np.arange(h) + 0.5) * (out.height / h)).astype(np.int64)
+    xs = ((np.arange(w) + 0.5) * (out.width / w)).astype(np.int64)
+    lanes = out.depth_rows[ys, 1:].reshape(h, out.width, 2)
+    raw = np.cumsum(lanes, axis=1, dtype=np.uint8)[:, xs]
+    from ..codecs import depth_to_m
+
+    return depth_to_m((raw[..., 0].astype(np.uint16) << 8) | raw[..., 1])
+
+
+def seen_vertices(seen_face: np.ndarray, faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: the vertices of the faces marked in ``seen_face`` (F,) bool."""
+    seen = np.zeros(n_vertices, bool)
+    seen[faces[np.flatnonzero(seen_face)]] = True
+    return seen
+
+
 def join_runs(runs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """Runs of consecutive chunks -> the runs of the whole map (equal neighbours joined), in
     new arrays."""
@@ -212,8 +231,7 @@ def join_runs(runs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np
     return values[idx], np.add.reduceat(lengths, idx).astype(np.uint32)
 
 
-def outputs_from_maps(maps: RasterMaps, faces: np.ndarray, n_vertices: int,
-                      n_ids: int) -> FrameOutputs:
+def outputs_from_maps(maps: RasterMaps, n_ids: int, n_faces: int) -> FrameOutputs:
     """:class:`FrameOutputs` from full maps, in numpy (backends without the fused kernel)."""
     from scipy import ndimage
 
@@ -231,9 +249,9 @@ def outputs_from_maps(maps: RasterMaps, faces: np.ndarray, n_vertices: int,
         bg = maps.instance == 0
         ys, xs = np.flatnonzero(bg.any(axis=1)), np.flatnonzero(bg.any(axis=0))
         boxes[0] = (xs[0], ys[0], xs[-1], ys[-1])
-    seen = np.zeros(n_vertices, bool)
+    seen = np.zeros(n_faces, bool)
     hit = values >= 0
-    seen[faces[values[hit]].ravel()] = True
+    seen[values[hit]] = True
     return FrameOutputs(h, w, values, lengths, sub_filter_rows(depth_to_mm(maps.depth)),
                         sub_filter_rows(maps.instance), pixels, boxes, seen,
                         int(lengths[hit].sum()))

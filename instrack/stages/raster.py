@@ -32,7 +32,8 @@ from ..camera import Camera
 from ..codecs import depth_to_m, encode_p2f_runs, encode_png, encode_png_rows
 from ..errors import DataError
 from ..masks import touches_border
-from ..raster.frame import FrameOutputs, FrameRasterizer, face_object_lookup, rasterize
+from ..raster.frame import (FrameOutputs, FrameRasterizer, face_object_lookup, rasterize,
+                            sampled_depth_m, seen_vertices)
 from ..runner import StageDef
 from ..units import UnitRecord
 
@@ -82,7 +83,7 @@ class RasterConfig:
 
 # ---------------------------------------------------------------------------------------------
 # pure per-frame work
-def visibility(out: FrameOutputs, vertex_object: np.ndarray,
+def visibility(out: FrameOutputs, faces: np.ndarray, vertex_object: np.ndarray,
                vertex_counts: np.ndarray) -> list[dict]:
     """Per visible object: ``object_id, pixels, bbox (xyxy inclusive), touches_border,
     vertex_fraction`` (share of its vertices on a face some pixel hit)."""
@@ -90,7 +91,8 @@ def visibility(out: FrameOutputs, vertex_object: np.ndarray,
     ids = ids[ids != 0]
     if ids.size == 0:
         return []
-    seen_per_obj = np.bincount(vertex_object[out.seen_vertex], minlength=len(vertex_counts))
+    seen = seen_vertices(out.seen_face, faces, len(vertex_object))
+    seen_per_obj = np.bincount(vertex_object[seen], minlength=len(vertex_counts))
     h, w = out.height, out.width
     res = []
     for oid in ids.tolist():
@@ -211,8 +213,7 @@ class SceneRasterizer:
         n_ids = int(max(anno.vertex_object.max(), 0)) + 1
         self.vertex_counts = np.bincount(anno.vertex_object, minlength=n_ids)
         (self.out_dir / "maps").mkdir(parents=True, exist_ok=True)
-        self.rasterize = FrameRasterizer(self.caster, mesh.faces, len(mesh.vertices),
-                                         self.lookup, cfg.near_m, cfg.far_m)
+        self.rasterize = FrameRasterizer(self.caster, self.lookup, cfg.near_m, cfg.far_m)
         self._valid_png = {}
         self._pool = ThreadPoolExecutor(1)
         self._pending = []
@@ -227,7 +228,8 @@ class SceneRasterizer:
         if lidar is not None:
             map_path(self.out_dir, fid, "lidar.png").write_bytes(
                 encode_png(lidar, self.cfg.deflate_level))
-        rec["visibility"] = visibility(out, self.anno.vertex_object, self.vertex_counts)
+        rec["visibility"] = visibility(out, self.mesh.faces, self.anno.vertex_object,
+                                       self.vertex_counts)
         level = self.cfg.deflate_level
         u = self.out_dir
         if self.cfg.write_pix2face:
@@ -266,11 +268,16 @@ class SceneRasterizer:
             img = self._valid_png[f.camera, cam] = encode_png(img, self.cfg.deflate_level)
         return img
 
-    def fit(self, fd) -> dict | None:
-        """Pose fit of an iPhone frame against its LiDAR depth (None without depth)."""
+    def fit(self, fd, out: FrameOutputs | None = None) -> dict | None:
+        """Pose fit of an iPhone frame against its LiDAR depth (None without depth): from the
+        frame's own depth map ``out`` at the pixels nearest the sensor's pixel centres when
+        given (see :meth:`fits_from_maps`), else from a cast at the sensor's resolution."""
         if fd.depth_mm is None:
             return None
         h, w = fd.depth_mm.shape
+        if out is not None:
+            return pose_fit(sampled_depth_m(out, h, w), fd.depth_mm, self.cfg.fit_tolerance_m,
+                            self.cfg.fit_tolerance_rel)
         maps = rasterize(self.caster, fd.frame.camera.scaled(w, h), fd.frame.cam_to_world,
                          self.lookup, self.cfg.near_m, self.cfg.far_m)
         fit = pose_fit(maps.depth, fd.depth_mm, self.cfg.fit_tolerance_m,
@@ -282,13 +289,39 @@ class SceneRasterizer:
             fit["rgb_ncc"] = rgb_fit(maps.face_id, self._face_grey, fd.rgb)
         return fit
 
-    def process(self, fd, fit: dict | None = None) -> dict:
+    def fits_from_maps(self, fd, cam: Camera) -> bool:
+        """Whether the pose fit is read from the frame's own depth map (in ``cam``, the maps'
+        camera) instead of a cast of its own: when the maps are the source image's projection
+        at least as large as the sensor's frame (no undistortion) and no RGB check is asked
+        (that one needs face ids at the sensor's resolution). At 1920x1440 the sensor's pixel
+        centres then lie within half a map pixel (1/15 of a LiDAR pixel) of the map pixels read,
+        and the 49,152 rays a frame the separate cast took are not cast again."""
+        if fd.depth_mm is None or self.rgb_check or self.cfg.undistort:
+            return False
+        h, w = fd.depth_mm.shape
+        return cam.width >= w and cam.height >= h
+
+    def _below_min_fit(self, fit: dict | None) -> bool:
+        m = self.cfg.min_fit
+        return m is not None and fit is not None and (fit["agree"] or 0) < m
+
+    def process(self, fd) -> tuple[dict | None, dict | None]:
         """Rasterize the frame of ``fd`` (a :class:`~instrack.scene.FrameData` with its
-        decoded RGB); its record's ``visibility`` is filled in by the writer (read the records
-        after :meth:`close`)."""
+        decoded RGB) and hand its writing to the writer thread: ``(record, pose fit)``, or
+        ``(None, pose fit)`` for a frame whose fit is below ``min_fit`` (nothing written). The
+        record's ``visibility`` is filled in by the writer (read the records after
+        :meth:`close`)."""
         cfg, f = self.cfg, fd.frame
         cam = output_camera(f.camera, cfg)
+        from_maps = self.fits_from_maps(fd, cam)
+        fit = None if from_maps else self.fit(fd)
+        if self._below_min_fit(fit):
+            return None, fit
         out = self.rasterize(cam, f.cam_to_world)
+        if from_maps:
+            fit = self.fit(fd, out)
+            if self._below_min_fit(fit):
+                return None, fit
         rgb, rgb_path = self._rgb(fd, cam)
         rec = {"frame_id": f.frame_id, "position": f.position, "camera": cam.to_json(),
                "cam_to_world": np.round(f.cam_to_world, 12).tolist(), "rgb": rgb_path,
@@ -304,7 +337,7 @@ class SceneRasterizer:
                                                fd.depth_mm))
         self.hit_share.append(out.hit_pixels / (out.height * out.width))
         self.records.append(rec)
-        return rec
+        return rec, fit
 
     def close(self) -> list[dict]:
         try:
@@ -386,13 +419,11 @@ def _rasterize_frames(r: SceneRasterizer, scene, kept, camera, cfg) -> tuple[lis
                 dropped.append({"frame_id": fd.frame.frame_id, "position": fd.frame.position,
                                 "reason": fd.problem})
                 continue
-            fit = r.fit(fd)
-            if cfg.min_fit is not None and fit is not None and (fit["agree"] or 0) < cfg.min_fit:
+            rec, fit = r.process(fd)
+            if rec is None:
                 dropped.append({"frame_id": fd.frame.frame_id, "position": fd.frame.position,
                                 "reason": f"pose fit {fit['agree']} < {cfg.min_fit}",
                                 "pose_fit": fit})
-                continue
-            r.process(fd, fit)
     finally:
         records = r.close()
     return (sorted(records, key=lambda rec: rec["position"]),
