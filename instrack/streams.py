@@ -68,6 +68,9 @@ class VideoInfo:
     fps: float | None = None
     gaps: tuple = ()
     slots: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: (frames,) int64 packet timestamps in presentation order (None when some packet has
+    #: none, or two share one): frame k is the one whose pts is ``pts[k]``
+    pts: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def missing_slots(self) -> int:
@@ -105,7 +108,8 @@ def video_info(path: Path, scene: str | None = None) -> VideoInfo:
         return _INFO[key]
     info = _read_video_info(path, scene)
     if key is not None:
-        _INFO.clear()
+        if len(_INFO) >= 4:  # a scene's rgb and mask videos, and a neighbour's
+            _INFO.pop(next(iter(_INFO)))
         _INFO[key] = info
     return info
 
@@ -126,8 +130,12 @@ def _read_video_info(path: Path, scene) -> VideoInfo:
                 step = np.diff(slots)
                 at = np.flatnonzero(step > 1)
                 gaps = tuple((int(i), int(step[i] - 1)) for i in at)
+            order = (np.sort(np.asarray(pts, np.int64))
+                     if pts and all(p is not None for p in pts) else None)
+            if order is not None and len(order) > 1 and not np.all(np.diff(order) > 0):
+                order = None  # repeated timestamps: pts cannot name a frame
             return VideoInfo(path, len(pts), st.codec_context.width, st.codec_context.height,
-                             st.codec_context.name, fps, gaps, slots)
+                             st.codec_context.name, fps, gaps, slots, order)
     except DataError:
         raise
     except (av.FFmpegError, OSError, ValueError) as exc:
@@ -138,33 +146,67 @@ def iter_video_frames(path: Path, indices: Iterable[int], scene: str | None = No
                       gray: bool = False) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(index, image)`` for the wanted frame indices, in increasing order, in ONE pass.
 
-    image: (H, W, 3) uint8 BGR, or (H, W) uint8 with ``gray``. Indices past the end of the
-    stream are not yielded (the caller reports them); a decoding error raises DataError.
+    image: (H, W, 3) uint8 BGR, or (H, W) uint8 with ``gray``. Frame k is the k-th decoded
+    frame (the toolkit's ``select=eq(n,k)``). Indices past the end of the stream are not
+    yielded (the caller reports them); a decoding error raises DataError.
+
+    Frames no reference points at and nobody wants are not decoded (the decoder's
+    ``skip_frame = NONREF`` set per packet; a reference frame is always decoded, so every
+    wanted frame comes out with the same pixels): with x264's defaults that is most
+    B-frames, 45% of a mask video's frames. The frames are then named by their timestamps
+    (``VideoInfo.pts``); a video whose packets carry none, or repeat one, is decoded whole.
     """
     av = _av()
     want = sorted(set(int(i) for i in indices))
     if not want:
         return
     path = Path(path)
-    k, last = 0, want[-1]
+    pts = video_info(path, scene).pts
+    k = 0
     try:
         with av.open(str(path)) as c:
             st = c.streams.video[0]
             st.thread_type = "AUTO"
-            n = 0
-            for frame in c.decode(st):
+            if pts is None:
+                frames = _numbered_frames(c.decode(st))
+            else:
+                frames = _skipping_frames(c, st, pts, set(want))
+            for n, frame in frames:
                 if n == want[k]:
-                    img = frame.to_ndarray(format="gray" if gray else "bgr24")
-                    yield n, img
+                    yield n, frame.to_ndarray(format="gray" if gray else "bgr24")
                     k += 1
                     if k == len(want):
                         return
-                n += 1
-                if n > last:
-                    return
+                elif n > want[k]:
+                    raise DataError(f"frame {want[k]} not decoded (frame {n} came next)",
+                                    scene=scene, path=path)
     except (av.FFmpegError, OSError, ValueError) as exc:
         raise DataError(f"cannot decode video frame {want[min(k, len(want) - 1)]} ({exc})",
                         scene=scene, path=path)
+
+
+def _numbered_frames(frames) -> Iterator:
+    """``(decode index, frame)`` of every frame."""
+    yield from enumerate(frames)
+
+
+def _skipping_frames(container, st, pts: np.ndarray, want: set) -> Iterator:
+    """``(index, frame)`` of the decoded frames (indices by timestamp), the non-reference
+    frames nobody wants skipped; stops after the last wanted frame's packet is decoded."""
+    wanted_pts = {int(pts[i]) for i in want if i < len(pts)}
+    index = {int(p): i for i, p in enumerate(pts)}
+    cc = st.codec_context
+    last = max(want)
+    for packet in container.demux(st):
+        if packet.size:
+            cc.skip_frame = "DEFAULT" if packet.pts in wanted_pts else "NONREF"
+        for frame in cc.decode(packet if packet.size else None):
+            i = index.get(frame.pts)
+            if i is None:
+                raise ValueError(f"a decoded frame's timestamp {frame.pts} is no packet's")
+            yield i, frame
+            if i >= last:
+                return
 
 
 # ---------------------------------------------------------------------------------------------

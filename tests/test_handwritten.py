@@ -280,3 +280,78 @@ def test_face_areas_by_hand():
     t = v[f]
     ref = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
     assert np.array_equal(Mesh(v, f, np.zeros((500, 3), np.uint8)).face_areas(), ref)
+
+
+def _video_with_b_frames(path, codec: str, n: int = 40) -> list:
+    """A video of moving bars and noise, B-frames on (x264 / x265 with 3 B-frames, a keyframe
+    every 30): the BGR frames every decoder gives, decoded whole."""
+    import av
+
+    opts = {"libx264": {"x264-params": "bframes=3:b-pyramid=normal:keyint=30"},
+            "libx265": {"x265-params": "bframes=3:keyint=30:log-level=error"}}[codec]
+    rng = np.random.default_rng(0)
+    with av.open(str(path), "w") as c:
+        st = c.add_stream(codec, rate=60, options=opts)
+        st.width, st.height, st.pix_fmt = 64, 48, "yuv420p"
+        for k in range(n):
+            img = rng.integers(0, 20, (48, 64, 3), dtype=np.uint8)
+            img[:, (3 * k) % 56:(3 * k) % 56 + 8] += 180
+            img[(2 * k) % 48, :] += 80
+            for pkt in st.encode(av.VideoFrame.from_ndarray(img, format="bgr24")):
+                c.mux(pkt)
+        for pkt in st.encode():
+            c.mux(pkt)
+    with av.open(str(path)) as c:
+        return [f.to_ndarray(format="bgr24") for f in c.decode(c.streams.video[0])]
+
+
+@pytest.mark.parametrize("codec", ["libx264", "libx265"])
+def test_video_frames_skipping_unwanted_b_frames_are_the_same_pixels(tmp_path, codec):
+    """The reader leaves out the non-reference frames nobody asked for: the frames it yields
+    are pixel for pixel the whole decode's, in the toolkit's numbering, whichever frames are
+    asked (B-frames among them), and fewer frames were decoded than the video holds."""
+    import av
+
+    from instrack import streams
+
+    p = tmp_path / "rgb.mkv"
+    ref = _video_with_b_frames(p, codec)
+    info = streams.video_info(p)
+    assert info.frames == len(ref) == 40 and info.pts is not None
+    with av.open(str(p)) as c:
+        types = [int(f.pict_type) for f in c.decode(c.streams.video[0])]  # 1 I, 2 P, 3 B
+    assert 3 in types  # the encoder did make B-frames (AV_PICTURE_TYPE_B)
+    for want in ([0, 39], list(range(0, 40, 5)), list(range(7, 40, 3)),
+                 [i for i, t in enumerate(types) if t == 3], list(range(40))):
+        got = dict(streams.iter_video_frames(p, want))
+        assert sorted(got) == want
+        for i in want:
+            assert np.array_equal(got[i], ref[i]), (codec, i)
+    with av.open(str(p)) as c:  # what was decoded for two wanted frames
+        st = c.streams.video[0]
+        decoded = sum(1 for _ in streams._skipping_frames(c, st, info.pts, {0, 39}))
+    assert decoded < 40
+
+
+def test_video_without_timestamps_is_decoded_whole(tmp_path):
+    """A raw H.264 stream (no container timestamps): frames are counted as decoded."""
+    import av
+
+    from instrack import streams
+
+    p = tmp_path / "rgb.h264"
+    with av.open(str(p), "w", format="h264") as c:
+        st = c.add_stream("libx264", rate=60)
+        st.width, st.height, st.pix_fmt = 64, 48, "yuv420p"
+        for k in range(10):  # frame k a flat grey of level 20 k + 10
+            frame = av.VideoFrame.from_ndarray(np.full((48, 64, 3), 20 * k + 10, np.uint8),
+                                               format="bgr24")
+            for pkt in st.encode(frame):
+                c.mux(pkt)
+        for pkt in st.encode():
+            c.mux(pkt)
+    assert streams.video_info(p).pts is None
+    got = dict(streams.iter_video_frames(p, [2, 5, 9]))
+    assert sorted(got) == [2, 5, 9]
+    for k, img in got.items():
+        assert abs(float(img.mean()) - (20 * k + 10)) < 4, k
