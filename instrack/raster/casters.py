@@ -223,7 +223,7 @@ def _packets_lib() -> Path:
 
 PACKETS_LIB = _packets_lib()
 #: the kernel's C interface this code calls (``pk_abi()`` in ``_packets.cpp``)
-PACKETS_ABI = 2
+PACKETS_ABI = 3
 
 
 def _load_packets():
