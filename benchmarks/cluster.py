@@ -71,7 +71,7 @@ def schedule(costs: np.ndarray, slots: int) -> tuple[float, float]:
     for c in sorted(costs, reverse=True):
         heapq.heappush(heap, heapq.heappop(heap) + c)
     makespan = max(heap)
-    return makespan, 1.0 - costs.sum() / (slots * makespan)
+    return makespan, max(0.0, 1.0 - costs.sum() / (slots * makespan))
 
 
 def main() -> None:

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import shutil
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -69,6 +71,15 @@ def plain_stage(scene: Scene, kept: list, n: int) -> tuple[float, float]:
     return max(0.0, t_first - steady), steady
 
 
+def before_run(root: Path, sid: str, selection: Path, n: int) -> tuple[list, float, float]:
+    """In a child process (the run's peak memory, which ``run_report.json`` records, stays the
+    pipeline's own): the frame ids the run will keep, and :func:`plain_stage` on every other
+    one of them."""
+    scene = Scene(root, sid)
+    kept = kept_frames(root, scene, selection)
+    return [f.frame_id for f in kept], *plain_stage(scene, kept[0::2], n)
+
+
 def main_bench() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--faces", type=int, default=2_100_000)
@@ -93,10 +104,12 @@ def main_bench() -> None:
     # the peer on kept frames (the subsample stage alone first: its selection is the run's),
     # half of them before the run and half after it, so a drift of the machine's speed during
     # the measurement (a third within an hour on this VM) weighs on both sides alike
-    kept = kept_frames(root, scene, work / "selection")
     half = max(1, a.plain_frames // 2)
-    setup_before, steady_before = plain_stage(scene, kept[0::2], half)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+        kept_ids, setup_before, steady_before = pool.submit(
+            before_run, root, sid, work / "selection", half).result()
     t_run = run_pipeline(root, out)
+    kept = [f for f in scene.frames("iphone") if f.frame_id in set(kept_ids)]
     setup_after, steady_after = plain_stage(scene, kept[1::2], half)
     steady, setup = (steady_before + steady_after) / 2, (setup_before + setup_after) / 2
     rep = json.loads((out / "run_report.json").read_text())

@@ -6,7 +6,7 @@ directions; inf on a miss), optionally barycentrics ``(u, v)``. Backends:
 
 * ``auto`` (default): ``embree-packets`` when its compiled kernel is there, else ``embree``.
 * ``embree``: embreex, rays cast in chunks from a thread pool (embreex releases the GIL).
-* ``embree-packets``: Embree 3 with 16-ray coherent packets through a small compiled kernel
+* ``embree-packets``: Embree 3 with coherent ray streams through a small compiled kernel
   (``_packets.cpp``, plain C ABI over ctypes; built by ``pip install`` and ``make build``).
 * ``open3d``: open3d's ``RaycastingScene``, an independent implementation used as a cross-check
   and as the peer in ``benchmarks/raster.py``.

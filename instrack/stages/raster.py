@@ -46,8 +46,8 @@ class RasterConfig:
 
     backend: Literal["auto", "embree", "embree-packets", "open3d"] = "auto"
     """ray caster: auto = embree-packets when its kernel was built (pip install or make build
-    compile it), else embree; embree = embreex single rays; embree-packets = 16-ray coherent
-    packets through the compiled kernel, the per-pixel work fused behind the cast (about 4x
+    compile it), else embree; embree = embreex single rays; embree-packets = coherent ray
+    streams of 2 x 4 pixel tiles through the compiled kernel, the per-pixel work fused behind the cast (about 4x
     faster casts than embreex, same ids); open3d = the independent cross-check. The backend
     used is recorded in frames.json"""
     max_side: int | None = None
