@@ -154,53 +154,66 @@ def iter_video_frames(path: Path, indices: Iterable[int], scene: str | None = No
     ``skip_frame = NONREF`` set per packet; a reference frame is always decoded, so every
     wanted frame comes out with the same pixels): with x264's defaults that is most
     B-frames, 45% of a mask video's frames. The frames are then named by their timestamps
-    (``VideoInfo.pts``); a video whose packets carry none, or repeat one, is decoded whole.
+    (``VideoInfo.pts``); a video whose packets carry none, or repeat one, or whose decoded
+    frames carry none, is decoded whole.
     """
     av = _av()
     want = sorted(set(int(i) for i in indices))
     if not want:
         return
     path = Path(path)
-    pts = video_info(path, scene).pts
     k = 0
     try:
-        with av.open(str(path)) as c:
-            st = c.streams.video[0]
-            st.thread_type = "AUTO"
-            if pts is None:
-                frames = _numbered_frames(c.decode(st))
-            else:
-                frames = _skipping_frames(c, st, pts, set(want))
-            for n, frame in frames:
-                if n == want[k]:
-                    yield n, frame.to_ndarray(format="gray" if gray else "bgr24")
-                    k += 1
-                    if k == len(want):
-                        return
-                elif n > want[k]:
-                    raise DataError(f"frame {want[k]} not decoded (frame {n} came next)",
-                                    scene=scene, path=path)
+        for n, frame in _frames(av, path, video_info(path, scene).pts, set(want)):
+            if n == want[k]:
+                yield n, frame.to_ndarray(format="gray" if gray else "bgr24")
+                k += 1
+                if k == len(want):
+                    return
+            elif n > want[k]:
+                raise DataError(f"frame {want[k]} not decoded (frame {n} came next)",
+                                scene=scene, path=path)
     except (av.FFmpegError, OSError, ValueError) as exc:
         raise DataError(f"cannot decode video frame {want[min(k, len(want) - 1)]} ({exc})",
                         scene=scene, path=path)
 
 
-def _numbered_frames(frames) -> Iterator:
-    """``(decode index, frame)`` of every frame."""
-    yield from enumerate(frames)
+class _NoTimestamps(Exception):
+    """The first decoded frame has no timestamp: frames cannot be named by theirs."""
+
+
+def _frames(av, path: Path, pts: np.ndarray | None, want: set) -> Iterator:
+    """``(index, frame)`` in presentation order: by timestamp, skipping the unwanted
+    non-reference frames, when ``pts`` names the frames; else every frame, counted."""
+    if pts is not None:
+        with av.open(str(path)) as c:
+            st = c.streams.video[0]
+            st.thread_type = "AUTO"
+            try:
+                yield from _skipping_frames(c, st, pts, want)
+                return
+            except _NoTimestamps:  # raised before any frame was yielded
+                pass
+    with av.open(str(path)) as c:
+        st = c.streams.video[0]
+        st.thread_type = "AUTO"
+        yield from enumerate(c.decode(st))
 
 
 def _skipping_frames(container, st, pts: np.ndarray, want: set) -> Iterator:
     """``(index, frame)`` of the decoded frames (indices by timestamp), the non-reference
-    frames nobody wants skipped; stops after the last wanted frame's packet is decoded."""
+    frames nobody wants skipped; stops after the last wanted frame."""
     wanted_pts = {int(pts[i]) for i in want if i < len(pts)}
     index = {int(p): i for i, p in enumerate(pts)}
     cc = st.codec_context
-    last = max(want)
+    last, first = max(want), True
     for packet in container.demux(st):
         if packet.size:
             cc.skip_frame = "DEFAULT" if packet.pts in wanted_pts else "NONREF"
         for frame in cc.decode(packet if packet.size else None):
+            if frame.pts is None and first:
+                raise _NoTimestamps
+            first = False
             i = index.get(frame.pts)
             if i is None:
                 raise ValueError(f"a decoded frame's timestamp {frame.pts} is no packet's")

@@ -355,3 +355,22 @@ def test_video_without_timestamps_is_decoded_whole(tmp_path):
     assert sorted(got) == [2, 5, 9]
     for k, img in got.items():
         assert abs(float(img.mean()) - (20 * k + 10)) < 4, k
+
+
+def test_frames_without_timestamps_fall_back_to_counting(tmp_path, monkeypatch):
+    """A stream whose packets have timestamps but whose decoded frames have none (the
+    decoder's first frame tells): the reader decodes it whole instead, the same frames."""
+    from instrack import streams
+
+    p = tmp_path / "rgb.mkv"
+    ref = _video_with_b_frames(p, "libx264", n=12)
+
+    def no_frame_pts(container, st, pts, want):
+        raise streams._NoTimestamps
+        yield  # a generator, as the real one
+
+    monkeypatch.setattr(streams, "_skipping_frames", no_frame_pts)
+    got = dict(streams.iter_video_frames(p, [1, 6, 11]))
+    assert sorted(got) == [1, 6, 11]
+    for i, img in got.items():
+        assert np.array_equal(img, ref[i]), i
