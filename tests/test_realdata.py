@@ -18,7 +18,7 @@ from conftest import TINY
 from instrack.cli import main
 from instrack.synth import read_stamp, synthesize
 
-META = Path(__file__).resolve().parents[2] / "shared" / "real" / "scannetpp-meta"
+META = Path(__file__).resolve().parents[1] / "fixtures" / "scannetpp-meta"
 SPLITS = META / "splits"
 
 #: real folder names of the v2 release that are not 10 hex characters (all in nvs_sem_train)
