@@ -200,12 +200,12 @@ def sampled_depth_m(out: FrameOutputs, h: int, w: int) -> np.ndarray:
     centres of an (h, w) grid over the same image (a sensor's pixels: x = floor((u + 0.5) W /
     w)), read from the PNG scanlines: only the h rows read are unfiltered ("sub" undone by a
     byte-wise running sum modulo 256)."""
+    from ..codecs import depth_to_m
+
     ys = ((np.arange(h) + 0.5) * (out.height / h)).astype(np.int64)
     xs = ((np.arange(w) + 0.5) * (out.width / w)).astype(np.int64)
     lanes = out.depth_rows[ys, 1:].reshape(h, out.width, 2)
     raw = np.cumsum(lanes, axis=1, dtype=np.uint8)[:, xs]
-    from ..codecs import depth_to_m
-
     return depth_to_m((raw[..., 0].astype(np.uint16) << 8) | raw[..., 1])
 
 

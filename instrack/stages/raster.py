@@ -47,9 +47,9 @@ class RasterConfig:
     backend: Literal["auto", "embree", "embree-packets", "open3d"] = "auto"
     """ray caster: auto = embree-packets when its kernel was built (pip install or make build
     compile it), else embree; embree = embreex single rays; embree-packets = coherent ray
-    streams of 2 x 4 pixel tiles through the compiled kernel, the per-pixel work fused behind the cast (about 4x
-    faster casts than embreex, same ids); open3d = the independent cross-check. The backend
-    used is recorded in frames.json"""
+    streams of 2 x 4 pixel tiles through the compiled kernel, the per-pixel work fused behind
+    the cast (about 4x faster casts than embreex, the same ids on all but a few edge pixels);
+    open3d = the independent cross-check. The backend used is recorded in frames.json"""
     max_side: int | None = None
     """longer side of the maps in pixels (None = the source image size); RGB resized to match"""
     image_scale: float | None = None
