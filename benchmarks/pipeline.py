@@ -113,7 +113,8 @@ def main_bench() -> None:
     setup_after, steady_after = plain_stage(scene, kept[1::2], half)
     steady, setup = (steady_before + steady_after) / 2, (setup_before + setup_after) / 2
     rep = json.loads((out / "run_report.json").read_text())
-    stages = {r["stage"]: r["seconds"] for r in rep["results"] if r["scene_id"] == sid}
+    stages = {r["stage"]: (r["seconds"], r["cpu_seconds"]) for r in rep["results"]
+              if r["scene_id"] == sid}
     frames_doc = json.loads((out / "scenes" / sid / "raster" / "frames.json").read_text())
     n_kept = len(frames_doc["frames"])
     per_kept = t_run / n_kept
@@ -126,8 +127,9 @@ def main_bench() -> None:
     print("| what | s | s per kept frame |\n|---|---|---|")
     print(f"| `instrack run`, default flags, empty output (all stages + shards) | {t_run:.1f} | "
           f"{per_kept:.3f} |")
-    for name, s in stages.items():
-        print(f"| stage {name} | {s:.1f} | {s / n_kept:.3f} |")
+    for name, (s, cpu) in stages.items():
+        busy = f", {cpu / s:.2f} cores busy" if s > 0 else ""
+        print(f"| stage {name} (CPU {cpu:.1f} s{busy}) | {s:.1f} | {s / n_kept:.3f} |")
     print(f"| straightforward open3d raster stage: a frame ({half} timed before the run, {half} "
           f"after) | | {steady:.3f} ({steady_before:.3f} before, {steady_after:.3f} after) |")
     print(f"| its set-up (caster and BVH, at the first cast), over the {n_kept} kept frames | "

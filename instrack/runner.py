@@ -179,6 +179,10 @@ class UnitResult:
     peak_rss_mb: float = 0.0
     """the worker process's peak resident memory when the unit ended (a process-lifetime
     high-water mark: an upper bound for this unit)"""
+    cpu_seconds: float = 0.0
+    """CPU seconds (user + system, every thread) the worker process spent while the unit ran:
+    the unit's own, as a worker runs one unit at a time; against ``seconds``, the cores it
+    kept busy"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -236,10 +240,13 @@ def run_unit(stage: StageDef, run: RunContext, scene_id: str, force: bool = Fals
     import resource
 
     started = time.time()
+    before = resource.getrusage(resource.RUSAGE_SELF)
     res = _run_unit(stage, run, scene_id, force, scene)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    peak = after.ru_maxrss / 1024  # KiB on Linux
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return dataclasses.replace(res, started=started, ended=time.time(), worker=_worker_name(),
-                               peak_rss_mb=round(peak, 1))
+                               peak_rss_mb=round(peak, 1), cpu_seconds=round(cpu, 3))
 
 
 def _worker_name() -> str:

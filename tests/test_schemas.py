@@ -26,6 +26,24 @@ def test_stage_records_validate(pipeline_out, name, rel):
         validate(name, json.loads(f.read_text()))
 
 
+def test_run_report_validates_with_cpu_and_memory_per_unit(pipeline_out):
+    """run_report.json: one result per unit, each with its wall and CPU seconds, peak memory
+    and worker; a raster unit keeps a core busy (its CPU time is no less than a tenth of its
+    wall time, and no more than the machine's cores allow)."""
+    import os
+
+    rep = json.loads((pipeline_out / "run_report.json").read_text())
+    validate("run_report", rep)
+    raster = [r for r in rep["results"] if r["stage"] == "raster"]
+    assert len(raster) == 3
+    for r in raster:
+        assert r["status"] == "done" and r["peak_rss_mb"] > 0
+        assert 0.1 * r["seconds"] < r["cpu_seconds"] <= (os.cpu_count() + 1) * r["seconds"]
+    bad = dict(rep, results=[dict(raster[0], cpu_seconds=-1.0)])
+    with pytest.raises(ValidationError):
+        validate("run_report", bad)
+
+
 def test_schema_rejects_extra_and_wrong_fields(pipeline_out):
     rec = json.loads(next(pipeline_out.glob("scenes/*/prompts/prompts.json")).read_text())
     rec["prompts"][0]["surprise"] = 1
