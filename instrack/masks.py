@@ -90,11 +90,18 @@ def centre_point(mask: np.ndarray) -> list[float]:
     outside; first in row-major order on ties), as a pixel-centre ``[x, y]``."""
     import cv2
 
-    padded = np.pad(mask.astype(np.uint8), 1)
+    # only the mask's box, padded by one outside pixel: every pixel beyond that ring is
+    # outside too and no nearer to a pixel in the box than the ring is, so the distances are
+    # the whole image's (a box is a small part of a 1920x1440 frame)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return [0.5, 0.5]  # an empty mask: the first pixel, as argmax of all zeros gives
+    y0, x0 = int(rows[0]), int(cols[0])
+    box = mask[y0:int(rows[-1]) + 1, x0:int(cols[-1]) + 1]
+    padded = np.pad(box.astype(np.uint8), 1)
     dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    i = int(np.argmax(dist))
-    y, x = divmod(i, mask.shape[1])
-    return [x + 0.5, y + 0.5]
+    y, x = divmod(int(np.argmax(dist)), box.shape[1])
+    return [x0 + x + 0.5, y0 + y + 0.5]
 
 
 def erode(mask: np.ndarray, px: int) -> np.ndarray:

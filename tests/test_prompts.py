@@ -174,6 +174,42 @@ def test_edge_cases_split_thin_border_tiny():
     assert rec["stats"]["erosion_fallbacks"] == 1
 
 
+def test_centre_point_by_hand_and_against_the_whole_image_transform():
+    """The deepest pixel of a mask, worked from its box alone, is the whole image's: by hand
+    on a rectangle and a ring (the image border counts as outside), and equal to the
+    distance transform of the whole padded image on random masks with holes, several parts
+    and the image border touched."""
+    import cv2
+
+    m = np.zeros((9, 12), bool)
+    m[1:8, 2:9] = True  # 7 x 7, outside pixels at x = 1 and 9, y = 0 and 8: only (5, 4) is
+    assert masks.centre_point(m) == [5.5, 4.5]  # 4 from all of them
+    wide = np.zeros((9, 12), bool)
+    wide[1:8, 2:11] = True  # 7 x 9: x = 5, 6, 7 on row 4 are all 4 deep; the first wins
+    assert masks.centre_point(wide) == [5.5, 4.5]
+    edge = np.zeros((6, 6), bool)
+    edge[:, :3] = True  # on the left, top and bottom borders, which count as outside (x = -1,
+    # y = -1, y = 6) beside x = 3: column 1 is 2 deep on rows 1-4, the first is (1, 1)
+    assert masks.centre_point(edge) == [1.5, 1.5]
+
+    def whole(mask):
+        d = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2,
+                                  cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+        y, x = divmod(int(np.argmax(d)), mask.shape[1])
+        return [x + 0.5, y + 0.5]
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(4, 90, 2))
+        mask = np.zeros((h, w), bool)
+        for _ in range(int(rng.integers(1, 4))):
+            y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
+            mask[y0:y0 + int(rng.integers(1, h)), x0:x0 + int(rng.integers(1, w))] = True
+        if rng.random() < 0.5:
+            mask &= rng.random((h, w)) > 0.2
+        assert masks.centre_point(mask) == whole(mask)
+
+
 def test_max_objects_and_exclusions():
     from instrack.seeds import derive_rng
 
