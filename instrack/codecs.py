@@ -195,3 +195,28 @@ def read_png_map(path: Path, dtype=None, scene: str | None = None) -> np.ndarray
         raise DataError(f"cannot read PNG ({exc.strerror or exc})", scene=scene, path=path)
     except ValueError as exc:
         raise DataError(f"cannot read PNG map ({exc})", scene=scene, path=path)
+
+
+# ---------------------------------------------------------------------------------------------
+# images read at a reduced size
+def decode_image_reduced(data: bytes, min_shape: tuple[int, int],
+                         grey: bool = False) -> np.ndarray:
+    """An encoded image (JPEG or anything cv2 reads) decoded at the largest reduction of 1/8,
+    1/4 or 1/2 that keeps it at least ``min_shape`` (h, w) large (JPEG's DCT scaling: at 1/4 a
+    sixteenth of the work of a full decode), else whole: (H, W, 3) BGR or, with ``grey``,
+    (H, W) without a colour conversion."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    w, h = Image.open(io.BytesIO(data)).size  # the header only
+    flags = ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8, cv2.IMREAD_REDUCED_COLOR_8),
+             (4, cv2.IMREAD_REDUCED_GRAYSCALE_4, cv2.IMREAD_REDUCED_COLOR_4),
+             (2, cv2.IMREAD_REDUCED_GRAYSCALE_2, cv2.IMREAD_REDUCED_COLOR_2))
+    flag = cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR
+    for f, reduced_grey, reduced_colour in flags:
+        if h // f >= min_shape[0] and w // f >= min_shape[1]:
+            flag = reduced_grey if grey else reduced_colour
+            break
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flag)

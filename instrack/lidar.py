@@ -53,33 +53,15 @@ def lidar_faults(low: np.ndarray, grey: np.ndarray, rng: np.random.Generator) ->
                           flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def _reduced_grey(jpg: bytes, shape) -> np.ndarray:
-    """The JPEG's grey image decoded at the largest DCT reduction (1/2, 1/4, 1/8) that keeps it
-    at least as large as ``shape`` (h, w)."""
-    import io
-
-    import cv2
-    from PIL import Image
-
-    w, h = Image.open(io.BytesIO(jpg)).size
-    flag = cv2.IMREAD_GRAYSCALE
-    for f, reduced in ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
-                       (2, cv2.IMREAD_REDUCED_GRAYSCALE_2)):
-        if h // f >= shape[0] and w // f >= shape[1]:
-            flag = reduced
-            break
-    return cv2.imdecode(np.frombuffer(jpg, np.uint8), flag)
-
-
 def faulted_png(png: bytes, jpg: bytes, rng: np.random.Generator) -> bytes:
     """A ``lidar.png`` with :func:`lidar_faults` applied (``jpg``: the frame's RGB, whose dark
     surfaces lose depth); uint16 mm in and out."""
-    from .codecs import decode_png_map, depth_to_m, depth_to_mm, encode_png
+    from .codecs import decode_image_reduced, decode_png_map, depth_to_m, depth_to_mm, encode_png
 
     mm = decode_png_map(png, np.uint16)
     # the grey image decoded at a reduced size (JPEG's DCT scaling, a quarter of each side and
     # no colour conversion: a sixteenth of the work of a full decode), area-averaged to the
     # LiDAR's resolution from there; only "dark" (grey < 40) is read from it
-    grey = _reduced_grey(jpg, mm.shape)
+    grey = decode_image_reduced(jpg, mm.shape, grey=True)
     low = lidar_faults(depth_to_m(mm), grey, rng)
     return encode_png(depth_to_mm(low), 1)

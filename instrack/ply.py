@@ -53,9 +53,7 @@ def read_mesh(path: Path, scene: str | None = None) -> Mesh:
         raise DataError("mesh file not found", scene=scene, path=path)
     header = _read_header(path, scene)
     header_counts = _check_size(path, header, scene)
-    arrays = _read_binary(path, header, scene) if header.format.startswith("binary") else None
-    if arrays is None:
-        arrays = _read_with_trimesh(path, scene)
+    arrays = _read_binary(path, header, scene) or _read_with_trimesh(path, scene)
     vertices, faces, colors = arrays
     nv, nf = header_counts.get("vertex"), header_counts.get("face")
     if nv is not None and len(vertices) != nv or nf is not None and len(faces) != nf:
@@ -89,8 +87,8 @@ def _read_with_trimesh(path: Path, scene):
 def _read_binary(path: Path, header: _Header, scene):
     """(vertices (V, 3) float64, faces (F, 3), colours (V, 3) uint8 or None) of a binary PLY
     whose layout the numpy reader takes (see the module's docstring), else None."""
-    order = "<" if header.format == "binary_little_endian" else ">"
-    if header.format not in ("binary_little_endian", "binary_big_endian"):
+    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(header.format)
+    if order is None:  # ASCII
         return None
     dtypes = []
     for el in header.elements:

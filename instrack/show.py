@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .codecs import depth_to_m, read_png_map
+from .codecs import decode_image_reduced, depth_to_m, read_png_map
 from .plots import stats_plots
 from .units import write_atomic
 
@@ -330,13 +330,10 @@ def _pose_fit_tile(run, sid: str, fr: dict, agree: float) -> np.ndarray:
     unit = run.unit_dir("raster", sid)  # everything from the raster unit: no raw scene read
     lidar = (read_png_map(raster.map_path(unit, fr["frame_id"], "lidar.png"))
              if fr.get("lidar") else None)
-    # the image decoded at the largest JPEG reduction still at least 320 wide, and the maps
-    # taken to that size (nearest) before anything is coloured: a tile is 320 wide
-    cam_w = fr["camera"]["width"]
-    reduce = next((f for f in (8, 4, 2) if cam_w // f >= 320), 1)
-    flag = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            2: cv2.IMREAD_REDUCED_COLOR_2, 1: cv2.IMREAD_COLOR}[reduce]
-    img = cv2.imread(str(raster.rgb_file(unit, fr, run.dataset_root)), flag)[:, :, ::-1]
+    # the image decoded at the largest reduction still at least 320 wide, and the maps taken
+    # to that size (nearest) before anything is coloured: a tile is 320 wide
+    img = decode_image_reduced(raster.rgb_file(unit, fr, run.dataset_root).read_bytes(),
+                               (1, 320))[:, :, ::-1]
     h, w = img.shape[:2]
     scale = 320 / w
     size = (320, max(1, round(h * scale)))

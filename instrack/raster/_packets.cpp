@@ -4,8 +4,9 @@
 // The Python side (instrack.raster.casters.EmbreePacketCaster) owns the threads: ctypes drops
 // the GIL during a foreign call, so two Python threads casting two halves of a frame run on
 // both cores. Rays arrive as camera-frame unit directions (float32, N x 3, row-major pixels)
-// plus a camera-to-world rotation; an image's rays go in packets of 2 x 4 neighbouring pixels
-// (coherent: see TILE_W, TILE_H). Build: see the Makefile (g++ -O3 -shared -fPIC ... -lembree3).
+// plus a camera-to-world rotation; an image's rays go in tiles of 2 x 4 neighbouring pixels,
+// streamed to Embree a band of 4 rows at a time (see TILE_W, TILE_H, STREAM_W). Build: see the
+// Makefile (g++ -O3 -shared -fPIC ... -lembree3).
 #include <embree3/rtcore.h>
 
 #include <cmath>
