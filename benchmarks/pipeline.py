@@ -24,6 +24,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -80,6 +82,70 @@ def before_run(root: Path, sid: str, selection: Path, n: int) -> tuple[list, flo
     return [f.frame_id for f in kept], *plain_stage(scene, kept[0::2], n)
 
 
+def _cpu() -> float:
+    """CPU seconds of this process, every thread (the decoder's included)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def floor(root: Path, sid: str, kept: list, n: int) -> dict:
+    """What no run of the scene avoids, measured alone: the mesh read and its BVH built; every
+    kept frame cast on both cores (the packet kernel's cast alone, without the per-pixel work
+    the stage fuses into it); the video decoded up to the last kept frame, the masks and the
+    LiDAR read (the stage's own reader, ``frame_data``, CPU seconds of every thread); a kept
+    frame's maps deflated and its RGB JPEG-encoded (CPU seconds, on ``n`` frames). The floor
+    adds the decoding and encoding at both cores busy with nothing else: a bound no run of
+    this machine goes under, with every other part of the pipeline free."""
+    import cv2
+
+    from instrack.codecs import encode_p2f_runs, encode_png_rows
+    from instrack.raster.casters import EmbreePacketCaster
+    from instrack.raster.frame import FrameRasterizer, camera_rays32, face_object_lookup
+    from instrack.stages.raster import RasterConfig
+
+    cfg = RasterConfig()
+    scene = Scene(root, sid)
+    t0 = time.perf_counter()
+    mesh = scene.mesh()
+    caster = EmbreePacketCaster(mesh.vertices, mesh.faces, threads=2)
+    t_build = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), _cpu()
+    rgbs = {}
+    sample = {f.frame_id for f in kept[:: max(1, len(kept) // n)][:n]}
+    for fd in scene.frame_data(kept, "iphone"):
+        if fd.frame.frame_id in sample:
+            rgbs[fd.frame.frame_id] = fd.rgb
+    t_decode, c_decode = time.perf_counter() - t0, _cpu() - c0
+    frames = [f for f in kept if f.frame_id in sample]
+    casts = []
+    for f in frames:
+        d32, _, _ = camera_rays32(f.camera)
+        t0 = time.perf_counter()
+        caster.cast(f.cam_to_world[:3, 3], d32, rotation=f.cam_to_world[:3, :3],
+                    width=f.camera.width, check_finite=False)
+        casts.append(time.perf_counter() - t0)
+    fused = FrameRasterizer(caster, face_object_lookup(scene.annotation().face_object),
+                            cfg.near_m, cfg.far_m)
+    encodes = []
+    for f in frames:
+        out = fused(f.camera, f.cam_to_world)
+        t0 = time.thread_time()
+        encode_p2f_runs(out.height, out.width, out.run_values, out.run_lengths,
+                        cfg.deflate_level)
+        encode_png_rows(out.inst_rows, out.width, 16, cfg.deflate_level)
+        encode_png_rows(out.depth_rows, out.width, 16, cfg.deflate_level)
+        cv2.imencode(".jpg", rgbs[f.frame_id], [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+        encodes.append(time.thread_time() - t0)
+    del caster, fused
+    cast = float(np.median(casts))
+    encode = float(np.median(encodes))
+    total = t_build + len(kept) * cast + (c_decode + len(kept) * encode) / 2
+    return {"build": t_build, "cast": cast, "decode_wall": t_decode, "decode_cpu": c_decode,
+            "encode": encode, "total": total}
+
+
 def main_bench() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--faces", type=int, default=2_100_000)
@@ -110,6 +176,7 @@ def main_bench() -> None:
             before_run, root, sid, work / "selection", half).result()
     t_run = run_pipeline(root, out)
     kept = [f for f in scene.frames("iphone") if f.frame_id in set(kept_ids)]
+    fl = floor(root, sid, kept, half)
     setup_after, steady_after = plain_stage(scene, kept[1::2], half)
     steady, setup = (steady_before + steady_after) / 2, (setup_before + setup_after) / 2
     rep = json.loads((out / "run_report.json").read_text())
@@ -138,6 +205,21 @@ def main_bench() -> None:
     print(f"\npipeline per kept frame / straightforward stage per kept frame: "
           f"{per_kept / t_plain:.2f} (issue #27's target: <= 0.25; against a frame of it alone, "
           f"its set-up left out: {per_kept / steady:.2f})")
+    print(f"\nthe floor (work no run of this scene avoids, each part measured alone in this "
+          f"process; see floor()):\n"
+          f"| what | s | s per kept frame |\n|---|---|---|\n"
+          f"| mesh read, BVH built | {fl['build']:.1f} | {fl['build'] / n_kept:.3f} |\n"
+          f"| the cast alone on both cores, a kept frame x {n_kept} | {fl['cast'] * n_kept:.1f} | "
+          f"{fl['cast']:.3f} |\n"
+          f"| decoding rgb.mkv to the last kept frame, masks, LiDAR (CPU {fl['decode_cpu']:.1f} s; "
+          f"{fl['decode_wall']:.1f} s wall) | {fl['decode_cpu'] / 2:.1f} at 2 cores | "
+          f"{fl['decode_cpu'] / 2 / n_kept:.3f} |\n"
+          f"| deflating a kept frame's maps and encoding its JPEG (CPU) x {n_kept} | "
+          f"{fl['encode'] * n_kept / 2:.1f} at 2 cores | {fl['encode'] / 2:.3f} |\n"
+          f"| **floor** | {fl['total']:.1f} | {fl['total'] / n_kept:.3f} |\n"
+          f"floor / straightforward stage per kept frame: {fl['total'] / n_kept / t_plain:.2f} "
+          f"(the pipeline: {per_kept / t_plain:.2f}; what the pipeline spends above the floor: "
+          f"{t_run - fl['total']:.1f} s)")
     if a.keep is None:
         shutil.rmtree(work, ignore_errors=True)
 
