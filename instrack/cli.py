@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import logging
 import os
 import sys
@@ -97,20 +98,36 @@ UNITS = (("_m", " m"), ("_deg", " degrees"), ("_px", " px"))
 
 def field_docs(cls) -> dict[str, str]:
     """Field name -> the docstring written under it in the class body (read from source)."""
-    import ast
     import inspect
-    import textwrap
 
     try:
-        body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
-    except (OSError, TypeError, IndexError):
+        path = inspect.getsourcefile(cls)
+        return _class_field_docs(path).get(cls.__qualname__, {}) if path else {}
+    except (OSError, TypeError, SyntaxError, UnicodeDecodeError):
         return {}
-    out = {}
-    for a, b in zip(body, body[1:]):
-        if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
-                and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
-                and isinstance(b.value.value, str)):
-            out[a.target.id] = " ".join(b.value.value.split())
+
+
+@functools.lru_cache(maxsize=None)
+def _class_field_docs(path: str) -> dict[str, dict[str, str]]:
+    """{class qualname: {field: docstring}} of every class in the source file ``path``, which
+    is parsed once (``inspect.getsource`` of a class parses its whole module on every call:
+    a third of a second for the parser's 32 config classes, on every command)."""
+    import ast
+
+    out: dict[str, dict[str, str]] = {}
+
+    def walk(body, prefix: str) -> None:
+        for node in body:
+            if isinstance(node, ast.ClassDef):
+                docs = out[prefix + node.name] = {}
+                for a, b in zip(node.body, node.body[1:]):
+                    if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
+                            and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+                            and isinstance(b.value.value, str)):
+                        docs[a.target.id] = " ".join(b.value.value.split())
+                walk(node.body, prefix + node.name + ".")
+
+    walk(ast.parse(Path(path).read_bytes()).body, "")
     return out
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import importlib.util
 import json
 import os
 import re
@@ -118,6 +119,36 @@ def test_every_config_field_is_an_option_that_reaches_the_config(tmp_path):
                 argv += [flag[0], _as_arg(value)]
             _, run = configure(parser.parse_args(argv))
             assert getattr(run.configs[name], f.name) == value, (name, f.name, flag)
+
+
+def test_field_docs_are_the_docstrings_under_each_field_and_reach_the_help(tmp_path,
+                                                                          monkeypatch):
+    from instrack.cli import field_docs
+    from instrack.stages.raster import RasterConfig
+
+    src = tmp_path / "cfgmod.py"
+    src.write_text(
+        "from dataclasses import dataclass\n\n"
+        "@dataclass\nclass Outer:\n"
+        "    a: int = 1\n    \"\"\"The a,\n       on two lines.\"\"\"\n"
+        "    b: int = 2\n"
+        "    c: str = 'x'\n    \"\"\"The c.\"\"\"\n\n"
+        "    @dataclass\n    class Inner:\n        d: float = 0.5\n        \"\"\"The d.\"\"\"\n")
+    spec = importlib.util.spec_from_file_location("cfgmod", src)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "cfgmod", mod)  # where inspect finds a class's file
+    spec.loader.exec_module(mod)
+    assert field_docs(mod.Outer) == {"a": "The a, on two lines.", "c": "The c."}
+    assert field_docs(mod.Outer.Inner) == {"d": "The d."}
+    assert field_docs(int) == {}  # no source: no docs, no error
+    # a real config class: each documented field's text is its option's help
+    docs = field_docs(RasterConfig)
+    assert docs["jpeg_quality"] and docs["deflate_level"]
+    run = build_parser()._subparsers._group_actions[0].choices["run"]
+    helps = {a.dest: a.help for a in run._actions}
+    for name, text in docs.items():
+        if f"cfg:raster:{name}" in helps:
+            assert text.replace("%", "%%") in helps[f"cfg:raster:{name}"], name
 
 
 def _modules():
