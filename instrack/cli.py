@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
 import logging
 import os
 import sys
@@ -107,7 +108,7 @@ def field_docs(cls) -> dict[str, str]:
         return {}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _class_field_docs(path: str) -> dict[str, dict[str, str]]:
     """{class qualname: {field: docstring}} of every class in the source file ``path``, which
     is parsed once (``inspect.getsource`` of a class parses its whole module on every call:
@@ -120,7 +121,7 @@ def _class_field_docs(path: str) -> dict[str, dict[str, str]]:
         for node in body:
             if isinstance(node, ast.ClassDef):
                 docs = out[prefix + node.name] = {}
-                for a, b in zip(node.body, node.body[1:]):
+                for a, b in itertools.pairwise(node.body):
                     if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
                             and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
                             and isinstance(b.value.value, str)):
