@@ -11,6 +11,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <vector>
 
@@ -109,48 +110,61 @@ static inline void put_hits(const RTCRayHit8& rh, int n, const int64_t* loc, int
 
 // The pixels of rows [y0, y1) (y1 - y0 <= TILE_H), all columns, into face / t laid out
 // row-major from row y0 (face[(y - y0) * width + x]). The band goes to Embree as ray streams
-// (rtcIntersect1M, coherent) of STREAM_W columns, the rays of each 2 x 4 tile consecutive, so
-// Embree's coherent-stream traversal takes them as 8-ray packets of neighbours: 20% faster
-// than a rtcIntersect8 call per tile, measured single-threaded on the 2.1M-face scan at
-// 1920x1440 (which rays share a stream follows from the image position alone).
+// (coherent) of STREAM_W columns, the rays of each 2 x 4 tile consecutive, so Embree's
+// coherent-stream traversal takes them as 8-ray packets of neighbours: 20% faster than a
+// rtcIntersect8 call per tile, measured single-threaded on the 2.1M-face scan at 1920x1440
+// (which rays share a stream follows from the image position alone). The streams are in
+// Embree's pointer-SOA layout (rtcIntersectNp), which it reads a packet with one load a field,
+// the same packets and hits as the array of RTCRayHit (rtcIntersect1M) it replaced, 3% faster.
 static const int STREAM_W = 64;
 
-static void cast_band(PkScene* s, RTCIntersectContext* ctx, const float* o, const float* d,
+static const int MAXN = TILE_H * STREAM_W;
+
+// A ray stream: the fields every ray of a call shares (origin, tnear, time, mask, id, flags)
+// are written once, when it is made.
+struct Stream {
+  alignas(64) float ox[MAXN], oy[MAXN], oz[MAXN], tn[MAXN], dx[MAXN], dy[MAXN], dz[MAXN],
+      tm[MAXN], tf[MAXN];
+  alignas(64) unsigned mask[MAXN], id[MAXN], flags[MAXN];
+  alignas(64) float ngx[MAXN], ngy[MAXN], ngz[MAXN], u[MAXN], v[MAXN];
+  alignas(64) unsigned prim[MAXN], geom[MAXN], inst[MAXN];
+  int64_t loc[MAXN];
+  RTCRayHitNp np;
+  explicit Stream(const float* o) {
+    for (int k = 0; k < MAXN; ++k) {
+      ox[k] = o[0]; oy[k] = o[1]; oz[k] = o[2];
+      tn[k] = 0.0f; tm[k] = 0.0f; mask[k] = 0xFFFFFFFFu; id[k] = k; flags[k] = 0;
+      inst[k] = RTC_INVALID_GEOMETRY_ID;
+    }
+    np.ray = {ox, oy, oz, tn, dx, dy, dz, tm, tf, mask, id, flags};
+    np.hit.Ng_x = ngx; np.hit.Ng_y = ngy; np.hit.Ng_z = ngz; np.hit.u = u; np.hit.v = v;
+    np.hit.primID = prim; np.hit.geomID = geom; np.hit.instID[0] = inst;
+  }
+};
+
+static void cast_band(PkScene* s, RTCIntersectContext* ctx, Stream& st, const float* d,
                       const float* R, int64_t y0, int64_t y1, int64_t width, int32_t* face,
                       float* t) {
   const float inf = std::numeric_limits<float>::infinity();
-  alignas(64) RTCRayHit rays[TILE_H * STREAM_W];
-  int64_t loc[TILE_H * STREAM_W];
   for (int64_t xs = 0; xs < width; xs += STREAM_W) {
     unsigned n = 0;
     for (int64_t x0 = xs; x0 < xs + STREAM_W && x0 < width; x0 += TILE_W)
       for (int64_t y = y0; y < y1; ++y)
         for (int64_t x = x0; x < x0 + TILE_W && x < width; ++x) {
           const int64_t i = y * width + x;
-          const float dx = d[3 * i], dy = d[3 * i + 1], dz = d[3 * i + 2];
-          RTCRayHit& r = rays[n];
-          r.ray.org_x = o[0];
-          r.ray.org_y = o[1];
-          r.ray.org_z = o[2];
-          r.ray.dir_x = R[0] * dx + R[1] * dy + R[2] * dz;
-          r.ray.dir_y = R[3] * dx + R[4] * dy + R[5] * dz;
-          r.ray.dir_z = R[6] * dx + R[7] * dy + R[8] * dz;
-          r.ray.tnear = 0.0f;
-          r.ray.tfar = inf;
-          r.ray.time = 0.0f;
-          r.ray.mask = 0xFFFFFFFFu;
-          r.ray.id = n;
-          r.ray.flags = 0;
-          r.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-          r.hit.primID = RTC_INVALID_GEOMETRY_ID;
-          r.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
-          loc[n++] = (y - y0) * width + x;
+          const float ux = d[3 * i], uy = d[3 * i + 1], uz = d[3 * i + 2];
+          st.dx[n] = R[0] * ux + R[1] * uy + R[2] * uz;
+          st.dy[n] = R[3] * ux + R[4] * uy + R[5] * uz;
+          st.dz[n] = R[6] * ux + R[7] * uy + R[8] * uz;
+          st.tf[n] = inf;
+          st.geom[n] = RTC_INVALID_GEOMETRY_ID;
+          st.loc[n++] = (y - y0) * width + x;
         }
-    rtcIntersect1M(s->scene, ctx, rays, n, sizeof(RTCRayHit));
+    rtcIntersectNp(s->scene, ctx, &st.np, n);
     for (unsigned k = 0; k < n; ++k) {
-      const bool hit = rays[k].hit.geomID != RTC_INVALID_GEOMETRY_ID;
-      face[loc[k]] = hit ? static_cast<int32_t>(rays[k].hit.primID) : -1;
-      t[loc[k]] = hit ? rays[k].ray.tfar : inf;
+      const bool hit = st.geom[k] != RTC_INVALID_GEOMETRY_ID;
+      face[st.loc[k]] = hit ? static_cast<int32_t>(st.prim[k]) : -1;
+      t[st.loc[k]] = hit ? st.tf[k] : inf;
     }
   }
 }
@@ -167,10 +181,11 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
   rtcInitIntersectContext(&ctx);
   ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
   if (width > 0) {
+    Stream st(o);
     const int64_t rows_end = (b + width - 1) / width;
     for (int64_t y0 = a / width; y0 < rows_end; y0 += TILE_H) {
       const int64_t y1 = y0 + TILE_H < rows_end ? y0 + TILE_H : rows_end;
-      cast_band(s, &ctx, o, d, R, y0, y1, width, face + y0 * width, t + y0 * width);
+      cast_band(s, &ctx, st, d, R, y0, y1, width, face + y0 * width, t + y0 * width);
     }
     return;
   }
@@ -186,8 +201,10 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
   }
 }
 
-// The raster stage's whole per-pixel work for rays [a, b), fused behind the cast, so no
-// full-frame pass remains in Python (see instrack.raster.frame.FrameOutputs for the layout):
+// The raster stage's whole per-pixel work for rays [a, b), fused behind the cast band by band
+// (in passes over the band that the compiler vectorizes where they allow it: 5% of a frame's
+// time less than one branchy loop per pixel, the same bytes), so no full-frame pass remains in
+// Python (see instrack.raster.frame.FrameOutputs for the layout):
 //
 // * face ids (optional) and the pixel-to-face runs of [a, b): ``run_val`` / ``run_len`` (room
 //   for b - a runs; the number written is returned); neighbouring chunks' runs are joined by
@@ -214,9 +231,20 @@ static inline uint16_t to_mm(float dep) {
   return static_cast<uint16_t>(v);
 }
 
-static inline void put_sub(uint8_t* row, int64_t x, uint16_t v, uint16_t prev) {
-  row[1 + 2 * x] = static_cast<uint8_t>((v >> 8) - (prev >> 8));
-  row[2 + 2 * x] = static_cast<uint8_t>((v & 0xFF) - (prev & 0xFF));
+// PNG filter "sub" of row pixels [xa, xb) of uint16 values v: big-endian bytes after the row's
+// filter byte (written with the row's first pixel, xa == 0), each byte minus the same byte of
+// the pixel before (pixel -1 is 0).
+static inline void sub_row(uint8_t* __restrict row, const uint16_t* __restrict v, int64_t xa,
+                           int64_t xb) {
+  if (xa == 0) row[0] = 1;
+  if (xb <= xa) return;
+  uint8_t* __restrict px = row + 1;
+  px[2 * xa] = static_cast<uint8_t>(v[xa] >> 8);  // its predecessor 0 (a row's or chunk's first)
+  px[2 * xa + 1] = static_cast<uint8_t>(v[xa] & 0xFF);
+  for (int64_t x = xa + 1; x < xb; ++x) {
+    px[2 * x] = static_cast<uint8_t>((v[x] >> 8) - (v[x - 1] >> 8));
+    px[2 * x + 1] = static_cast<uint8_t>((v[x] & 0xFF) - (v[x - 1] & 0xFF));
+  }
 }
 
 int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
@@ -231,37 +259,43 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
   rtcInitIntersectContext(&ctx);
   ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
   const int64_t stride = 1 + 2 * width;
-  std::vector<int32_t> band_face(static_cast<size_t>(TILE_H * width));
-  std::vector<float> band_t(static_cast<size_t>(TILE_H * width));
-  int64_t n_runs = 0;
+  const size_t band = static_cast<size_t>(TILE_H * width);
+  std::vector<int32_t> band_face(band);
+  std::vector<float> band_t(band);
+  std::vector<uint16_t> band_mm(band), band_id(band);
+  Stream st(o);
+  int64_t n_runs = 0, run_start = a, hits = 0;
   int32_t cur_face = 0;
-  int64_t run_start = a, hits = 0;
-  uint16_t cur_id = 0, prev_mm = 0, prev_id = 0;
-  uint16_t run_id = 0;      // instance run within the current row
-  int64_t run_x0 = 0;
-  int64_t y = a / width, x = a - (a / width) * width;
-  auto flush_id = [&](int64_t x_end) {  // instance run [run_x0, x_end) of row y
-    if (x_end <= run_x0) return;
-    obj_px[run_id] += x_end - run_x0;
-    int32_t* bx = obj_box + 4 * static_cast<int64_t>(run_id);
-    if (run_x0 < bx[0]) bx[0] = static_cast<int32_t>(run_x0);
-    if (y < bx[1]) bx[1] = static_cast<int32_t>(y);
-    if (x_end - 1 > bx[2]) bx[2] = static_cast<int32_t>(x_end - 1);
-    if (y > bx[3]) bx[3] = static_cast<int32_t>(y);
-  };
+  uint16_t cur_id = 0;
   const int64_t rows_end = (b + width - 1) / width;
-  for (int64_t y0 = a / width; y0 < rows_end; y0 += TILE_H) {  // a band: cast, then each pixel
+  for (int64_t y0 = a / width; y0 < rows_end; y0 += TILE_H) {  // a band: cast, then passes
     const int64_t y1 = y0 + TILE_H < rows_end ? y0 + TILE_H : rows_end;
-    cast_band(s, &ctx, o, d, R, y0, y1, width, band_face.data(), band_t.data());
+    cast_band(s, &ctx, st, d, R, y0, y1, width, band_face.data(), band_t.data());
     const int64_t base = y0 * width;
-    const int n = static_cast<int>((y1 * width < b ? y1 * width : b) - base);
-    for (int k = 0; k < n; ++k) {
-      const int64_t i = base + k;
-      const bool hit = band_face[k] >= 0 && (!valid || valid[i]);
-      const int32_t f = hit ? band_face[k] : -1;
-      hits += hit;
-      if (face_out) face_out[i] = f;
-      if (f != cur_face || i == a) {  // a new pixel-to-face run (its instance id with it)
+    const int64_t k0 = a > base ? a - base : 0;  // the chunk's first pixel in this band
+    const int64_t k1 = (y1 * width < b ? y1 * width : b) - base;
+    int32_t* __restrict bf = band_face.data();
+    const float* __restrict bt = band_t.data();
+    uint16_t* __restrict bm = band_mm.data();
+    uint16_t* __restrict bi = band_id.data();
+    const float* __restrict zb = z + base;
+    const uint8_t* __restrict vb = valid ? valid + base : nullptr;
+    // 1. hits and depth, branch-free (vectorized)
+    int64_t h = 0;
+    for (int64_t k = k0; k < k1; ++k) {
+      const bool hit = bf[k] >= 0 && (!vb || vb[k]);
+      bf[k] = hit ? bf[k] : -1;
+      h += hit;
+      const float dep = bt[k] * zb[k];
+      bm[k] = (hit && dep >= near_m && dep <= far_m) ? to_mm(dep) : 0;
+    }
+    hits += h;
+    if (face_out) std::memcpy(face_out + base + k0, bf + k0, (k1 - k0) * sizeof(int32_t));
+    // 2. pixel-to-face runs (with each run's instance id and its face marked seen)
+    for (int64_t k = k0; k < k1; ++k) {
+      const int32_t f = bf[k];
+      if (f != cur_face || base + k == a) {
+        const int64_t i = base + k;
         if (n_runs) run_len[n_runs - 1] = static_cast<uint32_t>(i - run_start);
         run_val[n_runs++] = f;
         run_start = i;
@@ -269,41 +303,33 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
         cur_id = lookup[f + 1];
         if (f >= 0 && seen_face) __atomic_store_n(seen_face + f, 1, __ATOMIC_RELAXED);
       }
-      uint16_t mm = 0;
-      if (hit) {
-        const float dep = band_t[k] * z[i];
-        if (dep >= near_m && dep <= far_m) mm = to_mm(dep);
-      }
-      const uint16_t id = cur_id;
-      if (x == 0) {  // a new row: filter byte, fresh "sub" predecessors, instance run
-        if (depth_rows) depth_rows[y * stride] = 1;
-        if (inst_rows) inst_rows[y * stride] = 1;
-        prev_mm = prev_id = 0;
-        run_id = id;
-        run_x0 = 0;
-      } else if (i == a) {  // a chunk starting inside a row
-        run_id = id;
-        run_x0 = x;
-      } else if (id != run_id) {
-        flush_id(x);
-        run_id = id;
-        run_x0 = x;
-      }
-      if (depth_rows) put_sub(depth_rows + y * stride, x, mm, prev_mm);
-      if (inst_rows) put_sub(inst_rows + y * stride, x, id, prev_id);
-      prev_mm = mm;
-      prev_id = id;
-      if (++x == width) {
-        flush_id(width);
-        run_x0 = width;
-        x = 0;
-        ++y;
+      bi[k] = cur_id;
+    }
+    // 3. per row: PNG "sub" scanlines, instance pixel counts and boxes
+    for (int64_t y = (base + k0) / width; y < y1; ++y) {
+      const int64_t r0 = y * width - base;  // the row's first pixel in the band
+      const int64_t xa = k0 > r0 ? k0 - r0 : 0;
+      const int64_t xb = (k1 - r0) < width ? k1 - r0 : width;
+      if (xb <= xa) break;
+      if (depth_rows) sub_row(depth_rows + y * stride, bm + r0, xa, xb);
+      if (inst_rows) sub_row(inst_rows + y * stride, bi + r0, xa, xb);
+      const uint16_t* __restrict row = bi + r0;
+      for (int64_t x = xa; x < xb;) {
+        const uint16_t id = row[x];
+        int64_t e = x + 1;
+        while (e < xb && row[e] == id) ++e;
+        obj_px[id] += e - x;
+        int32_t* bx = obj_box + 4 * static_cast<int64_t>(id);
+        if (x < bx[0]) bx[0] = static_cast<int32_t>(x);
+        if (y < bx[1]) bx[1] = static_cast<int32_t>(y);
+        if (e - 1 > bx[2]) bx[2] = static_cast<int32_t>(e - 1);
+        if (y > bx[3]) bx[3] = static_cast<int32_t>(y);
+        x = e;
       }
     }
   }
   if (n_runs) run_len[n_runs - 1] = static_cast<uint32_t>(b - run_start);
   *n_hits = hits;
-  if (x > 0) flush_id(x);  // a chunk ending inside a row (no PNG rows asked then)
   return n_runs;
 }
 
