@@ -199,7 +199,7 @@ def main():
     for name, t in [("raw embreex cast, 2 threads", t_raw),
                     ("instrack EmbreeCaster.cast", t_cast),
                     ("open3d cast_rays", t_o3d),
-                    ("instrack EmbreePacketCaster.cast (16-ray coherent packets)", t_pk),
+                    ("instrack EmbreePacketCaster.cast (ray streams of 2 x 4 tiles)", t_pk),
                     ("packet kernel with the fused per-pixel work (pk_frame)", t_fused),
                     ("straightforward open3d stage (all outputs, written)", t_plain),
                     ("instrack raster stage, --backend embree (embreex + numpy outputs)",
