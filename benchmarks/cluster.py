@@ -10,9 +10,14 @@ the mesh and building its BVH, measured here) plus a part proportional to its iP
 the frame counts of the 1,006 scenes are drawn (seeded) from the real L3DD validation file's
 50 scenes (the last frame each scene's records use: a lower bound of its video's length).
 Scenes are scheduled scene-major (one chain per scene, as ``instrack run`` does), longest
-first, on N x C / 2 slots (a task casts on 2 threads); the table gives the hours to the last
+first, on N x C slots: a chain reserves one core (its casts use two threads, and two chains on
+two cores finish sooner than one at a time on both). What a scene costs on one core of a
+busy node is measured too: the scene and a copy of it (hard links, another id) run by
+``instrack run --workers 2`` on this machine's two cores; each chain's wall time there, over
+its wall time alone on both cores, scales the model. The table gives the hours to the last
 scene, the idle share of the slots (the tail, where slots wait for the last long scenes), the
-memory a node needs, and the disk for units and shards.
+memory a node needs, and the disk for units and shards; the hours of the earlier scheduling,
+one chain per two cores, are printed beside it.
 """
 
 from __future__ import annotations
@@ -32,7 +37,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from instrack.l3ddspec import spec_from_l3dd  # noqa: E402
 
 L3DD = Path(__file__).resolve().parents[1] / "fixtures" / "l3dd_val_scannetpp.json"
-THREADS_PER_TASK = 2
 
 
 def measured_run(keep: Path | None) -> tuple[Path, Path]:
@@ -58,6 +62,47 @@ def fixed_seconds(root: Path) -> float:
     scene.annotation()
     make_caster(mesh.vertices, mesh.faces, resolve_backend("auto"))
     return time.perf_counter() - t0
+
+
+def paired_chain_seconds(root: Path, sid: str) -> float:
+    """Mean wall seconds of a scene's chain (its units' seconds) when it and a copy of it run
+    at once, ``instrack run --workers 2``: the scene's files hard-linked under a second id
+    (the two json files naming the id rewritten), in a temporary root."""
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    twin = sid[:-1] + ("0" if sid[-1] != "0" else "1")
+    # beside the root: hard links need the same file system
+    with tempfile.TemporaryDirectory(prefix="instrack-pair-", dir=root.parent) as tmp:
+        r2 = Path(tmp) / "root"
+        shutil.copytree(root, r2, copy_function=os.link)
+        dst = r2 / "data" / twin
+        shutil.copytree(r2 / "data" / sid, dst, copy_function=os.link)
+        for p in dst.rglob("*.json"):  # the annotation's sceneId fields
+            text = p.read_text()
+            if sid in text:
+                p.unlink()
+                p.write_text(text.replace(sid, twin))
+        for split in (r2 / "splits").glob("*.txt"):
+            ids = split.read_text().split()
+            if sid in ids:
+                split.unlink()
+                split.write_text("\n".join(ids + [twin]) + "\n")
+        out = Path(tmp) / "out"
+        cli = "import sys; from instrack.cli import main; sys.exit(main(sys.argv[1:]))"
+        subprocess.run([sys.executable, "-c", cli, "run", "--scannetpp", str(r2),
+                        "--out", str(out), "--workers", "2", "--quiet"], check=True,
+                       stdout=subprocess.DEVNULL)
+        rep = json.loads((out / "run_report.json").read_text())
+        chains = {}
+        for r in rep["results"]:
+            if r["status"] == "done":
+                chains[r["scene_id"]] = chains.get(r["scene_id"], 0.0) + r["seconds"]
+        if len(chains) != 2:
+            raise SystemExit(f"the paired run did not run both scenes: {sorted(chains)}")
+        return float(np.mean(list(chains.values())))
 
 
 def du(path: Path) -> int:
@@ -95,26 +140,32 @@ def main() -> None:
     lengths = np.array([s["frames"] for s in spec_from_l3dd(L3DD)], np.float64)
     rng = np.random.default_rng(a.seed)
     frames = rng.choice(lengths, size=a.scenes, replace=True)
-    costs = fixed + per_frame * frames
+    costs = fixed + per_frame * frames  # one chain alone on two cores
+    paired = paired_chain_seconds(root, sid)
+    per_core = costs * (paired / wall)  # one chain on one core of a busy node
     parts = ", ".join(f"{r['stage']} {r['seconds']:.1f}" for r in units)
     print(f"measured on scene {sid}: {frames_in} iPhone frames at full size, units "
           f"{wall:.1f} s in all ({parts}), "
           f"fixed part {fixed:.1f} s, {per_frame * 1000:.1f} ms per frame in; peak memory of "
           f"a unit {peak:.0f} MB; units {unit_bytes / 1e6:.2f} MB and shards "
-          f"{shard_bytes / 1e6:.2f} MB per frame in")
+          f"{shard_bytes / 1e6:.2f} MB per frame in; two chains at once on the two cores: "
+          f"{paired:.1f} s each (one core's worth each: {2 * wall / paired:.2f}x the work of "
+          f"one chain on both cores per core-second)")
     print(f"{a.scenes} scenes with {frames.sum():,.0f} frames (per scene {np.median(frames):,.0f} "
           f"median, {frames.min():,.0f} to {frames.max():,.0f}; L3DD val lengths): "
-          f"{costs.sum() / 3600:.0f} core-pair hours of work; units "
+          f"{per_core.sum() / 3600 / 2:.0f} hours of a 2-core machine running two chains "
+          f"({costs.sum() / 3600:.0f} one chain at a time); units "
           f"{unit_bytes * frames.sum() / 1e12:.2f} TB, shards "
           f"{shard_bytes * frames.sum() / 1e12:.2f} TB\n")
-    print("| nodes x cores | tasks at once | hours | idle share (tail) | memory per node |")
-    print("|---|---|---|---|---|")
+    print("| nodes x cores | chains at once | hours | idle share (tail) | memory per node | "
+          "hours, a chain per 2 cores |")
+    print("|---|---|---|---|---|---|")
     for nodes, cores in ((1, 2), (1, 8), (1, 32), (4, 8), (4, 32), (16, 32), (64, 32)):
-        slots = nodes * max(1, cores // THREADS_PER_TASK)
-        span, idle = schedule(costs, slots)
-        mem = max(1, cores // THREADS_PER_TASK) * peak / 1024
+        slots = nodes * cores
+        span, idle = schedule(per_core, slots)
+        before, _ = schedule(costs, nodes * max(1, cores // 2))
         print(f"| {nodes} x {cores} | {slots} | {span / 3600:.1f} | {100 * idle:.1f}% | "
-              f"{mem:.1f} GB |")
+              f"{cores * peak / 1024:.1f} GB | {before / 3600:.1f} |")
 
 
 if __name__ == "__main__":

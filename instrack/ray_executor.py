@@ -2,7 +2,8 @@
 
 ``ray.init()`` starts a local instance bound to the loopback interface when no address is
 given, or attaches to a cluster (``address="auto"`` or ``HOST:PORT``). Each task declares its
-CPUs (the raster stage: 2, it casts on 2 threads; the rest: 1) and its memory estimate (the
+CPUs (the stage's ``cpus``: 1 for every stage, the raster stage's two caster threads
+included: two chains a core pair finish sooner than one) and its memory estimate (the
 runner's, from the scene's mesh size); a task whose worker dies is retried by Ray
 (``max_retries``), and what still fails comes back through the same summary and error
 policy as the local executors. Outputs are byte-identical to the local executors: the per-scene

@@ -147,8 +147,8 @@ class StageDef:
     run: Callable
     inputs: Callable
     cpus: int = 1
-    """cores one unit keeps busy (the raster stage casts on 2 threads); cluster executors
-    reserve this many"""
+    """cores a cluster executor reserves for one unit (every stage: 1; the raster stage casts
+    on 2 threads all the same, and two units a core pair give the better throughput)"""
 
 
 @dataclass(frozen=True)

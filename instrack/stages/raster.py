@@ -455,4 +455,7 @@ def rgb_file(unit_dir: Path, record: dict, dataset_root: Path) -> Path:
     return Path(unit_dir) / ref
 
 
-STAGE = StageDef("raster", RasterConfig, ("subsample",), run, inputs, cpus=2)
+#: one core reserved, though a unit casts on two threads: two scenes' chains on two cores
+#: finish 12-16% sooner than one chain at a time on both (the cores stay busy through each
+#: other's decoding, writing and selection; benchmarks/cluster.py measures it)
+STAGE = StageDef("raster", RasterConfig, ("subsample",), run, inputs, cpus=1)
