@@ -202,7 +202,7 @@ void pk_cast(void* handle, const float* o, const float* d, const float* R, int64
 }
 
 // The raster stage's whole per-pixel work for rays [a, b), fused behind the cast band by band
-// (in passes over the band that the compiler vectorizes where they allow it: 5% of a frame's
+// (in passes over the band that the compiler vectorizes where they allow it: 2% of a frame's
 // time less than one branchy loop per pixel, the same bytes), so no full-frame pass remains in
 // Python (see instrack.raster.frame.FrameOutputs for the layout):
 //
