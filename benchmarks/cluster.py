@@ -13,11 +13,12 @@ Scenes are scheduled scene-major (one chain per scene, as ``instrack run`` does)
 first, on N x C slots: a chain reserves one core (its casts use two threads, and two chains on
 two cores finish sooner than one at a time on both). What a scene costs on one core of a
 busy node is measured too: the scene and a copy of it (hard links, another id) run by
-``instrack run --workers 2`` on this machine's two cores; each chain's wall time there, over
-its wall time alone on both cores, scales the model. The table gives the hours to the last
-scene, the idle share of the slots (the tail, where slots wait for the last long scenes), the
-memory a node needs, and the disk for units and shards; the hours of the earlier scheduling,
-one chain per two cores, are printed beside it.
+``instrack run --workers 2`` on this machine's two cores, right after the scene alone; each
+chain's wall time there, over its wall time alone on both cores, gives a chain's speed on a shared core; a node's last
+chains speed up as their neighbours finish, up to their speed alone (``schedule_shared``). The
+table gives the hours to the last scene, the idle share of the cores (the tail, where cores
+wait for the last long scenes), the memory a node needs, and the disk for units and shards;
+the hours of the earlier scheduling, one chain per two cores, are printed beside it.
 """
 
 from __future__ import annotations
@@ -64,18 +65,33 @@ def fixed_seconds(root: Path) -> float:
     return time.perf_counter() - t0
 
 
-def paired_chain_seconds(root: Path, sid: str) -> float:
-    """Mean wall seconds of a scene's chain (its units' seconds) when it and a copy of it run
-    at once, ``instrack run --workers 2``: the scene's files hard-linked under a second id
-    (the two json files naming the id rewritten), in a temporary root."""
+def chain_seconds(root: Path, sid: str) -> tuple[float, float]:
+    """(alone, paired): a scene's chain wall seconds (its units' seconds) run alone,
+    ``instrack run --workers 1``, and when it and a copy of it run at once, ``--workers 2``
+    (the mean of the two chains), one right after the other (this VM's speed drifts). The copy:
+    the scene's files hard-linked under a second id (the json files naming the id rewritten),
+    in a temporary root beside ``root``."""
     import os
     import shutil
     import subprocess
     import tempfile
 
     twin = sid[:-1] + ("0" if sid[-1] != "0" else "1")
+    cli = "import sys; from instrack.cli import main; sys.exit(main(sys.argv[1:]))"
+
+    def chains(r: Path, out: Path, workers: int) -> dict:
+        subprocess.run([sys.executable, "-c", cli, "run", "--scannetpp", str(r), "--out",
+                        str(out), "--workers", str(workers), "--quiet"], check=True,
+                       stdout=subprocess.DEVNULL)
+        found: dict = {}
+        for u in json.loads((out / "run_report.json").read_text())["results"]:
+            if u["status"] == "done":
+                found[u["scene_id"]] = found.get(u["scene_id"], 0.0) + u["seconds"]
+        return found
+
     # beside the root: hard links need the same file system
     with tempfile.TemporaryDirectory(prefix="instrack-pair-", dir=root.parent) as tmp:
+        alone = chains(root, Path(tmp) / "alone", 1)
         r2 = Path(tmp) / "root"
         shutil.copytree(root, r2, copy_function=os.link)
         dst = r2 / "data" / twin
@@ -90,19 +106,11 @@ def paired_chain_seconds(root: Path, sid: str) -> float:
             if sid in ids:
                 split.unlink()
                 split.write_text("\n".join(ids + [twin]) + "\n")
-        out = Path(tmp) / "out"
-        cli = "import sys; from instrack.cli import main; sys.exit(main(sys.argv[1:]))"
-        subprocess.run([sys.executable, "-c", cli, "run", "--scannetpp", str(r2),
-                        "--out", str(out), "--workers", "2", "--quiet"], check=True,
-                       stdout=subprocess.DEVNULL)
-        rep = json.loads((out / "run_report.json").read_text())
-        chains = {}
-        for r in rep["results"]:
-            if r["status"] == "done":
-                chains[r["scene_id"]] = chains.get(r["scene_id"], 0.0) + r["seconds"]
-        if len(chains) != 2:
-            raise SystemExit(f"the paired run did not run both scenes: {sorted(chains)}")
-        return float(np.mean(list(chains.values())))
+        paired = chains(r2, Path(tmp) / "paired", 2)
+        if set(alone) != {sid} or len(paired) != 2:
+            raise SystemExit(f"the timing runs did not run the scenes: {sorted(alone)}, "
+                             f"{sorted(paired)}")
+        return alone[sid], float(np.mean(list(paired.values())))
 
 
 def du(path: Path) -> int:
@@ -117,6 +125,49 @@ def schedule(costs: np.ndarray, slots: int) -> tuple[float, float]:
         heapq.heappush(heap, heapq.heappop(heap) + c)
     makespan = max(heap)
     return makespan, max(0.0, 1.0 - costs.sum() / (slots * makespan))
+
+
+def schedule_shared(alone: np.ndarray, nodes: int, cores: int, shared_rate: float
+                    ) -> tuple[float, float]:
+    """(makespan, idle share) of longest-first scheduling with a chain per core: ``alone``
+    the scenes' seconds each running alone on two cores; a node's k chains each get
+    c = min(2, cores / k) cores and progress at ``shared_rate`` (measured: the work one chain
+    does a second when two share two cores) + (1 - shared_rate) * (c - 1) of their alone
+    speed, so the last chains of a node speed up as their neighbours finish (their second
+    caster thread gets a core). The idle share counts core-seconds no caster thread uses."""
+    order = sorted(alone, reverse=True)
+    node_of: list[int] = []
+    rem: list[float] = []
+    k = np.zeros(nodes, np.int64)
+    q = 0
+
+    def fill():
+        nonlocal q
+        while q < len(order):
+            n = int(np.argmin(k))
+            if k[n] >= cores:
+                return
+            node_of.append(n)
+            rem.append(order[q])
+            k[n] += 1
+            q += 1
+
+    fill()
+    t = busy = 0.0
+    while rem:
+        nod, r = np.asarray(node_of), np.asarray(rem)
+        c = np.minimum(2.0, cores / np.maximum(k, 1))
+        rate = (shared_rate + (1.0 - shared_rate) * (c - 1.0))[nod]
+        dt = float(np.min(r / rate))
+        busy += float(np.minimum(cores, 2 * k).sum()) * dt
+        t += dt
+        r = r - rate * dt
+        left = r > 1e-9 * max(1.0, float(np.max(r + rate * dt)))
+        for n in nod[~left]:
+            k[n] -= 1
+        node_of, rem = nod[left].tolist(), r[left].tolist()
+        fill()
+    return t, max(0.0, 1.0 - busy / (nodes * cores * t))
 
 
 def main() -> None:
@@ -141,16 +192,16 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     frames = rng.choice(lengths, size=a.scenes, replace=True)
     costs = fixed + per_frame * frames  # one chain alone on two cores
-    paired = paired_chain_seconds(root, sid)
-    per_core = costs * (paired / wall)  # one chain on one core of a busy node
+    alone, paired = chain_seconds(root, sid)
+    per_core = costs * (paired / alone)  # one chain on one core of a busy node
     parts = ", ".join(f"{r['stage']} {r['seconds']:.1f}" for r in units)
     print(f"measured on scene {sid}: {frames_in} iPhone frames at full size, units "
           f"{wall:.1f} s in all ({parts}), "
           f"fixed part {fixed:.1f} s, {per_frame * 1000:.1f} ms per frame in; peak memory of "
           f"a unit {peak:.0f} MB; units {unit_bytes / 1e6:.2f} MB and shards "
-          f"{shard_bytes / 1e6:.2f} MB per frame in; two chains at once on the two cores: "
-          f"{paired:.1f} s each (one core's worth each: {2 * wall / paired:.2f}x the work of "
-          f"one chain on both cores per core-second)")
+          f"{shard_bytes / 1e6:.2f} MB per frame in; timed again, one after the other: the "
+          f"scene's chain alone {alone:.1f} s, two chains at once on the two cores {paired:.1f} "
+          f"s each ({2 * alone / paired:.2f}x the work per core-second)")
     print(f"{a.scenes} scenes with {frames.sum():,.0f} frames (per scene {np.median(frames):,.0f} "
           f"median, {frames.min():,.0f} to {frames.max():,.0f}; L3DD val lengths): "
           f"{per_core.sum() / 3600 / 2:.0f} hours of a 2-core machine running two chains "
@@ -162,7 +213,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for nodes, cores in ((1, 2), (1, 8), (1, 32), (4, 8), (4, 32), (16, 32), (64, 32)):
         slots = nodes * cores
-        span, idle = schedule(per_core, slots)
+        span, idle = schedule_shared(costs, nodes, cores, alone / paired)
         before, _ = schedule(costs, nodes * max(1, cores // 2))
         print(f"| {nodes} x {cores} | {slots} | {span / 3600:.1f} | {100 * idle:.1f}% | "
               f"{cores * peak / 1024:.1f} GB | {before / 3600:.1f} |")
