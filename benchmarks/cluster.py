@@ -14,8 +14,9 @@ first, on N x C slots: a chain reserves one core (its casts use two threads, and
 two cores finish sooner than one at a time on both). What a scene costs on one core of a
 busy node is measured too: the scene and a copy of it (hard links, another id) run by
 ``instrack run --workers 2`` on this machine's two cores, right after the scene alone; each
-chain's wall time there, over its wall time alone on both cores, gives a chain's speed on a shared core; a node's last
-chains speed up as their neighbours finish, up to their speed alone (``schedule_shared``). The
+chain's wall time there, over its wall time alone on both cores, gives a chain's speed on a
+shared core; a node's last chains speed up as their neighbours finish, up to their speed
+alone (``schedule_shared``). The
 table gives the hours to the last scene, the idle share of the cores (the tail, where cores
 wait for the last long scenes), the memory a node needs, and the disk for units and shards;
 the hours of the earlier scheduling, one chain per two cores, are printed beside it.

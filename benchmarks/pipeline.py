@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from raster import straightforward_open3d_stage  # noqa: E402
+from raster import stage_encoders, straightforward_open3d_stage  # noqa: E402
 
 from instrack.cli import main  # noqa: E402
 from instrack.raster.casters import Open3dCaster, resolve_backend  # noqa: E402
@@ -100,7 +100,6 @@ def floor(root: Path, sid: str, kept: list, n: int) -> dict:
     this machine goes under, with every other part of the pipeline free."""
     import cv2
 
-    from instrack.codecs import encode_p2f_runs, encode_png_rows
     from instrack.raster.casters import EmbreePacketCaster
     from instrack.raster.frame import FrameRasterizer, camera_rays32, face_object_lookup
     from instrack.stages.raster import RasterConfig
@@ -132,10 +131,8 @@ def floor(root: Path, sid: str, kept: list, n: int) -> dict:
     for f in frames:
         out = fused(f.camera, f.cam_to_world)
         t0 = time.thread_time()
-        encode_p2f_runs(out.height, out.width, out.run_values, out.run_lengths,
-                        cfg.deflate_level)
-        encode_png_rows(out.inst_rows, out.width, 16, cfg.deflate_level)
-        encode_png_rows(out.depth_rows, out.width, 16, cfg.deflate_level)
+        for enc in stage_encoders(out, cfg.deflate_level):
+            enc()
         cv2.imencode(".jpg", rgbs[f.frame_id], [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
         encodes.append(time.thread_time() - t0)
     del caster, fused

@@ -225,16 +225,22 @@ STAGE_ENC = ("p2f runs + ISA-L deflate-1 (stage)",
              "depth PNG from the kernel's scanlines, ISA-L-1 (stage)")
 
 
+def stage_encoders(out, level: int = 1) -> list:
+    """The raster stage's three encoders of a frame's outputs, as calls: the pixel-to-face
+    runs, the instance PNG and the depth PNG (the names of :data:`STAGE_ENC`)."""
+    return [lambda: encode_p2f_runs(out.height, out.width, out.run_values, out.run_lengths,
+                                    level=level),
+            lambda: encode_png_rows(out.inst_rows, out.width, 16, level),
+            lambda: encode_png_rows(out.depth_rows, out.width, 16, level)]
+
+
 def floor_of_frame(pk, fused, cam, cam_to_world) -> float:
     """Median of 3: the plain packet cast of the frame + the stage's encoders on its outputs."""
     origin, dirs = world_rays(cam, cam_to_world)
     dirs = np.ascontiguousarray(dirs, dtype=np.float32)
     out = fused(cam, cam_to_world)
-    p2f = (out.height, out.width, out.run_values, out.run_lengths)
     return (median_time(lambda: pk.cast(origin, dirs))
-            + median_time(lambda: encode_p2f_runs(*p2f, level=1))
-            + median_time(lambda: encode_png_rows(out.inst_rows, out.width, 16, 1))
-            + median_time(lambda: encode_png_rows(out.depth_rows, out.width, 16, 1)))
+            + sum(median_time(enc) for enc in stage_encoders(out)))
 
 
 def _zlib_p2f(h, w, values, lengths):

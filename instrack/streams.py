@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from contextlib import contextmanager
 from fractions import Fraction
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,18 +187,23 @@ def _frames(av, path: Path, pts: np.ndarray | None, want: set) -> Iterator:
     """``(index, frame)`` in presentation order: by timestamp, skipping the unwanted
     non-reference frames, when ``pts`` names the frames; else every frame, counted."""
     if pts is not None:
-        with av.open(str(path)) as c:
-            st = c.streams.video[0]
-            st.thread_type = "AUTO"
+        with _opened(av, path) as (c, st):
             try:
                 yield from _skipping_frames(c, st, pts, want)
                 return
             except _NoTimestamps:  # raised before any frame was yielded
                 pass
+    with _opened(av, path) as (c, st):
+        yield from enumerate(c.decode(st))
+
+
+@contextmanager
+def _opened(av, path: Path):
+    """``(container, its first video stream)``, decoded on the decoder's own threads."""
     with av.open(str(path)) as c:
         st = c.streams.video[0]
         st.thread_type = "AUTO"
-        yield from enumerate(c.decode(st))
+        yield c, st
 
 
 def _skipping_frames(container, st, pts: np.ndarray, want: set) -> Iterator:

@@ -305,7 +305,7 @@ class PacketFrame:
 
 class EmbreePacketCaster(Caster):
     """Embree 3 (Debian's libembree3) with an image's rays as coherent ray streams of 2 x 4
-    pixel tiles (``rtcIntersect1M``), through a small compiled kernel (``_packets.cpp``) called
+    pixel tiles (``rtcIntersectNp``), through a small compiled kernel (``_packets.cpp``) called
     with ctypes, which drops the GIL: the frame is split over ``threads`` Python threads, in
     chunks of whole bands of ``tile_rows`` rows. Scene flag ROBUST, as embreex uses."""
 
