@@ -6,7 +6,7 @@ DEMO   ?= out/demo
 SCENES ?= 4
 SEED   ?= 0
 
-.PHONY: setup build demo train-demo test test-fast bench clean
+.PHONY: setup build demo train-demo test test-fast golden bench clean
 
 PACKETS := instrack/raster/_packets.so
 
@@ -66,8 +66,13 @@ test: setup
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow"
 
+# the golden hashes of tests/test_golden.py, recorded anew: only for a deliberate format change
+golden: setup
+	$(BIN)/python tests/golden.py --write
+
 bench: setup
 	$(BIN)/python benchmarks/raster.py
+	$(BIN)/python benchmarks/isa.py
 	$(BIN)/python benchmarks/subsample.py
 	$(BIN)/python benchmarks/pipeline.py
 	$(BIN)/python benchmarks/scale.py

@@ -10,8 +10,14 @@ maps.
   "sub" filter, written here from scanlines (the raster kernel makes them while it casts) and
   read by cv2, PIL or any PNG reader.
 
-Deflate is ISA-L's (``isal``, levels 0-3; level 1 measured about 4x faster than zlib level 1 on
-depth maps and 5 % smaller: benchmarks/raster.py); the output is a plain zlib stream.
+Deflate is libdeflate's (the ``deflate`` package, which bundles a pinned libdeflate; levels
+0-12): its stream is a function of the input, the level and libdeflate's version alone, on every
+CPU (its CPU-specific code computes checksums and clears tables, never chooses a match). ISA-L,
+used before, picks its match finder by the CPU at run time (AVX-512 hosts run another level-3
+algorithm than AVX2 ones), so its bytes were not the same on every machine. Level 1 costs about
+twice ISA-L's level 1 on depth maps and writes 10-15 % smaller files (benchmarks/raster.py prints
+both). Inflating is ISA-L's (any zlib reader gives the same bytes back). The output is a plain
+zlib stream.
 """
 
 from __future__ import annotations
@@ -28,13 +34,36 @@ P2F_MAGIC = b"P2F1"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def deflate(data, level: int = 1) -> bytes:
-    """zlib-container deflate of ``data`` with ISA-L (levels 0-3)."""
-    from isal import isal_zlib
+DEFLATE_LEVELS = range(0, 13)
 
-    if not 0 <= int(level) <= 3:
-        raise ValueError(f"deflate level {level} outside ISA-L's 0..3")
-    return isal_zlib.compress(data, int(level))
+
+def deflate(data, level: int = 1) -> bytes:
+    """zlib-container deflate of ``data`` with libdeflate (levels 0-12): the same bytes on every
+    CPU for the same input, level and libdeflate version."""
+    import deflate as libdeflate
+
+    if int(level) not in DEFLATE_LEVELS:
+        raise ValueError(f"deflate level {level} outside libdeflate's 0..12")
+    return libdeflate.zlib_compress(memoryview(data).cast("B"), int(level))
+
+
+def deflate_library() -> str:
+    """The deflate encoder the maps are written with, for the card and doctor."""
+    from importlib.metadata import version
+
+    return f"libdeflate (deflate {version('deflate')}; the same stream on every CPU)"
+
+
+def jpeg_library() -> str:
+    """The JPEG encoder the RGB frames are written with, for the card and doctor."""
+    import re
+
+    import cv2
+
+    m = re.search(r"JPEG:\s*(\S+) \(ver ([^)]+)\)", cv2.getBuildInformation())
+    lib = f"{m.group(1).removeprefix('build-')} {m.group(2)}" if m else "unknown"
+    return (f"OpenCV's {lib}, accurate integer DCT (libjpeg-turbo's SIMD paths give its C "
+            "code's bytes)")
 
 
 def inflate(data: bytes) -> bytes:

@@ -439,9 +439,13 @@ class VideoWriter:
             st = self._st = self._c.add_stream("libx264", rate=self.fps)
             st.height, st.width = img.shape[:2]
             st.pix_fmt = "gray" if self.gray else "yuv420p"
-            # one encoder thread: with x264's threads the first GOP's bytes were seen to
-            # differ between runs of the same frames (a synthetic root must be byte-identical)
-            st.options = {"crf": str(self.crf), "preset": "veryfast", "threads": "1"}
+            # one encoder thread and x264's C code (asm=0): with x264's threads the first GOP's
+            # bytes differed between runs of the same frames, and with its assembly (one
+            # thread) a scene's stream differed between processes fed the same YUV planes in 2
+            # of 3 runs; its C code is also the same on every CPU. A synthetic root must be
+            # byte-identical. It costs 3.3x the encode (15 vs 4.5 ms a 384x288 frame).
+            st.options = {"crf": str(self.crf), "preset": "veryfast", "threads": "1",
+                          "x264-params": "asm=0"}
             st.codec_context.thread_count = 1
         fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img),
                                         format="gray" if self.gray else "bgr24")

@@ -51,7 +51,7 @@ SLOW_FIXTURES = {"tiny_root", "tiny_extracted_root", "pipeline_out", "reference_
                  "bench_report", "l3dd_root", "text_run", "trained", "installed", "dense",
                  "big_ids", "mixed_lengths", "browse_dataset"}
 SLOW_MODULES = {"test_install", "test_ray", "test_text", "test_fuzz", "test_learned",
-                "test_realdata", "test_release"}
+                "test_realdata", "test_release", "test_golden"}
 
 
 def pytest_configure(config):

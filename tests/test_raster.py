@@ -264,10 +264,20 @@ def test_fused_kernel_equals_the_numpy_outputs(scene, size):
         assert got.hit_pixels == ref.hit_pixels
 
 
-def test_maps_are_identical_on_every_embree_backend(tiny_extracted_root, tmp_path):
-    """The raster stage's files are byte-identical whichever Embree backend made them (the
-    fused kernel or embreex with the numpy outputs)."""
+def _decoded_map(name: str, data: bytes) -> np.ndarray:
+    from instrack.codecs import decode_png_map
+
+    return decode_p2f(data) if name.endswith(".p2f.zrle") else decode_png_map(data)
+
+
+def test_embree_backends_agree_on_every_host(tiny_extracted_root, tmp_path):
+    """The raster stage's files from embreex and from the packet kernel: the same files, and
+    byte-identical where both Embrees run the same instruction set (an AVX2 host: the kernel is
+    pinned to AVX2, embreex runs the CPU's best); on any other host (AVX-512: embreex cannot be
+    pinned) the same pixels but for the documented tolerance: face and object ids on at most
+    1e-4 of the pixels (edge hits), depth within 1 mm everywhere else."""
     from instrack.cli import main
+    from instrack.raster.casters import embree_isa, embreex_isa
 
     root, summaries = tiny_extracted_root
     sid = summaries[0]["scene_id"]
@@ -278,7 +288,21 @@ def test_maps_are_identical_on_every_embree_backend(tiny_extracted_root, tmp_pat
                      sid, "--stages", "subsample,raster", "--backend", backend]) == 0
         maps = out / "scenes" / sid / "raster" / "maps"
         files[backend] = {p.name: p.read_bytes() for p in sorted(maps.iterdir())}
-    assert len(files["embree"]) > 10 and files["embree"] == files["embree-packets"]
+    a, b = files["embree"], files["embree-packets"]
+    assert len(a) > 10 and sorted(a) == sorted(b)
+    if embreex_isa() == embree_isa():
+        assert a == b
+    changed = total = 0
+    for name in a:
+        x, y = _decoded_map(name, a[name]), _decoded_map(name, b[name])
+        assert x.shape == y.shape and x.dtype == y.dtype
+        if name.endswith(".depth.png"):
+            # a pixel whose face differs may change depth by more; that is counted below
+            assert np.percentile(np.abs(x.astype(int) - y.astype(int)), 99.99) <= 1, name
+        else:
+            changed += int((x != y).sum())
+            total += x.size
+    assert changed <= 1e-4 * total
 
 
 def test_png_maps_read_back_with_cv2_and_pil(tmp_path):

@@ -322,8 +322,7 @@ class EmbreePacketCaster(Caster):
         self._v, self._f = np.ascontiguousarray(vertices32), np.ascontiguousarray(faces32)
         self.isa = embree_isa()
         self._h = self._lib.pk_build(self._v.ctypes.data, len(self._v), self._f.ctypes.data,
-                                     len(self._f), 1, f"isa={self.isa}".encode() if self.isa
-                                     else None)
+                                     len(self._f), 1, embree_isa_config(self.isa))
         if not self._h:
             raise RuntimeError("Embree could not create a device")
 
@@ -420,22 +419,69 @@ class EmbreePacketCaster(Caster):
         return buf
 
 
+#: Embree's x86-64 instruction sets, best last, and the CPU flags each needs
+ISA_FLAGS = (("sse2", ("sse2",)), ("sse4.2", ("sse4_2",)), ("avx", ("avx",)),
+             ("avx2", ("avx2", "fma", "bmi1", "bmi2", "lzcnt")),
+             ("avx512", ("avx512f", "avx512cd", "avx512dq", "avx512bw", "avx512vl")))
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_isas() -> tuple[str, ...]:
+    """The Embree instruction sets this CPU can run, best last (() where /proc/cpuinfo cannot
+    be read). Embree's ISA levels are cumulative: AVX-512 needs AVX2's flags too."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((set(line.split(":", 1)[1].split()) for line in f
+                          if line.startswith("flags")), set())
+    except OSError:
+        return ()
+    flags |= {"lzcnt"} if "abm" in flags else set()  # AMD names LZCNT "abm"
+    out = []
+    for isa, need in ISA_FLAGS:
+        if not set(need) <= flags:
+            break
+        out.append(isa)
+    return tuple(out)
+
+
+ISA_ENV = "INSTRACK_EMBREE_ISA"
+
+
 @functools.lru_cache(maxsize=1)
 def embree_isa() -> str | None:
     """The instruction set the packet kernel pins Embree to: "avx2" on every CPU that has it
     (an AVX-512 machine then runs the same code as an AVX2 one: Embree's hits on an edge two
-    faces share differ between its ISA code paths, 20 pixels in 1.7 million between AVX2 and
-    SSE4.2 measured here, so machines of one cluster write the same bytes); None (Embree's own
-    choice) on CPUs without AVX2 or where the flags cannot be read. Asking Embree for an ISA
-    the CPU lacks crashes it, so the CPU's flags are checked first."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return "avx2" if " avx2" in line else None
-    except OSError:
-        pass
-    return None
+    faces share differ between its ISA code paths, so machines of one cluster write the same
+    bytes only when pinned alike; ``benchmarks/isa.py`` measures it); None (Embree's own choice)
+    on CPUs without AVX2 or where the flags cannot be read. ``$INSTRACK_EMBREE_ISA`` (sse4.2,
+    avx2, avx512) pins another one, to compare them: datasets made so differ from the default's.
+    Asking Embree for an ISA the CPU lacks crashes it, so the CPU's flags are checked first."""
+    isas = cpu_isas()
+    want = os.environ.get(ISA_ENV, "").strip().lower()
+    if want:
+        if want not in isas:
+            raise ValueError(f"{ISA_ENV}={want!r}: this CPU runs {', '.join(isas) or 'none'}")
+        return want
+    return "avx2" if "avx2" in isas else None
+
+
+def embree_isa_config(isa: str | None) -> bytes | None:
+    """Embree 3's device configuration pinning ``isa`` (Embree 3 calls AVX-512 "avx512skx")."""
+    return None if isa is None else f"isa={'avx512skx' if isa == 'avx512' else isa}".encode()
+
+
+def embreex_isa() -> str | None:
+    """The instruction set embreex's bundled Embree 4 runs: its own choice, the best the CPU
+    has (embreex creates its device without a configuration and its build reads no config
+    file, so it cannot be pinned): maps made with ``--backend embree`` depend on the CPU."""
+    isas = cpu_isas()
+    return isas[-1] if isas else None
+
+
+def isa_report() -> dict:
+    """What the casters run on this machine, for doctor and the card."""
+    return {"cpu": list(cpu_isas()), "embree_packets": embree_isa() or "embree's choice",
+            "embreex": embreex_isa() or "unknown"}
 
 
 def band_bounds(height: int, k: int, band: int) -> np.ndarray:
@@ -520,3 +566,25 @@ def make_caster(vertices, faces, backend: str = "auto", threads: int | None = No
     """A caster of ``backend`` (``auto``, ``embree``, ``embree-packets``, ``open3d``); all give
     the same face ids on the test scenes."""
     return BACKENDS[require_backend(backend)](vertices, faces, threads=threads)
+
+
+def determinism_lines(name: str) -> list[str]:
+    """What makes the bytes of a dataset made with caster ``name`` here, one sentence each: the
+    caster's instruction set, the deflate and the JPEG encoder (the card lists them, doctor
+    prints them). Machine-free for the packet kernel (pinned), so the card's bytes stay the same
+    on every AVX2 host; embreex's line names this CPU's instruction set, since its maps depend
+    on it."""
+    from ..codecs import deflate_library, jpeg_library
+
+    if name == "embree-packets":
+        isa = embree_isa()
+        cast = (f"ray casts: Embree 3 pinned to {isa.upper()} (the same hits on every x86-64 CPU "
+                "that has it)" if isa else "ray casts: Embree 3 on its own choice of instruction "
+                "set (this CPU has no AVX2): maps may differ from an AVX2 machine's on edge pixels")
+    elif name == "embree":
+        cast = (f"ray casts: embreex's Embree 4 on {(embreex_isa() or 'unknown').upper()} (its own "
+                "choice, which embreex cannot pin): maps depend on the CPU's instruction set, "
+                "depth by 1 mm and ids on a few edge pixels")
+    else:
+        cast = f"ray casts: {name} (not for datasets)"
+    return [cast, f"deflate: {deflate_library()}", f"JPEG: {jpeg_library()}"]

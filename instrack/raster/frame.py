@@ -47,9 +47,11 @@ _RAYS32: dict = {}
 def world_rays(camera: Camera, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera centre (3,) float64 and per-pixel world directions (H*W, 3) float32, unit length;
     unrecoverable pixels (outside a fisheye's range) get NaN rows."""
+    from .casters import _rotate
+
     d32, _, valid = camera_rays32(camera)
     R = np.asarray(cam_to_world[:3, :3], dtype=np.float32)
-    dirs = d32 @ R.T
+    dirs = _rotate(d32, np.ascontiguousarray(R.T))  # elementwise: no BLAS kernel per CPU
     if not valid.all():
         dirs[~valid] = np.nan
     return np.asarray(cam_to_world[:3, 3], dtype=np.float64), dirs
@@ -92,23 +94,54 @@ def face_object_lookup(face_object: np.ndarray) -> np.ndarray:
     return ext
 
 
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (N, 3) arrays in a fixed order (no reduction kernel)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def hit_barycentrics(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,
+                     dirs: np.ndarray, face_id: np.ndarray, t: np.ndarray):
+    """Barycentrics (u, v) of hits (float32, point = (1-u-v) p0 + u p1 + v p2) from their faces
+    and ray parameters, for casters that report face ids only (the packet kernel). Elementwise
+    float64 arithmetic in a fixed order, so the values are the same on every CPU."""
+    tri = np.asarray(vertices, np.float64)[faces[face_id]]
+    p0 = tri[:, 0]
+    e1, e2 = tri[:, 1] - p0, tri[:, 2] - p0
+    q = (np.asarray(origin, np.float64)[None] + t.astype(np.float64)[:, None]
+         * dirs.astype(np.float64)) - p0
+    d11, d12, d22 = _dot3(e1, e1), _dot3(e1, e2), _dot3(e2, e2)
+    q1, q2 = _dot3(q, e1), _dot3(q, e2)
+    den = d11 * d22 - d12 * d12
+    den = np.where(den == 0, 1.0, den)
+    u = (d22 * q1 - d12 * q2) / den
+    v = (d11 * q2 - d12 * q1) / den
+    return u.astype(np.float32), v.astype(np.float32)
+
+
 def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, faces: np.ndarray,
-                   colours: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+                   colours: np.ndarray, normals: np.ndarray | None = None,
+                   vertices: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB of the mesh's vertex colours (barycentric), black on misses.
 
     colours: (V, 3) float32; normals: optional (F, 3) unit face normals for a head-light
-    shading (the synthetic scenes' look); None renders flat colours."""
+    shading (the synthetic scenes' look); None renders flat colours. ``vertices``: the mesh's
+    (V, 3) vertices: the barycentrics are then computed from the hit faces (any caster, the
+    packet kernel included); without them the caster reports them (embreex, open3d)."""
     origin, dirs = world_rays(camera, cam_to_world)
-    hits = caster.cast(origin, dirs, barycentrics=True)
+    hits = caster.cast(origin, dirs, barycentrics=vertices is None)
     f = hits.face_id
     ok = f >= 0
     img = np.zeros((len(f), 3), np.float32)
     fo = f[ok]
-    u, v = hits.u[ok, None], hits.v[ok, None]
+    if vertices is None:
+        u, v = hits.u[ok, None], hits.v[ok, None]
+    else:
+        u, v = hit_barycentrics(vertices, faces, origin, dirs[ok], fo, hits.t[ok])
+        u, v = u[:, None], v[:, None]
     tri = faces[fo]
     c = (1 - u - v) * colours[tri[:, 0]] + u * colours[tri[:, 1]] + v * colours[tri[:, 2]]
     if normals is not None:
-        c = c * (0.35 + 0.65 * np.abs(np.sum(normals[fo] * dirs[ok], axis=1, keepdims=True)))
+        c = c * (0.35 + 0.65 * np.abs(_dot3(normals[fo], dirs[ok])[:, None]))
     img[ok] = c
     return np.clip(img, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
 

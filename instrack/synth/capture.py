@@ -117,28 +117,32 @@ def colmap_points2d(vertices: np.ndarray, camera: Camera, T: np.ndarray, rng,
 @dataclass(frozen=True)
 class SceneModel:
     """What the streams are drawn from: the mesh, per-vertex colours as float, per-face unit
-    normals, the embreex caster (barycentrics for the colours) and the fastest caster (depth)."""
+    normals and the default caster (the packet kernel where it is built: pinned, so the images
+    are the same on every CPU; the colours' barycentrics are computed from its hit faces)."""
 
     vertices: np.ndarray
     faces: np.ndarray
     colours: np.ndarray
     normals: np.ndarray
     caster: object
-    depth_caster: object
 
     @classmethod
     def of(cls, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> "SceneModel":
-        from ..raster.casters import EmbreeCaster, make_caster
+        from ..raster.casters import make_caster
 
         v = vertices[faces]
         normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         return cls(vertices, faces, colors.astype(np.float32), normals.astype(np.float32),
-                   EmbreeCaster(vertices, faces), make_caster(vertices, faces, "auto"))
+                   make_caster(vertices, faces, "auto"))
+
+    @property
+    def depth_caster(self):
+        return self.caster
 
     def colour_image(self, camera: Camera, cam_to_world: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB of the mesh's colours, shaded, seen from the pose."""
         from ..raster.frame import render_colours
 
         return render_colours(self.caster, camera, cam_to_world, self.faces, self.colours,
-                              self.normals)
+                              self.normals, vertices=self.vertices)
