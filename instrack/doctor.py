@@ -383,10 +383,15 @@ def cmd_doctor(a) -> int:
     _print_reports(reports)
     for line in split_lines(splits, downloaded):
         print(line)
-    from .raster.casters import caster_note, resolve_backend
+    from .raster.casters import caster_note, determinism_lines, isa_report, resolve_backend
 
-    print(f"{caster_note(resolve_backend('auto'), where=True)} (what `instrack run` uses with "
-          "--backend auto)")
+    caster = resolve_backend("auto")
+    print(f"{caster_note(caster, where=True)} (what `instrack run` uses with --backend auto)")
+    isa = isa_report()
+    print(f"instruction sets: this CPU {', '.join(isa['cpu']) or 'unknown'}; the packet kernel "
+          f"pinned to {isa['embree_packets']}; embreex (--backend embree) runs {isa['embreex']}")
+    for line in determinism_lines(caster):
+        print(line)
     total = sum(r.estimate_s or 0 for r in reports)
     if model:
         print(f"estimated `instrack run` time on this machine: {total / 3600:.2f} h "
@@ -397,7 +402,8 @@ def cmd_doctor(a) -> int:
                "splits": {n: {"listed": len(sids), "not_downloaded":
                               [s for s in sids if s not in have]} for n, sids in splits.items()},
                "no_split": [s for s in downloaded if splits and s not in owner],
-               "cost_model": asdict(model) if model else None, "estimate_total_s": total}
+               "cost_model": asdict(model) if model else None, "estimate_total_s": total,
+               "instruction_sets": isa, "bytes": determinism_lines(caster)}
         from .units import write_json_atomic
 
         write_json_atomic(a.json, doc)

@@ -171,10 +171,11 @@ def _statistics_lines(run, stats) -> list[str]:
             "step added simulated sensor faults (`instrack.lidar.lidar_faults`, seeded by "
             "sample and frame, the same for every seed; `[shards] lidar_faults`)" if faults else "; as recorded, no "
             "simulated faults") + ". The benchmark and training read it from the shards alone.")]
-    from ..raster.casters import caster_note
+    from ..raster.casters import caster_note, determinism_lines
 
     note = caster_note(run.caster)
-    lines += ["", note[0].upper() + note[1:] + "."]
+    lines += ["", note[0].upper() + note[1:] + ". What makes the bytes: "
+              + "; ".join(determinism_lines(run.caster)) + "."]
     mism = {s: n for _, st in stats for s, n in st.id_mismatches.items()}
     lines += ["", f"segGroups whose id differs from their objectId: {sum(mism.values())} (in "
               f"{len(mism)} scenes). Maps, prompts and text name the objectId, as the ScanNet++ "

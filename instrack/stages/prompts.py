@@ -68,10 +68,25 @@ class PromptsConfig:
     """erosion before drawing the clicks (keeps them off the mask's edge)"""
     min_mask_px: int = 5
     """reference masks smaller than this skip the (object, clip)"""
-    frames: Literal["contiguous", "view-diverse"] = "view-diverse"
-    """how a sample's frames are drawn: contiguous (clip_frames consecutive kept frames) or
-    view-diverse (clip_frames of the scene's kept frames spread in pose space around an
-    object: see :func:`view_diverse_clips`)"""
+    frames: Literal["targets", "contiguous", "view-diverse"] = "targets"
+    """how a sample's frames are drawn: targets (each sample built for the objects it prompts:
+    their visible frames spread in view, a few absent ones: see :func:`target_samples`),
+    contiguous (clip_frames consecutive kept frames) or view-diverse (clip_frames of the
+    scene's kept frames spread in pose space around an anchor object, whatever the prompts
+    target: :func:`view_diverse_clips`)"""
+    absent_share: float = 0.05
+    """targets: share of a sample's frames where the object it was built for is absent (no
+    pixel), so false positives are tested too (0.05 of 24 frames: 1)"""
+    join_share: float = 0.85
+    """targets: another prompted object (or text target) joins a sample, instead of getting
+    its own, when it is visible in at least this share of the sample's frames"""
+    objects: Literal["instance-classes", "all"] = "instance-classes"
+    """which annotated objects may be prompted: instance-classes (labels in the root's
+    metadata/instance_classes.txt, else the ScanNet++ v2 list bundled with instrack: no wall,
+    floor or ceiling) or all (every annotated group)"""
+    classes_file: str = ""
+    """a class list (one label a line) that replaces instance_classes.txt (objects =
+    instance-classes)"""
     view_diverse_visible: float = 0.75
     """view-diverse: share of a clip's frames drawn among its anchor object's visible frames
     (at least min_frames); the rest spread over the whole scene, the object mostly absent"""
@@ -146,6 +161,91 @@ def view_diverse_clips(frames: list, vis: dict, cfg: PromptsConfig, rng_for) -> 
     return clips
 
 
+def frame_pixels(frames: list, targets) -> np.ndarray:
+    """(n,) int64 pixels of the union of ``targets`` in each kept frame."""
+    want = {int(t) for t in targets}
+    return np.array([sum(v["pixels"] for v in f["visibility"] if int(v["object_id"]) in want)
+                     for f in frames], np.int64)
+
+
+def target_presence(frames: list, targets) -> tuple[np.ndarray, np.ndarray]:
+    """(present, absent) bool per kept frame for a target set: present with at least the
+    frame's ``visible_min_px`` pixels, absent with none (in between: a sliver, neither)."""
+    px = frame_pixels(frames, targets)
+    need = np.array([f["visible_min_px"] for f in frames], np.int64)
+    return px >= need, px == 0
+
+
+def target_sample(frames: list, targets, start: int, cfg: PromptsConfig, dirs, centres) -> list:
+    """The frames of a sample built for ``targets`` (sorted kept-frame indices): from
+    ``start`` (a frame where they are visible), farthest-point sampling in view distance over
+    the frames where they are visible, up to ``clip_frames`` less the absent frames, then
+    ``absent_share`` of the sample (rounded down; fewer when fewer frames show the targets, so
+    the share holds) among the frames where they are absent, spread the same way."""
+    present, absent = target_presence(frames, targets)
+    pool = np.flatnonzero(present)
+    n_abs = int(np.floor(cfg.absent_share * cfg.clip_frames + 1e-9))
+    n_present = min(len(pool), cfg.clip_frames - n_abs)
+    if n_present < cfg.clip_frames - n_abs:
+        n_abs = int(np.floor(cfg.absent_share / max(1e-9, 1 - cfg.absent_share) * n_present
+                             + 1e-9))
+    chosen = _farthest([int(start)], pool, n_present, dirs, centres)
+    if n_abs:
+        chosen = _farthest(chosen, np.flatnonzero(absent), n_present + n_abs, dirs, centres)
+    return sorted(chosen)
+
+
+def joins(frames: list, clip: list, targets, cfg: PromptsConfig) -> bool:
+    """Whether ``targets`` are visible in enough of a sample's frames to be prompted there
+    (``join_share`` of them, and at least ``min(min_frames, length)``)."""
+    present, _ = target_presence([frames[k] for k in clip], targets)
+    n = int(present.sum())
+    return n >= cfg.join_share * len(clip) and n >= min(cfg.min_frames, len(clip))
+
+
+def target_samples(frames: list, refs: dict, text_targets: list, cfg: PromptsConfig):
+    """Samples built for their targets. ``refs``: {object id: reference frame index} of the
+    chosen objects, in the order they are served (seeded); ``text_targets``: target sets
+    (tuples of object ids) of the scene's text records. Each target not yet served by a
+    sample gets its own (:func:`target_sample`, from its reference frame; a text target from
+    the frame where it is most visible); every later target visible in ``join_share`` of an
+    existing sample's frames joins it instead. Returns (clips, {object id: clip}, {text
+    target: clip}, [built-for list per clip])."""
+    if not frames:
+        return [], {}, {}, []
+    dirs, centres = view_geometry(frames)
+    clips: list[list[int]] = []
+    built: list[list] = []
+    obj_clip: dict = {}
+    text_clip: dict = {}
+
+    def place(targets):
+        for c, clip in enumerate(clips):
+            if joins(frames, clip, targets, cfg):
+                return c
+        return None
+
+    for oid, ref in refs.items():
+        c = place((oid,))
+        if c is None:
+            clips.append(target_sample(frames, (oid,), ref, cfg, dirs, centres))
+            built.append([[oid]])
+            c = len(clips) - 1
+        obj_clip[oid] = c
+    for t in text_targets:
+        present, _ = target_presence(frames, t)
+        if not present.any():
+            continue  # the text stage says why (never visible in a kept frame)
+        c = place(t)
+        if c is None:
+            start = int(np.argmax(frame_pixels(frames, t)))
+            clips.append(target_sample(frames, t, start, cfg, dirs, centres))
+            built.append([list(t)])
+            c = len(clips) - 1
+        text_clip[tuple(t)] = c
+    return clips, obj_clip, text_clip, built
+
+
 def compose_clips(frames: list, vis: dict, cfg: PromptsConfig, rng_for) -> list[list[int]]:
     """The scene's clips (frame indices) under ``cfg.frames``: the one place the policy is
     applied."""
@@ -188,16 +288,23 @@ def visible_frames(frames_doc: dict) -> dict[int, list[int]]:
     return out
 
 
+def class_ok(label: str, classes) -> bool:
+    """Whether an object of ``label`` may be prompted under the class list (None: any)."""
+    return classes is None or label.strip().lower() in classes
+
+
 def choose_objects(frames_doc: dict, cfg: PromptsConfig, rng: np.random.Generator,
-                   eligible: set | None = None):
-    """(candidates, chosen): object ids visible in >= min_frames frames (and in ``eligible``
-    when given: the scene scope's objects with a qualifying clip), and up to max_objects of
-    them drawn at random (both sorted)."""
+                   eligible: set | None = None, classes: frozenset | None = None):
+    """(candidates, chosen): object ids visible in >= min_frames frames whose label is in
+    ``classes`` (None: any) and not excluded (and in ``eligible`` when given: the scene
+    scope's objects with a qualifying clip), and up to max_objects of them drawn at random
+    (both sorted)."""
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
     excluded = {x.lower() for x in cfg.exclude_labels}
     vis = visible_frames(frames_doc)
     cands = sorted(oid for oid, fr in vis.items()
                    if len(fr) >= cfg.min_frames and labels.get(oid, "").lower() not in excluded
+                   and class_ok(labels.get(oid, ""), classes)
                    and (eligible is None or oid in eligible))
     if len(cands) <= cfg.max_objects:
         return cands, cands
@@ -349,6 +456,76 @@ def _clip_scope(sc: _Scene, chosen) -> tuple[list, int]:
     return prompts, too_small
 
 
+def _targets_scope(sc: "_Scene", refs: dict, rngs: dict, obj_clip: dict) -> tuple[list, int]:
+    """Prompts on samples built for their targets. An object that anchors its sample keeps the
+    reference frame the sample was built from; one that joined another's sample draws its
+    reference frame among that sample's frames where it is visible (seeded, the first whose
+    mask is usable). Clip scope: a reference frame in every sample the object joins."""
+    prompts, too_small = [], 0
+    for oid in refs:
+        rng = rngs[oid]
+        where = ([obj_clip[oid]] if sc.cfg.scope == "scene" else
+                 [c for c, clip in enumerate(sc.clips) if c == obj_clip[oid]
+                  or joins(sc.frames, clip, (oid,), sc.cfg)])
+        for c in where:
+            clip = sc.clips[c]
+            ref = refs[oid] if refs[oid] in clip else None
+            if ref is None:
+                present, _ = target_presence([sc.frames[k] for k in clip], (oid,))
+                pool = [clip[j] for j in np.flatnonzero(present)]
+                order = (pool[i] for i in rng.permutation(len(pool)))
+                ref = next((k for k in order if sc.usable(oid, k)), None)
+            if ref is None:
+                too_small += 1
+                continue
+            prompts += sc.prompt_set(oid, c, ref, rng)
+    return prompts, too_small
+
+
+def _reference_draws(sc: "_Scene", chosen, rng_for) -> tuple[dict, dict, int]:
+    """({object id: reference frame}, {object id: its generator}, objects with no usable mask)
+    in a seeded order: each object's frame drawn among its visible frames, the first whose
+    mask is usable."""
+    refs, rngs, too_small = {}, {}, 0
+    order = [chosen[i] for i in rng_for("targets", "order").permutation(len(chosen))]
+    for oid in order:
+        rng = rng_for("object", oid, "scene")
+        pool = sc.vis[oid]
+        ref = next((int(pool[i]) for i in rng.permutation(len(pool))
+                    if sc.usable(oid, int(pool[i]))), None)
+        if ref is None:
+            too_small += 1
+            continue
+        refs[oid], rngs[oid] = ref, rng
+    return refs, rngs, too_small
+
+
+def not_prompted(frames_doc: dict, cfg: PromptsConfig, classes, cands, prompted) -> dict:
+    """Objects visible in a kept frame that got no prompt, counted by reason."""
+    labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
+    excluded = {x.lower() for x in cfg.exclude_labels}
+    out = {"not an instance class": 0, "label excluded": 0,
+           "visible in fewer than min_frames kept frames": 0,
+           "not drawn (more candidates than max_objects)": 0,
+           "no usable reference mask": 0}
+    cands = set(cands)
+    for oid, fr in visible_frames(frames_doc).items():
+        lab = labels.get(oid, "")
+        if oid in prompted:
+            continue
+        if not class_ok(lab, classes):
+            out["not an instance class"] += 1
+        elif lab.lower() in excluded:
+            out["label excluded"] += 1
+        elif len(fr) < cfg.min_frames:
+            out["visible in fewer than min_frames kept frames"] += 1
+        elif oid in cands:
+            out["not drawn (more candidates than max_objects)"] += 1
+        else:
+            out["no usable reference mask"] += 1
+    return out
+
+
 def clip_docs(frames: list, clips, vis: dict | None = None) -> list[dict]:
     """Per clip: its frame ids, the visible pixels of every object per frame and (given
     ``vis``) its viewpoint spread (:func:`clip_spread`)."""
@@ -378,33 +555,123 @@ def _stats(frames, clips, cands, chosen, prompts, too_small) -> dict:
 
 
 def build_prompts(scene_id: str, frames_doc: dict, load_instance, cfg: PromptsConfig,
-                  rng_for, load_valid=None) -> dict:
+                  rng_for, load_valid=None, classes: frozenset | None = None,
+                  text_targets: tuple = ()) -> dict:
     """The stage's pure core. ``load_instance(frame_index) -> (H, W) uint16``;
     ``rng_for(*keys) -> Generator`` (seeded by scene, object, clip); ``load_valid(frame_index)
-    -> (H, W) bool`` usable pixels (None: all)."""
+    -> (H, W) bool`` usable pixels (None: all); ``classes``: the labels that may be prompted
+    (lower case; None: any); ``text_targets``: the target sets of the scene's text records
+    (the targets policy builds samples for them too)."""
     frames = frames_doc["frames"]
     vis = visible_frames(frames_doc)
-    clips = compose_clips(frames, vis, cfg, rng_for)
-    qual = _qualifying(vis, clips, cfg)
-    cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"),
-                                   set(qual) if cfg.scope == "scene" else None)
     labels = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
-    make = _scene_scope if cfg.scope == "scene" else _clip_scope
-    prompts, too_small = make(_Scene(scene_id, frames, clips, vis, qual, labels,
-                                     _RefFrames(load_instance, load_valid), cfg, rng_for),
-                              chosen)
+    refs_cache = _RefFrames(load_instance, load_valid)
+    built = None
+    if cfg.frames == "targets":
+        cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"), None, classes)
+        draw = _Scene(scene_id, frames, [], vis, {}, labels, refs_cache, cfg, rng_for)
+        refs, rngs, too_small = _reference_draws(draw, chosen, rng_for)
+        clips, obj_clip, _, built = target_samples(frames, refs, list(text_targets), cfg)
+        sc = _Scene(scene_id, frames, clips, vis, {}, labels, refs_cache, cfg, rng_for)
+        prompts, more = _targets_scope(sc, refs, rngs, obj_clip)
+        too_small += more
+    else:
+        clips = compose_clips(frames, vis, cfg, rng_for)
+        qual = _qualifying(vis, clips, cfg)
+        cands, chosen = choose_objects(frames_doc, cfg, rng_for("choose-objects"),
+                                       set(qual) if cfg.scope == "scene" else None, classes)
+        make = _scene_scope if cfg.scope == "scene" else _clip_scope
+        prompts, too_small = make(_Scene(scene_id, frames, clips, vis, qual, labels,
+                                         refs_cache, cfg, rng_for), chosen)
+    docs = clip_docs(frames, clips, vis)
+    for c, doc in enumerate(docs):
+        if built is not None:
+            doc["built_for"] = built[c]
+    for p in prompts:
+        p.update(target_frames(frames, clips[p["clip"]], p["object_ids"], p["ref_frame"]))
+    stats = _stats(frames, clips, cands, chosen, prompts, too_small)
+    stats["not_prompted"] = not_prompted(frames_doc, cfg, classes, cands,
+                                         {p["object_ids"][0] for p in prompts})
     return {"scene_id": scene_id, "config": {"clip_frames": cfg.clip_frames,
                                              "clip_stride": cfg.clip_stride, "scope": cfg.scope,
-                                             "frames": cfg.frames},
-            "candidates": cands, "chosen": chosen, "clips": clip_docs(frames, clips, vis),
-            "prompts": prompts, "stats": _stats(frames, clips, cands, chosen, prompts,
-                                                too_small)}
+                                             "frames": cfg.frames,
+                                             "absent_share": cfg.absent_share,
+                                             "objects": cfg.objects},
+            "candidates": cands, "chosen": chosen, "clips": docs,
+            "prompts": prompts, "stats": stats}
+
+
+def target_frames(frames: list, clip: list, targets, ref: int) -> dict:
+    """What a prompt's sample holds of its target: frames where it is present (at least the
+    frame's visibility threshold), absent (no pixel) and below the threshold (a sliver: not
+    scored), and its own view spread (the widest angle between two frames where it is
+    present, degrees), recorded on every prompt."""
+    present, absent = target_presence([frames[k] for k in clip], targets)
+    idx = np.flatnonzero(present)
+    spread = 0.0
+    if len(idx) >= 2:
+        d, _ = view_geometry([frames[clip[j]] for j in idx])
+        spread = float(np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0))).max())
+    return {"frames_present": int(present.sum()), "frames_absent": int(absent.sum()),
+            "frames_sliver": int(len(clip) - present.sum() - absent.sum()),
+            "target_spread_deg": round(spread, 3)}
+
+
+def prompt_classes(cfg: PromptsConfig, root) -> tuple[frozenset | None, Path | None]:
+    """(the labels that may be prompted, lower case, or None for any; the file they were read
+    from): ``classes_file``, else the root's ``metadata/instance_classes.txt``, else the
+    ScanNet++ v2 list bundled with the package."""
+    if cfg.objects == "all":
+        return None, None
+    path = Path(cfg.classes_file) if cfg.classes_file else None
+    if path is None and root is not None:
+        p = Path(root) / "metadata" / "instance_classes.txt"
+        path = p if p.is_file() else None
+    if path is None:
+        path = BUNDLED_CLASSES
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        from ..errors import DataError
+
+        raise DataError(f"cannot read the class list ({exc})", path=path)
+    return frozenset(x.strip().lower() for x in lines if x.strip()), path
+
+
+#: ScanNet++ v2's metadata/instance_classes.txt (2,753 labels; none is wall, floor or ceiling)
+BUNDLED_CLASSES = Path(__file__).resolve().parents[1] / "scannetpp" / "instance_classes.txt"
+
+
+def scene_text_targets(ctx, known: set) -> tuple:
+    """The target sets of the scene's text records (each a sorted tuple of known object ids),
+    sorted, for the targets policy."""
+    text_cfg = ctx.run.configs.get("text")
+    if text_cfg is None or not (text_cfg.l3dd or text_cfg.surprise3d):
+        return ()
+    from ..textsources import read_sources
+
+    records, _ = read_sources(text_cfg.l3dd, text_cfg.surprise3d)
+    return tuple(sorted({tuple(sorted(int(t) for t in r.targets)) for r in records
+                         if r.scene_id == ctx.scene_id and r.targets
+                         and all(int(t) in known for t in r.targets)}))
 
 
 # ---------------------------------------------------------------------------------------------
 # the unit
 def inputs(ctx) -> dict:
-    return {}
+    """The class list the objects are chosen by and, under the targets policy, the text
+    sources (samples are built for their targets)."""
+    cfg: PromptsConfig = ctx.config
+    out = {}
+    _, path = prompt_classes(cfg, ctx.run.dataset_root)
+    if path is not None:
+        out["classes"] = path
+    text_cfg = ctx.run.configs.get("text")
+    if cfg.frames == "targets" and text_cfg is not None:
+        out.update({f"{src}:{k}": Path(p) for src, files in (("l3dd", text_cfg.l3dd),
+                                                            ("surprise3d", text_cfg.surprise3d))
+                    for k, p in enumerate(files)})
+    return out
 
 
 def run(ctx, out_dir: Path) -> dict:
@@ -422,7 +689,12 @@ def run(ctx, out_dir: Path) -> dict:
         return read_png_map(map_path(raster_dir, doc["frames"][k]["frame_id"], "valid.png"),
                             np.uint8, ctx.scene_id) >= 128
 
-    rec = build_prompts(ctx.scene_id, doc, load_instance, ctx.config, ctx.rng, load_valid)
+    cfg: PromptsConfig = ctx.config
+    classes, _ = prompt_classes(cfg, ctx.run.dataset_root)
+    texts = (scene_text_targets(ctx, {o["object_id"] for o in doc["objects"]})
+             if cfg.frames == "targets" else ())
+    rec = build_prompts(ctx.scene_id, doc, load_instance, cfg, ctx.rng, load_valid, classes,
+                        texts)
     PROMPTS.write(out_dir, rec)
     return rec["stats"]
 

@@ -1,7 +1,10 @@
 """Stage 4: text prompts joined from L3DD and SURPRISE3D onto the scene's clips.
 
 A text prompt targets one or more objects (their union is the ground truth) and is attached
-to the clip that fits it best:
+to the clip that fits it best. Under the prompts stage's ``targets`` policy every record's
+target has a sample built for it (or joined one where it is visible in most frames): the
+record goes to the clip where the target is visible in the largest share of frames (then by
+the rules below). Otherwise:
 
 * L3DD: the clip whose kept frames' source positions overlap the record's ``frames_used`` span
   most (positions in the iPhone frame list), among clips where the target is visible; ties go
@@ -84,7 +87,11 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
     past it are a reject)."""
     known = {o["object_id"] for o in frames_doc["objects"]}
     local_label = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
+    from .prompts import target_frames
+
     clips = prompts_doc["clips"]
+    built_for_targets = prompts_doc.get("config", {}).get("frames") == "targets"
+    index = {f["frame_id"]: k for k, f in enumerate(frames_doc["frames"])}
     prompts, rejects = [], []
     for r in records:
         why = _record_problem(r, known, local_label, use_frames_used, n_poses)
@@ -99,10 +106,15 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
             rejects.append({"source": r.source, "key": r.key, "object_ids": list(r.targets),
                             **why})
             continue
-        rank = ((lambda s: (s[3], s[2], -s[0])) if r.source == "l3dd"
-                else (lambda s: (s[2], -s[0])))
+        if built_for_targets:  # the sample built for (or joined by) the target first
+            rank = (lambda s: (s[1] / len(s[4]), s[3], s[2], -s[0]))
+        elif r.source == "l3dd":
+            rank = (lambda s: (s[3], s[2], -s[0]))
+        else:
+            rank = (lambda s: (s[2], -s[0]))
         clip_i, n_vis, total_px, overlap, px = max(stats, key=rank)
         ref = max(range(len(px)), key=lambda k: (px[k], -k))
+        clip_frames = [index[f] for f in clips[clip_i]["frame_ids"]]
         prompts.append({
             "prompt_id": f"{scene_id}_{clip_i:04d}_{r.source}_{safe_id(r.key)}",
             "type": "text", "clip": clip_i, "object_ids": list(r.targets),
@@ -112,6 +124,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
             "ref_frame_id": clips[clip_i]["frame_ids"][ref],
             "frames_used_overlap": overlap if r.source == "l3dd" else None,
             "visible_frames": n_vis, "visible_px": total_px,
+            **target_frames(frames_doc["frames"], clip_frames, r.targets, ref),
         })
     prompts.sort(key=lambda p: p["prompt_id"])
     return prompts, rejects

@@ -128,9 +128,14 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig = 
         p.write_text("".join(f"{s}\n" for s in ids))
     meta = root / "metadata"
     meta.mkdir(parents=True, exist_ok=True)
-    labels = sorted({g for lab, _ in FURNITURE for g in [lab]} | set(SURFACE_LABELS) | {"drawer"})
-    (meta / "instance_classes.txt").write_text("".join(f"{x}\n" for x in labels))
-    (meta / "semantic_classes.txt").write_text("".join(f"{x}\n" for x in labels))
+    named = {lab for job in jobs for _, lab in (job[4] or [])}
+    labels = sorted({lab for lab, _ in FURNITURE} | set(SURFACE_LABELS) | {"drawer"} | named)
+    # as ScanNet++'s own lists: the semantic classes start with the surfaces, the instance
+    # classes (the objects one prompts) hold none of them
+    things = [x for x in labels if x.strip().lower() not in SURFACE_LABELS]
+    (meta / "instance_classes.txt").write_text("".join(f"{x}\n" for x in things))
+    (meta / "semantic_classes.txt").write_text("".join(
+        f"{x}\n" for x in [*SURFACE_LABELS, *things]))
     from dataclasses import asdict
 
     # the marker tools read to know the data is synthetic (its LiDAR exact, for one)
