@@ -15,15 +15,20 @@ def add_commands(sub) -> None:
     d = "(default: %(default)s)"
     r = bs.add_parser("run", help="run reference models, write predictions, score, report")
     r.add_argument("--model", default="copy,flow,lift",
-                   help="comma-separated models: built in (copy, flow, lift, learned) or any "
-                        f"tracker as package.module:Name (instrack.bench.trackers) {d}")
+                   help="comma-separated models: built in (copy, flow, lift, learned, and the "
+                        "floors empty and reference-only) or any tracker as package.module:Name "
+                        f"(instrack.bench.trackers) {d}")
+    r.add_argument("--no-floors", action="store_true",
+                   help="do not add the two floors (empty, reference-only: models that know "
+                        "nothing, run first by default; they cost nothing)")
     r.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
     r.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     r.add_argument("--report", type=Path, required=True, help="report directory")
     r.add_argument("--shuffle", action="store_true",
                    help="feed each clip's frames in a random order (permutation study)")
-    r.add_argument("--exclude-reference", action="store_true",
-                   help="do not score the prompted frame (semi-supervised protocol)")
+    r.add_argument("--include-reference", action="store_true",
+                   help="also score the prompted frame (by default it is not, as DAVIS and "
+                        "SA-V skip it)")
     r.add_argument("--seed", type=int, default=0, help=f"seed of shuffling and noise {d}")
     r.add_argument("--workers", type=int, default=1,
                    help=f"processes the samples are spread over {d}")
@@ -51,7 +56,8 @@ def add_commands(sub) -> None:
     s.add_argument("--name", default=None, help="row name (default: the directory's name)")
     s.add_argument("--allow-missing", action="store_true",
                    help="score prompts without a prediction as 0 and say how many")
-    s.add_argument("--exclude-reference", action="store_true")
+    s.add_argument("--include-reference", action="store_true",
+                   help="also score the prompted frame (not by default)")
     s.add_argument("--report", type=Path, default=None, help="also write the tables here")
     s.add_argument("--workers", type=int, default=1,
                    help=f"processes the samples are spread over {d}")
@@ -97,7 +103,11 @@ def cmd_run(a) -> int:
     from .run import run_models
     from .trackers import model_name
 
+    from .trackers import FLOORS
+
     specs = [m for m in a.model.split(",") if m]
+    if not a.no_floors:
+        specs = [f for f in FLOORS if f not in specs] + specs
     names = {model_name(m): m for m in specs}  # an unknown model is a DataError: exit 2
     if len(names) < len(specs):
         print(f"error: two models of {specs} go by one name", file=sys.stderr)
@@ -110,7 +120,7 @@ def cmd_run(a) -> int:
                    desc="+".join(names), unit="prompt")
     results = run_models({m: a.report / "predictions" / m for m in names}, a.dataset, split,
                          shuffle=a.shuffle, seed=a.seed, workers=a.workers,
-                         exclude_reference=a.exclude_reference, progress=bar.update,
+                         include_reference=a.include_reference, progress=bar.update,
                          write_depth=a.write_depth, specs=names,
                          options={k: str(v) for k, v in options.items() if v is not None},
                          samples=a.samples, types=_types(a.types))
@@ -167,7 +177,7 @@ def cmd_train(a) -> int:
 def cmd_score(a) -> int:
     from .run import score
 
-    r = score(a.dataset, a.split, a.predictions, a.exclude_reference, a.allow_missing,
+    r = score(a.dataset, a.split, a.predictions, a.include_reference, a.allow_missing,
               a.workers, samples=a.samples, types=_types(a.types), per_prompt=a.per_prompt)
     if r["missing"]:
         print(f"{r['missing']} prompts had no prediction and scored 0", file=sys.stderr)

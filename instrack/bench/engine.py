@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import DataError
 from ..masks import LabelRuns, encode_rle_crop
 from .baselines import farneback, flow_gray, flow_maps, lift_project, lift_world, splat, warp
 
@@ -236,29 +237,34 @@ def frame_order(sample, seed: int, shuffle: bool) -> list:
     return order
 
 
-def score_rles(preds: list, work: SampleWork, prompt: dict, exclude_reference: bool):
-    """(S-mIoU, S-SR, {frame index: IoU}) of one prompt from RLEs, as
-    :func:`instrack.bench.metrics.prompt_scores` computes them from masks (IoU over valid
-    pixels; an empty target scores 1 when the prediction is empty too), or None when no frame
-    is left."""
-    from ..masks import rle_area, rle_intersect
+def frame_thresholds(sample) -> list[int]:
+    """Per frame of a sample its visibility threshold (``visible_min_px``, recorded by the
+    shards); a DataError for samples made before it was recorded: they were drawn by another
+    policy and cannot be scored by this benchmark."""
+    try:
+        return [int(f["visible_min_px"]) for f in sample.meta["frames"]]
+    except KeyError:
+        raise DataError(f"sample {sample.key}: made by an older instrack (its frames record no "
+                        "visible_min_px): rebuild the dataset with instrack run --force; "
+                        "results of older datasets are not comparable with this benchmark")
 
-    ious, frames = [], []
+
+def score_rles(preds: list, work: SampleWork, prompt: dict, include_reference: bool = False):
+    """The prompt's :class:`~instrack.bench.metrics.PromptScore` from RLEs, as
+    :func:`instrack.bench.metrics.prompt_scores` computes it from masks (one definition:
+    :func:`~instrack.bench.metrics.score_parts`), or None for a sample without frames."""
+    from ..masks import rle_area, rle_intersect
+    from .metrics import score_parts
+
+    parts = []
     for k in range(work.n):
-        if exclude_reference and k == prompt["ref_frame"]:
-            continue
-        frames.append(k)
         p = preds[k]
         g, ga = work.truth(k, prompt["object_ids"])
         v = work.valid_rle(k)
         if v is not None:
             p = rle_intersect(p, v)
         pa = rle_area(p)
-        if ga == 0:
-            ious.append(1.0 if pa == 0 else 0.0)
-            continue
-        inter = rle_area(rle_intersect(p, g))
-        ious.append(inter / (pa + ga - inter))
-    if not ious:
-        return None
-    return float(np.mean(ious)), float(all(i > 0.5 for i in ious)), dict(zip(frames, ious))
+        inter = rle_area(rle_intersect(p, g)) if ga and pa else 0
+        parts.append((ga, pa, inter))
+    return score_parts(parts, frame_thresholds(work.sample), int(prompt["ref_frame"]),
+                       include_reference)

@@ -1,14 +1,24 @@
 """Promptable Instance Spatial Tracking metrics (the G2TAM paper's S-mIoU and S-SR).
 
-Conventions, pinned down and tested:
+Conventions, pinned down and tested (``tests/test_bench.py``):
 
-* Per prompt over the clip's N frames: frame IoU = |P & G| / |P | G|; a frame where the target
-  is absent (G empty) scores 1 if the prediction is empty too, else 0 (SA-V's convention).
-* S-mIoU = mean of the frame IoUs; S-SR = 1 if EVERY frame's IoU > 0.5, else 0 (the strict
-  form of DAVIS recall).
-* The reference (prompted) frame counts, as the paper's formula covers all N views;
-  ``exclude_reference=True`` drops it (the semi-supervised protocol). A one-frame clip with the
-  reference excluded has no frame to score and is left out, counted.
+* A frame of a prompt's sample is, for its target (the union of the prompt's objects):
+  *present* when the target holds at least the frame's ``visible_min_px`` pixels (the raster
+  stage's visibility threshold, recorded per frame in the shards), *absent* when it holds none,
+  and a *sliver* in between (too small for anyone to segment at IoU > 0.5: neither right nor
+  wrong, not scored, counted).
+* The headline: per prompt, frame IoU = |P & G| / |P | G| over the valid pixels on its present
+  frames; S-mIoU = their mean; S-SR = 1 if EVERY present frame's IoU > 0.5 (the paper's
+  formula, the strict form of DAVIS recall). The reference (prompted) frame is not scored, as
+  DAVIS and SA-V skip the prompted frame (``include_reference=True`` scores it). A prompt with
+  no present frame left is not in the headline (counted). An empty prediction scores 0.
+* Beside it, never folded in: absence, per group the share of absent frames where the model
+  predicted a target (its false-positive rate); the all-frames figure under the earlier rule
+  (every frame, the reference included, an absent target with an empty prediction scoring 1,
+  SA-V's convention), labelled so, so earlier numbers compare; and the share of prompts whose
+  S-mIoU > 0.5 (labelled: a looser reading of S-SR; the paper's S-SR exceeds its S-mIoU in all
+  seven rows, which the strict formula rarely gives, so its S-SR is probably a per-prompt
+  threshold of this kind).
 * Aggregates, each with its prompt count: Text (text prompts), Visual (point and box), Mask
   (mask prompts, reported on its own), Overall (mean over all text, point and box prompts),
   and Point and Box alone. Means are over prompts (every prompt weighs the same, so groups are
@@ -21,43 +31,112 @@ Conventions, pinned down and tested:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..masks import iou
 
-frame_iou = iou  # the per-frame score: IoU over the valid pixels, both empty = 1
+frame_iou = iou  # IoU over the valid pixels, both empty = 1 (the all-frames rule's frame score)
 
 
-def prompt_scores(preds: list, gts: list, ref_frame: int, exclude_reference: bool = False,
-                  valid: list | None = None):
-    """(S-mIoU in [0, 1], S-SR in {0, 1}, frame IoUs) for one prompt, or None when no frame
-    is left to score. ``valid``: per frame, the pixels that count (anonymized ones do not)."""
+@dataclass
+class PromptScore:
+    """One prompt's scores (fractions, not percent). ``s_miou`` / ``s_sr``: the headline over
+    present frames (None when no present frame is scored); ``frame_iou``: {frame index: IoU}
+    of those frames; ``absent`` / ``false_positives``: absent frames scored and those with a
+    non-empty prediction; ``slivers``: frames ignored; ``all_miou`` / ``all_sr``: every frame
+    under the earlier rule."""
+
+    s_miou: float | None
+    s_sr: float | None
+    frame_iou: dict = field(default_factory=dict)
+    absent: int = 0
+    false_positives: int = 0
+    slivers: int = 0
+    all_miou: float = 0.0
+    all_sr: float = 0.0
+
+
+def score_parts(parts: list, min_px: list, ref_frame: int,
+                include_reference: bool = False) -> PromptScore | None:
+    """The one definition of the conventions above. ``parts``: per frame of the sample
+    ``(target area, prediction area, intersection)`` over the valid pixels; ``min_px``: per
+    frame the visibility threshold. None for a sample without frames."""
+    if not parts:
+        return None
+    all_ious, ious = [], {}
+    absent = false_pos = slivers = 0
+    for k, (ga, pa, inter) in enumerate(parts):
+        iou_k = (1.0 if pa == 0 else 0.0) if ga == 0 else inter / (pa + ga - inter)
+        all_ious.append(iou_k)
+        if k == ref_frame and not include_reference:
+            continue
+        if ga >= max(1, int(min_px[k])):
+            ious[k] = iou_k
+        elif ga == 0:
+            absent += 1
+            false_pos += pa > 0
+        else:
+            slivers += 1
+    vals = list(ious.values())
+    return PromptScore(float(np.mean(vals)) if vals else None,
+                       float(all(i > 0.5 for i in vals)) if vals else None, ious, absent,
+                       int(false_pos), slivers, float(np.mean(all_ious)),
+                       float(all(i > 0.5 for i in all_ious)))
+
+
+def prompt_scores(preds: list, gts: list, ref_frame: int, include_reference: bool = False,
+                  valid: list | None = None, min_px: list | None = None) -> PromptScore | None:
+    """:func:`score_parts` of (H, W) bool masks: ``preds`` and ``gts`` per frame, ``valid``
+    per frame the pixels that count (anonymized ones do not), ``min_px`` per frame the
+    visibility threshold (default 1: any target pixel makes it present)."""
     if len(preds) != len(gts):
         raise ValueError(f"{len(preds)} predicted frames for {len(gts)} ground-truth frames")
     valid = valid if valid is not None else [None] * len(gts)
-    ious = [frame_iou(p, g, v) for k, (p, g, v) in enumerate(zip(preds, gts, valid))
-            if not (exclude_reference and k == ref_frame)]
-    if not ious:
-        return None
-    return float(np.mean(ious)), float(all(i > 0.5 for i in ious)), ious
+    parts = []
+    for p, g, v in zip(preds, gts, valid):
+        p, g = np.asarray(p, bool), np.asarray(g, bool)
+        if v is not None:
+            p, g = p & v, g & v
+        parts.append((int(g.sum()), int(p.sum()), int((p & g).sum())))
+    return score_parts(parts, min_px if min_px is not None else [1] * len(gts), ref_frame,
+                       include_reference)
 
 
 GROUPS = {"text": ("text",), "visual": ("point", "box"), "mask": ("mask",),
           "overall": ("text", "point", "box"), "point": ("point",), "box": ("box",)}
 
 
+def _mean(xs):
+    return 100 * float(np.mean(xs)) if xs else None
+
+
 def aggregate(rows: list[dict]) -> dict:
-    """rows: {"type", "s_miou", "s_sr"} per prompt -> {group: {s_miou, s_sr, n}} in percent.
-    Groups: the paper's Text / Visual / Overall (means over their prompts, so weighted by
-    prompt count as the paper's are), Mask, and each prompt type alone."""
+    """rows: per prompt {"type", "s_miou", "s_sr", "all_miou", "all_sr", "absent",
+    "false_positives", "slivers"} (fractions; s_miou None without a present frame) ->
+    {group: {...}} in percent. Per group: the headline ``s_miou`` / ``s_sr`` over the prompts
+    with a present frame (``n`` of them; ``unscored``: the others), ``sr_miou50`` (share of
+    those prompts with S-mIoU > 0.5), ``false_positive_rate`` over the absent frames
+    (``absent_frames``), ``sliver_frames``, and ``all_frames`` (the earlier rule's S-mIoU /
+    S-SR over every prompt)."""
     out = {}
     for g, types in GROUPS.items():
         sel = [r for r in rows if r["type"] in types]
-        out[g] = {"s_miou": 100 * float(np.mean([r["s_miou"] for r in sel])) if sel else None,
-                  "s_sr": 100 * float(np.mean([r["s_sr"] for r in sel])) if sel else None,
-                  "n": len(sel)}
+        head = [r for r in sel if r["s_miou"] is not None]
+        absent = sum(r.get("absent", 0) for r in sel)
+        fp = sum(r.get("false_positives", 0) for r in sel)
+        out[g] = {"s_miou": _mean([r["s_miou"] for r in head]),
+                  "s_sr": _mean([r["s_sr"] for r in head]),
+                  "n": len(head), "unscored": len(sel) - len(head),
+                  "sr_miou50": _mean([float(r["s_miou"] > 0.5) for r in head]),
+                  "absent_frames": absent, "false_positive_rate": 100 * fp / absent
+                  if absent else None,
+                  "sliver_frames": sum(r.get("slivers", 0) for r in sel),
+                  "present_frames": sum(len(r.get("frame_iou") or ()) for r in head),
+                  "all_frames": {"s_miou": _mean([r["all_miou"] for r in sel if "all_miou" in r]),
+                                 "s_sr": _mean([r["all_sr"] for r in sel if "all_sr" in r]),
+                                 "n": len(sel)}}
     return out
 
 
@@ -72,6 +151,8 @@ def spread_parts(sample, ref: int, ious: dict) -> dict:
     reference frame's (from the sample's poses)."""
     from ..geometry import view_angles, view_geometry
 
+    if not ious:
+        return {}
     frames = sample.meta["frames"]
     d, _ = view_geometry([frames[k] for k in ious])
     angle = view_angles(d, view_geometry([frames[ref]])[0][0])
@@ -91,7 +172,7 @@ def by_spread(rows: list[dict]) -> dict:
     group's S-mIoU."""
     out = {}
     for g, types in GROUPS.items():
-        sel = [r for r in rows if r["type"] in types and "spread" in r]
+        sel = [r for r in rows if r["type"] in types and r.get("spread")]
         if not sel:
             continue
         out[g] = {}
@@ -111,7 +192,7 @@ def bootstrap_intervals(rows: list[dict], n_boot: int = 1000, seed: int = 0) -> 
     scenes = sorted({r["scene"] for r in rows})
     out = {}
     for g, types in GROUPS.items():
-        sel = [r for r in rows if r["type"] in types]
+        sel = [r for r in rows if r["type"] in types and r["s_miou"] is not None]
         if not sel:
             out[g] = None
             continue

@@ -36,7 +36,7 @@ def predict(model: str, item, seed: int = 0, shuffle: bool = False):
     return masks, depths
 
 
-def score(dataset: Path, split: str, predictions: dict, exclude_reference: bool = False) -> dict:
+def score(dataset: Path, split: str, predictions: dict, include_reference: bool = False) -> dict:
     """{prompt id: masks} scored by decoding: the aggregate rows and the depth of the
     predictions' own depths ({prompt id: (masks, depths)})."""
     rows = []
@@ -47,11 +47,15 @@ def score(dataset: Path, split: str, predictions: dict, exclude_reference: bool 
         if pid not in predictions:
             continue
         masks, depths = predictions[pid]
-        sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], exclude_reference,
-                           item.sample.valid)
+        from .engine import frame_thresholds
+
+        sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], include_reference,
+                           item.sample.valid, frame_thresholds(item.sample))
         if sc is not None:
-            rows.append({"type": item.prompt["type"], "s_miou": sc[0], "s_sr": sc[1],
-                         "scene": item.sample.meta["scene_id"]})
+            rows.append({"type": item.prompt["type"], "s_miou": sc.s_miou, "s_sr": sc.s_sr,
+                         "scene": item.sample.meta["scene_id"], "absent": sc.absent,
+                         "false_positives": sc.false_positives, "slivers": sc.slivers,
+                         "all_miou": sc.all_miou, "all_sr": sc.all_sr})
         if item.sample.key not in seen and depths is not None:
             seen.add(item.sample.key)
             from ..codecs import decode_png_map, depth_to_mm, encode_png

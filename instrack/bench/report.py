@@ -38,7 +38,13 @@ def _cell(r: dict, g: str) -> str:
 
 def report_markdown(results: dict, title: str) -> str:
     groups = ("text", "visual", "overall", "point", "box", "mask")
+    include = any(r.get("include_reference") for r in results.values())
     lines = [f"# {title}", "",
+             "The headline: S-mIoU / S-SR over the frames where the prompt's target is present "
+             "(at least the frame's visibility threshold), the reference frame "
+             + ("included (--include-reference)" if include else "not scored") +
+             "; frames with a sliver of the target are ignored. `empty` and `reference-only` "
+             "are the floors: models that know nothing.", "",
              "| model | " + " | ".join(f"{g.capitalize()} S-mIoU / S-SR" for g in groups) +
              " | Abs Rel | delta<1.03 | prompts (T/P/B/M) | scenes |",
              "|---|" + "---|" * (len(groups) + 4)]
@@ -48,6 +54,29 @@ def report_markdown(results: dict, title: str) -> str:
             f" | {fmt(r['depth']['abs_rel'], 2)} | {fmt(r['depth']['delta_1_03'], 2)} | "
             f"{r['text']['n']}/{r['point']['n']}/{r['box']['n']}/{r['mask']['n']} | "
             f"{r.get('scenes', '-')} |")
+    lines += ["", "Beside the headline, never folded into it: the false-positive rate on "
+              "frames where the target is absent (share of them with a predicted target, %); "
+              "the share of prompts whose S-mIoU > 0.5 (a looser reading of S-SR, %); the "
+              "all-frames figure under the earlier rule (every frame, the reference too, an "
+              "absent target with an empty prediction scoring 1), so older numbers compare:", "",
+              "| model | false positives on absent frames (T / V / O) | S-mIoU > 0.5 "
+              "(T / V / O) | all frames, earlier rule: O S-mIoU / S-SR |", "|---|---|---|---|"]
+    for name, r in results.items():
+        fp = " / ".join(fmt(r[g].get("false_positive_rate")) for g in ("text", "visual",
+                                                                        "overall"))
+        sr = " / ".join(fmt(r[g].get("sr_miou50")) for g in ("text", "visual", "overall"))
+        af = r["overall"].get("all_frames") or {}
+        lines.append(f"| {name} | {fp} | {sr} | {fmt(af.get('s_miou'))} / "
+                     f"{fmt(af.get('s_sr'))} |")
+    o = next(iter(results.values()))["overall"] if results else {}
+    frames = (o.get("present_frames") or 0) + (o.get("absent_frames") or 0) + (
+        o.get("sliver_frames") or 0)
+    if frames:
+        lines += ["", f"Scored (prompt, frame) pairs of the Overall group: {frames}: target "
+                  f"present {o['present_frames']}, absent {o['absent_frames']} "
+                  f"({100 * o['absent_frames'] / frames:.1f}%: the absent share), a sliver "
+                  f"{o['sliver_frames']} (ignored); prompts without a present frame left: "
+                  f"{o.get('unscored', 0)} (not in the headline)."]
     lines += ["", "Published rows, measured on REAL ScanNet++ by the G2TAM paper (not comparable "
               "to a synthetic split):", "",
               "| model | Text | Visual | Overall | depth (Abs Rel / delta<1.03) |",
@@ -59,9 +88,8 @@ def report_markdown(results: dict, title: str) -> str:
     lines += ["", "S-mIoU / S-SR in percent over prompts, [95% bootstrap interval over scenes]; "
               "Visual = point + box prompts; Overall = text + point + box (means over prompts: "
               "weighted by prompt count, as the paper's); Point, Box and Mask alone. Text rows "
-              "of the reference models use oracle grounding of the reference view. The "
-              "reference frame counts unless --exclude-reference. With one scene the interval "
-              "has zero width: there is nothing to resample."]
+              "of the reference models use oracle grounding of the reference view. With one "
+              "scene the interval has zero width: there is nothing to resample."]
     lines += spread_table(results)
     sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
                    None)
@@ -83,7 +111,8 @@ def spread_table(results: dict) -> list[str]:
     if not rows:
         return []
     names = [b for b, _, _ in SPREAD_BUCKETS]
-    out = ["", "S-mIoU by the angle between the reference view and a frame (degrees; a frame "
+    out = ["", "S-mIoU by the angle between the reference view and a frame, over the frames "
+           "where the target is present (degrees; a frame "
            "weighs 1 / its prompt's frame count, as in S-mIoU; share: of that weight; "
            "sum(share x S-mIoU) = the group's S-mIoU):", "",
            "| model | group | " + " | ".join(f"{b} S-mIoU (share)" for b in names) + " |",

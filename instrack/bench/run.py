@@ -31,7 +31,7 @@ class Job:
     """((name, directory), ...): every directory scored; computed models' are written first"""
     seed: int = 0
     shuffle: bool = False
-    exclude_reference: bool = False
+    include_reference: bool = False
     allow_missing: bool = False
     options: tuple = ()
     """((key, value), ...): the trackers' options (``checkpoint``, ``device``, ...)"""
@@ -153,16 +153,19 @@ def _score_directory(d: Path, preds: dict | None, items: list, work, job: Job) -
                                 "it 0)", path=d / "masks")
             missing.append(pid)
             rows.append({"type": it.prompt["type"], "s_miou": 0.0, "s_sr": 0.0, "scene": scene,
-                         "prompt_id": pid, "sample": work.sample.key, "frame_iou": None})
+                         "prompt_id": pid, "sample": work.sample.key, "frame_iou": None,
+                         "all_miou": 0.0, "all_sr": 0.0})
             continue
-        sc = score_rles(r, work, it.prompt, job.exclude_reference)
+        sc = score_rles(r, work, it.prompt, job.include_reference)
         if sc is None:
             skipped += 1
             continue
-        rows.append({"type": it.prompt["type"], "s_miou": sc[0], "s_sr": sc[1], "scene": scene,
-                     "prompt_id": pid, "sample": work.sample.key,
-                     "frame_iou": {str(k): v for k, v in sc[2].items()},
-                     "spread": spread_parts(work.sample, it.prompt["ref_frame"], sc[2])})
+        rows.append({"type": it.prompt["type"], "s_miou": sc.s_miou, "s_sr": sc.s_sr,
+                     "scene": scene, "prompt_id": pid, "sample": work.sample.key,
+                     "frame_iou": {str(k): v for k, v in sc.frame_iou.items()},
+                     "absent": sc.absent, "false_positives": sc.false_positives,
+                     "slivers": sc.slivers, "all_miou": sc.all_miou, "all_sr": sc.all_sr,
+                     "spread": spread_parts(work.sample, it.prompt["ref_frame"], sc.frame_iou)})
     return {"rows": rows, "missing": missing, "skipped": skipped, "depth": []}
 
 
@@ -184,7 +187,7 @@ def run_samples(dataset: Path, split: str, job: Job, workers: int = 1, progress=
     return [done[i] for i in sorted(done)]
 
 
-def summarize(results: list, name: str, split: str, exclude_reference: bool) -> dict:
+def summarize(results: list, name: str, split: str, include_reference: bool) -> dict:
     """The table row of one predictions directory: groups, prompt types, 95% bootstrap
     intervals over scenes, depth."""
     rows = [r for res in results for r in res["results"][name]["rows"]]
@@ -197,29 +200,29 @@ def summarize(results: list, name: str, split: str, exclude_reference: bool) -> 
     out["by_spread"] = by_spread(rows)
     out["depth"] = depth.result()
     out["missing"] = sum(len(res["results"][name]["missing"]) for res in results)
-    out["unscored_one_frame_clips"] = sum(res["results"][name]["skipped"] for res in results)
+    out["unscored_empty_samples"] = sum(res["results"][name]["skipped"] for res in results)
     out["scenes"] = len({r["scene"] for r in rows})
     from collections import Counter
 
     sources = Counter(res["sensor"] for res in results)  # samples by where their depth came from
     out["sensor_depth"] = dict(sorted(sources.items()))
     out["split"] = split
-    out["exclude_reference"] = exclude_reference
+    out["include_reference"] = include_reference
     return out
 
 
-def score(dataset: Path, split: str, pred_dir: Path, exclude_reference: bool = False,
+def score(dataset: Path, split: str, pred_dir: Path, include_reference: bool = False,
           allow_missing: bool = False, workers: int = 1, *, samples: int | None = None,
           types: tuple | None = None, per_prompt: Path | None = None) -> dict:
     """Score a predictions directory on a split (its first ``samples`` only, when given);
     returns the aggregate table row. ``per_prompt``: also write every prompt's scores there
     (:func:`prompt_rows`)."""
     split = resolve_split(dataset, split)
-    job = Job(dirs=(("pred", str(pred_dir)),), exclude_reference=exclude_reference,
+    job = Job(dirs=(("pred", str(pred_dir)),), include_reference=include_reference,
               allow_missing=allow_missing, samples=samples,
               types=tuple(types) if types else None)
     results = run_samples(dataset, split, job, workers)
-    row = summarize(results, "pred", split, exclude_reference)
+    row = summarize(results, "pred", split, include_reference)
     if samples is not None:
         row["first_samples"] = samples
     if per_prompt is not None:
@@ -234,12 +237,13 @@ def prompt_rows(results: list, name: str = "pred") -> list[dict]:
     """Every scored prompt of one directory: prompt_id, sample, type, s_miou and s_sr in
     [0, 1], frame_iou {frame index: IoU} (None for a prompt without a prediction), in sample
     order: the numbers the summary is made of."""
-    keep = ("prompt_id", "sample", "type", "s_miou", "s_sr", "frame_iou")
-    return [{k: r[k] for k in keep} for res in results for r in res["results"][name]["rows"]]
+    keep = ("prompt_id", "sample", "type", "s_miou", "s_sr", "frame_iou", "absent",
+            "false_positives", "slivers", "all_miou", "all_sr")
+    return [{k: r.get(k) for k in keep} for res in results for r in res["results"][name]["rows"]]
 
 
 def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = False,
-               seed: int = 0, workers: int = 1, exclude_reference: bool = False, progress=None,
+               seed: int = 0, workers: int = 1, include_reference: bool = False, progress=None,
                checkpoint=None, write_depth: bool = False, specs: dict | None = None,
                options: dict | None = None, samples: int | None = None,
                types: tuple | None = None) -> dict:
@@ -264,11 +268,11 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = Fa
                             **record})
     job = Job(compute=tuple(specs.items()),
               dirs=tuple((m, str(d)) for m, d in pred_dirs.items()), seed=seed,
-              shuffle=shuffle, exclude_reference=exclude_reference,
+              shuffle=shuffle, include_reference=include_reference,
               options=tuple(sorted(options.items())), write_depth=write_depth,
               samples=samples, types=tuple(types) if types else None)
     results = run_samples(dataset, split, job, workers, progress)
-    out = {m: summarize(results, m, split, exclude_reference) for m in pred_dirs}
+    out = {m: summarize(results, m, split, include_reference) for m in pred_dirs}
     if samples is not None:
         for row in out.values():
             row["first_samples"] = samples  # a subset: said in the results and the report

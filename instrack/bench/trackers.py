@@ -239,6 +239,40 @@ class Lift(Copy):
                 for inp in inputs]
 
 
+class Empty(Tracker):
+    """A floor: nothing in any frame, the reference frame too (it knows nothing). Scores 0 on
+    the headline by construction; its false-positive rate is 0."""
+
+    name = "empty"
+    version = 1
+
+    def predict_rles(self, inputs, work):
+        if not inputs:
+            return []
+        h, w = inputs[0].rgb[0].shape[:2]
+        blank = encode_rle(np.zeros((h, w), bool))
+        return [[blank] * work.n for _ in inputs]
+
+
+class ReferenceOnly(Tracker):
+    """A floor: the prompt's reference mask on its reference frame, nothing elsewhere (it
+    knows only what the prompt gave). On the headline, which skips the reference frame, it
+    scores as empty does; with --include-reference its reference frames count."""
+
+    name = "reference-only"
+    version = 1
+
+    def predict_rles(self, inputs, work):
+        out = []
+        for inp in inputs:
+            h, w = inp.rgb[0].shape[:2]
+            blank = encode_rle(np.zeros((h, w), bool))
+            rles = [blank] * work.n
+            rles[inp.ref_frame] = inp.reference_rle
+            out.append(rles)
+        return out
+
+
 class Learned(Copy):
     """The small U-Net of :mod:`instrack.bench.learned` (``--checkpoint``)."""
 
@@ -265,7 +299,11 @@ class Learned(Copy):
 
 
 #: the built-in trackers, by name: the one list of them
-BUILTIN: dict[str, type[Tracker]] = {t.name: t for t in (Copy, Flow, Lift, Learned)}
+BUILTIN: dict[str, type[Tracker]] = {t.name: t for t in (Empty, ReferenceOnly, Copy, Flow,
+                                                          Lift, Learned)}
+
+#: the models that know nothing, run first by ``bench run`` (the floor of every table)
+FLOORS = ("empty", "reference-only")
 
 
 #: trackers in the package that need an extra (their module imported only when named)

@@ -75,12 +75,19 @@ def _frame_json(fr: dict) -> dict:
     return {"frame_id": fr["frame_id"], "position": fr["position"],
             "camera": Camera.from_json(fr["camera"]).to_json(),
             "cam_to_world": fr["cam_to_world"], "pose_fit": fr.get("pose_fit"),
-            "lidar": bool(fr.get("lidar"))}
+            "lidar": bool(fr.get("lidar")), "visible_min_px": int(fr["visible_min_px"])}
+
+
+#: what every prompt records of its target in its sample (stages.prompts.target_frames)
+TARGET_FIELDS = ("frames_present", "frames_absent", "frames_sliver", "target_spread_deg")
 
 
 def _prompt_json(p: dict) -> dict:
     out = {"prompt_id": p["prompt_id"], "type": p["type"], "object_ids": p["object_ids"],
            "ref_frame": p["ref_frame"]}
+    for k in TARGET_FIELDS:
+        if k in p:
+            out[k] = p[k]
     if p["type"] == "text":
         out.update(text=p["text"], source=p["source"], category=p["category"],
                    anchor_ids=p["anchor_ids"], source_key=p["source_key"])
