@@ -190,8 +190,9 @@ def _spread_lines(run, stats) -> list[str]:
     lines = ["## Viewpoint spread of the samples", "",
              "Per sample, the largest angle between two of its frames' viewing directions and "
              "the largest distance between two camera centres; for the policy this run used "
-             f"(`[prompts] frames = \"{used}\"`) and for the other one, drawn from the same kept "
-             "frames. Histogram: samples per 15-degree bin, 0 to 180.", "",
+             f"(`[prompts] frames = \"{used}\"`) and for the others, drawn from the same kept "
+             "frames (the targets policy only when the run used it: it draws reference masks). "
+             "Histogram: samples per 15-degree bin, 0 to 180.", "",
              "| split | policy | samples | angle p10 / median / p90 (deg) | baseline median (m) "
              "| angle histogram |", "|---|---|---|---|---|---|"]
     for sp, st in stats:
@@ -203,6 +204,29 @@ def _spread_lines(run, stats) -> list[str]:
                          f"{sm['samples']} | {a['p10']:.0f} / {a['median']:.0f} / "
                          f"{a['p90']:.0f} | {sm['baseline_m_median']:.2f} | "
                          f"{' '.join(map(str, sm['angle_hist']))} |")
+    lines += ["", "Per prompt, what its sample holds of its target (`[prompts] frames = "
+              "\"targets\"` builds each sample for the objects it prompts): the widest angle "
+              "between two frames where the target is present (the target's own view spread), "
+              "and the share of the (prompt, frame) pairs where the target is absent (no "
+              "pixel; scored as false positives, not in the headline) or a sliver (below the "
+              "visibility threshold: ignored). Histogram: prompts per 15-degree bin.", "",
+              "| split | prompts | target spread p10 / median / p90 (deg) | absent share | "
+              "sliver frames | spread histogram |", "|---|---|---|---|---|---|"]
+    for sp, st in stats:
+        for group, t in st.targets.items():
+            if not t.get("prompts"):
+                continue
+            a = t["spread_deg"]
+            lines.append(f"| {sp} ({group}) | {t['prompts']} | {a['p10']:.0f} / "
+                         f"{a['median']:.0f} / {a['p90']:.0f} | "
+                         f"{100 * t['absent_share']:.1f}% | {t['frames_sliver']} | "
+                         f"{' '.join(map(str, t['spread_hist']))} |")
+    reasons = [(sp, why, n) for sp, st in stats for why, n in st.not_prompted.items() if n]
+    if reasons:
+        lines += ["", "Objects visible in a kept frame that got no prompt, by reason "
+                  "(`[prompts] objects` chooses among the instance classes: no wall, floor "
+                  "or ceiling):", "", "| split | reason | objects |", "|---|---|---|"]
+        lines += [f"| {sp} | {why} | {n} |" for sp, why, n in reasons]
     return lines + [""]
 
 

@@ -17,7 +17,7 @@ from ..shards import ShardsConfig, write_split
 from ..stages import prompts, raster, subsample, text
 from ..textsources import SOURCES
 from ..units import read_marker, sha256_path
-from .stats import RunStats, SplitStats, spread_summary
+from .stats import RunStats, SplitStats, spread_summary, target_summary
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,10 @@ def provenance_for(run: RunContext, scene_ids: list[str], stages=PACKED_STAGES) 
 
 
 #: the prompts stage's sample-composition policies (``[prompts] frames``)
-SAMPLE_POLICIES = ("contiguous", "view-diverse")
+SAMPLE_POLICIES = ("targets", "contiguous", "view-diverse")
+#: the policies the card compares a run with (redrawn from the kept frames alone: the targets
+#: policy draws reference masks, so it is shown only for a run that used it)
+REDRAWN_POLICIES = ("contiguous", "view-diverse")
 
 
 def scene_spreads(run: RunContext, scene_id: str, records: dict) -> dict:
@@ -207,7 +210,7 @@ def scene_spreads(run: RunContext, scene_id: str, records: dict) -> dict:
     out = {cfg.frames: [(c["spread"]["view_angle_deg"], c["spread"]["baseline_m"])
                         for c in records["prompts"]["clips"]]}
     frames = records["raster"]["frames"]
-    for policy in SAMPLE_POLICIES:
+    for policy in REDRAWN_POLICIES:
         if policy not in out:
             clips = compose_clips(frames, visible_frames(records["raster"]),
                                   dataclasses.replace(cfg, frames=policy),
@@ -240,6 +243,7 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
         prov = provenance_for(run, complete, [st.name for st in stages])
         per_scene = {}  # scene -> its records' statistics, taken while the scene is packed
         spreads: dict = {}  # scene -> {policy: [(view angle, baseline) per sample]}
+        targets: list = []  # every prompt's record of its target in its sample
 
         def samples():
             for k, s in enumerate(complete):
@@ -248,6 +252,8 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                                 pose_fit_summary(records["raster"]),
                                 sum("group_id" in o for o in records["raster"]["objects"]))
                 spreads[s] = scene_spreads(run, s, records)
+                targets.extend(p for p in records["prompts"]["prompts"] + records["text"]["prompts"]
+                               if p["type"] != "mask")
                 yield from scene_samples(run, s, sp, cfg, prov, records)
                 if progress:
                     progress(sp, k + 1, len(complete))
@@ -260,8 +266,10 @@ def build_splits(run: RunContext, splits: dict, cfg: ShardsConfig, summary,
                         samples=manifest["nsamples"], shards=len(manifest["shardlist"]))
         for s in complete:
             st.add_scene(s, *per_scene[s], text_docs[s]["report"]["joined"])
-        st.spread = {policy: spread_summary([v for s in complete for v in spreads[s][policy]])
+        st.spread = {policy: spread_summary([v for s in complete
+                                             for v in spreads[s].get(policy, [])])
                      for policy in SAMPLE_POLICIES}
+        st.targets = target_summary(targets)
         stats.splits[sp] = st
     joins = split_report(run.configs["text"], splits, text_docs)
     for sp, st in stats:

@@ -49,6 +49,12 @@ class SplitStats:
     """{policy: :func:`spread_summary`} of the samples' viewpoint spread, for the run's
     sample-composition policy and for the one it did not use (the same scenes' kept frames)"""
 
+    targets: dict = field(default_factory=dict)
+    """what the prompts' samples hold of their targets (:func:`target_summary`): the absent
+    share and the targets' own view spread, per prompt group"""
+    not_prompted: dict = field(default_factory=dict)
+    """{reason: objects visible in a kept frame that got no prompt}"""
+
     def add_scene(self, scene: str, subsample: dict, prompts: dict, pose_fit: dict,
                   mismatched: int, text_joined: int) -> None:
         """Count one packed scene from its stage records' statistics."""
@@ -64,6 +70,8 @@ class SplitStats:
         self.box += prompts["box_prompts"]
         self.mask += prompts["mask_prompts"]
         self.text += text_joined
+        for why, n in prompts.get("not_prompted", {}).items():
+            self.not_prompted[why] = self.not_prompted.get(why, 0) + n
 
     @property
     def downloaded(self) -> int:
@@ -92,6 +100,34 @@ def spread_summary(values: list) -> dict:
                           for q, p in (("p10", 10), ("median", 50), ("p90", 90))},
             "baseline_m_median": round(float(np.median(b)), 3),
             "angle_hist": np.histogram(a, bins=ANGLE_BINS)[0].tolist()}
+
+
+def target_summary(prompts: list) -> dict:
+    """Per group (visual: point and box, text, overall) of the prompts' records
+    (``frames_present`` / ``frames_absent`` / ``frames_sliver`` / ``target_spread_deg``): the
+    prompts, their (prompt, frame) pairs by kind, the absent share, and the targets' own view
+    spread (per prompt the widest angle between frames that show its target) p10 / median /
+    p90 with its histogram over :data:`ANGLE_BINS`."""
+    import numpy as np
+
+    out = {}
+    for group, types in (("visual", ("point", "box")), ("text", ("text",)),
+                         ("overall", ("point", "box", "text"))):
+        sel = [p for p in prompts if p["type"] in types and "frames_present" in p]
+        if not sel:
+            out[group] = {"prompts": 0}
+            continue
+        pres = sum(p["frames_present"] for p in sel)
+        absent = sum(p["frames_absent"] for p in sel)
+        sliver = sum(p["frames_sliver"] for p in sel)
+        a = np.asarray([p["target_spread_deg"] for p in sel], float)
+        out[group] = {"prompts": len(sel), "frames_present": pres, "frames_absent": absent,
+                      "frames_sliver": sliver,
+                      "absent_share": round(absent / max(1, pres + absent + sliver), 4),
+                      "spread_deg": {q: round(float(np.percentile(a, p)), 2)
+                                     for q, p in (("p10", 10), ("median", 50), ("p90", 90))},
+                      "spread_hist": np.histogram(a, bins=ANGLE_BINS)[0].tolist()}
+    return out
 
 
 @dataclass
