@@ -344,6 +344,27 @@ def pipeline_keep(path: Path | None) -> float:
     return _default_keep() if cfg.target_keep is None else cfg.target_keep
 
 
+def _determinism(caster: str) -> list[str]:
+    from .raster.casters import determinism_lines
+
+    return determinism_lines(caster)
+
+
+def _print_machine():
+    """Print what the run would use here (the caster, the instruction sets, the encoders);
+    (the caster, the instruction sets)."""
+    from .raster.casters import caster_note, determinism_lines, isa_report, resolve_backend
+
+    caster = resolve_backend("auto")
+    print(f"{caster_note(caster, where=True)} (what `instrack run` uses with --backend auto)")
+    isa = isa_report()
+    print(f"instruction sets: this CPU {', '.join(isa['cpu']) or 'unknown'}; the packet kernel "
+          f"pinned to {isa['embree_packets']}; embreex (--backend embree) runs {isa['embreex']}")
+    for line in determinism_lines(caster):
+        print(line)
+    return caster, isa
+
+
 def cmd_doctor(a) -> int:
     from .scannetpp import check_root, list_scenes
 
@@ -383,15 +404,7 @@ def cmd_doctor(a) -> int:
     _print_reports(reports)
     for line in split_lines(splits, downloaded):
         print(line)
-    from .raster.casters import caster_note, determinism_lines, isa_report, resolve_backend
-
-    caster = resolve_backend("auto")
-    print(f"{caster_note(caster, where=True)} (what `instrack run` uses with --backend auto)")
-    isa = isa_report()
-    print(f"instruction sets: this CPU {', '.join(isa['cpu']) or 'unknown'}; the packet kernel "
-          f"pinned to {isa['embree_packets']}; embreex (--backend embree) runs {isa['embreex']}")
-    for line in determinism_lines(caster):
-        print(line)
+    caster, isa = _print_machine()
     total = sum(r.estimate_s or 0 for r in reports)
     if model:
         print(f"estimated `instrack run` time on this machine: {total / 3600:.2f} h "
@@ -403,7 +416,7 @@ def cmd_doctor(a) -> int:
                               [s for s in sids if s not in have]} for n, sids in splits.items()},
                "no_split": [s for s in downloaded if splits and s not in owner],
                "cost_model": asdict(model) if model else None, "estimate_total_s": total,
-               "instruction_sets": isa, "bytes": determinism_lines(caster)}
+               "instruction_sets": isa, "bytes": _determinism(caster)}
         from .units import write_json_atomic
 
         write_json_atomic(a.json, doc)

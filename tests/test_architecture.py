@@ -94,6 +94,8 @@ def _example(tp, default):
         return 0.375 if default != 0.375 else 0.5
     if tp is tuple:
         return ("a", "b")
+    if tp is str:
+        return "x.txt" if default != "x.txt" else "y.txt"
     raise AssertionError(f"no example for {tp}")
 
 

@@ -30,37 +30,73 @@ def _m(h, w, box=None):
 
 
 def test_metrics_on_hand_made_masks():
+    """The headline over present frames, the reference frame not scored: frame 0 is the
+    reference, frame 1 holds the target, frame 2 has none (absent)."""
     g = [_m(10, 10, (0, 0, 4, 4)), _m(10, 10, (2, 2, 6, 6)), _m(10, 10)]
-    # perfect, including an absent-target frame predicted empty
-    assert prompt_scores([x.copy() for x in g], g, 0)[:2] == (1.0, 1.0)
-    # empty prediction: 0, 0 and the absent frame scores 1 -> mean 1/3, S-SR 0
-    s = prompt_scores([_m(10, 10)] * 3, g, 0)
-    assert s[0] == pytest.approx(1 / 3) and s[1] == 0.0
-    # a false positive on the absent frame scores 0
-    assert prompt_scores([g[0], g[1], _m(10, 10, (0, 0, 1, 1))], g, 0)[2] == [1.0, 1.0, 0.0]
+    perfect = prompt_scores([x.copy() for x in g], g, 0)
+    assert (perfect.s_miou, perfect.s_sr) == (1.0, 1.0)
+    assert list(perfect.frame_iou) == [1] and perfect.absent == 1
+    assert perfect.false_positives == 0
+    # an empty prediction scores 0 on the headline; the earlier rule gave the absent frame 1
+    e = prompt_scores([_m(10, 10)] * 3, g, 0)
+    assert (e.s_miou, e.s_sr) == (0.0, 0.0) and e.false_positives == 0
+    assert e.all_miou == pytest.approx(1 / 3) and e.all_sr == 0.0
+    # a false positive on the absent frame is counted, not folded into the headline
+    fp = prompt_scores([g[0], g[1], _m(10, 10, (0, 0, 1, 1))], g, 0)
+    assert fp.s_miou == 1.0 and fp.absent == 1 and fp.false_positives == 1
+    assert fp.all_miou == pytest.approx(2 / 3)
     # one bad frame: 4 shared pixels of 16 + 13 - 4 in frame 1
     bad = _m(10, 10, (2, 2, 4, 4)) | _m(10, 10, (6, 6, 9, 9))
     s = prompt_scores([g[0], bad, g[2]], g, 0)
-    assert s[2][1] == pytest.approx(4 / 25) and s[1] == 0.0
-    assert s[0] == pytest.approx((1 + 4 / 25 + 1) / 3)
+    assert s.frame_iou[1] == pytest.approx(4 / 25) and s.s_sr == 0.0
     # IoU exactly 0.5 is not a success (strictly greater)
     half = _m(10, 10, (0, 0, 4, 2))
     assert frame_iou(half, g[0]) == 0.5
-    assert prompt_scores([half], [g[0]], 0)[1] == 0.0
-    # the reference frame counts unless excluded
-    assert prompt_scores([_m(10, 10), g[1]], g[:2], 0, exclude_reference=True)[:2] == (1.0, 1.0)
-    assert prompt_scores([g[0]], [g[0]], 0, exclude_reference=True) is None
+    assert prompt_scores([g[0], half], [g[0], g[0]], 0).s_sr == 0.0
 
 
-def test_aggregation_groups():
-    rows = [{"type": "text", "s_miou": 1.0, "s_sr": 1.0},
-            {"type": "point", "s_miou": 0.5, "s_sr": 0.0},
-            {"type": "box", "s_miou": 0.0, "s_sr": 0.0},
-            {"type": "mask", "s_miou": 0.9, "s_sr": 1.0}]
+def test_reference_frame_excluded_and_included():
+    g = [_m(10, 10, (0, 0, 4, 4)), _m(10, 10, (2, 2, 6, 6))]
+    pred = [g[0], _m(10, 10)]  # right on the reference frame, empty on the other
+    assert prompt_scores(pred, g, 0).s_miou == 0.0
+    inc = prompt_scores(pred, g, 0, include_reference=True)
+    assert inc.s_miou == pytest.approx(0.5) and inc.s_sr == 0.0
+    # a one-frame sample has nothing to score unless the reference counts
+    one = prompt_scores([g[0]], [g[0]], 0)
+    assert one.s_miou is None and one.s_sr is None
+    assert prompt_scores([g[0]], [g[0]], 0, include_reference=True).s_miou == 1.0
+
+
+def test_a_three_pixel_target_is_ignored():
+    """Below the frame's visibility threshold the target is a sliver: neither right nor
+    wrong, counted."""
+    g = [_m(10, 10, (0, 0, 4, 4)), _m(10, 10, (0, 0, 3, 1)), _m(10, 10, (5, 5, 9, 9))]
+    pred = [g[0], _m(10, 10), g[2]]
+    s = prompt_scores(pred, g, 0, min_px=[5, 5, 5])
+    assert s.slivers == 1 and list(s.frame_iou) == [2] and s.s_miou == 1.0 and s.s_sr == 1.0
+    # with a threshold of 1 pixel the same frame is present and its empty prediction scores 0
+    s1 = prompt_scores(pred, g, 0, min_px=[1, 1, 1])
+    assert s1.slivers == 0 and s1.s_miou == pytest.approx(0.5) and s1.s_sr == 0.0
+
+
+def test_aggregation_groups_and_both_sr_readings():
+    def row(t, miou, sr, absent=0, fp=0, all_miou=0.0, all_sr=0.0):
+        return {"type": t, "s_miou": miou, "s_sr": sr, "absent": absent,
+                "false_positives": fp, "slivers": 0, "all_miou": all_miou, "all_sr": all_sr,
+                "frame_iou": {"1": miou} if miou is not None else {}}
+
+    rows = [row("text", 1.0, 1.0), row("point", 0.6, 0.0, absent=2, fp=1),
+            row("box", 0.0, 0.0, absent=2), row("mask", 0.9, 1.0),
+            row("point", None, None, absent=1, all_miou=1.0, all_sr=1.0)]
     a = aggregate(rows)
-    assert a["text"] == {"s_miou": 100.0, "s_sr": 100.0, "n": 1}
-    assert a["visual"] == {"s_miou": 25.0, "s_sr": 0.0, "n": 2}
-    assert a["overall"]["s_miou"] == pytest.approx(50.0) and a["overall"]["n"] == 3
+    assert a["text"]["s_miou"] == 100.0 and a["text"]["n"] == 1
+    assert a["visual"]["s_miou"] == pytest.approx(30.0) and a["visual"]["n"] == 2
+    assert a["visual"]["unscored"] == 1  # no present frame: not in the headline, counted
+    # strict S-SR (every present frame > 0.5) vs the share of prompts with S-mIoU > 0.5
+    assert a["visual"]["s_sr"] == 0.0 and a["visual"]["sr_miou50"] == pytest.approx(50.0)
+    assert a["visual"]["false_positive_rate"] == pytest.approx(100 * 1 / 5)
+    assert a["visual"]["all_frames"]["n"] == 3
+    assert a["overall"]["s_miou"] == pytest.approx(100 * 1.6 / 3) and a["overall"]["n"] == 3
     assert a["mask"]["n"] == 1
 
 

@@ -54,6 +54,35 @@ def report_markdown(results: dict, title: str) -> str:
             f" | {fmt(r['depth']['abs_rel'], 2)} | {fmt(r['depth']['delta_1_03'], 2)} | "
             f"{r['text']['n']}/{r['point']['n']}/{r['box']['n']}/{r['mask']['n']} | "
             f"{r.get('scenes', '-')} |")
+    lines += beside_lines(results)
+    lines += ["", "Published rows, measured on REAL ScanNet++ by the G2TAM paper (not comparable "
+              "to a synthetic split):", "",
+              "| model | Text | Visual | Overall | depth (Abs Rel / delta<1.03) |",
+              "|---|---|---|---|---|"]
+    for name, r in PAPER_ROWS.items():
+        cell = lambda k: " / ".join(str(v) for v in r[k]) if k in r else "-"  # noqa: E731
+        lines.append(f"| {name} | {cell('text')} | {cell('visual')} | {cell('overall')} | "
+                     f"{cell('depth')} |")
+    lines += ["", "S-mIoU / S-SR in percent over prompts, [95% bootstrap interval over scenes]; "
+              "Visual = point + box prompts; Overall = text + point + box (means over prompts: "
+              "weighted by prompt count, as the paper's); Point, Box and Mask alone. Text rows "
+              "of the reference models use oracle grounding of the reference view. With one "
+              "scene the interval has zero width: there is nothing to resample."]
+    lines += spread_table(results)
+    sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
+                   None)
+    if sources:
+        lines += ["", "Sensor depth the models saw (samples): " + ", ".join(
+            f"{k} {v}" for k, v in sources.items()) + " (lidar: the shards' fNNN.lidar.png; "
+            "+faults: simulated faults added when the shards were packed; simulated: the "
+            "shards carry no sensor depth, a stand-in from the rendered depth)."]
+    return "\n".join(lines) + "\n"
+
+
+def beside_lines(results: dict) -> list[str]:
+    """The figures reported beside the headline (absence, the looser S-SR, the earlier
+    all-frames rule) and the split's (prompt, frame) pairs by kind."""
+    lines = []
     lines += ["", "Beside the headline, never folded into it: the false-positive rate on "
               "frames where the target is absent (share of them with a predicted target, %); "
               "the share of prompts whose S-mIoU > 0.5 (a looser reading of S-SR, %); the "
@@ -77,28 +106,7 @@ def report_markdown(results: dict, title: str) -> str:
                   f"({100 * o['absent_frames'] / frames:.1f}%: the absent share), a sliver "
                   f"{o['sliver_frames']} (ignored); prompts without a present frame left: "
                   f"{o.get('unscored', 0)} (not in the headline)."]
-    lines += ["", "Published rows, measured on REAL ScanNet++ by the G2TAM paper (not comparable "
-              "to a synthetic split):", "",
-              "| model | Text | Visual | Overall | depth (Abs Rel / delta<1.03) |",
-              "|---|---|---|---|---|"]
-    for name, r in PAPER_ROWS.items():
-        cell = lambda k: " / ".join(str(v) for v in r[k]) if k in r else "-"  # noqa: E731
-        lines.append(f"| {name} | {cell('text')} | {cell('visual')} | {cell('overall')} | "
-                     f"{cell('depth')} |")
-    lines += ["", "S-mIoU / S-SR in percent over prompts, [95% bootstrap interval over scenes]; "
-              "Visual = point + box prompts; Overall = text + point + box (means over prompts: "
-              "weighted by prompt count, as the paper's); Point, Box and Mask alone. Text rows "
-              "of the reference models use oracle grounding of the reference view. With one "
-              "scene the interval has zero width: there is nothing to resample."]
-    lines += spread_table(results)
-    sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
-                   None)
-    if sources:
-        lines += ["", "Sensor depth the models saw (samples): " + ", ".join(
-            f"{k} {v}" for k, v in sources.items()) + " (lidar: the shards' fNNN.lidar.png; "
-            "+faults: simulated faults added when the shards were packed; simulated: the "
-            "shards carry no sensor depth, a stand-in from the rendered depth)."]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def spread_table(results: dict) -> list[str]:

@@ -109,7 +109,7 @@ class Caster:
                 work(k)
 
 
-def _rotate(d: np.ndarray, Rt: np.ndarray) -> np.ndarray:
+def rotate_rows(d: np.ndarray, Rt: np.ndarray) -> np.ndarray:
     """d @ Rt with elementwise ufuncs: they release the GIL and start no BLAS threads, so the
     chunks rotate in parallel on the caster's threads."""
     out = d[:, 0:1] * Rt[0]
@@ -158,7 +158,7 @@ class EmbreeCaster(Caster):
             a, b = bounds[k], bounds[k + 1]
             if a == b:
                 return
-            dd = d[a:b] if Rt is None else _rotate(d[a:b], Rt)
+            dd = d[a:b] if Rt is None else rotate_rows(d[a:b], Rt)
             r = self._scene.run(self._origins[: b - a], dd, output=1)
             fc, tc = r["primID"], r["tfar"]
             if bad.size:

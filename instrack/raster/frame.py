@@ -47,11 +47,11 @@ _RAYS32: dict = {}
 def world_rays(camera: Camera, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera centre (3,) float64 and per-pixel world directions (H*W, 3) float32, unit length;
     unrecoverable pixels (outside a fisheye's range) get NaN rows."""
-    from .casters import _rotate
+    from .casters import rotate_rows
 
     d32, _, valid = camera_rays32(camera)
     R = np.asarray(cam_to_world[:3, :3], dtype=np.float32)
-    dirs = _rotate(d32, np.ascontiguousarray(R.T))  # elementwise: no BLAS kernel per CPU
+    dirs = rotate_rows(d32, np.ascontiguousarray(R.T))  # elementwise: no BLAS kernel per CPU
     if not valid.all():
         dirs[~valid] = np.nan
     return np.asarray(cam_to_world[:3, 3], dtype=np.float64), dirs

@@ -87,7 +87,7 @@ def join_records(scene_id: str, records: list[TextRecord], prompts_doc: dict, fr
     past it are a reject)."""
     known = {o["object_id"] for o in frames_doc["objects"]}
     local_label = {o["object_id"]: o["label"] for o in frames_doc["objects"]}
-    from .prompts import target_frames
+    from .targets import target_frames
 
     clips = prompts_doc["clips"]
     built_for_targets = prompts_doc.get("config", {}).get("frames") == "targets"
