@@ -160,11 +160,15 @@ def main():
         ("p2f zlib-1 of row deltas", lambda: _row_delta_zlib(maps.face_id)),
         ("p2f np.savez_compressed", lambda: _savez(maps.face_id)),
         (STAGE_ENC[1], lambda: encode_png_rows(out0.inst_rows, out0.width, 16, 1)),
+        ("inst PNG from the scanlines, ISA-L-1 (before: CPU-dependent bytes)",
+         lambda: _isal_rows(out0.inst_rows, out0.width)),
         ("inst PNG cv2 default (level 3)", lambda: _cv2_png(maps.instance, [])),
         ("inst PNG cv2 level 1, up filter, RLE (before)", lambda: _cv2_png(
             maps.instance, ["COMPRESSION", 1, "FILTER", "PNG_FILTER_UP", "STRATEGY",
                             "PNG_STRATEGY_RLE"])),
         (STAGE_ENC[2], lambda: encode_png_rows(out0.depth_rows, out0.width, 16, 1)),
+        ("depth PNG from the scanlines, ISA-L-1 (before: CPU-dependent bytes)",
+         lambda: _isal_rows(out0.depth_rows, out0.width)),
         ("depth PNG cv2 default (level 3)", lambda: _cv2_png(mm, [])),
         ("depth PNG cv2 level 1, sub filter (before)", lambda: _cv2_png(
             mm, ["COMPRESSION", 1, "FILTER", "PNG_FILTER_SUB"])),
@@ -220,9 +224,29 @@ def main():
         a.json.write_text(json.dumps(res, indent=1))
 
 
-STAGE_ENC = ("p2f runs + ISA-L deflate-1 (stage)",
-             "inst PNG from the kernel's scanlines, ISA-L-1 (stage)",
-             "depth PNG from the kernel's scanlines, ISA-L-1 (stage)")
+STAGE_ENC = ("p2f runs + libdeflate-1 (stage)",
+             "inst PNG from the kernel's scanlines, libdeflate-1 (stage)",
+             "depth PNG from the kernel's scanlines, libdeflate-1 (stage)")
+
+
+def _isal_rows(rows: np.ndarray, width: int) -> bytes:
+    """The same PNG with ISA-L's deflate at level 1 (the encoder before: its match finder is
+    chosen by the CPU, so its bytes are not the same on every machine)."""
+    import struct
+    import zlib
+
+    from isal import isal_zlib
+
+    from instrack.codecs import PNG_SIGNATURE
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(
+            ">I", zlib.crc32(data, zlib.crc32(kind)))
+
+    ihdr = struct.pack(">IIBBBBB", width, rows.shape[0], 16, 0, 0, 0, 0)
+    return b"".join([PNG_SIGNATURE, chunk(b"IHDR", ihdr),
+                     chunk(b"IDAT", isal_zlib.compress(np.ascontiguousarray(rows), 1)),
+                     chunk(b"IEND", b"")])
 
 
 def stage_encoders(out, level: int = 1) -> list:

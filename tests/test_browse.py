@@ -26,14 +26,16 @@ FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 @pytest.fixture(scope="module")
 def browse_dataset(tmp_path_factory):
     """Two small release-form scenes from the demo's L3DD fixture, run with text prompts: a
-    validation split of 30 samples with every prompt type."""
+    validation split with every prompt type. Samples drawn view-diverse (around one anchor
+    object, whatever the prompts target), so the split also has samples without prompts and
+    frames where a target is absent, which the site must show as not scored."""
     work = tmp_path_factory.mktemp("browse_data")
     l3dd = str(FIXTURES / "l3dd_demo.json")
     assert main(["synth", str(work / "root"), "--scenes", "2", "--seed", "0", "--workers", "2",
                  "--l3dd", l3dd, "--width", "64", "--height", "48", "--faces", "4000",
                  "--dslr-frames", "0"]) == 0
     assert main(["run", "--scannetpp", str(work / "root"), "--out", str(work / "out"),
-                 "--workers", "2", "--l3dd", l3dd, "--quiet"]) == 0
+                 "--workers", "2", "--l3dd", l3dd, "--quiet", "--frames", "view-diverse"]) == 0
     return work / "out"
 
 
@@ -267,10 +269,20 @@ def test_predictions_show_the_ious_bench_score_computed(site, browse_dataset, br
         want = per_prompt[pid]
         row.click()
         cell = row.find_element("css selector", "td.score[data-model='copy']").text
-        assert cell == f"{100 * want['s_miou']:.1f} / {100 * want['s_sr']:.1f}"
+        if want["s_miou"] is None:  # no frame where the target is present: not in the headline
+            assert cell == "- / -"
+        else:
+            assert cell == f"{100 * want['s_miou']:.1f} / {100 * want['s_sr']:.1f}"
         shown = {int(e.get_attribute("data-frame")): e.text for e in
                  d.find_elements("css selector", "span.iou[data-model='copy']")}
-        assert shown == {int(f): f"{v:.3f}" for f, v in want["frame_iou"].items()}
+        # the frames the benchmark scored show their IoU; the others say why they are not
+        assert {f: t for f, t in shown.items() if t != "-"} == {
+            int(f): f"{v:.3f}" for f, v in want["frame_iou"].items()}
+        captions = [e.text for e in d.find_elements("css selector", ".tile .cap div")
+                    if " deg from the reference; " in e.text]
+        assert len(captions) == s.n_frames
+        assert sum(c.endswith("; scored") for c in captions) == len(want["frame_iou"])
+        assert sum("not scored: reference" in c for c in captions) == 1
         checked += 1
     assert checked == len(s.meta["prompts"])
     # both models side by side in the full-size view

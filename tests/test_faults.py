@@ -83,8 +83,9 @@ def test_truncated_kept_jpeg_is_dropped_not_packed(clean, tmp_path, extra):
     dropped = {d["frame_id"]: d["reason"] for d in doc["dropped"]}
     assert fid in dropped and f"{fid}.jpg" in dropped[fid]
     assert fid not in {f["frame_id"] for f in doc["frames"]}
-    packed = [fr["frame_id"] for s in samples_of(out)[sid] for fr in s.meta["frames"]]
-    assert fid not in packed and len(packed) == len(kept) - 1
+    assert len(doc["frames"]) == len(kept) - 1  # every other kept frame rasterized
+    packed = {fr["frame_id"] for s in samples_of(out)[sid] for fr in s.meta["frames"]}
+    assert fid not in packed and packed <= {k["frame_id"] for k in kept} - {fid}
     assert main(["verify", "--dataset", str(out), "--deep"]) == 0
     if not extra:
         assert_healthy_identical(out, ref, scenes[1:])
@@ -154,8 +155,10 @@ def test_changed_text_source_makes_text_units_stale(clean, tmp_path):
                                  scenes[0], "primary_key": "k1", "entities": []}]))
     assert run(root, out, "--stages", "shards", "--l3dd", str(l3dd)) == 1
     skipped = skipped_of(out)
-    assert set(skipped) == set(scenes) and all("text output is stale" in w
-                                                for w in skipped.values())
+    # the targets policy builds samples for the text records' targets too: the prompts units
+    # read the sources, so they are stale first
+    assert set(skipped) == set(scenes) and all(
+        "prompts output is stale" in w or "text output is stale" in w for w in skipped.values())
     assert run(root, out, "--l3dd", str(l3dd)) == 0  # the full run redoes the text units
 
 

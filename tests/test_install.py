@@ -62,11 +62,14 @@ def test_installed_package_runs_the_pipeline_and_the_benchmark(installed):
     work.mkdir()
     where = subprocess.run([str(venv / "bin" / "python"), "-c",
                             "import instrack, instrack.schemas as s, instrack.pipeline as p; "
-                            "print(instrack.__file__); print(s.SCHEMA_DIR); print(p.PIPELINE_DIR)"],
+                            "from instrack.stages.prompts import BUNDLED_CLASSES as c; "
+                            "print(instrack.__file__); print(s.SCHEMA_DIR); print(p.PIPELINE_DIR); "
+                            "print(c if c.is_file() else 'missing')"],
                            cwd=work, capture_output=True, text=True, check=True,
                            env=dict(os.environ, PYTHONPATH="")).stdout.split()
     assert all(w.startswith(str(venv)) for w in where), where  # the wheel, not the checkout
-    r = _run(venv, work, "synth", "root", "--scenes", "2", "--frames", "60", "--width", "64",
+    # (the last: ScanNet++'s instance classes, bundled for roots without metadata/)
+    r = _run(venv, work, "synth", "root", "--scenes", "2", "--frames", "120", "--width", "64",
              "--height", "48", "--dslr-frames", "0", "--faces", "4000")
     assert r.returncode == 0, r.stderr
     r = _run(venv, work, "run", "--scannetpp", "root", "--out", "out", "--quiet")  # defaults

@@ -38,8 +38,10 @@ def big_ids(tmp_path_factory):
              "objects": [{"id": i, "label": f"object {i}"} for i in IDS]}]
     synthesize(base / "root", spec=spec, cfg=replace(TINY, dslr_frames=0))
     out = base / "out"
+    # contiguous samples: clips of equal length, which the plain huggingface recipe needs (the
+    # targets policy's samples are as long as their targets are visible: mixed_lengths below)
     assert main(["run", "--scannetpp", str(base / "root"), "--out", str(out), "--quiet",
-                 "--with-pix2face", "--lidar-faults", "off"]) == 0
+                 "--with-pix2face", "--lidar-faults", "off", "--frames", "contiguous"]) == 0
     return out, base
 
 

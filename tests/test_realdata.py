@@ -23,7 +23,7 @@ SPLITS = META / "splits"
 
 #: real folder names of the v2 release that are not 10 hex characters (all in nvs_sem_train)
 ODD_TRAIN = ["7104910700000", "511061232", "4897e95232"]
-SMALL = replace(TINY, frames=60, dslr_frames=0, n_objects=5)
+SMALL = replace(TINY, frames=120, dslr_frames=0, n_objects=5)
 
 
 def real_split(name: str) -> list[str]:

@@ -92,12 +92,15 @@ def test_rerun_gives_byte_identical_shards(tiny_root, pipeline_out, tmp_path):
             (tmp_path / "shards" / f"{sp}.json").read_bytes()
 
 
-def test_other_seed_changes_prompts_not_frames(tiny_root, pipeline_out, tmp_path):
+def test_other_seed_changes_prompts_not_frames(tiny_root, tmp_path):
+    """With contiguous samples the seed draws prompts only (the targets policy builds samples
+    around the drawn objects, so there it moves the frames too)."""
     root, _ = tiny_root
-    assert main(["run", "--scannetpp", str(root), "--out", str(tmp_path), "--quiet",
-                 "--seed", "3"]) == 0
-    a = {s.key: s for s in InsTrack(pipeline_out, "nvs_sem_train").samples()}
-    b = {s.key: s for s in InsTrack(tmp_path, "nvs_sem_train").samples()}
+    for seed in (0, 3):
+        assert main(["run", "--scannetpp", str(root), "--out", str(tmp_path / str(seed)),
+                     "--quiet", "--seed", str(seed), "--frames", "contiguous"]) == 0
+    a = {s.key: s for s in InsTrack(tmp_path / "0", "nvs_sem_train").samples()}
+    b = {s.key: s for s in InsTrack(tmp_path / "3", "nvs_sem_train").samples()}
     assert a.keys() == b.keys()
     differ = 0
     for k in a:

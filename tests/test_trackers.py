@@ -37,7 +37,9 @@ def test_an_external_tracker_runs_through_the_benchmark(pipeline_out, tmp_path):
             str(report), "--model", "test_trackers:Centre,copy", "--workers", "2"]
     assert main(args) == 0
     res = json.loads((report / "results.json").read_text())
-    assert set(res) == {"centre", "copy"} and res["centre"]["overall"]["n"] > 10
+    # the floors run first by default, beside the models asked for
+    assert set(res) == {"empty", "reference-only", "centre", "copy"}
+    assert res["centre"]["overall"]["n"] > 10 and res["empty"]["overall"]["s_miou"] == 0.0
     run = json.loads((report / "predictions" / "centre" / "run.json").read_text())
     assert run["model"] == "test_trackers:Centre" and run["model_version"] == 3
     pred = sorted((report / "predictions" / "centre" / "masks").glob("*.json"))

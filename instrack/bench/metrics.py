@@ -58,6 +58,18 @@ class PromptScore:
     all_sr: float = 0.0
 
 
+def frame_kind(k: int, target_px: int, min_px: int, ref_frame: int,
+               include_reference: bool = False) -> str:
+    """How frame ``k`` of a prompt's sample is scored: "reference" (not scored unless
+    included), "present" (at least ``min_px`` target pixels, at least 1), "absent" (none) or
+    "sliver" (in between: ignored)."""
+    if k == ref_frame and not include_reference:
+        return "reference"
+    if target_px >= max(1, int(min_px)):
+        return "present"
+    return "absent" if target_px == 0 else "sliver"
+
+
 def score_parts(parts: list, min_px: list, ref_frame: int,
                 include_reference: bool = False) -> PromptScore | None:
     """The one definition of the conventions above. ``parts``: per frame of the sample
@@ -70,14 +82,13 @@ def score_parts(parts: list, min_px: list, ref_frame: int,
     for k, (ga, pa, inter) in enumerate(parts):
         iou_k = (1.0 if pa == 0 else 0.0) if ga == 0 else inter / (pa + ga - inter)
         all_ious.append(iou_k)
-        if k == ref_frame and not include_reference:
-            continue
-        if ga >= max(1, int(min_px[k])):
+        kind = frame_kind(k, ga, min_px[k], ref_frame, include_reference)
+        if kind == "present":
             ious[k] = iou_k
-        elif ga == 0:
+        elif kind == "absent":
             absent += 1
             false_pos += pa > 0
-        else:
+        elif kind == "sliver":
             slivers += 1
     vals = list(ious.values())
     return PromptScore(float(np.mean(vals)) if vals else None,

@@ -55,7 +55,8 @@ def score(dataset: Path, split: str, predictions: dict, include_reference: bool 
             rows.append({"type": item.prompt["type"], "s_miou": sc.s_miou, "s_sr": sc.s_sr,
                          "scene": item.sample.meta["scene_id"], "absent": sc.absent,
                          "false_positives": sc.false_positives, "slivers": sc.slivers,
-                         "all_miou": sc.all_miou, "all_sr": sc.all_sr})
+                         "all_miou": sc.all_miou, "all_sr": sc.all_sr,
+                         "frame_iou": sc.frame_iou})
         if item.sample.key not in seen and depths is not None:
             seen.add(item.sample.key)
             from ..codecs import decode_png_map, depth_to_mm, encode_png

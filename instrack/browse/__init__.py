@@ -146,6 +146,14 @@ def sample_record(sample, cfg: SiteConfig, img_dir: Path, predictions: dict) -> 
                for o in sorted(meta["objects"], key=lambda o: o["object_id"])]
     prompts = [_prompt_record(p, scale, view_angles(dirs, dirs[p["ref_frame"]]))
                for p in meta["prompts"]]
+    from ..bench.metrics import frame_kind
+
+    px = {o["object_id"]: o["visible_px"] for o in meta["objects"]}
+    for p, rec in zip(meta["prompts"], prompts):  # which frames the benchmark scores
+        target = [sum(px.get(t, [0] * len(frames))[k] for t in p["object_ids"])
+                  for k in range(len(frames))]
+        rec["scored"] = [frame_kind(k, target[k], fr.get("visible_min_px", 1), p["ref_frame"])
+                         for k, fr in enumerate(meta["frames"])]
     return {"key": sample.key, "scene_id": meta["scene_id"], "clip": meta.get("clip"),
             "split": meta.get("split"), "camera": meta.get("camera"),
             "spread": meta.get("spread"), "frames": frames, "objects": objects,
@@ -214,7 +222,7 @@ def index_row(sample, predictions: dict) -> dict:
             if f.get("pose_fit") and f["pose_fit"].get("agree") is not None]
     miou = {}
     for name, per in predictions.items():
-        vals = [v["s_miou"] for v in per.values()]
+        vals = [v["s_miou"] for v in per.values() if v["s_miou"] is not None]
         miou[name] = round(100 * float(np.mean(vals)), 1) if vals else None
     return {"key": sample.key, "scene": meta["scene_id"], "clip": meta.get("clip"),
             "frames": sample.n_frames, "objects": len(meta["objects"]),

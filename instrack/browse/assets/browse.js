@@ -237,7 +237,9 @@ var InsTrackBrowse = (function () {
       if (!p) return cap;
       var vis = 0;
       S.objects.forEach(function (o) { if (p.object_ids.indexOf(o.object_id) >= 0) vis += o.visible_px[i]; });
-      cap.push(el("div", {text: "target " + vis + " px, " + p.angles[i] + " deg from the reference"}));
+      var kind = p.scored ? p.scored[i] : "present";
+      cap.push(el("div", {text: "target " + vis + " px, " + p.angles[i] + " deg from the reference; " +
+        (kind === "present" ? "scored" : "not scored: " + kind)}));
       st.picked.forEach(function (m) {
         var r = (S.predictions[m] || {})[p.prompt_id];
         var v = r && r.frame_iou ? r.frame_iou[String(i)] : undefined;
