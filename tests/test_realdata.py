@@ -23,7 +23,7 @@ SPLITS = META / "splits"
 
 #: real folder names of the v2 release that are not 10 hex characters (all in nvs_sem_train)
 ODD_TRAIN = ["7104910700000", "511061232", "4897e95232"]
-SMALL = replace(TINY, frames=120, dslr_frames=0, n_objects=5)
+SMALL = replace(TINY, frames=60, dslr_frames=0, n_objects=5)
 
 
 def real_split(name: str) -> list[str]:
@@ -45,7 +45,9 @@ def partial_root(tmp_path_factory):
             for s in ODD_TRAIN]
     spec.append({"scene_id": val, "split": "nvs_sem_val",
                  "objects": [{"id": 4, "label": "chair"}, {"id": 9, "label": "bed"}]})
-    synthesize(root, len(spec), 3, SMALL, spec)
+    # 120 frames: the objects show in enough kept frames to be prompted (60 gave the val
+    # scene's two objects too few, and a scene with nothing to prompt has no sample)
+    synthesize(root, len(spec), 3, replace(SMALL, frames=120), spec)
     shutil.rmtree(root / "splits")
     shutil.copytree(SPLITS, root / "splits")
     shutil.copytree(META / "metadata", root / "metadata", dirs_exist_ok=True)
