@@ -14,6 +14,8 @@ from typing import Literal
 
 import numpy as np
 
+from . import fpmath
+
 from .errors import DataError
 
 CameraModel = Literal["PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "OPENCV_FISHEYE"]
@@ -117,8 +119,8 @@ class Camera:
         """:meth:`project` on coordinate arrays (float64, any shape): (u, v), the same values
         without stacking (the hot path of the ``lift`` model keeps its points as columns)."""
         if self.model == "OPENCV_FISHEYE":
-            r = np.hypot(x, y)
-            theta = np.arctan2(r, z)
+            r = fpmath.hypot(x, y)
+            theta = fpmath.arctan2(r, z)
             k1, k2, k3, k4 = self.distortion
             t2 = theta * theta
             theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
@@ -161,7 +163,7 @@ class Camera:
 
     def _unproject_fisheye(self, xd, yd):
         k1, k2, k3, k4 = self.distortion
-        theta_d = np.hypot(xd, yd)
+        theta_d = fpmath.hypot(xd, yd)
         theta_max = self.fisheye_max_angle()
         theta = np.minimum(theta_d, theta_max)
         for _ in range(30):
@@ -173,8 +175,9 @@ class Camera:
         resid = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - theta_d
         ok = np.abs(resid) < 1e-9 * np.maximum(1.0, theta_d)
         with np.errstate(invalid="ignore", divide="ignore"):
-            s = np.where(theta_d > 1e-12, np.sin(theta) / np.where(theta_d > 1e-12, theta_d, 1), 1)
-        d = np.stack([xd * s, yd * s, np.cos(theta)], axis=1)
+            s = np.where(theta_d > 1e-12,
+                         fpmath.sin(theta) / np.where(theta_d > 1e-12, theta_d, 1), 1)
+        d = np.stack([xd * s, yd * s, fpmath.cos(theta)], axis=1)
         d[~ok] = np.nan
         return d
 
@@ -206,7 +209,7 @@ class Camera:
                 b = b - (-j21 * fx_ + j11 * fy_) / det
         r2 = a * a + b * b
         xr, yr = self._distort(a, b)
-        bad = (np.hypot(xr - xd, yr - yd) > 1e-9) | ~np.isfinite(a)
+        bad = (fpmath.hypot(xr - xd, yr - yd) > 1e-9) | ~np.isfinite(a)
         a[bad] = np.nan
         b[bad] = np.nan
         return a, b

@@ -85,7 +85,9 @@ def colmap_to_cam_to_world(qvec, tvec) -> np.ndarray:
     R = quat_to_rotmat(*qvec)
     T = np.eye(4)
     T[:3, :3] = R.T
-    T[:3, 3] = -R.T @ np.asarray(tvec, dtype=np.float64)
+    from . import fpmath
+
+    T[:3, 3] = -fpmath.matmul(R.T, np.asarray(tvec, dtype=np.float64))
     return T
 
 
@@ -142,4 +144,6 @@ def view_geometry(frames: list) -> tuple[np.ndarray, np.ndarray]:
 
 def view_angles(directions: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Degrees between each of ``directions`` (N, 3) and ``ref`` (3,), all unit vectors."""
-    return np.degrees(np.arccos(np.clip(directions @ ref, -1.0, 1.0)))
+    from . import fpmath
+
+    return np.degrees(fpmath.arccos(fpmath.dot_rows(directions, ref)))

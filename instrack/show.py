@@ -96,14 +96,9 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
     vis = [sum(obj[t]["visible_px"][i] for t in p["object_ids"] if t in obj) for i in range(n)]
     from .geometry import view_angles, view_geometry
 
-    from .bench.metrics import frame_kind
-
     dirs, _ = view_geometry(s.meta["frames"])
     ang = view_angles(dirs, dirs[p["ref_frame"]])
-    kinds = [frame_kind(i, vis[i], s.meta["frames"][i].get("visible_min_px", 1), p["ref_frame"])
-             for i in range(n)]  # which frames the benchmark scores
-    short = {"present": "scored", "absent": "absent", "sliver": "sliver: ignored",
-             "reference": "ref"}
+    kinds = scored_frames(s.meta["frames"], vis, p["ref_frame"])
     tiles = []
     for i in range(n):
         r, c = divmod(i, cols)
@@ -121,10 +116,21 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
             sheet[y:y + th, x:x + tile_width] = big
             tiles.append(Tile(i, x, y, scale, "gt" if j == 0 else "pred"))
             label = (f"{s.meta['frames'][i]['frame_id']}  {vis[i]} px  {ang[i]:.0f} deg  "
-                     f"{short[kinds[i]]}" if j == 0 else
+                     f"{kinds[i]}" if j == 0 else
                      f"pred IoU {iou(predictions[i], item.gt_masks[i]):.2f}")
             _text(sheet, label, (x + 4, y + th + 18), 0.4)
     return sheet, tiles
+
+
+def scored_frames(frames: list, target_px: list, ref: int) -> list[str]:
+    """Per frame, how the benchmark scores it (a sheet's caption): scored, absent, a sliver
+    (ignored) or the reference frame (not scored)."""
+    from .bench.metrics import frame_kind
+
+    short = {"present": "scored", "absent": "absent", "sliver": "sliver: ignored",
+             "reference": "ref"}
+    return [short[frame_kind(i, target_px[i], fr.get("visible_min_px", 1), ref)]
+            for i, fr in enumerate(frames)]
 
 
 def _draw_prompt(img, p, scale):

@@ -81,6 +81,9 @@ def first_difference(expected: dict[str, str], got: dict[str, str]) -> str | Non
     files = [k for k in changed if "::" not in k]
     members = [k for k in changed if "::" in k]
     parts = [f"{len(changed)} of {len(expected)} hashes differ"]
+    inputs = [k for k in files if k.startswith("scannetpp/")]
+    if inputs:  # the synthetic root itself differs: everything after it follows
+        parts.append(f"first synthetic input: {inputs[0]}")
     if files:
         parts.append(f"first file: {files[0]}")
         inside = [m for m in members if m.startswith(files[0] + "::")]
@@ -101,6 +104,8 @@ def main(argv: list[str]) -> int:
         HASHES.write_text(json.dumps(got, indent=0, sort_keys=True) + "\n")
         print(f"wrote {len(got)} hashes to {HASHES}")
         return 0
+    if "--dump" in argv:  # the hashes this host made, to compare with the record by hand
+        Path(argv[argv.index("--dump") + 1]).write_text(json.dumps(got, indent=0, sort_keys=True))
     diff = first_difference(json.loads(HASHES.read_text()), got)
     print(diff or f"all {len(got)} hashes match")
     return 1 if diff else 0

@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 
 from .. import masks
+from ..fpmath import angle_matrix_deg
 from ..geometry import view_geometry
 from .targets import (DEG_PER_M, farthest_views, joins, target_frames,  # noqa: F401
                       target_presence, target_samples)
@@ -154,7 +155,7 @@ def clip_spread(frames: list, clip: list, vis: dict) -> dict:
         if len(idx) < 2:
             return 0.0
         d = dirs[idx]
-        return float(np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0))).max())
+        return float(angle_matrix_deg(d).max())
 
     gap = np.linalg.norm(centres[:, None] - centres[None], axis=2)
     pos = {k: j for j, k in enumerate(clip)}

@@ -284,7 +284,9 @@ class SceneRasterizer:
                        self.cfg.fit_tolerance_rel)
         if self.rgb_check and fd.rgb is not None:
             if self._face_grey is None:  # the mesh's colours per face, as grey levels
-                c = self.mesh.colors.astype(np.float32) @ np.float32([0.299, 0.587, 0.114])
+                c = self.mesh.colors.astype(np.float32)  # grey, in a fixed order (no BLAS)
+                c = (c[:, 0] * np.float32(0.299) + c[:, 1] * np.float32(0.587)
+                     + c[:, 2] * np.float32(0.114))
                 self._face_grey = c[self.mesh.faces].mean(axis=1).astype(np.float32)
             fit["rgb_ncc"] = rgb_fit(maps.face_id, self._face_grey, fd.rgb)
         return fit

@@ -20,6 +20,8 @@ usable frame.
 
 from __future__ import annotations
 
+import math
+
 import heapq
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,13 +88,14 @@ def select_by_pose(poses: np.ndarray, translation_m: float, rotation_deg: float)
     kt = np.empty((n, 3))
     kR = np.empty((n, 3, 3))
     kt[0], kR[0] = t[0], R[0]
-    cos_thr = np.cos(np.radians(rotation_deg))
+    cos_thr = math.cos(math.radians(rotation_deg))
     for i in range(1, n):
         k = len(kept)
         near = np.sum((kt[:k] - t[i]) ** 2, axis=1) <= translation_m ** 2
         if near.any():
             # cos(angle) = (trace(Rj^T Ri) - 1) / 2, only for the near ones
-            tr = np.einsum("kab,ab->k", kR[:k][near], R[i])
+            q = kR[:k][near] * R[i]  # trace(R_k^T R_i), summed in a fixed order
+            tr = q[:, 0].sum(axis=1) + q[:, 1].sum(axis=1) + q[:, 2].sum(axis=1)
             if np.any((tr - 1) / 2 >= cos_thr):
                 continue
         kt[k], kR[k] = t[i], R[i]

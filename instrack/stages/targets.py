@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..fpmath import angle_matrix_deg
 from ..geometry import view_angles, view_geometry
 
 
@@ -133,7 +134,7 @@ def target_frames(frames: list, clip: list, targets, ref: int) -> dict:
     spread = 0.0
     if len(idx) >= 2:
         d, _ = view_geometry([frames[clip[j]] for j in idx])
-        spread = float(np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0))).max())
+        spread = float(angle_matrix_deg(d).max())
     return {"frames_present": int(present.sum()), "frames_absent": int(absent.sum()),
             "frames_sliver": int(len(clip) - present.sum() - absent.sum()),
             "target_spread_deg": round(spread, 3)}

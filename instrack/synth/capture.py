@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import fpmath
+
 from ..camera import Camera
 from ..geometry import look_at
 from .config import SynthConfig
@@ -21,19 +23,19 @@ def iphone_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
     s = np.arange(per_lap) / per_lap
     # speed 1 + v cos(3 * 2 pi s): slow stretches where frames pile up, as in real captures
     v = cfg.speed_variation
-    phi = 2 * np.pi * s + v * np.sin(3 * 2 * np.pi * s) / 3
+    phi = 2 * np.pi * s + v * fpmath.sin(3 * 2 * np.pi * s) / 3
     a, b = 0.5 * W / 2, 0.5 * D / 2
-    swing = 1.0 * np.sin(3 * phi + rng.uniform(0, 2 * np.pi))
+    swing = 1.0 * fpmath.sin(3 * phi + rng.uniform(0, 2 * np.pi))
     poses = []
     for lap in range(cfg.laps):
         j = rng.normal(0, cfg.lap_jitter_m, size=(per_lap, 3)) if lap else np.zeros((per_lap, 3))
         for k in range(per_lap):
             if len(poses) == T:
                 break
-            eye = np.array([a * np.cos(phi[k]), b * np.sin(phi[k]), 1.4 + 0.15 * np.sin(5 * phi[k])])
+            eye = np.array([a * fpmath.cos(phi[k]), b * fpmath.sin(phi[k]), 1.4 + 0.15 * fpmath.sin(5 * phi[k])])
             eye = eye + j[k]
             yaw = phi[k] + np.pi / 2 + swing[k]
-            look = np.array([np.cos(yaw), np.sin(yaw), -0.35 + 0.15 * np.sin(2 * phi[k])])
+            look = np.array([fpmath.cos(yaw), fpmath.sin(yaw), -0.35 + 0.15 * fpmath.sin(2 * phi[k])])
             poses.append(look_at(eye, eye + look))
     out = np.stack(poses)
     out[:, :3, 3] += np.asarray(cfg.offset_m)
@@ -46,9 +48,9 @@ def dslr_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, 1)
     poses = []
     for k in range(n):
-        eye = np.array([0.35 * W / 2 * np.cos(phi[k]), 0.35 * D / 2 * np.sin(phi[k]),
-                        1.2 + 0.3 * np.sin(3 * phi[k])])
-        target = np.array([0.9 * W / 2 * np.cos(phi[k] + 0.4), 0.9 * D / 2 * np.sin(phi[k] + 0.4),
+        eye = np.array([0.35 * W / 2 * fpmath.cos(phi[k]), 0.35 * D / 2 * fpmath.sin(phi[k]),
+                        1.2 + 0.3 * fpmath.sin(3 * phi[k])])
+        target = np.array([0.9 * W / 2 * fpmath.cos(phi[k] + 0.4), 0.9 * D / 2 * fpmath.sin(phi[k] + 0.4),
                            0.6])
         poses.append(look_at(eye, target))
     out = np.stack(poses)
@@ -105,7 +107,7 @@ def colmap_points2d(vertices: np.ndarray, camera: Camera, T: np.ndarray, rng,
     """A POINTS2D line: ``x y point3d_id`` of a few mesh vertices in front of the camera."""
     idx = rng.choice(len(vertices), size=min(len(vertices), 64), replace=False)
     R, t = T[:3, :3], T[:3, 3]
-    pc = (vertices[idx] - t) @ R
+    pc = fpmath.matmul(vertices[idx] - t, R)
     front = pc[:, 2] > 0.1
     uv = camera.project(pc[front])
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & \

@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import fpmath
+
 from ..seeds import derive_rng
 from .config import SynthConfig
 
@@ -123,7 +125,7 @@ def _furniture_spot(rng, size, placed, W, D, stack_on):
         else:
             r = rng.uniform(0.82, 0.98)
         phi = rng.uniform(0, 2 * np.pi)
-        x, y = r * np.cos(phi) * W / 2, r * np.sin(phi) * D / 2
+        x, y = r * fpmath.cos(phi) * W / 2, r * fpmath.sin(phi) * D / 2
         x = float(np.clip(x, -W / 2 + size[0] / 2 + 0.02, W / 2 - size[0] / 2 - 0.02))
         y = float(np.clip(y, -D / 2 + size[1] / 2 + 0.02, D / 2 - size[1] / 2 - 0.02))
         if all(abs(x - p[0]) >= (size[0] / 2 + p[2]) or abs(y - p[1]) >= (size[1] / 2 + p[3])
@@ -151,8 +153,8 @@ def _place_furniture(rng, furn, W, D):
         v, f = _primitive(shape, size)
         v = v - [0, 0, v[:, 2].min()]
         yaw = float(rng.uniform(-0.3, 0.3)) if shape == "box" else 0.0
-        c, s_ = np.cos(yaw), np.sin(yaw)
-        v = v @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]).T + [x, y, z0]
+        c, s_ = fpmath.cos(yaw), fpmath.sin(yaw)
+        v = fpmath.matmul(v, np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]).T) + [x, y, z0]
         base = rng.integers(40, 255, size=3)
         parts.append(_Part(v, f, np.zeros((0, 3), np.uint8), oid, lab, yaw))
         placed.append((x, y, size[0] / 2, size[1] / 2, z0 + size[2], len(parts) - 1))

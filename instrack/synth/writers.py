@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import fpmath
+
 from ..camera import Camera
 from ..codecs import sensor_depth_to_mm
 from ..geometry import cam_to_world_to_colmap, scannetpp_nerfstudio_from_c2w
@@ -115,7 +117,7 @@ def _pose_record(i: int, T: np.ndarray, n: int, unaligned: np.ndarray, cam: Came
     drift = np.asarray([1.0, -0.5, 0.25]) / np.linalg.norm([1.0, -0.5, 0.25])
     aligned = T.copy()
     aligned[:3, 3] += cfg.aligned_drift_m * i / max(1, n - 1) * drift
-    return {"timestamp": round(i / 60.0, 6), "pose": (unaligned @ T).tolist(),
+    return {"timestamp": round(i / 60.0, 6), "pose": fpmath.matmul(unaligned, T).tolist(),
             "intrinsic": cam.K.tolist(),
             "imu": {"gravity": [0.0, 0.0, -9.81], "rotation_rate": [0.0, 0.0, 0.0]},
             "aligned_pose": aligned.tolist()}
