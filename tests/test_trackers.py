@@ -194,3 +194,32 @@ def test_sam2_through_bench_run_and_score(sam2_tracker, pipeline_out, tmp_path):
                  "--report", str(tmp_path / "s")] + common) == 0
     again = json.loads((tmp_path / "s" / "results.json").read_text())["sam2"]
     assert again["overall"] == res["overall"]
+
+
+def test_sam2_tracks_a_samples_prompts_together_as_alone(sam2_tracker, monkeypatch):
+    """A sample's frames are encoded once for all of its prompts, and each prompt's masks are
+    the ones it gets tracked on its own (SAM 2's one-frame cache: every frame encoded again),
+    bit for bit: the cached features are the ones SAM 2 computes on a miss. Prompts on other
+    reference frames too."""
+    from instrack.bench.sam2 import SAM2
+
+    p = sam2_tracker.predictor
+    encoded = []
+    forward = p.forward_image
+
+    def spy(img):
+        encoded.append(1)
+        return forward(img)
+
+    monkeypatch.setattr(p, "forward_image", spy)
+    sample = _sample()
+    prompts = _prompts() + [dict(_prompts()[1], prompt_id="p_box0", ref_frame=0,
+                                 box=[10, 20, 39, 49])]
+    inputs = [TrackInput(sample, pr, SimpleNamespace(n=N, depths=None)) for pr in prompts]
+    together = sam2_tracker.predict_rles(inputs, None)
+    assert len(encoded) == N  # each frame once for the four prompts
+    encoded.clear()
+    monkeypatch.setattr(SAM2, "max_cached_frames", 0)  # SAM 2's own cache: one frame
+    alone = [sam2_tracker.predict_rles([inp], None)[0] for inp in inputs]
+    assert len(encoded) >= N * len(inputs)  # every frame again for every prompt
+    assert together == alone

@@ -9,7 +9,14 @@ sample's frames, the prompt added at its reference frame, propagated forward and
   text prompt uses the oracle reference mask as the other reference trackers do. Clicks and
   boxes are given in the frame's pixel coordinates (SAM 2 normalises them by the frame's size);
 * propagation from the reference frame to the clip's end, then from it back to the start: every
-  frame gets a mask (SAM 2's logits > 0, at the frame's resolution).
+  frame gets a mask (SAM 2's logits > 0, at the frame's resolution);
+* one pass of the image encoder per sample: SAM 2 keeps the features of only the last frame it
+  encoded, so tracking each prompt alone encoded every frame about twice per prompt (forward
+  and back). Here every frame's features are computed once, when the sample is loaded, into
+  the video state's feature cache, which SAM 2 reads before it would encode (and which
+  ``reset_state`` keeps); each prompt is then tracked alone in that state, so its masks are
+  the ones it gets tracked on its own (``tests/test_trackers.py`` compares them). Samples of
+  more than ``max_cached_frames`` frames fall back to SAM 2's own one-frame cache.
 
 Configs are the package's own names (``sam2.1_hiera_t``, ``_s``, ``_b+``, ``_l``; ``sam2_hiera_*``
 for SAM 2.0); ``--checkpoint FILE`` is the matching ``.pt`` Meta publishes. Without a checkpoint
@@ -57,6 +64,9 @@ class SAM2(Tracker):
 
     name = "sam2"
     version = 1
+    #: frames whose image features one sample keeps at once (a paper-sized sample has 24:
+    #: README, "SAM 2", gives the peak memory); longer samples use SAM 2's one-frame cache
+    max_cached_frames = 64
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
                  device: str = "auto", image_size: int | None = None):
@@ -115,7 +125,28 @@ class SAM2(Tracker):
             for k, data in enumerate(inputs[0].jpeg):
                 (Path(tmp) / f"{k:05d}.jpg").write_bytes(data)
             state = self.predictor.init_state(tmp, offload_video_to_cpu=True)
+            self.encode_all(state)
             return [self.track_in(state, inp) for inp in inputs]
+
+    def encode_all(self, state) -> int:
+        """Every frame's image features into the state's feature cache, each frame encoded
+        once (the calls SAM 2 makes on a cache miss, so the features are the same); the frames
+        encoded, 0 when the sample is longer than :attr:`max_cached_frames`."""
+        n = int(state["num_frames"])
+        if n > self.max_cached_frames:
+            return 0
+        torch = require("torch", "pip install 'instrack[sam2]'")
+        p = self.predictor
+        cache = dict(state["cached_features"])  # init_state already encoded frame 0
+        done = 0
+        with torch.inference_mode():
+            for k in range(n):
+                if k not in cache:
+                    image = state["images"][k].to(state["device"]).float().unsqueeze(0)
+                    cache[k] = (image, p.forward_image(image))
+                    done += 1
+        state["cached_features"] = cache
+        return done
 
     def track_in(self, state, inp) -> list[np.ndarray]:
         """One prompt over an initialised video state: its masks, clip order."""

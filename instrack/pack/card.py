@@ -184,6 +184,14 @@ def _statistics_lines(run, stats) -> list[str]:
                     "val scenes); a synthetic run only shows the pipeline works.", ""]
 
 
+def _quantiles(q: dict) -> str:
+    return f"{q['p10']:.0f} / {q['median']:.0f} / {q['p90']:.0f}"
+
+
+def _hist(counts: list) -> str:
+    return " ".join(map(str, counts))
+
+
 def _spread_lines(run, stats) -> list[str]:
     """The samples' viewpoint spread under both sample-composition policies."""
     used = run.configs["prompts"].frames
@@ -199,11 +207,9 @@ def _spread_lines(run, stats) -> list[str]:
         for policy, sm in st.spread.items():
             if not sm.get("samples"):
                 continue
-            a = sm["angle_deg"]
             lines.append(f"| {sp} | {policy}{' (this run)' if policy == used else ''} | "
-                         f"{sm['samples']} | {a['p10']:.0f} / {a['median']:.0f} / "
-                         f"{a['p90']:.0f} | {sm['baseline_m_median']:.2f} | "
-                         f"{' '.join(map(str, sm['angle_hist']))} |")
+                         f"{sm['samples']} | {_quantiles(sm['angle_deg'])} | "
+                         f"{sm['baseline_m_median']:.2f} | {_hist(sm['angle_hist'])} |")
     lines += ["", "Per prompt, what its sample holds of its target (`[prompts] frames = "
               "\"targets\"` builds each sample for the objects it prompts): the widest angle "
               "between two frames where the target is present (the target's own view spread), "
@@ -216,11 +222,9 @@ def _spread_lines(run, stats) -> list[str]:
         for group, t in st.targets.items():
             if not t.get("prompts"):
                 continue
-            a = t["spread_deg"]
-            lines.append(f"| {sp} ({group}) | {t['prompts']} | {a['p10']:.0f} / "
-                         f"{a['median']:.0f} / {a['p90']:.0f} | "
+            lines.append(f"| {sp} ({group}) | {t['prompts']} | {_quantiles(t['spread_deg'])} | "
                          f"{100 * t['absent_share']:.1f}% | {t['frames_sliver']} | "
-                         f"{' '.join(map(str, t['spread_hist']))} |")
+                         f"{_hist(t['spread_hist'])} |")
     reasons = [(sp, why, n) for sp, st in stats for why, n in st.not_prompted.items() if n]
     if reasons:
         lines += ["", "Objects visible in a kept frame that got no prompt, by reason "
