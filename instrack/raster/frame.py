@@ -99,15 +99,43 @@ def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
+def face_planes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 4) float64 per face its plane: the normal n = (p1 - p0) x (p2 - p0) and n . p0."""
+    tri = np.asarray(vertices, np.float64)[faces]
+    p0 = tri[:, 0]
+    n = np.cross(tri[:, 1] - p0, tri[:, 2] - p0)
+    return np.concatenate([n, _dot3(n, p0)[:, None]], axis=1)
+
+
+def hit_t_exact(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,
+                dirs: np.ndarray, face_id: np.ndarray, planes: np.ndarray | None = None
+                ) -> np.ndarray:
+    """(N,) float64 ray parameters of rays that hit ``face_id``, from the face's plane in
+    float64 (elementwise, a fixed order): Embree's own t is float32 computed with the CPU's
+    reciprocal approximation, whose last bit differs between CPUs (measured: an emulated AVX2
+    CPU against this AMD one moved 8.5% of a frame's t by one float32 ulp). ``planes``: the
+    mesh's :func:`face_planes`, when the caller keeps them."""
+    pl = (face_planes(vertices, faces) if planes is None else planes)[face_id]
+    o = np.asarray(origin, np.float64)
+    d = np.asarray(dirs, np.float64)
+    den = pl[:, 0] * d[:, 0] + pl[:, 1] * d[:, 1] + pl[:, 2] * d[:, 2]
+    num = pl[:, 3] - (pl[:, 0] * o[0] + pl[:, 1] * o[1] + pl[:, 2] * o[2])
+    return num / np.where(den == 0, 1.0, den)
+
+
 def hit_barycentrics(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,
-                     dirs: np.ndarray, face_id: np.ndarray, t: np.ndarray):
+                     dirs: np.ndarray, face_id: np.ndarray, t: np.ndarray | None = None,
+                     planes: np.ndarray | None = None):
     """Barycentrics (u, v) of hits (float32, point = (1-u-v) p0 + u p1 + v p2) from their faces
-    and ray parameters, for casters that report face ids only (the packet kernel). Elementwise
-    float64 arithmetic in a fixed order, so the values are the same on every CPU."""
+    (and the hits' ray parameters; by default the exact ones, :func:`hit_t_exact`), for casters
+    that report face ids only (the packet kernel). Elementwise float64 arithmetic in a fixed
+    order, so the values are the same on every CPU."""
+    if t is None:
+        t = hit_t_exact(vertices, faces, origin, dirs, face_id, planes)
     tri = np.asarray(vertices, np.float64)[faces[face_id]]
     p0 = tri[:, 0]
     e1, e2 = tri[:, 1] - p0, tri[:, 2] - p0
-    q = (np.asarray(origin, np.float64)[None] + t.astype(np.float64)[:, None]
+    q = (np.asarray(origin, np.float64)[None] + np.asarray(t, np.float64)[:, None]
          * dirs.astype(np.float64)) - p0
     d11, d12, d22 = _dot3(e1, e1), _dot3(e1, e2), _dot3(e2, e2)
     q1, q2 = _dot3(q, e1), _dot3(q, e2)
@@ -120,7 +148,8 @@ def hit_barycentrics(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray
 
 def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, faces: np.ndarray,
                    colours: np.ndarray, normals: np.ndarray | None = None,
-                   vertices: np.ndarray | None = None) -> np.ndarray:
+                   vertices: np.ndarray | None = None,
+                   planes: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB of the mesh's vertex colours (barycentric), black on misses.
 
     colours: (V, 3) float32; normals: optional (F, 3) unit face normals for a head-light
@@ -136,7 +165,7 @@ def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, fac
     if vertices is None:
         u, v = hits.u[ok, None], hits.v[ok, None]
     else:
-        u, v = hit_barycentrics(vertices, faces, origin, dirs[ok], fo, hits.t[ok])
+        u, v = hit_barycentrics(vertices, faces, origin, dirs[ok], fo, planes=planes)
         u, v = u[:, None], v[:, None]
     tri = faces[fo]
     c = (1 - u - v) * colours[tri[:, 0]] + u * colours[tri[:, 1]] + v * colours[tri[:, 2]]

@@ -4,6 +4,7 @@ frame stamps, anonymization masks, COLMAP 2D points).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,12 +59,21 @@ def dslr_trajectory(rng, room, cfg: SynthConfig) -> np.ndarray:
     return out
 
 
-def render_depth(caster, camera: Camera, pose) -> np.ndarray:
-    from ..raster.frame import world_rays
+def render_depth(caster, camera: Camera, pose, vertices=None, faces=None,
+                 planes=None) -> np.ndarray:
+    """(H, W) float32 depth in metres (0: no hit); with the mesh given, from the hit faces'
+    planes in float64 (:func:`instrack.raster.frame.hit_t_exact`: the same on every CPU),
+    else from the caster's own t."""
+    from ..raster.frame import hit_t_exact, world_rays
 
     origin, dirs = world_rays(camera, pose)
     hits = caster.cast(origin, dirs)
-    z = hits.t * camera.ray_directions()[:, 2].astype(np.float32)
+    t = hits.t
+    if vertices is not None:
+        ok = hits.face_id >= 0
+        t = np.zeros(len(t), np.float32)
+        t[ok] = hit_t_exact(vertices, faces, origin, dirs[ok], hits.face_id[ok], planes)
+    z = t * camera.ray_directions()[:, 2].astype(np.float32)
     z[hits.face_id < 0] = 0
     return z.reshape(camera.height, camera.width)
 
@@ -142,9 +152,16 @@ class SceneModel:
     def depth_caster(self):
         return self.caster
 
+    @functools.cached_property
+    def planes(self) -> np.ndarray:
+        """The faces' planes (:func:`instrack.raster.frame.face_planes`), made once."""
+        from ..raster.frame import face_planes
+
+        return face_planes(self.vertices, self.faces)
+
     def colour_image(self, camera: Camera, cam_to_world: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB of the mesh's colours, shaded, seen from the pose."""
         from ..raster.frame import render_colours
 
         return render_colours(self.caster, camera, cam_to_world, self.faces, self.colours,
-                              self.normals, vertices=self.vertices)
+                              self.normals, vertices=self.vertices, planes=self.planes)

@@ -55,15 +55,63 @@ def _subdivide(v, f, times):
 
 
 def _primitive(shape, size):
-    import trimesh
-
+    """A box (extents ``size``), a 20-sided cylinder or a twice-subdivided icosphere centred
+    on the origin: (V, 3) float64 vertices, (F, 3) int64 faces, wound outward. Built here, in a
+    fixed order with :mod:`instrack.fpmath` (trimesh's primitives go through numpy's per-CPU
+    trigonometry and merge vertices by rounding, so their vertex order moved between CPUs)."""
     if shape == "box":
-        m = trimesh.creation.box(extents=size)
-    elif shape == "cylinder":
-        m = trimesh.creation.cylinder(radius=size[0] / 2, height=size[2], sections=20)
-    else:
-        m = trimesh.creation.icosphere(subdivisions=2, radius=size[0] / 2)
-    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+        return _box(np.asarray(size, np.float64))
+    if shape == "cylinder":
+        return _cylinder(size[0] / 2, size[2], 20)
+    return _icosphere(size[0] / 2, 2)
+
+
+def _box(extents):
+    v = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int64)
+    return v * extents, f
+
+
+def _cylinder(radius, height, sections):
+    a = 2 * np.pi * np.arange(sections) / sections
+    ring = np.stack([radius * fpmath.cos(a), radius * fpmath.sin(a), np.zeros(sections)], 1)
+    v = np.concatenate([ring + [0, 0, -height / 2], ring + [0, 0, height / 2],
+                        [[0, 0, -height / 2], [0, 0, height / 2]]])
+    k = np.arange(sections)
+    n = (k + 1) % sections
+    lo, hi = 2 * sections, 2 * sections + 1
+    f = np.concatenate([np.stack([k, n, n + sections], 1), np.stack([k, n + sections, k + sections], 1),
+                        np.stack([np.full(sections, lo), n, k], 1),
+                        np.stack([np.full(sections, hi), k + sections, n + sections], 1)])
+    return v, f.astype(np.int64)
+
+
+def _icosphere(radius, subdivisions):
+    t = (1 + 5 ** 0.5) / 2
+    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
+         [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    v = [np.array(p, np.float64) / np.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) for p in v]
+    for _ in range(subdivisions):
+        mid: dict = {}
+        out = []
+
+        def midpoint(i, j):
+            key = (min(i, j), max(i, j))
+            if key not in mid:
+                p = v[i] + v[j]
+                v.append(p / np.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]))
+                mid[key] = len(v) - 1
+            return mid[key]
+
+        for a, b, c in f:
+            ab, bc, ca = midpoint(a, b), midpoint(b, c), midpoint(c, a)
+            out += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        f = out
+    return np.stack(v) * radius, np.asarray(f, np.int64)
 
 
 def _colors(n, base, rng, texture=0.35):

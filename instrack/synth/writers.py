@@ -152,7 +152,7 @@ def _write_iphone(paths, cfg, model: SceneModel, poses, rng, noise_rng, points_r
         if cfg.stamp_frames:
             bgr = stamp_number(bgr, i)
         mask = anon_mask(cam.width, cam.height, i, cfg.anonymize_every)
-        z = render_depth(model.depth_caster, dcam, T)
+        z = render_depth(model.depth_caster, dcam, T, model.vertices, model.faces, model.planes)
         z = (z * (1 + cfg.depth_noise * noise_rng.standard_normal(z.shape, np.float32))
              ).astype(np.float32)  # the sensor's float32 metres
         if cfg.release_form:
