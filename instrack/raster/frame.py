@@ -147,7 +147,7 @@ def hit_barycentrics(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray
 
 
 def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, faces: np.ndarray,
-                   colours: np.ndarray, normals: np.ndarray | None = None,
+                   colours: np.ndarray, normals: np.ndarray | None = None, *,
                    vertices: np.ndarray | None = None,
                    planes: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB of the mesh's vertex colours (barycentric), black on misses.
