@@ -98,16 +98,18 @@ def compare(out: Path, root: Path, report: Path, workers: int, slow_prompts: int
         for m in models:
             t = time.perf_counter()
             masks, _ = reference.predict(m, item)
+            from instrack.bench.engine import frame_thresholds
+
             sc = prompt_scores(masks, item.gt_masks, item.prompt["ref_frame"], False,
-                               item.sample.valid)
+                               item.sample.valid, frame_thresholds(item.sample))
             t_slow += time.perf_counter() - t
             pred = load_prediction(dirs[m], item)
             same[m] += all(np.array_equal(a, b) for a, b in zip(masks, pred))
             fs = prompt_scores(pred, item.gt_masks, item.prompt["ref_frame"], False,
-                               item.sample.valid)
+                               item.sample.valid, frame_thresholds(item.sample))
             for key, v in (("slow", sc), ("fast", fs)):
-                rows[m][key].append({"type": item.prompt["type"], "s_miou": v[0],
-                                     "s_sr": v[1]})
+                rows[m][key].append({"type": item.prompt["type"], "s_miou": v.s_miou,
+                                     "s_sr": v.s_sr, "frame_iou": v.frame_iou})
     print("| path | prompts | seconds | seconds per prompt (copy + flow + lift) |")
     print("|---|---|---|---|")
     print(f"| fast, --workers {workers} (predict + score) | {n} | {t_fast:.1f} | "

@@ -115,8 +115,8 @@ def render_sheet(item, predictions: list | None = None, cols: int = 6,
                 cv2.rectangle(big, (1, 1), (tile_width - 2, th - 2), REF_COLOUR, 3)
             sheet[y:y + th, x:x + tile_width] = big
             tiles.append(Tile(i, x, y, scale, "gt" if j == 0 else "pred"))
-            label = (f"{s.meta['frames'][i]['frame_id']}  {vis[i]} px  {ang[i]:.0f} deg  "
-                     f"{kinds[i]}" if j == 0 else
+            fid = s.meta['frames'][i]['frame_id'].removeprefix("frame_")
+            label = (f"{fid} {vis[i]}px {ang[i]:.0f}deg {kinds[i]}" if j == 0 else
                      f"pred IoU {iou(predictions[i], item.gt_masks[i]):.2f}")
             _text(sheet, label, (x + 4, y + th + 18), 0.4)
     return sheet, tiles
