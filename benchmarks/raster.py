@@ -157,6 +157,7 @@ def main():
     for name, fn in [
         (STAGE_ENC[0], lambda: encode_p2f_runs(*p2f, level=1)),
         ("p2f runs + zlib-1 (before)", lambda: _zlib_p2f(*p2f)),
+        ("p2f runs + zlib-ng-2", lambda: _zng_p2f(*p2f)),
         ("p2f zlib-1 of row deltas", lambda: _row_delta_zlib(maps.face_id)),
         ("p2f np.savez_compressed", lambda: _savez(maps.face_id)),
         (STAGE_ENC[1], lambda: encode_png_rows(out0.inst_rows, out0.width, 16, 1)),
@@ -169,6 +170,8 @@ def main():
         (STAGE_ENC[2], lambda: encode_png_rows(out0.depth_rows, out0.width, 16, 1)),
         ("depth PNG from the scanlines, ISA-L-1 (before: CPU-dependent bytes)",
          lambda: _isal_rows(out0.depth_rows, out0.width)),
+        ("depth PNG from the scanlines, libdeflate-1 (compared: 3x zlib-ng here)",
+         lambda: _libdeflate_rows(out0.depth_rows, out0.width)),
         ("depth PNG cv2 default (level 3)", lambda: _cv2_png(mm, [])),
         ("depth PNG cv2 level 1, sub filter (before)", lambda: _cv2_png(
             mm, ["COMPRESSION", 1, "FILTER", "PNG_FILTER_SUB"])),
@@ -225,17 +228,38 @@ def main():
 
 
 STAGE_ENC = ("p2f runs + libdeflate-1 (stage)",
-             "inst PNG from the kernel's scanlines, libdeflate-1 (stage)",
-             "depth PNG from the kernel's scanlines, libdeflate-1 (stage)")
+             "inst PNG from the kernel's scanlines, zlib-ng-2 (stage)",
+             "depth PNG from the kernel's scanlines, zlib-ng-2 (stage)")
+
+
+def _zng_p2f(h, w, values, lengths) -> bytes:
+    """The P2F1 stream deflated with zlib-ng at level 2 (compared, not written)."""
+    import zlib
+
+    from zlib_ng import zlib_ng
+
+    raw = zlib.decompress(encode_p2f_runs(h, w, values, lengths, 0))
+    return zlib_ng.compress(raw, 2)
 
 
 def _isal_rows(rows: np.ndarray, width: int) -> bytes:
     """The same PNG with ISA-L's deflate at level 1 (the encoder before: its match finder is
     chosen by the CPU, so its bytes are not the same on every machine)."""
+    from isal import isal_zlib
+
+    return _png_with(rows, width, lambda d: isal_zlib.compress(d, 1))
+
+
+def _libdeflate_rows(rows: np.ndarray, width: int) -> bytes:
+    """The same PNG with libdeflate at level 1 (the pixel-to-face stream's encoder)."""
+    from instrack.codecs import deflate
+
+    return _png_with(rows, width, lambda d: deflate(d, 1))
+
+
+def _png_with(rows: np.ndarray, width: int, compress) -> bytes:
     import struct
     import zlib
-
-    from isal import isal_zlib
 
     from instrack.codecs import PNG_SIGNATURE
 
@@ -245,7 +269,7 @@ def _isal_rows(rows: np.ndarray, width: int) -> bytes:
 
     ihdr = struct.pack(">IIBBBBB", width, rows.shape[0], 16, 0, 0, 0, 0)
     return b"".join([PNG_SIGNATURE, chunk(b"IHDR", ihdr),
-                     chunk(b"IDAT", isal_zlib.compress(np.ascontiguousarray(rows), 1)),
+                     chunk(b"IDAT", compress(np.ascontiguousarray(rows))),
                      chunk(b"IEND", b"")])
 
 

@@ -10,14 +10,16 @@ maps.
   "sub" filter, written here from scanlines (the raster kernel makes them while it casts) and
   read by cv2, PIL or any PNG reader.
 
-Deflate is libdeflate's (the ``deflate`` package, which bundles a pinned libdeflate; levels
-0-12): its stream is a function of the input, the level and libdeflate's version alone, on every
-CPU (its CPU-specific code computes checksums and clears tables, never chooses a match). ISA-L,
-used before, picks its match finder by the CPU at run time (AVX-512 hosts run another level-3
-algorithm than AVX2 ones), so its bytes were not the same on every machine. Level 1 costs about
-twice ISA-L's level 1 on depth maps and writes 10-15 % smaller files (benchmarks/raster.py prints
-both). Inflating is ISA-L's (any zlib reader gives the same bytes back). The output is a plain
-zlib stream.
+Deflate gives the same stream on every CPU for the same input, level and library version:
+zlib-ng (the ``zlib-ng`` package, pinned; level 2) for every PNG map and libdeflate (the
+``deflate`` package, which bundles a pinned libdeflate) for the pixel-to-face stream, each the
+faster of the two on what it codes (benchmarks/raster.py: a 1920x1440 depth PNG 4 ms with
+zlib-ng, 13 ms with libdeflate; the pixel-to-face stream 4 ms with libdeflate, 6 with zlib-ng).
+Their CPU-specific code computes checksums, copies and match lengths, never which match is
+taken (the same streams measured on this AVX-512 CPU and on an emulated AVX2 one). ISA-L, used
+before, picks its match finder by the CPU at run time (AVX-512 hosts run another level-3
+algorithm than AVX2 ones), so its bytes were not the same on every machine. Inflating is
+ISA-L's (any zlib reader gives the same bytes back). The output is a plain zlib stream.
 """
 
 from __future__ import annotations
@@ -37,21 +39,35 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 DEFLATE_LEVELS = range(0, 13)
 
 
-def deflate(data, level: int = 1) -> bytes:
-    """zlib-container deflate of ``data`` with libdeflate (levels 0-12): the same bytes on every
-    CPU for the same input, level and libdeflate version."""
-    import deflate as libdeflate
+#: zlib-ng's level for the PNG maps (level 1's quick strategy codes label maps 2.7x larger)
+PNG_LEVEL = 2
 
+
+def deflate(data, level: int = 1) -> bytes:
+    """zlib-container deflate of ``data`` with libdeflate at ``level`` (0-12, 0: stored): the
+    same bytes on every CPU for the same input, level and version."""
     if int(level) not in DEFLATE_LEVELS:
         raise ValueError(f"deflate level {level} outside libdeflate's 0..12")
+    import deflate as libdeflate
+
     return libdeflate.zlib_compress(memoryview(data).cast("B"), int(level))
 
 
+def deflate_png(data, level: int = 1) -> bytes:
+    """zlib-container deflate of a PNG's scanlines with zlib-ng at :data:`PNG_LEVEL` (0:
+    stored): the same bytes on every CPU for the same input and version."""
+    from zlib_ng import zlib_ng
+
+    return zlib_ng.compress(memoryview(data).cast("B"), PNG_LEVEL if level else 0)
+
+
 def deflate_library() -> str:
-    """The deflate encoder the maps are written with, for the card and doctor."""
+    """The deflate encoders the maps are written with, for the card and doctor."""
     from importlib.metadata import version
 
-    return f"libdeflate (deflate {version('deflate')}; the same stream on every CPU)"
+    return (f"zlib-ng (zlib-ng {version('zlib-ng')}, level {PNG_LEVEL}) for the PNG maps, "
+            f"libdeflate (deflate {version('deflate')}) for pixel-to-face: the same streams on "
+            "every CPU")
 
 
 def jpeg_library() -> str:
@@ -183,14 +199,15 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
 
 
 def encode_png_rows(rows: np.ndarray, width: int, bit_depth: int, level: int = 1) -> bytes:
-    """A greyscale PNG from its filtered scanlines ((H, 1 + W * bit_depth / 8) uint8)."""
+    """A greyscale PNG from its filtered scanlines ((H, 1 + W * bit_depth / 8) uint8), deflated
+    with :func:`deflate_png` (``level`` 0: stored)."""
     height = rows.shape[0]
     if rows.shape[1] != 1 + width * bit_depth // 8:
         raise ValueError(f"scanlines of {rows.shape[1]} bytes for a {width}-px, "
                          f"{bit_depth}-bit row")
     ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, 0, 0, 0, 0)
     return b"".join([PNG_SIGNATURE, _chunk(b"IHDR", ihdr),
-                     _chunk(b"IDAT", deflate(np.ascontiguousarray(rows), level)),
+                     _chunk(b"IDAT", deflate_png(np.ascontiguousarray(rows), level)),
                      _chunk(b"IEND", b"")])
 
 

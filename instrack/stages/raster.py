@@ -62,8 +62,9 @@ class RasterConfig:
     far_m: float = 20.0
     """depth beyond this is invalid (metres)"""
     deflate_level: int = 1
-    """libdeflate level (0-12) of the PNG maps and the pixel-to-face files (1: the fastest that
-    compresses; the bytes are the same on every CPU; measured in benchmarks/raster.py)"""
+    """libdeflate level (0-12) of the pixel-to-face files (1: the fastest that compresses); 0
+    stores every map uncompressed; the PNG maps are zlib-ng's level 2 otherwise (the bytes are
+    the same on every CPU; measured in benchmarks/raster.py)"""
     min_visible_share: float = 0.001
     """an object (or a text record's targets together) is visible in a frame with at least this
     share of the image's pixels (at least 1 px): each frame records the pixel count as
