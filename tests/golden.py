@@ -11,8 +11,9 @@ and the shards step (whose simulated LiDAR faults a synthetic root turns on). Ev
 synthetic root and of the output is hashed (sha256), and every member of every shard on its own
 (``<tar>::<member>``), so a mismatch names the first file and, in a shard, the first member
 that changed. Not hashed, by design: ``.instrack.lock`` (the running process's id) and
-``run_report.json`` (wall and CPU seconds); the dataset card is hashed with the root's path
-replaced by ``<root>``.
+``run_report.json`` (wall and CPU seconds); text files (the card, markers naming their inputs'
+paths) are hashed with the build directory's path replaced by ``<base>``, the L3DD file copied
+there.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 HASHES = Path(__file__).resolve().parent / "golden" / "hashes.json"
 #: files whose bytes are not a function of the inputs by design (see the module docstring)
 UNHASHED = {".instrack.lock", "run_report.json"}
+#: files hashed with the build directory's path replaced by ``<base>``
+TEXT_SUFFIXES = {".json", ".md", ".txt"}
 #: two scenes of the demo's L3DD file (one train, one val: ids, objects, labels), 700 frames each
 SPEC = Path(__file__).resolve().parent / "golden" / "spec.json"
 SYNTH = ["--seed", "5", "--faces", "6000", "--width", "96", "--height", "72", "--dslr-frames", "6",
@@ -38,8 +41,11 @@ def build(base: Path) -> tuple[Path, Path]:
     """Write the synthetic root and run the pipeline over it under ``base``; (root, out)."""
     from instrack.cli import main
 
+    import shutil
+
     root, out = base / "scannetpp", base / "instrack"
-    l3dd = str(REPO / "fixtures" / "l3dd_demo.json")
+    l3dd = str(base / "l3dd_demo.json")  # beside the outputs: its path is in the text markers
+    shutil.copyfile(REPO / "fixtures" / "l3dd_demo.json", l3dd)
     assert main(["synth", str(root), *SYNTH]) == 0
     assert main(["run", "--scannetpp", str(root), "--out", str(out), "--seed", "0", "--quiet",
                  "--l3dd", l3dd]) == 0
@@ -60,8 +66,8 @@ def digest(root: Path, out: Path) -> dict[str, str]:
                 continue
             key = f"{top.name}/{p.relative_to(top).as_posix()}"
             data = p.read_bytes()
-            if p.name == "README.md" and top == out:
-                data = data.replace(str(root).encode(), b"<root>")
+            if p.suffix in TEXT_SUFFIXES:  # the card and markers name their input paths
+                data = data.replace(str(root.parent).encode(), b"<base>")
             h[key] = _sha(data)
             if p.suffix == ".tar":
                 with tarfile.open(p) as tf:
