@@ -64,9 +64,10 @@ class SAM2(Tracker):
 
     name = "sam2"
     version = 1
-    #: frames whose image features one sample keeps at once (a paper-sized sample has 24:
-    #: README, "SAM 2", gives the peak memory); longer samples use SAM 2's one-frame cache
-    max_cached_frames = 64
+    #: frames whose image features one sample keeps at once (a paper-sized sample has 24; about
+    #: 0.17 GB a frame at SAM 2's 1024 px input: README, "SAM 2"); longer samples use SAM 2's
+    #: one-frame cache
+    max_cached_frames = 32
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
                  device: str = "auto", image_size: int | None = None):
