@@ -24,7 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from instrack.raster.casters import cpu_isas, embreex_isa, make_caster  # noqa: E402
+from instrack.raster.casters import cpu_isas, make_caster  # noqa: E402
+from instrack.raster.machine import embreex_isa  # noqa: E402
 from instrack.raster.frame import world_rays  # noqa: E402
 
 

@@ -345,7 +345,7 @@ def pipeline_keep(path: Path | None) -> float:
 
 
 def _determinism(caster: str) -> list[str]:
-    from .raster.casters import determinism_lines
+    from .raster.machine import determinism_lines
 
     return determinism_lines(caster)
 
@@ -353,7 +353,8 @@ def _determinism(caster: str) -> list[str]:
 def _print_machine():
     """Print what the run would use here (the caster, the instruction sets, the encoders);
     (the caster, the instruction sets)."""
-    from .raster.casters import caster_note, determinism_lines, isa_report, resolve_backend
+    from .raster.casters import caster_note, resolve_backend
+    from .raster.machine import determinism_lines, isa_report
 
     caster = resolve_backend("auto")
     print(f"{caster_note(caster, where=True)} (what `instrack run` uses with --backend auto)")

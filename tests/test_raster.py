@@ -277,7 +277,8 @@ def test_embree_backends_agree_on_every_host(tiny_extracted_root, tmp_path):
     pinned) the same pixels but for the documented tolerance: face and object ids on at most
     1e-4 of the pixels (edge hits), depth within 1 mm everywhere else."""
     from instrack.cli import main
-    from instrack.raster.casters import embree_isa, embreex_isa
+    from instrack.raster.casters import embree_isa
+    from instrack.raster.machine import embreex_isa
 
     root, summaries = tiny_extracted_root
     sid = summaries[0]["scene_id"]

@@ -171,7 +171,8 @@ def _statistics_lines(run, stats) -> list[str]:
             "step added simulated sensor faults (`instrack.lidar.lidar_faults`, seeded by "
             "sample and frame, the same for every seed; `[shards] lidar_faults`)" if faults else "; as recorded, no "
             "simulated faults") + ". The benchmark and training read it from the shards alone.")]
-    from ..raster.casters import caster_note, determinism_lines
+    from ..raster.casters import caster_note
+    from ..raster.machine import determinism_lines
 
     note = caster_note(run.caster)
     lines += ["", note[0].upper() + note[1:] + ". What makes the bytes: "

@@ -96,7 +96,7 @@ int pk_tile_rows() { return TILE_H; }
 
 // The version of this file's C interface: the loader refuses a kernel built from another one
 // (a stale build beside newer Python code would be called with the wrong arguments).
-int pk_abi() { return 3; }
+int pk_abi() { return 4; }
 
 static inline void put_hits(const RTCRayHit8& rh, int n, const int64_t* loc, int32_t* face,
                             float* t) {
@@ -253,7 +253,7 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
                  float far_m, int32_t* __restrict face_out, uint8_t* __restrict depth_rows,
                  uint8_t* __restrict inst_rows, int32_t* __restrict run_val,
                  uint32_t* __restrict run_len, uint8_t* seen_face, int64_t* __restrict obj_px,
-                 int32_t* __restrict obj_box, int64_t* n_hits) {
+                 int32_t* __restrict obj_box, int64_t* n_hits, const double* __restrict planes) {
   PkScene* s = static_cast<PkScene*>(handle);
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
@@ -280,13 +280,28 @@ int64_t pk_frame(void* handle, const float* o, const float* d, const float* R,
     uint16_t* __restrict bi = band_id.data();
     const float* __restrict zb = z + base;
     const uint8_t* __restrict vb = valid ? valid + base : nullptr;
-    // 1. hits and depth, branch-free (vectorized)
+    // 1. hits and depth. The depth's ray parameter is the hit face's plane met in double
+    // precision (planes: n = (p1 - p0) x (p2 - p0) and n . p0 per face, local coordinates),
+    // not Embree's float32 t, which carries the CPU's reciprocal approximation (its last bit
+    // differs between CPU designs); the same arithmetic as raster.frame.hit_t_exact.
     int64_t h = 0;
+    const double ox = o[0], oy = o[1], oz = o[2];
+    const float* __restrict db = d + 3 * base;
     for (int64_t k = k0; k < k1; ++k) {
       const bool hit = bf[k] >= 0 && (!vb || vb[k]);
       bf[k] = hit ? bf[k] : -1;
       h += hit;
-      const float dep = bt[k] * zb[k];
+      float dep = bt[k] * zb[k];
+      if (hit && planes) {
+        const float x = db[3 * k], y = db[3 * k + 1], zc = db[3 * k + 2];
+        const double wx = R[0] * x + R[1] * y + R[2] * zc;
+        const double wy = R[3] * x + R[4] * y + R[5] * zc;
+        const double wz = R[6] * x + R[7] * y + R[8] * zc;
+        const double* p = planes + 4 * static_cast<int64_t>(bf[k]);
+        const double den = p[0] * wx + p[1] * wy + p[2] * wz;
+        const double num = p[3] - (p[0] * ox + p[1] * oy + p[2] * oz);
+        dep = static_cast<float>(num / (den == 0.0 ? 1.0 : den)) * zb[k];
+      }
       bm[k] = (hit && dep >= near_m && dep <= far_m) ? to_mm(dep) : 0;
     }
     hits += h;

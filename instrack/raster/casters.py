@@ -59,8 +59,18 @@ class Caster:
         self.offset = (lo + hi) / 2.0
         self.n_faces = len(faces)
         self.threads = threads or default_threads()
-        self._build((vertices - self.offset).astype(np.float32),
-                    np.ascontiguousarray(faces, dtype=np.int32))
+        self._v32 = (vertices - self.offset).astype(np.float32)
+        self._f32 = np.ascontiguousarray(faces, dtype=np.int32)
+        self._build(self._v32, self._f32)
+
+    @functools.cached_property
+    def planes(self) -> np.ndarray:
+        """(F, 4) float64 per face its plane in the caster's local frame (the float32 vertices
+        Embree holds): :func:`instrack.raster.frame.face_planes`. Depth is met on these in
+        double precision, the same on every CPU (Embree's float32 t is not)."""
+        from ..geometry import face_planes
+
+        return np.ascontiguousarray(face_planes(self._v32, self._f32))
 
     #: whether ``cast`` may be called from several threads at once (the packet kernel keeps
     #: no state between calls; embreex's and open3d's Python objects are not promised to)
@@ -223,7 +233,7 @@ def _packets_lib() -> Path:
 
 PACKETS_LIB = _packets_lib()
 #: the kernel's C interface this code calls (``pk_abi()`` in ``_packets.cpp``)
-PACKETS_ABI = 3
+PACKETS_ABI = 4
 
 
 def _load_packets():
@@ -256,7 +266,7 @@ def _load_packets():
     lib.pk_tile_rows.restype = ctypes.c_int
     lib.pk_frame.restype = i64
     lib.pk_frame.argtypes = [P, P, P, P, P, P, i64, i64, i64, P, ctypes.c_float, ctypes.c_float,
-                             P, P, P, P, P, P, P, P, P]
+                             P, P, P, P, P, P, P, P, P, P]
     return lib
 
 
@@ -392,6 +402,7 @@ class EmbreePacketCaster(Caster):
         counts = [0] * k
         hits = np.zeros(k, np.int64)
         ptr = (lambda x: x.ctypes.data if x is not None else None)
+        planes = self.planes
 
         def work(j):
             a, b = int(rows[j] * width), int(rows[j + 1] * width)
@@ -401,7 +412,8 @@ class EmbreePacketCaster(Caster):
                     ptr(valid), a, b, width, lookup.ctypes.data, near_m, far_m, ptr(face_out),
                     depth_rows.ctypes.data, inst_rows.ctypes.data, run_val[a:].ctypes.data,
                     run_len[a:].ctypes.data, seen.ctypes.data,
-                    pixels[j].ctypes.data, boxes[j].ctypes.data, hits[j:].ctypes.data)
+                    pixels[j].ctypes.data, boxes[j].ctypes.data, hits[j:].ctypes.data,
+                    planes.ctypes.data)
 
         self._map_chunks(work, k)
         runs = [(run_val[int(rows[j] * width):int(rows[j] * width) + counts[j]],
@@ -468,20 +480,6 @@ def embree_isa() -> str | None:
 def embree_isa_config(isa: str | None) -> bytes | None:
     """Embree 3's device configuration pinning ``isa`` (Embree 3 calls AVX-512 "avx512skx")."""
     return None if isa is None else f"isa={'avx512skx' if isa == 'avx512' else isa}".encode()
-
-
-def embreex_isa() -> str | None:
-    """The instruction set embreex's bundled Embree 4 runs: its own choice, the best the CPU
-    has (embreex creates its device without a configuration and its build reads no config
-    file, so it cannot be pinned): maps made with ``--backend embree`` depend on the CPU."""
-    isas = cpu_isas()
-    return isas[-1] if isas else None
-
-
-def isa_report() -> dict:
-    """What the casters run on this machine, for doctor and the card."""
-    return {"cpu": list(cpu_isas()), "embree_packets": embree_isa() or "embree's choice",
-            "embreex": embreex_isa() or "unknown"}
 
 
 def band_bounds(height: int, k: int, band: int) -> np.ndarray:
@@ -566,25 +564,3 @@ def make_caster(vertices, faces, backend: str = "auto", threads: int | None = No
     """A caster of ``backend`` (``auto``, ``embree``, ``embree-packets``, ``open3d``); all give
     the same face ids on the test scenes."""
     return BACKENDS[require_backend(backend)](vertices, faces, threads=threads)
-
-
-def determinism_lines(name: str) -> list[str]:
-    """What makes the bytes of a dataset made with caster ``name`` here, one sentence each: the
-    caster's instruction set, the deflate and the JPEG encoder (the card lists them, doctor
-    prints them). Machine-free for the packet kernel (pinned), so the card's bytes stay the same
-    on every AVX2 host; embreex's line names this CPU's instruction set, since its maps depend
-    on it."""
-    from ..codecs import deflate_library, jpeg_library
-
-    if name == "embree-packets":
-        isa = embree_isa()
-        cast = (f"ray casts: Embree 3 pinned to {isa.upper()} (the same hits on every x86-64 CPU "
-                "that has it)" if isa else "ray casts: Embree 3 on its own choice of instruction "
-                "set (this CPU has no AVX2): maps may differ from an AVX2 machine's on edge pixels")
-    elif name == "embree":
-        cast = (f"ray casts: embreex's Embree 4 on {(embreex_isa() or 'unknown').upper()} (its own "
-                "choice, which embreex cannot pin): maps depend on the CPU's instruction set, "
-                "depth by 1 mm and ids on a few edge pixels")
-    else:
-        cast = f"ray casts: {name} (not for datasets)"
-    return [cast, f"deflate: {deflate_library()}", f"JPEG: {jpeg_library()}"]

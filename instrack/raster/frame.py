@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
+from ..geometry import face_planes  # noqa: F401 - re-exported
 from .casters import Caster
 
 
@@ -65,24 +66,33 @@ def rasterize(caster: Caster, camera: Camera, cam_to_world: np.ndarray,
     face_object_ext: (F + 1,) uint16 with ``[0] = 0`` and ``[f + 1]`` = face f's object id, so
     that ``face_object_ext[face_id + 1]`` maps misses to background without a mask.
     """
+    from .casters import rotate_rows
+
     d32, z32, valid = camera_rays32(camera)
     n = len(d32)
     depth = np.empty(n, np.float32)
     inst = np.empty(n, np.uint16)
     all_valid = bool(valid.all())
+    origin = np.asarray(cam_to_world[:3, 3], dtype=np.float64)
+    Rt = np.ascontiguousarray(np.asarray(cam_to_world[:3, :3], dtype=np.float32).T)
+    o_local = caster._local_origin(origin)
+    planes = caster.planes
 
     def post(a, b, face, t):  # on the caster's threads, chunk by chunk
         if not all_valid:
             face[~valid[a:b]] = -1
             t[~valid[a:b]] = np.inf
+        hit = face >= 0  # the depth from the hit face's plane, as the packet kernel's
+        if hit.any():
+            w = rotate_rows(d32[a:b][hit], Rt)  # the kernel's float32 world directions
+            t[hit] = hit_t_exact(None, None, o_local, w, face[hit], planes).astype(np.float32)
         d = t * z32[a:b]  # inf on misses
         d[(d < near_m) | (d > far_m)] = 0.0
         depth[a:b] = d
         inst[a:b] = face_object_ext[face + 1]
 
-    hits = caster.cast(np.asarray(cam_to_world[:3, 3], dtype=np.float64), d32,
-                       check_finite=False, rotation=cam_to_world[:3, :3], post=post,
-                       width=camera.width)
+    hits = caster.cast(origin, d32, check_finite=False, rotation=cam_to_world[:3, :3],
+                       post=post, width=camera.width)
     h, w = camera.height, camera.width
     return RasterMaps(hits.face_id.reshape(h, w), inst.reshape(h, w), depth.reshape(h, w))
 
@@ -97,14 +107,6 @@ def face_object_lookup(face_object: np.ndarray) -> np.ndarray:
 def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise dot products of (N, 3) arrays in a fixed order (no reduction kernel)."""
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
-
-
-def face_planes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F, 4) float64 per face its plane: the normal n = (p1 - p0) x (p2 - p0) and n . p0."""
-    tri = np.asarray(vertices, np.float64)[faces]
-    p0 = tri[:, 0]
-    n = np.cross(tri[:, 1] - p0, tri[:, 2] - p0)
-    return np.concatenate([n, _dot3(n, p0)[:, None]], axis=1)
 
 
 def hit_t_exact(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,
