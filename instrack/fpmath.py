@@ -48,9 +48,9 @@ def hypot(x, y):
 
 def dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise dot products of (N, 3) arrays, or of (N, 3) with one (3,) vector, summed in a
-    fixed order (no BLAS kernel)."""
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
+    fixed order (no BLAS kernel), in the inputs' own precision."""
+    a = np.asarray(a)
+    b = np.asarray(b)
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 

@@ -152,6 +152,8 @@ def view_angles(directions: np.ndarray, ref: np.ndarray) -> np.ndarray:
 def face_planes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F, 4) float64 per face its plane: the normal n = (p1 - p0) x (p2 - p0) and n . p0."""
     tri = np.asarray(vertices, np.float64)[faces]
+    from . import fpmath
+
     p0 = tri[:, 0]
     n = np.cross(tri[:, 1] - p0, tri[:, 2] - p0)
-    return np.concatenate([n, (n[:, 0] * p0[:, 0] + n[:, 1] * p0[:, 1] + n[:, 2] * p0[:, 2])[:, None]], axis=1)
+    return np.concatenate([n, fpmath.dot_rows(n, p0)[:, None]], axis=1)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
+from ..fpmath import dot_rows
 from ..geometry import face_planes  # noqa: F401 - re-exported
 from .casters import Caster
 
@@ -104,11 +105,6 @@ def face_object_lookup(face_object: np.ndarray) -> np.ndarray:
     return ext
 
 
-def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot products of (N, 3) arrays in a fixed order (no reduction kernel)."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
-
-
 def hit_t_exact(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,
                 dirs: np.ndarray, face_id: np.ndarray, planes: np.ndarray | None = None
                 ) -> np.ndarray:
@@ -120,8 +116,8 @@ def hit_t_exact(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray,
     pl = (face_planes(vertices, faces) if planes is None else planes)[face_id]
     o = np.asarray(origin, np.float64)
     d = np.asarray(dirs, np.float64)
-    den = pl[:, 0] * d[:, 0] + pl[:, 1] * d[:, 1] + pl[:, 2] * d[:, 2]
-    num = pl[:, 3] - (pl[:, 0] * o[0] + pl[:, 1] * o[1] + pl[:, 2] * o[2])
+    den = dot_rows(pl[:, :3], d)
+    num = pl[:, 3] - dot_rows(pl[:, :3], o)
     return num / np.where(den == 0, 1.0, den)
 
 
@@ -139,8 +135,8 @@ def hit_barycentrics(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray
     e1, e2 = tri[:, 1] - p0, tri[:, 2] - p0
     q = (np.asarray(origin, np.float64)[None] + np.asarray(t, np.float64)[:, None]
          * dirs.astype(np.float64)) - p0
-    d11, d12, d22 = _dot3(e1, e1), _dot3(e1, e2), _dot3(e2, e2)
-    q1, q2 = _dot3(q, e1), _dot3(q, e2)
+    d11, d12, d22 = dot_rows(e1, e1), dot_rows(e1, e2), dot_rows(e2, e2)
+    q1, q2 = dot_rows(q, e1), dot_rows(q, e2)
     den = d11 * d22 - d12 * d12
     den = np.where(den == 0, 1.0, den)
     u = (d22 * q1 - d12 * q2) / den
@@ -172,7 +168,7 @@ def render_colours(caster: Caster, camera: Camera, cam_to_world: np.ndarray, fac
     tri = faces[fo]
     c = (1 - u - v) * colours[tri[:, 0]] + u * colours[tri[:, 1]] + v * colours[tri[:, 2]]
     if normals is not None:
-        c = c * (0.35 + 0.65 * np.abs(_dot3(normals[fo], dirs[ok])[:, None]))
+        c = c * (0.35 + 0.65 * np.abs(dot_rows(normals[fo], dirs[ok])[:, None]))
     img[ok] = c
     return np.clip(img, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
 
