@@ -1,14 +1,19 @@
-"""SAM 2 through the benchmark's tracker: seconds per prompt on one sample, its frames encoded
-once per sample (now) against once per prompt and direction (SAM 2's own one-frame cache, as
-the adapter ran before), in the same process, and the peak memory of each.
+"""SAM 2 through the benchmark's tracker: seconds per prompt on one sample, three ways in the
+same process: the adapter before (every frame encoded again for every prompt and direction,
+SAM 2's one-frame cache, float32), its frames encoded once (float32: SAM 2's own arithmetic),
+and encoded once in bfloat16 (autocast, the memory attention fused: instrack/bench/sam2_fused.py),
+with the peak memory after each and the masks of the two float32-free ways compared.
 
     python benchmarks/sam2_speed.py [--frames 24] [--width 1920 --height 1440] [--prompts 8]
-                              [--before 1] [--image-size 1024] [--device cpu|cuda|auto]
+                              [--before 1] [--float32 8] [--image-size 1024]
+                              [--device cpu|cuda|auto]
 
 The sample is made in memory: ``--frames`` JPEG frames of the release's size (a lit box moving
 over a textured background), box prompts on different reference frames. Random weights
 (``sam2.1_hiera_t``): the cost of the network is the same with Meta's weights. ``--before N``
-times N prompts the old way (each costs about a sample's worth of image encodes).
+times N prompts the old way (each costs about a sample's worth of image encodes), ``--float32
+N`` N prompts in float32 with the frames encoded once. Peak RSS is the process's so far, so the
+bfloat16 run (the smallest) goes first.
 """
 
 from __future__ import annotations
@@ -56,6 +61,19 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
 
 
+def timed(tracker, inputs) -> tuple[float, list]:
+    t = time.perf_counter()
+    rles = tracker.predict_rles(inputs, None)
+    return (time.perf_counter() - t) / max(1, len(inputs)), rles
+
+
+def mean_iou(a: list, b: list) -> float:
+    from instrack.masks import decode_rle, iou
+
+    return float(np.mean([iou(decode_rle(x), decode_rle(y)) for ra, rb in zip(a, b)
+                          for x, y in zip(ra, rb)]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=24)
@@ -63,6 +81,7 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=1440)
     ap.add_argument("--prompts", type=int, default=8)
     ap.add_argument("--before", type=int, default=1, help="prompts timed the old way")
+    ap.add_argument("--float32", type=int, default=2, help="prompts timed in float32")
     ap.add_argument("--image-size", type=int, default=None, help="SAM 2's input (1024)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
@@ -72,37 +91,44 @@ def main() -> None:
     opts = {"random_weights": "true", "device": a.device}
     if a.image_size:
         opts["sam2_image_size"] = str(a.image_size)
-    tracker = make_tracker("sam2", opts)
+    bf16 = make_tracker("sam2", dict(opts, sam2_dtype="bfloat16"))
+    fp32 = make_tracker("sam2", dict(opts, sam2_dtype="float32"))
     sample, boxes = make_sample(a.frames, a.width, a.height)
     refs = np.linspace(0, a.frames - 1, a.prompts).round().astype(int)
     prompts = [{"prompt_id": f"p{j}", "type": "box", "ref_frame": int(r), "object_ids": [1],
                 "clip": 0, "box": boxes[int(r)]} for j, r in enumerate(refs)]
     work = SimpleNamespace(n=a.frames, depths=None)
     inputs = [TrackInput(sample, p, work) for p in prompts]
-    tracker.predictor  # noqa: B018 - built before timing
+    bf16.predictor, fp32.predictor  # noqa: B018 - built before timing
     rss0 = peak_rss_gb()
-    t = time.perf_counter()
-    tracker.predict_rles(inputs, None)
-    t_after = (time.perf_counter() - t) / len(inputs)
-    rss_after = peak_rss_gb()
+    t_bf16, rles_bf16 = timed(bf16, inputs)
+    rss_bf16 = peak_rss_gb()
+    t_fp32, rles_fp32 = timed(fp32, inputs[: a.float32])
+    rss_fp32 = peak_rss_gb()
     SAM2.max_cached_frames = 0  # SAM 2's own one-frame cache: the adapter before
-    t = time.perf_counter()
-    for inp in inputs[: a.before]:
-        tracker.predict_rles([inp], None)
-    t_before = (time.perf_counter() - t) / max(1, a.before)
+    t_before = sum(timed(fp32, [inp])[0] for inp in inputs[: a.before]) / max(1, a.before)
     device = "cuda" if a.device == "auto" and torch.cuda.is_available() else a.device
+    iou = mean_iou(rles_bf16[: a.float32], rles_fp32)
     res = {"frames": a.frames, "image": f"{a.width}x{a.height}", "device": device,
-           "torch_threads": torch.get_num_threads(), "prompts_after": len(inputs),
-           "prompts_before": a.before, "s_per_prompt_before": t_before,
-           "s_per_prompt_after": t_after, "speedup": t_before / t_after,
-           "peak_rss_gb_before_tracking": rss0, "peak_rss_gb_after": rss_after}
+           "torch_threads": torch.get_num_threads(), "prompts_bfloat16": len(inputs),
+           "prompts_float32": a.float32, "prompts_before": a.before,
+           "s_per_prompt_before": t_before, "s_per_prompt_float32": t_fp32,
+           "s_per_prompt_bfloat16": t_bf16, "speedup_float32": t_before / t_fp32,
+           "speedup_bfloat16": t_before / t_bf16, "peak_rss_gb_model": rss0,
+           "peak_rss_gb_bfloat16": rss_bf16, "peak_rss_gb_float32": rss_fp32,
+           "mean_iou_bfloat16_vs_float32": iou}
     print(f"SAM 2 (sam2.1_hiera_t, random weights, input {a.image_size or 1024}) on {device}, "
           f"{torch.get_num_threads()} threads: a {a.frames}-frame {a.width}x{a.height} sample")
-    print("| adapter | prompts timed | s per prompt |\n|---|---|---|")
-    print(f"| each prompt alone (SAM 2's one-frame cache: before) | {a.before} | {t_before:.1f} |")
-    print(f"| the sample's frames encoded once (now) | {len(inputs)} | {t_after:.1f} |")
-    print(f"speed-up {t_before / t_after:.1f}x; peak RSS {rss0:.2f} GB with the model built, "
-          f"{rss_after:.2f} GB after tracking the sample")
+    print("| adapter | prompts timed | s per prompt | peak RSS after (GB) |\n|---|---|---|---|")
+    print(f"| before: every frame encoded per prompt and direction, float32 | {a.before} | "
+          f"{t_before:.1f} | {peak_rss_gb():.2f} |")
+    print(f"| frames encoded once, float32 (SAM 2's arithmetic) | {a.float32} | {t_fp32:.1f} | "
+          f"{rss_fp32:.2f} |")
+    print(f"| frames encoded once, bfloat16, fused memory attention | {len(inputs)} | "
+          f"{t_bf16:.1f} | {rss_bf16:.2f} |")
+    print(f"speed-up over before: {t_before / t_fp32:.1f}x float32, {t_before / t_bf16:.1f}x "
+          f"bfloat16; model alone {rss0:.2f} GB; mean IoU of the bfloat16 masks with the "
+          f"float32 ones {iou:.3f} (random weights)")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
 

@@ -117,12 +117,23 @@ def _prompts():
             dict(base, prompt_id="p_point", type="point", points=[[30.5, 35.5], [40.5, 25.5]])]
 
 
-@pytest.fixture(scope="module")
-def sam2_tracker():
+def _sam2(dtype: str = "auto"):
     import sam2  # noqa: F401 - the sam2 extra: make setup installs it (a failure, never a skip)
 
     return make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
-                                 "device": "cpu"})
+                                 "device": "cpu", "sam2_dtype": dtype})
+
+
+@pytest.fixture(scope="module")
+def sam2_tracker():
+    return _sam2()
+
+
+@pytest.fixture(scope="module", params=["float32", "bfloat16"])
+def sam2_each_dtype(request):
+    """SAM 2 in each arithmetic, whatever this CPU's default (bfloat16 is emulated where the
+    CPU lacks it: slower, the same results)."""
+    return _sam2(request.param)
 
 
 def test_sam2_is_refused_without_weights_unless_asked():
@@ -184,25 +195,29 @@ def test_sam2_through_bench_run_and_score(sam2_tracker, pipeline_out, tmp_path):
     assert main(["bench", "run", "--model", "sam2", "--sam2-config", "sam2.1_hiera_t"]
                 + common + ["--report", str(report)]) == 2  # no weights, no --random-weights
     assert main(["bench", "run", "--model", "sam2", "--random-weights", "--sam2-image-size",
-                 "128", "--device", "cpu", "--report", str(report)] + common) == 0
+                 "128", "--sam2-dtype", "bfloat16", "--device", "cpu", "--report", str(report)]
+                + common) == 0
     res = json.loads((report / "results.json").read_text())["sam2"]
     assert res["first_samples"] == 1 and res["box"]["n"] == res["overall"]["n"] > 0
     assert res["point"]["n"] == res["text"]["n"] == res["mask"]["n"] == 0
     run = json.loads((report / "predictions" / "sam2" / "run.json").read_text())
     assert run["random_weights"] is True and run["sam2_config"] == "sam2.1_hiera_t"
+    assert run["sam2_dtype"] == "bfloat16"
     assert main(["bench", "score", "--predictions", str(report / "predictions" / "sam2"),
                  "--report", str(tmp_path / "s")] + common) == 0
     again = json.loads((tmp_path / "s" / "results.json").read_text())["sam2"]
     assert again["overall"] == res["overall"]
 
 
-def test_sam2_tracks_a_samples_prompts_together_as_alone(sam2_tracker, monkeypatch):
+def test_sam2_tracks_a_samples_prompts_together_as_alone(sam2_each_dtype, monkeypatch):
     """A sample's frames are encoded once for all of its prompts, and each prompt's masks are
     the ones it gets tracked on its own (SAM 2's one-frame cache: every frame encoded again),
     bit for bit: the cached features are the ones SAM 2 computes on a miss. Prompts on other
-    reference frames too."""
+    reference frames too. In float32 and in bfloat16 (where the first memory-attention
+    layer's self-attention is remembered across prompts: the same answers)."""
     from instrack.bench.sam2 import SAM2
 
+    sam2_tracker = sam2_each_dtype
     p = sam2_tracker.predictor
     encoded = []
     forward = p.forward_image
@@ -223,3 +238,125 @@ def test_sam2_tracks_a_samples_prompts_together_as_alone(sam2_tracker, monkeypat
     alone = [sam2_tracker.predict_rles([inp], None)[0] for inp in inputs]
     assert len(encoded) >= N * len(inputs)  # every frame again for every prompt
     assert together == alone
+
+
+def test_sam2_tracks_each_distinct_input_once(sam2_tracker, monkeypatch):
+    """Prompts that give SAM 2 the same input (a repeated box; a text prompt, whose input is the
+    oracle reference mask, and the mask prompt of the same view) are tracked once, and each
+    gets the masks it would get alone."""
+    from instrack.bench.sam2 import SAM2, input_key
+
+    sample, (mask, box, point) = _sample(), _prompts()
+    text = dict(mask, prompt_id="p_text", type="text", text="the box")
+    del text["mask"]
+    prompts = [mask, box, point, dict(box, prompt_id="p_box2"), text,
+               dict(box, prompt_id="p_box_other", box=[21, 20, 51, 49])]
+    work = SimpleNamespace(n=N, depths=None)
+    inputs = [TrackInput(sample, pr, work) for pr in prompts]
+    inputs[4].__dict__["reference_mask"] = inputs[0].reference_mask.copy()  # its oracle view
+    keys = [input_key(inp) for inp in inputs]
+    assert keys[0] == keys[4] and keys[1] == keys[3] and len(set(keys)) == 4
+    other_view = TrackInput(sample, dict(mask, ref_frame=0), work)
+    assert input_key(other_view) != keys[0]
+    tracked = []
+    track_in = SAM2.track_in
+
+    def spy(self, state, inp):
+        tracked.append(inp.prompt["prompt_id"])
+        return track_in(self, state, inp)
+
+    monkeypatch.setattr(SAM2, "track_in", spy)
+    together = sam2_tracker.predict_rles(inputs, None)
+    assert tracked == ["p_mask", "p_box", "p_point", "p_box_other"]
+    alone = [sam2_tracker.predict_rles([inp], None)[0] for inp in inputs]
+    assert together == alone
+
+
+def _attention_inputs(module, n_mem: int, n_ptr: int, seed: int = 0):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    tokens = 64  # 8 x 8 image tokens: the 128 px input's stride-16 features
+    q = torch.randn(1, tokens, module.q_proj.in_features, generator=g)
+    kv = module.k_proj.in_features
+    k = torch.randn(1, tokens * n_mem + n_ptr, kv, generator=g)
+    v = torch.randn(1, tokens * n_mem + n_ptr, kv, generator=g)
+    return q, k, v
+
+
+@pytest.mark.parametrize("which", ["self_attn", "cross_attn_image"])
+def test_sam2_fused_attention_is_sam2s(which):
+    """The fused forward (instrack/bench/sam2_fused.py: chunked matmuls, the value projection
+    after the attention when there is one head) gives SAM 2's own RoPEAttention output: to
+    float rounding in float32, within bfloat16's precision in bfloat16. The modules are the
+    built model's, with its random weights; the cross-attention with three memory frames and
+    object-pointer tokens that skip the rotary encoding, as SAM 2 calls it."""
+    import copy
+
+    import torch
+
+    from instrack.bench import sam2_fused
+
+    tracker = _sam2("float32")
+    layer = tracker.predictor.memory_attention.layers[1]
+    original = getattr(layer, which)
+    q, k, v = _attention_inputs(original, 3, 8)
+    if which == "self_attn":
+        k = v = q
+        kw = {}
+    else:
+        kw = {"num_k_exclude_rope": 8}
+    with torch.inference_mode():
+        want = original(q, k, v, **kw)
+        for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 3e-2)):
+            fused = copy.deepcopy(original)
+            fused.__class__, fused.compute_dtype = sam2_fused.fused_class(), dtype
+            got = fused(q, k, v, **kw)
+            assert got.dtype == want.dtype and got.shape == want.shape
+            err = float((got - want).abs().max() / want.abs().max())
+            assert err < tol, (dtype, err)
+        assert sam2_fused.attend(q, q, q, torch.float32, chunk=5).shape == q.shape
+
+
+def test_sam2_memo_answers_only_equal_inputs():
+    """The first layer's remembered self-attention: a stored answer for inputs equal element
+    for element, a new computation for any other input (one element changed), the oldest
+    answer dropped past its size."""
+    import torch
+
+    from instrack.bench.sam2_fused import Memo
+
+    memo = Memo(size=2)
+    a, b = torch.arange(12.0).reshape(3, 4), torch.ones(3, 4)
+    memo.put((a, b), "ab")
+    assert memo.get((a.clone(), b.clone())) == "ab"
+    changed = a.clone()
+    changed[2, 3] += 1  # not on the fingerprint's stride: only the equality check sees it
+    assert memo.get((changed, b)) is None and memo.get((b, a)) is None
+    memo.put((b, a), "ba")
+    memo.put((b, b), "bb")
+    assert memo.get((a, b)) is None and memo.get((b, a)) == "ba"
+    a += 1  # the memo holds its own copies
+    assert memo.get((a - 1, b)) is None and memo.get((b, b)) == "bb"
+
+
+def test_sam2_dtype_option(monkeypatch):
+    """``--sam2-dtype``: recorded in run.json; ``auto`` is bfloat16 where the CPU has it natively
+    (AVX512_BF16 or AMX), float32 elsewhere; the bfloat16 model runs the fused memory attention;
+    an unknown name is refused."""
+    import torch
+
+    with pytest.raises(DataError, match="--sam2-dtype: one of auto, bfloat16, float32"):
+        make_tracker("sam2", {"random_weights": "true", "sam2_dtype": "float16"})
+    for native in (False, True):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda n=native: n)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+        auto = _sam2("auto")
+        assert auto.compute_dtype == ("bfloat16" if native else "float32")
+        assert auto.run_record()["sam2_dtype"] == auto.compute_dtype
+    assert _sam2("float32").run_record()["sam2_dtype"] == "float32"
+    layers = _sam2("bfloat16").predictor.memory_attention.layers
+    assert all(type(la.cross_attn_image).__name__ == "FusedRoPEAttention" for la in layers)
+    assert layers[0].self_attn.memo is not None and layers[1].self_attn.memo is None
+    assert all(type(la.cross_attn_image).__name__ == "RoPEAttention"
+               for la in _sam2("float32").predictor.memory_attention.layers)

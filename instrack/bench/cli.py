@@ -42,6 +42,9 @@ def add_commands(sub) -> None:
                    help="sam2 without --checkpoint: random weights (checks the wiring only)")
     r.add_argument("--sam2-image-size", type=int, default=None,
                    help="sam2: the model's input size (default: the config's, 1024)")
+    r.add_argument("--sam2-dtype", default="auto", choices=("auto", "bfloat16", "float32"),
+                   help="sam2: its arithmetic; auto is bfloat16 where the device computes it "
+                        f"natively (AVX512_BF16, AMX, CUDA), else float32 {d}")
     r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
     r.add_argument("--samples", type=int, default=None, metavar="N",
                    help="only the split's first N samples (a smoke run; the report says so)")
@@ -115,7 +118,7 @@ def cmd_run(a) -> int:
     split = resolve_split(a.dataset, a.split)  # a DataError reaches main(): exit 2
     options = {"checkpoint": a.checkpoint, "sam2_config": a.sam2_config, "device": a.device,
                "random_weights": a.random_weights or None,
-               "sam2_image_size": a.sam2_image_size}
+               "sam2_image_size": a.sam2_image_size, "sam2_dtype": a.sam2_dtype}
     bar = progress(total=None if a.samples or a.types else _prompt_count(a.dataset, split),
                    desc="+".join(names), unit="prompt")
     results = run_models({m: a.report / "predictions" / m for m in names}, a.dataset, split,

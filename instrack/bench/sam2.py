@@ -59,20 +59,52 @@ def prompt_inputs(prompt: dict) -> dict:
     raise ValueError(f"no point or box in a {prompt['type']} prompt")
 
 
+def input_key(inp) -> tuple:
+    """What SAM 2 is given for a prompt: its reference frame and its clicks, box or mask (a text
+    prompt's is the oracle reference mask, so it is the mask prompt's of the same view). Two
+    prompts with one key get the same masks: the tracker tracks one of them."""
+    import hashlib
+
+    if inp.prompt["type"] in ("point", "box"):
+        parts = [np.ascontiguousarray(a).tobytes() for a in prompt_inputs(inp.prompt).values()]
+        kind = inp.prompt["type"]
+    else:
+        mask = np.ascontiguousarray(inp.reference_mask, bool)
+        parts, kind = [np.packbits(mask).tobytes(), str(mask.shape).encode()], "mask"
+    return inp.ref_frame, kind, hashlib.sha256(b"|".join(parts)).hexdigest()
+
+
+#: ``--sam2-dtype``: ``auto`` is bfloat16 where the device computes it natively, else float32
+DTYPES = ("auto", "bfloat16", "float32")
+
+
+def native_bfloat16(device: str) -> bool:
+    """Whether ``device`` runs bfloat16 matmuls natively: a CUDA device that supports it, or a
+    CPU with AVX512_BF16 or AMX (PyTorch's own CPU feature checks); elsewhere bfloat16 is
+    emulated and no faster than float32."""
+    torch = require("torch", "pip install 'instrack[sam2]'")
+    if device.startswith("cuda"):
+        return bool(torch.cuda.is_bf16_supported())
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, c, lambda: False)()) for c in checks)
+
+
 class SAM2(Tracker):
     """SAM 2's video predictor (see the module docstring)."""
 
     name = "sam2"
-    version = 1
+    version = 2
     #: frames whose image features one sample keeps at once (a paper-sized sample has 24; about
     #: 0.17 GB a frame at SAM 2's 1024 px input: README, "SAM 2"); longer samples use SAM 2's
     #: one-frame cache
     max_cached_frames = 32
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
-                 device: str = "auto", image_size: int | None = None):
+                 device: str = "auto", image_size: int | None = None, dtype: str = "auto"):
+        if dtype not in DTYPES:
+            raise DataError(f"--sam2-dtype: one of {', '.join(DTYPES)}, not {dtype!r}")
         self.config, self.checkpoint = config, checkpoint
-        self.device, self.image_size = device, image_size
+        self.device, self.image_size, self.dtype = device, image_size, dtype
         self._predictor = None
 
     @classmethod
@@ -83,23 +115,47 @@ class SAM2(Tracker):
                             "README), or --random-weights to check the wiring without them")
         size = options.get("sam2_image_size")
         return cls(options.get("sam2_config", "sam2.1_hiera_t"), ck,
-                   options.get("device", "auto"), int(size) if size else None)
+                   options.get("device", "auto"), int(size) if size else None,
+                   options.get("sam2_dtype", "auto"))
 
     def run_record(self) -> dict:
         from ..units import sha256_path
 
         return {"checkpoint_sha256": sha256_path(self.checkpoint) if self.checkpoint else None,
                 "sam2_config": self.config, "sam2_image_size": self.image_size,
-                "random_weights": self.checkpoint is None}
+                "sam2_dtype": self.compute_dtype, "random_weights": self.checkpoint is None}
+
+    @property
+    def compute_dtype(self) -> str:
+        """``bfloat16`` or ``float32``: ``--sam2-dtype``, ``auto`` resolved for the device
+        (:func:`native_bfloat16`)."""
+        if self.dtype != "auto":
+            return self.dtype
+        return "bfloat16" if native_bfloat16(self.torch_device) else "float32"
+
+    @property
+    def torch_device(self) -> str:
+        if self.device != "auto":
+            return self.device
+        torch = require("torch", "pip install 'instrack[sam2]'")
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def precision(self):
+        """The context SAM 2 runs in: ``torch.autocast`` to bfloat16 (as Meta's README runs the
+        video predictor), or nothing for float32."""
+        import contextlib
+
+        torch = require("torch", "pip install 'instrack[sam2]'")
+        if self.compute_dtype == "float32":
+            return contextlib.nullcontext()
+        return torch.autocast(self.torch_device.split(":")[0], dtype=torch.bfloat16)
 
     @property
     def predictor(self):
         if self._predictor is None:
             torch = require("torch", "pip install 'instrack[sam2]'")
             build = require("sam2.build_sam", "pip install 'instrack[sam2]'")
-            device = self.device
-            if device == "auto":
-                device = "cuda" if torch.cuda.is_available() else "cpu"
+            device = self.torch_device
             extra = [f"++model.image_size={self.image_size}"] if self.image_size else []
             video = require("sam2.sam2_video_predictor", "pip install 'instrack[sam2]'")
             video.tqdm = lambda it, **_: it  # no progress bar per prompt and direction
@@ -108,6 +164,10 @@ class SAM2(Tracker):
             self._predictor = build.build_sam2_video_predictor(
                 config_file(self.config), self.checkpoint, device=device,
                 hydra_overrides_extra=extra)
+            if self.compute_dtype == "bfloat16":
+                from .sam2_fused import install
+
+                install(self._predictor, torch.bfloat16)
         return self._predictor
 
     def predict_rles(self, inputs, work):
@@ -122,12 +182,17 @@ class SAM2(Tracker):
         """Every input's masks, the sample's frames written and loaded once."""
         if not inputs:
             return []
-        with tempfile.TemporaryDirectory(prefix="instrack-sam2-") as tmp:
+        with tempfile.TemporaryDirectory(prefix="instrack-sam2-") as tmp, self.precision():
             for k, data in enumerate(inputs[0].jpeg):
                 (Path(tmp) / f"{k:05d}.jpg").write_bytes(data)
             state = self.predictor.init_state(tmp, offload_video_to_cpu=True)
             self.encode_all(state)
-            return [self.track_in(state, inp) for inp in inputs]
+            tracked: dict = {}  # SAM 2's input -> its masks: each distinct input tracked once
+            for inp in inputs:
+                key = input_key(inp)
+                if key not in tracked:
+                    tracked[key] = self.track_in(state, inp)
+            return [tracked[input_key(inp)] for inp in inputs]
 
     def encode_all(self, state) -> int:
         """Every frame's image features into the state's feature cache, each frame encoded
