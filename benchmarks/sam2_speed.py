@@ -2,18 +2,19 @@
 same process: the adapter before (every frame encoded again for every prompt and direction,
 SAM 2's one-frame cache, float32), its frames encoded once (float32: SAM 2's own arithmetic),
 and encoded once in bfloat16 (autocast, the memory attention fused: instrack/bench/sam2_fused.py),
-with the peak memory after each and the masks of the two float32-free ways compared.
+with the peak memory after each, and the bfloat16 masks compared with the float32 ones.
 
     python benchmarks/sam2_speed.py [--frames 24] [--width 1920 --height 1440] [--prompts 8]
-                              [--before 1] [--float32 8] [--image-size 1024]
+                              [--before 1] [--float32 2] [--image-size 1024]
                               [--device cpu|cuda|auto]
 
 The sample is made in memory: ``--frames`` JPEG frames of the release's size (a lit box moving
-over a textured background), box prompts on different reference frames. Random weights
-(``sam2.1_hiera_t``): the cost of the network is the same with Meta's weights. ``--before N``
+over a textured background). Random weights (``sam2.1_hiera_t``): the cost of the network is the
+same with Meta's weights. The prompts are the release's mix (:func:`make_prompts`) on
+reference frames across the clip, all distinct, so none is skipped as a repeat. ``--before N``
 times N prompts the old way (each costs about a sample's worth of image encodes), ``--float32
-N`` N prompts in float32 with the frames encoded once. Peak RSS is the process's so far, so the
-bfloat16 run (the smallest) goes first.
+N`` N prompts in float32 with the frames encoded once (0 skips either). Peak RSS is the
+process's so far, so the bfloat16 run (the smallest) goes first.
 """
 
 from __future__ import annotations
@@ -57,6 +58,36 @@ def make_sample(n: int, w: int, h: int) -> tuple[Sample, list]:
     return sample, boxes
 
 
+def make_prompts(n: int, boxes: list, frames: int) -> list[dict]:
+    """``n`` prompts in the release's composition, every one a distinct input to SAM 2: per
+    object a mask prompt, a box prompt and five one-click point prompts on the object's
+    reference frame (seven an object; the objects' reference frames spread over the clip, each
+    object's box shrunk by its index so no two are alike)."""
+    from instrack.masks import encode_rle
+
+    h, w = 1 + max(b[3] for b in boxes), 1 + max(b[2] for b in boxes)
+    n_obj = -(-n // 7)
+    refs = np.linspace(0, frames - 1, n_obj).round().astype(int)
+    out = []
+    for j in range(n):
+        o, kind = divmod(j, 7)
+        r = int(refs[o])
+        x0, y0, x1, y1 = boxes[r]
+        x0, y0, x1, y1 = x0 + o, y0 + o, x1 - o, y1 - o
+        p = {"prompt_id": f"p{j}", "ref_frame": r, "object_ids": [o + 1], "clip": 0}
+        if kind == 0:
+            m = np.zeros((max(h, y1 + 1), max(w, x1 + 1)), bool)
+            m[y0:y1 + 1, x0:x1 + 1] = True
+            p.update(type="mask", mask=encode_rle(m))
+        elif kind == 1:
+            p.update(type="box", box=[x0, y0, x1, y1])
+        else:
+            t = (kind - 1) / 6
+            p.update(type="point", points=[[x0 + t * (x1 - x0), y0 + (1 - t) * (y1 - y0)]])
+        out.append(p)
+    return out
+
+
 def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
 
@@ -94,21 +125,20 @@ def main() -> None:
     bf16 = make_tracker("sam2", dict(opts, sam2_dtype="bfloat16"))
     fp32 = make_tracker("sam2", dict(opts, sam2_dtype="float32"))
     sample, boxes = make_sample(a.frames, a.width, a.height)
-    refs = np.linspace(0, a.frames - 1, a.prompts).round().astype(int)
-    prompts = [{"prompt_id": f"p{j}", "type": "box", "ref_frame": int(r), "object_ids": [1],
-                "clip": 0, "box": boxes[int(r)]} for j, r in enumerate(refs)]
+    prompts = make_prompts(a.prompts, boxes, a.frames)
     work = SimpleNamespace(n=a.frames, depths=None)
     inputs = [TrackInput(sample, p, work) for p in prompts]
     bf16.predictor, fp32.predictor  # noqa: B018 - built before timing
     rss0 = peak_rss_gb()
     t_bf16, rles_bf16 = timed(bf16, inputs)
     rss_bf16 = peak_rss_gb()
-    t_fp32, rles_fp32 = timed(fp32, inputs[: a.float32])
+    t_fp32, rles_fp32 = timed(fp32, inputs[: a.float32]) if a.float32 else (float("nan"), [])
     rss_fp32 = peak_rss_gb()
     SAM2.max_cached_frames = 0  # SAM 2's own one-frame cache: the adapter before
-    t_before = sum(timed(fp32, [inp])[0] for inp in inputs[: a.before]) / max(1, a.before)
+    t_before = (sum(timed(fp32, [inp])[0] for inp in inputs[: a.before]) / a.before
+                if a.before else float("nan"))
     device = "cuda" if a.device == "auto" and torch.cuda.is_available() else a.device
-    iou = mean_iou(rles_bf16[: a.float32], rles_fp32)
+    iou = mean_iou(rles_bf16[: a.float32], rles_fp32) if a.float32 else float("nan")
     res = {"frames": a.frames, "image": f"{a.width}x{a.height}", "device": device,
            "torch_threads": torch.get_num_threads(), "prompts_bfloat16": len(inputs),
            "prompts_float32": a.float32, "prompts_before": a.before,

@@ -360,3 +360,31 @@ def test_sam2_dtype_option(monkeypatch):
     assert layers[0].self_attn.memo is not None and layers[1].self_attn.memo is None
     assert all(type(la.cross_attn_image).__name__ == "RoPEAttention"
                for la in _sam2("float32").predictor.memory_attention.layers)
+
+
+_FAULTS = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "tuned":
+    from instrack.bench.sam2_fused import keep_freed_memory
+    assert keep_freed_memory()
+rng = np.random.default_rng(0)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(200):  # SAM 2's pattern on a CPU: blocks of 1-30 MB made, filled and freed
+    blocks = [np.ones(int(n), np.uint8) for n in rng.integers(1 << 20, 30 << 20, 4)]
+    del blocks
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+"""
+
+
+def test_sam2_on_a_cpu_keeps_freed_memory_for_reuse():
+    """keep_freed_memory (called when SAM 2 is built for a CPU): blocks freed and made again
+    come from the heap, not from the kernel, so the page faults of the same allocations fall
+    (measured in fresh processes: the setting is process-wide)."""
+    import subprocess
+    import sys
+
+    faults = {how: int(subprocess.run([sys.executable, "-c", _FAULTS, how], check=True,
+                                      capture_output=True, text=True).stdout)
+              for how in ("default", "tuned")}
+    assert faults["tuned"] * 3 < faults["default"], faults

@@ -16,7 +16,16 @@ sample's frames, the prompt added at its reference frame, propagated forward and
   the video state's feature cache, which SAM 2 reads before it would encode (and which
   ``reset_state`` keeps); each prompt is then tracked alone in that state, so its masks are
   the ones it gets tracked on its own (``tests/test_trackers.py`` compares them). Samples of
-  more than ``max_cached_frames`` frames fall back to SAM 2's own one-frame cache.
+  more than ``max_cached_frames`` frames fall back to SAM 2's own one-frame cache;
+* each distinct input tracked once: prompts that give SAM 2 the same input (a text prompt's
+  oracle reference mask is the mask prompt's of that view) share one tracking
+  (:func:`input_key`);
+* the arithmetic (``--sam2-dtype``): ``auto`` is bfloat16 where the device computes it
+  natively (:func:`native_bfloat16`: AVX512_BF16 or AMX CPUs, CUDA), float32 elsewhere. In
+  bfloat16 the model runs under ``torch.autocast``, as Meta's README runs the video predictor,
+  and on a CPU its memory attention (most of the tracking time) is fused
+  (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is SAM 2's own
+  arithmetic, unchanged.
 
 Configs are the package's own names (``sam2.1_hiera_t``, ``_s``, ``_b+``, ``_l``; ``sam2_hiera_*``
 for SAM 2.0); ``--checkpoint FILE`` is the matching ``.pt`` Meta publishes. Without a checkpoint
@@ -164,22 +173,26 @@ class SAM2(Tracker):
             self._predictor = build.build_sam2_video_predictor(
                 config_file(self.config), self.checkpoint, device=device,
                 hydra_overrides_extra=extra)
-            if self.compute_dtype == "bfloat16":
-                from .sam2_fused import install
+            if device == "cpu":
+                from .sam2_fused import install, keep_freed_memory
 
-                install(self._predictor, torch.bfloat16)
+                keep_freed_memory()
+                if self.compute_dtype == "bfloat16":  # (CUDA has flash attention)
+                    install(self._predictor, torch.bfloat16)
         return self._predictor
 
     def predict_rles(self, inputs, work):
         from .trackers import check_masks
 
-        return [check_masks(m, inp, self.name) for m, inp in zip(self._masks(inputs), inputs)]
+        return self._each(inputs, lambda masks, inp: check_masks(masks, inp, self.name))
 
     def track(self, inp):
-        return self._masks([inp])[0]
+        return self._each([inp], lambda masks, inp: masks)[0]
 
-    def _masks(self, inputs) -> list:
-        """Every input's masks, the sample's frames written and loaded once."""
+    def _each(self, inputs, finish) -> list:
+        """``finish(masks, input)`` of every input: the sample's frames written and loaded once,
+        each distinct SAM 2 input tracked once (:func:`input_key`), and its masks finished as
+        soon as they are tracked (a sample's full-resolution masks are never all held)."""
         if not inputs:
             return []
         with tempfile.TemporaryDirectory(prefix="instrack-sam2-") as tmp, self.precision():
@@ -187,12 +200,12 @@ class SAM2(Tracker):
                 (Path(tmp) / f"{k:05d}.jpg").write_bytes(data)
             state = self.predictor.init_state(tmp, offload_video_to_cpu=True)
             self.encode_all(state)
-            tracked: dict = {}  # SAM 2's input -> its masks: each distinct input tracked once
+            done: dict = {}
             for inp in inputs:
                 key = input_key(inp)
-                if key not in tracked:
-                    tracked[key] = self.track_in(state, inp)
-            return [tracked[input_key(inp)] for inp in inputs]
+                if key not in done:
+                    done[key] = finish(self.track_in(state, inp), inp)
+            return [done[input_key(inp)] for inp in inputs]
 
     def encode_all(self, state) -> int:
         """Every frame's image features into the state's feature cache, each frame encoded

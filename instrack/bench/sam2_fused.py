@@ -1,4 +1,4 @@
-"""SAM 2's memory attention at bfloat16 speed on a CPU (``bench run --model sam2`` in bfloat16).
+"""SAM 2 at a CPU's speed: its memory attention in bfloat16, its memory kept for reuse.
 
 Almost all of SAM 2's tracking time is the memory attention: at every frame it visits, 4,096
 image tokens attend to the memory bank (up to seven frames of 4,096 tokens, plus object
@@ -20,10 +20,15 @@ or AMX) is about three times faster. :func:`install` gives the memory attention'
   over a frame asks it the same question. :class:`Memo` returns the stored answer only when
   the inputs are equal element for element (``torch.equal``), so it is the answer computed again.
 
+:func:`keep_freed_memory` is the other CPU cost: SAM 2 allocates and frees tens of MB per
+operation, and glibc hands every such block back to the kernel and faults it in again on the
+next frame (an eighth of the process's time was the kernel's, before).
+
 Same arithmetic, fewer and faster operations: in float32 it reproduces SAM 2's module to
 float rounding (``tests/test_trackers.py``). It is installed only when the model runs in
-bfloat16 (:class:`instrack.bench.sam2.SAM2`, ``--sam2-dtype``), where the rest of the model
-runs under ``torch.autocast`` as Meta's README runs the video predictor.
+bfloat16 on a CPU (:class:`instrack.bench.sam2.SAM2`, ``--sam2-dtype``; a GPU's flash attention
+is faster than this), where the rest of the model runs under ``torch.autocast`` as Meta's
+README runs the video predictor.
 """
 
 from __future__ import annotations
@@ -48,6 +53,23 @@ def attend(q, k, v, dtype, chunk: int = CHUNK):
         scores = torch.matmul(q[..., i:i + chunk, :], kt)
         torch.matmul(torch.softmax(scores, -1), v, out=out[..., i:i + chunk, :])
     return out
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed blocks for reuse: blocks up to 32 MB from the heap rather
+    than fresh mappings (``M_MMAP_THRESHOLD``, glibc's ceiling), up to 1 GB of free heap kept
+    rather than trimmed (``M_TRIM_THRESHOLD``), the heap grown 64 MB at a time
+    (``M_TOP_PAD``). Process-wide and harmless to results; whether it applied (False off
+    glibc)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3  # <malloc.h>
+    settings = ((m_mmap_threshold, 32 << 20), (m_trim_threshold, 1 << 30), (m_top_pad, 64 << 20))
+    return all(libc.mallopt(option, value) == 1 for option, value in settings)
 
 
 class Memo:
