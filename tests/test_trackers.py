@@ -54,21 +54,27 @@ def test_an_external_tracker_runs_through_the_benchmark(pipeline_out, tmp_path):
 
 
 def test_the_readmes_tracker_recipe_runs(pipeline_out, tmp_path, monkeypatch):
-    """The README's worked example, saved as mytrackers.py on the path, through bench run."""
+    """The README's worked examples, both forms (a prompt at a time; a sample's prompts at
+    once), saved as mytrackers.py on the path, through bench run: the whole-sample one, the
+    reference mask on every frame, scores as ``copy`` does."""
     import re
     import sys
     from pathlib import Path
 
     readme = (Path(__file__).parents[1] / "README.md").read_text()
-    block = next(b for b in re.findall(r"```python\n(.*?)```", readme, re.S)
-                 if b.startswith("# recipe: tracker\n"))
-    (tmp_path / "mytrackers.py").write_text(block)
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S)
+              if b.startswith(("# recipe: tracker\n", "# recipe: tracker-sample\n"))]
+    assert len(blocks) == 2
+    (tmp_path / "mytrackers.py").write_text("\n\n".join(blocks))
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", str(tmp_path) + ":" + ":".join(sys.path))
-    assert main(["bench", "run", "--model", "mytrackers:Centre", "--dataset", str(pipeline_out),
-                 "--split", "val", "--report", str(tmp_path / "r"), "--samples", "2"]) == 0
+    assert main(["bench", "run", "--model", "mytrackers:Centre,mytrackers:Still,copy",
+                 "--dataset", str(pipeline_out), "--split", "val", "--report",
+                 str(tmp_path / "r"), "--samples", "2"]) == 0
     res = json.loads((tmp_path / "r" / "results.json").read_text())
     assert res["centre"]["first_samples"] == 2 and res["centre"]["overall"]["n"] > 0
+    assert res["still"]["overall"] == res["copy"]["overall"]
+    assert res["still"]["overall"] != res["centre"]["overall"]
 
 
 def test_bad_model_specs_are_named():

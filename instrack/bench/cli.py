@@ -34,18 +34,7 @@ def add_commands(sub) -> None:
                    help=f"processes the samples are spread over {d}")
     r.add_argument("--write-depth", action="store_true",
                    help="also write each model's depth PNGs (DIR/depth/; scored either way)")
-    r.add_argument("--checkpoint", type=Path, default=None,
-                   help="the model's weights: learned (instrack bench train), sam2 (Meta's .pt)")
-    r.add_argument("--sam2-config", default="sam2.1_hiera_t",
-                   help=f"sam2: the package's config name (sam2.1_hiera_t/s/b+/l) {d}")
-    r.add_argument("--random-weights", action="store_true",
-                   help="sam2 without --checkpoint: random weights (checks the wiring only)")
-    r.add_argument("--sam2-image-size", type=int, default=None,
-                   help="sam2: the model's input size (default: the config's, 1024)")
-    r.add_argument("--sam2-dtype", default="auto", choices=("auto", "bfloat16", "float32"),
-                   help="sam2: its arithmetic; auto is bfloat16 where the device computes it "
-                        f"natively (AVX512_BF16, AMX, CUDA), else float32 {d}")
-    r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
+    _add_model_options(r, d)
     r.add_argument("--samples", type=int, default=None, metavar="N",
                    help="only the split's first N samples (a smoke run; the report says so)")
     r.add_argument("--types", default=None, metavar="T,T",
@@ -71,6 +60,22 @@ def add_commands(sub) -> None:
     s.add_argument("--per-prompt", type=Path, default=None, metavar="FILE",
                    help="also write every prompt's S-mIoU, S-SR and frame IoUs here (JSON)")
     s.set_defaults(func=cmd_score)
+
+
+def _add_model_options(r, d: str) -> None:
+    """bench run's options of the models that take any: weights, and SAM 2's settings."""
+    r.add_argument("--checkpoint", type=Path, default=None,
+                   help="the model's weights: learned (instrack bench train), sam2 (Meta's .pt)")
+    r.add_argument("--sam2-config", default="sam2.1_hiera_t",
+                   help=f"sam2: the package's config name (sam2.1_hiera_t/s/b+/l) {d}")
+    r.add_argument("--random-weights", action="store_true",
+                   help="sam2 without --checkpoint: random weights (checks the wiring only)")
+    r.add_argument("--sam2-image-size", type=int, default=None,
+                   help="sam2: the model's input size (default: the config's, 1024)")
+    r.add_argument("--sam2-dtype", default="auto", choices=("auto", "bfloat16", "float32"),
+                   help="sam2: its arithmetic; auto is bfloat16 where the device computes it "
+                        f"natively (AVX512_BF16, AMX, CUDA), else float32 {d}")
+    r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
 
 
 def _add_train(bs, d: str) -> None:
