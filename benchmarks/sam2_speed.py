@@ -105,6 +105,16 @@ def mean_iou(a: list, b: list) -> float:
                           for x, y in zip(ra, rb)]))
 
 
+def mask_prompts_back(inputs: list, rles: list) -> float:
+    """The lowest IoU of a mask prompt's returned mask on its reference frame with the prompt
+    (issue #42 asks >= 0.95); nan without mask prompts."""
+    from instrack.masks import decode_rle, iou
+
+    got = [iou(decode_rle(r[inp.ref_frame]), decode_rle(inp.prompt["mask"]))
+           for inp, r in zip(inputs, rles) if inp.prompt["type"] == "mask"]
+    return min(got) if got else float("nan")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=24)
@@ -146,7 +156,8 @@ def main() -> None:
            "s_per_prompt_bfloat16": t_bf16, "speedup_float32": t_before / t_fp32,
            "speedup_bfloat16": t_before / t_bf16, "peak_rss_gb_model": rss0,
            "peak_rss_gb_bfloat16": rss_bf16, "peak_rss_gb_float32": rss_fp32,
-           "mean_iou_bfloat16_vs_float32": iou}
+           "mean_iou_bfloat16_vs_float32": iou,
+           "min_mask_prompt_iou_on_reference": mask_prompts_back(inputs, rles_bf16)}
     print(f"SAM 2 (sam2.1_hiera_t, random weights, input {a.image_size or 1024}) on {device}, "
           f"{torch.get_num_threads()} threads: a {a.frames}-frame {a.width}x{a.height} sample")
     print("| adapter | prompts timed | s per prompt | peak RSS after (GB) |\n|---|---|---|---|")
@@ -156,9 +167,12 @@ def main() -> None:
           f"{rss_fp32:.2f} |")
     print(f"| frames encoded once, bfloat16, fused memory attention | {len(inputs)} | "
           f"{t_bf16:.1f} | {rss_bf16:.2f} |")
+    print(f"the sample's {len(inputs)} prompts in bfloat16: {t_bf16 * len(inputs) / 60:.1f} "
+          "minutes, its frames' encoding included")
     print(f"speed-up over before: {t_before / t_fp32:.1f}x float32, {t_before / t_bf16:.1f}x "
           f"bfloat16; model alone {rss0:.2f} GB; mean IoU of the bfloat16 masks with the "
-          f"float32 ones {iou:.3f} (random weights)")
+          f"float32 ones {iou:.3f} (random weights); each mask prompt back on its reference "
+          f"frame at IoU >= {res['min_mask_prompt_iou_on_reference']:.3f}")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
 
