@@ -58,14 +58,13 @@ def make_sample(n: int, w: int, h: int) -> tuple[Sample, list]:
     return sample, boxes
 
 
-def make_prompts(n: int, boxes: list, frames: int) -> list[dict]:
+def make_prompts(n: int, boxes: list, frames: int, w: int, h: int) -> list[dict]:
     """``n`` prompts in the release's composition, every one a distinct input to SAM 2: per
     object a mask prompt, a box prompt and five one-click point prompts on the object's
     reference frame (seven an object; the objects' reference frames spread over the clip, each
     object's box shrunk by its index so no two are alike)."""
     from instrack.masks import encode_rle
 
-    h, w = 1 + max(b[3] for b in boxes), 1 + max(b[2] for b in boxes)
     n_obj = -(-n // 7)
     refs = np.linspace(0, frames - 1, n_obj).round().astype(int)
     out = []
@@ -76,14 +75,14 @@ def make_prompts(n: int, boxes: list, frames: int) -> list[dict]:
         x0, y0, x1, y1 = x0 + o, y0 + o, x1 - o, y1 - o
         p = {"prompt_id": f"p{j}", "ref_frame": r, "object_ids": [o + 1], "clip": 0}
         if kind == 0:
-            m = np.zeros((max(h, y1 + 1), max(w, x1 + 1)), bool)
+            m = np.zeros((h, w), bool)
             m[y0:y1 + 1, x0:x1 + 1] = True
             p.update(type="mask", mask=encode_rle(m))
         elif kind == 1:
             p.update(type="box", box=[x0, y0, x1, y1])
         else:
             t = (kind - 1) / 6
-            p.update(type="point", points=[[x0 + t * (x1 - x0), y0 + (1 - t) * (y1 - y0)]])
+            p.update(type="point", points=[[x0 + t * (x1 - x0) + o, y0 + (1 - t) * (y1 - y0)]])
         out.append(p)
     return out
 
@@ -135,7 +134,7 @@ def main() -> None:
     bf16 = make_tracker("sam2", dict(opts, sam2_dtype="bfloat16"))
     fp32 = make_tracker("sam2", dict(opts, sam2_dtype="float32"))
     sample, boxes = make_sample(a.frames, a.width, a.height)
-    prompts = make_prompts(a.prompts, boxes, a.frames)
+    prompts = make_prompts(a.prompts, boxes, a.frames, a.width, a.height)
     work = SimpleNamespace(n=a.frames, depths=None)
     inputs = [TrackInput(sample, p, work) for p in prompts]
     bf16.predictor, fp32.predictor  # noqa: B018 - built before timing

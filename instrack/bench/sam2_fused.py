@@ -13,8 +13,7 @@ or AMX) is about three times faster. :func:`install` gives the memory attention'
 * attends over the memory's 64 channels rather than their 256-channel projection when the
   layer has one head: with ``V = x W^T + b`` and each row of the attention summing to one,
   ``A V = (A x) W^T + b``, so the value projection is applied after the attention, on 4,096
-  rows instead of the memory's ~29,000, and the second matmul is four times smaller.
-
+  rows instead of the memory's ~29,000, and the second matmul is four times smaller;
 * remembers the first layer's self-attention per frame: its input is the frame's image
   features alone (the memory enters at the cross-attention after it), so every prompt tracked
   over a frame asks it the same question. :class:`Memo` returns the stored answer only when
@@ -24,8 +23,8 @@ or AMX) is about three times faster. :func:`install` gives the memory attention'
 operation, and glibc hands every such block back to the kernel and faults it in again on the
 next frame (an eighth of the process's time was the kernel's, before).
 
-Same arithmetic, fewer and faster operations: in float32 it reproduces SAM 2's module to
-float rounding (``tests/test_trackers.py``). It is installed only when the model runs in
+Same arithmetic, fewer and faster operations: in float32 the forward reproduces SAM 2's
+module to float rounding (``tests/test_trackers.py``). It is installed only when the model runs in
 bfloat16 on a CPU (:class:`instrack.bench.sam2.SAM2`, ``--sam2-dtype``; a GPU's flash attention
 is faster than this), where the rest of the model runs under ``torch.autocast`` as Meta's
 README runs the video predictor.
