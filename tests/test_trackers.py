@@ -123,7 +123,7 @@ def _prompts():
             dict(base, prompt_id="p_point", type="point", points=[[30.5, 35.5], [40.5, 25.5]])]
 
 
-def _sam2(dtype: str = "auto"):
+def _sam2(dtype: str = "bfloat16"):
     import sam2  # noqa: F401 - the sam2 extra: make setup installs it (a failure, never a skip)
 
     return make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
@@ -137,8 +137,7 @@ def sam2_tracker():
 
 @pytest.fixture(scope="module", params=["float32", "bfloat16"])
 def sam2_each_dtype(request):
-    """SAM 2 in each arithmetic, whatever this CPU's default (bfloat16 is emulated where the
-    CPU lacks it: slower, the same results)."""
+    """SAM 2 in each arithmetic (bfloat16 is emulated where the CPU lacks it: slower)."""
     return _sam2(request.param)
 
 
@@ -346,26 +345,34 @@ def test_sam2_memo_answers_only_equal_inputs():
     assert memo.get((a - 1, b)) is None and memo.get((b, b)) == "bb"
 
 
-def test_sam2_dtype_option(monkeypatch):
-    """``--sam2-dtype``: recorded in run.json; ``auto`` is bfloat16 where the CPU has it natively
-    (AVX512_BF16 or AMX), float32 elsewhere; the bfloat16 model runs the fused memory attention;
-    an unknown name is refused."""
+def test_sam2_dtype_option(monkeypatch, caplog):
+    """``--sam2-dtype``: bfloat16 by default whatever the CPU (the arithmetic never depends on
+    the host; where the CPU lacks native bfloat16 a warning says it is emulated), recorded in
+    run.json; the bfloat16 model runs the fused memory attention; an unknown name (``auto``
+    among them) is refused."""
     import torch
 
-    with pytest.raises(DataError, match="--sam2-dtype: one of auto, bfloat16, float32"):
-        make_tracker("sam2", {"random_weights": "true", "sam2_dtype": "float16"})
+    for bad in ("float16", "auto"):
+        with pytest.raises(DataError, match="--sam2-dtype: one of bfloat16, float32"):
+            make_tracker("sam2", {"random_weights": "true", "sam2_dtype": bad})
+    runs = {}
     for native in (False, True):
         monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda n=native: n)
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-        auto = _sam2("auto")
-        assert auto.compute_dtype == ("bfloat16" if native else "float32")
-        assert auto.run_record()["sam2_dtype"] == auto.compute_dtype
-    assert _sam2("float32").run_record()["sam2_dtype"] == "float32"
-    layers = _sam2("bfloat16").predictor.memory_attention.layers
-    assert all(type(la.cross_attn_image).__name__ == "FusedRoPEAttention" for la in layers)
+        caplog.clear()
+        default = make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
+                                        "device": "cpu"})
+        layers = default.predictor.memory_attention.layers
+        runs[native] = (default.run_record()["sam2_dtype"],
+                        type(layers[0].cross_attn_image).__name__,
+                        "emulated" in caplog.text)
+    assert runs == {False: ("bfloat16", "FusedRoPEAttention", True),
+                    True: ("bfloat16", "FusedRoPEAttention", False)}
     assert layers[0].self_attn.memo is not None and layers[1].self_attn.memo is None
+    fp32 = _sam2("float32")
+    assert fp32.run_record()["sam2_dtype"] == "float32"
     assert all(type(la.cross_attn_image).__name__ == "RoPEAttention"
-               for la in _sam2("float32").predictor.memory_attention.layers)
+               for la in fp32.predictor.memory_attention.layers)
 
 
 _FAULTS = """

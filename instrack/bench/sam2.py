@@ -20,8 +20,9 @@ sample's frames, the prompt added at its reference frame, propagated forward and
 * each distinct input tracked once: prompts that give SAM 2 the same input (a text prompt's
   oracle reference mask is the mask prompt's of that view) share one tracking
   (:func:`input_key`);
-* the arithmetic (``--sam2-dtype``): ``auto`` is bfloat16 where the device computes it
-  natively (:func:`native_bfloat16`: AVX512_BF16 or AMX CPUs, CUDA), float32 elsewhere. In
+* the arithmetic (``--sam2-dtype``): bfloat16 by default on every device, so the choice never
+  depends on the CPU (where it lacks native bfloat16, :func:`native_bfloat16`, it is emulated:
+  slower, and a warning says so); float32 on request. In
   bfloat16 the model runs under ``torch.autocast``, as Meta's README runs the video predictor,
   and on a CPU its memory attention (most of the tracking time) is fused
   (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is SAM 2's own
@@ -35,6 +36,7 @@ quality). ``sam2`` is an extra: ``pip install 'instrack[sam2]'``.
 
 from __future__ import annotations
 
+import logging
 import tempfile
 from pathlib import Path
 
@@ -42,6 +44,8 @@ import numpy as np
 
 from ..errors import DataError, require
 from .trackers import Tracker
+
+log = logging.getLogger(__name__)
 
 
 def config_file(name: str) -> str:
@@ -83,8 +87,8 @@ def input_key(inp) -> tuple:
     return inp.ref_frame, kind, hashlib.sha256(b"|".join(parts)).hexdigest()
 
 
-#: ``--sam2-dtype``: ``auto`` is bfloat16 where the device computes it natively, else float32
-DTYPES = ("auto", "bfloat16", "float32")
+#: ``--sam2-dtype``: the same on every host (never chosen by the CPU)
+DTYPES = ("bfloat16", "float32")
 
 
 def native_bfloat16(device: str) -> bool:
@@ -109,7 +113,7 @@ class SAM2(Tracker):
     max_cached_frames = 32
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
-                 device: str = "auto", image_size: int | None = None, dtype: str = "auto"):
+                 device: str = "auto", image_size: int | None = None, dtype: str = "bfloat16"):
         if dtype not in DTYPES:
             raise DataError(f"--sam2-dtype: one of {', '.join(DTYPES)}, not {dtype!r}")
         self.config, self.checkpoint = config, checkpoint
@@ -125,22 +129,14 @@ class SAM2(Tracker):
         size = options.get("sam2_image_size")
         return cls(options.get("sam2_config", "sam2.1_hiera_t"), ck,
                    options.get("device", "auto"), int(size) if size else None,
-                   options.get("sam2_dtype", "auto"))
+                   options.get("sam2_dtype", "bfloat16"))
 
     def run_record(self) -> dict:
         from ..units import sha256_path
 
         return {"checkpoint_sha256": sha256_path(self.checkpoint) if self.checkpoint else None,
                 "sam2_config": self.config, "sam2_image_size": self.image_size,
-                "sam2_dtype": self.compute_dtype, "random_weights": self.checkpoint is None}
-
-    @property
-    def compute_dtype(self) -> str:
-        """``bfloat16`` or ``float32``: ``--sam2-dtype``, ``auto`` resolved for the device
-        (:func:`native_bfloat16`)."""
-        if self.dtype != "auto":
-            return self.dtype
-        return "bfloat16" if native_bfloat16(self.torch_device) else "float32"
+                "sam2_dtype": self.dtype, "random_weights": self.checkpoint is None}
 
     @property
     def torch_device(self) -> str:
@@ -155,7 +151,7 @@ class SAM2(Tracker):
         import contextlib
 
         torch = require("torch", "pip install 'instrack[sam2]'")
-        if self.compute_dtype == "float32":
+        if self.dtype == "float32":
             return contextlib.nullcontext()
         return torch.autocast(self.torch_device.split(":")[0], dtype=torch.bfloat16)
 
@@ -173,11 +169,14 @@ class SAM2(Tracker):
             self._predictor = build.build_sam2_video_predictor(
                 config_file(self.config), self.checkpoint, device=device,
                 hydra_overrides_extra=extra)
+            if self.dtype == "bfloat16" and not native_bfloat16(device):
+                log.warning("sam2: this %s has no native bfloat16: it is emulated (slower, the "
+                            "same arithmetic); --sam2-dtype float32 may be faster here", device)
             if device == "cpu":
                 from .sam2_fused import install, keep_freed_memory
 
                 keep_freed_memory()
-                if self.compute_dtype == "bfloat16":  # (CUDA has flash attention)
+                if self.dtype == "bfloat16":  # (CUDA has flash attention)
                     install(self._predictor, torch.bfloat16)
         return self._predictor
 
@@ -200,12 +199,11 @@ class SAM2(Tracker):
                 (Path(tmp) / f"{k:05d}.jpg").write_bytes(data)
             state = self.predictor.init_state(tmp, offload_video_to_cpu=True)
             self.encode_all(state)
-            done: dict = {}
-            for inp in inputs:
-                key = input_key(inp)
+            keys, done = [input_key(inp) for inp in inputs], {}
+            for key, inp in zip(keys, inputs):
                 if key not in done:
                     done[key] = finish(self.track_in(state, inp), inp)
-            return [done[input_key(inp)] for inp in inputs]
+            return [done[key] for key in keys]
 
     def encode_all(self, state) -> int:
         """Every frame's image features into the state's feature cache, each frame encoded
