@@ -172,13 +172,21 @@ def cmd_train(a) -> int:
 
     cfg = TrainConfig(**dataclass_overrides(a, "train"))
     r = train(a.dataset, a.split, a.out, cfg, a.workers)
-    print(f"trained {r['parameters']} parameters: {r['steps']} steps, {r['prompts']} prompts "
-          f"in {r['seconds']:.1f} s ({r['prompts'] / r['seconds']:.1f} prompts/s); loss "
-          f"{r['first_loss']:.3f} -> {r['last_loss']:.3f}")
-    if r["eval_before"] is not None:
-        print(f"loss over the first {cfg.eval_prompts} prompts (all frames): "
-              f"{r['eval_before']:.3f} before training, {r['eval_after']:.3f} after")
-    print(f"checkpoint: {a.out}; loss curve: {a.out.with_suffix('.loss.png')}")
+    print(f"trained {r['parameters']} parameters on {len(r['scenes'])} scenes: "
+          f"{r['crops']['ref']} reference-step and {r['crops']['track']} tracking-step crops "
+          f"(made in {r['data_seconds']:.0f} s), {r['steps']} steps in {r['seconds']:.0f} s")
+    for i, name in enumerate(("reference step", "tracking step")):
+        line = f"{name}: loss {r['first_loss'][i]:.3f} -> {r['last_loss'][i]:.3f}"
+        if r["eval_before"][i] is not None:
+            line += (f"; over {cfg.eval_crops} fixed training crops {r['eval_before'][i]:.3f} "
+                     f"before training, {r['eval_after'][i]:.3f} after")
+        print(line)
+    v = r["validation"]
+    if v["overall_s_miou"]:
+        print(f"validation curve ({v['prompts']} prompts of {v['split']}, Overall S-mIoU per "
+              f"epoch): {', '.join(f'{x:.1f}' for x in v['overall_s_miou'])} "
+              f"(lift {v['lift']:.1f})")
+    print(f"checkpoint: {a.out}; loss and validation curves: {a.out.with_suffix('.loss.png')}")
     return 0
 
 

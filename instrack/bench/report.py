@@ -69,6 +69,8 @@ def report_markdown(results: dict, title: str) -> str:
               "weighted by prompt count, as the paper's); Point, Box and Mask alone. Text rows "
               "of the reference models use oracle grounding of the reference view. With one "
               "scene the interval has zero width: there is nothing to resample."]
+    lines += reference_table(results)
+    lines += checkpoint_lines(results)
     lines += spread_table(results)
     sources = next((r.get("sensor_depth") for r in results.values() if r.get("sensor_depth")),
                    None)
@@ -108,6 +110,43 @@ def beside_lines(results: dict) -> list[str]:
                   f"{o['sliver_frames']} (ignored); prompts without a present frame left: "
                   f"{o.get('unscored', 0)} (not in the headline)."]
     return lines
+
+
+def reference_table(results: dict) -> list[str]:
+    """Markdown lines: each model's reference-frame IoU per prompt type (how well it turned
+    the prompt into the object: GrabCut for the weight-free models' clicks and boxes)."""
+    rows = [(name, r["reference_iou"]) for name, r in results.items()
+            if r.get("reference_iou") and name not in ("empty", "reference-only")]
+    if not rows:
+        return []
+    types = ("text", "point", "box", "mask")
+    out = ["", "Reference-frame IoU (%) per prompt type: the mask each model starts from on the "
+           "prompted frame against the ground truth there (copy, flow and lift start from "
+           "GrabCut for points and boxes, the mask itself for mask prompts, the oracle view "
+           "for text; learned from its own reference step):", "",
+           "| model | " + " | ".join(types) + " |", "|---|" + "---|" * len(types)]
+    for name, ref in rows:
+        out.append(f"| {name} | " + " | ".join(
+            f"{fmt(ref[t]['iou'])} ({ref[t]['n']})" if ref[t]["n"] else "-" for t in types)
+            + " |")
+    return out
+
+
+def checkpoint_lines(results: dict) -> list[str]:
+    """The checkpoints the trained models' rows come from, and what they were trained on."""
+    out = []
+    for name, r in results.items():
+        rec = r.get("model_record") or {}
+        if "checkpoint" in rec:
+            t = rec.get("trained_on") or {}
+            scenes = t.get("scenes") or []
+            out += ["", f"`{name}`: checkpoint `{rec['checkpoint']}` (sha256 "
+                    f"{rec.get('checkpoint_sha256', '?')[:16]}), trained on split "
+                    f"{t.get('split', '?')} ({len(scenes)} scenes: "
+                    f"{', '.join(scenes[:12])}{' ...' if len(scenes) > 12 else ''}; manifest "
+                    f"sha256 {str(t.get('manifest_sha256', '?'))[:16]}), none of them in this "
+                    "split (bench run refuses a split that shares one)."]
+    return out
 
 
 def spread_table(results: dict) -> list[str]:

@@ -160,13 +160,41 @@ def _score_directory(d: Path, preds: dict | None, items: list, work, job: Job) -
         if sc is None:
             skipped += 1
             continue
-        rows.append({"type": it.prompt["type"], "s_miou": sc.s_miou, "s_sr": sc.s_sr,
+        rows.append({"ref_iou": reference_iou(r, work, it.prompt), "type": it.prompt["type"], "s_miou": sc.s_miou, "s_sr": sc.s_sr,
                      "scene": scene, "prompt_id": pid, "sample": work.sample.key,
                      "frame_iou": {str(k): v for k, v in sc.frame_iou.items()},
                      "absent": sc.absent, "false_positives": sc.false_positives,
                      "slivers": sc.slivers, "all_miou": sc.all_miou, "all_sr": sc.all_sr,
                      "spread": spread_parts(work.sample, it.prompt["ref_frame"], sc.frame_iou)})
     return {"rows": rows, "missing": missing, "skipped": skipped, "depth": []}
+
+
+def reference_iou(preds: list, work, prompt: dict) -> float | None:
+    """The IoU of a prediction's reference-frame mask with the ground truth there (over the
+    valid pixels): how well the model turned the prompt into the object. None when the
+    target has no pixel there."""
+    from ..masks import rle_area, rle_intersect
+
+    k = int(prompt["ref_frame"])
+    g, ga = work.truth(k, prompt["object_ids"])
+    if not ga:
+        return None
+    p = preds[k]
+    v = work.valid_rle(k)
+    if v is not None:
+        p = rle_intersect(p, v)
+    pa = rle_area(p)
+    inter = rle_area(rle_intersect(p, g)) if pa else 0
+    return inter / (pa + ga - inter)
+
+
+def reference_ious(rows: list) -> dict:
+    """Per prompt type, the mean reference-frame IoU (percent) and its prompt count."""
+    out = {}
+    for t in ("text", "point", "box", "mask"):
+        v = [r["ref_iou"] for r in rows if r["type"] == t and r.get("ref_iou") is not None]
+        out[t] = {"iou": 100 * float(np.mean(v)) if v else None, "n": len(v)}
+    return out
 
 
 def run_samples(dataset: Path, split: str, job: Job, workers: int = 1, progress=None) -> list:
@@ -198,6 +226,7 @@ def summarize(results: list, name: str, split: str, include_reference: bool) -> 
     out = aggregate(rows)
     out["intervals"] = bootstrap_intervals(rows)
     out["by_spread"] = by_spread(rows)
+    out["reference_iou"] = reference_ious(rows)
     out["depth"] = depth.result()
     out["missing"] = sum(len(res["results"][name]["missing"]) for res in results)
     out["unscored_empty_samples"] = sum(res["results"][name]["skipped"] for res in results)
@@ -258,9 +287,12 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = Fa
     specs = {m: (specs or {}).get(m, m) for m in pred_dirs}
     options = {**(options or {}), **({"checkpoint": str(checkpoint)} if checkpoint else {})}
     manifest = manifest_sha(dataset, split)
+    records = {}
     for m, d in pred_dirs.items():
         t = make_tracker(specs[m], options)  # a tracker that cannot be made stops here
+        t.check_split(dataset, split)  # a trained model on its own training scenes stops here
         record = t.run_record()
+        records[m] = dict(record)
         start_or_resume(d, {"model": m if specs[m] == m else specs[m],
                             "model_version": t.version, "split": split, "seed": seed,
                             "shuffle": shuffle, "manifest_sha256": manifest,
@@ -273,6 +305,9 @@ def run_models(pred_dirs: dict, dataset: Path, split: str, *, shuffle: bool = Fa
               samples=samples, types=tuple(types) if types else None)
     results = run_samples(dataset, split, job, workers, progress)
     out = {m: summarize(results, m, split, include_reference) for m in pred_dirs}
+    for m, rec in records.items():
+        if rec:
+            out[m]["model_record"] = rec  # the checkpoint and what it was trained on
     if samples is not None:
         for row in out.values():
             row["first_samples"] = samples  # a subset: said in the results and the report

@@ -123,6 +123,9 @@ class Tracker:
     """options the tracker cannot run without (e.g. ``("checkpoint",)``): named in the error"""
     predicts_depth: bool = False
     """True for the built-in models, whose depth prediction is the sensor depth they use"""
+    uses_reference_mask: bool = True
+    """False for a model that makes its own reference mask from the prompt (``learned``):
+    GrabCut is then not run for it"""
 
     @classmethod
     def from_options(cls, options: dict) -> "Tracker":
@@ -133,6 +136,10 @@ class Tracker:
     def run_record(self) -> dict:
         """What run.json records of this tracker beyond its name and version."""
         return {}
+
+    def check_split(self, dataset, split: str) -> None:
+        """Raise a DataError when this tracker must not be scored on the split (a trained
+        model on scenes it trained on). Default: any split."""
 
     def track(self, inp: TrackInput) -> list[np.ndarray]:
         """One (H, W) bool mask per frame of the clip, clip order."""
@@ -173,8 +180,9 @@ def predict_sample(todo: list, work, trackers: dict) -> list[dict]:
     reference mask made once for all of its models, in prompt order; each model given all the
     prompts it has to predict at once (``flow`` walks them together: :func:`flow_rles`)."""
     inputs = [TrackInput(item.sample, item.prompt, work) for item, _ in todo]
-    for inp in inputs:
-        inp.reference_mask  # noqa: B018 - made in prompt order, once
+    for inp, (_, models) in zip(inputs, todo):
+        if any(trackers[m].uses_reference_mask for m in models):
+            inp.reference_mask  # noqa: B018 - made in prompt order, once
     out: list[dict] = [{} for _ in todo]
     for m in dict.fromkeys(m for _, models in todo for m in models):
         idx = [i for i, (_, models) in enumerate(todo) if m in models]
@@ -274,13 +282,19 @@ class ReferenceOnly(Tracker):
 
 
 class Learned(Copy):
-    """The small U-Net of :mod:`instrack.bench.learned` (``--checkpoint``)."""
+    """The learned reference model of :mod:`instrack.bench.learned` (``--checkpoint``): its
+    own reference step for clicks and boxes, then tracking that corrects ``lift``."""
 
     name = "learned"
+    version = 2
     needs = ("checkpoint",)
+    uses_reference_mask = False
 
     def __init__(self, checkpoint: str):
+        from .learned import load
+
         self.checkpoint = str(checkpoint)
+        self.nets, self.doc = load(self.checkpoint)  # a bad checkpoint stops here
 
     @classmethod
     def from_options(cls, options):
@@ -289,13 +303,20 @@ class Learned(Copy):
     def run_record(self):
         from ..units import sha256_path
 
-        return {"checkpoint_sha256": sha256_path(self.checkpoint)}
+        return {"checkpoint_sha256": sha256_path(self.checkpoint),
+                "checkpoint": self.checkpoint,
+                "trained_on": {"split": self.doc["split"], "scenes": self.doc["scenes"],
+                               "manifest_sha256": self.doc["manifest_sha256"]}}
+
+    def check_split(self, dataset, split):
+        from .learned import check_disjoint
+
+        check_disjoint(self.doc["scenes"], dataset, split, self.checkpoint)
 
     def predict_rles(self, inputs, work):
-        from .learned import predict_rles
+        from .learned import predict_sample_rles
 
-        return [predict_rles(self.checkpoint, inp.item, inp.reference_mask, work.depths)
-                for inp in inputs]
+        return predict_sample_rles(self.nets, [inp.item for inp in inputs], work.depths)
 
 
 #: the built-in trackers, by name: the one list of them
