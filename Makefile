@@ -5,6 +5,9 @@ BIN    := $(VENV)/bin
 DEMO   ?= out/demo
 SCENES ?= 4
 SEED   ?= 0
+# the learned model's weights the demo scores: what `make train-demo` trains (it says whether
+# its checkpoint has the committed one's bytes)
+DEMO_CHECKPOINT ?= fixtures/learned-train-demo.pt
 
 .PHONY: setup build demo train-demo test test-fast lint golden bench clean
 
@@ -36,13 +39,13 @@ demo: setup
 	    --l3dd fixtures/l3dd_demo.json
 	$(BIN)/instrack run --scannetpp $(DEMO)/scannetpp --out $(DEMO)/instrack --seed $(SEED) \
 	    --workers 2 --l3dd fixtures/l3dd_demo.json
-	$(BIN)/instrack bench run --model copy,flow,lift --dataset $(DEMO)/instrack --split val \
-	    --report $(DEMO)/bench --workers 2
+	$(BIN)/instrack bench run --model copy,flow,lift,learned --checkpoint $(DEMO_CHECKPOINT) \
+	    --dataset $(DEMO)/instrack --split val --report $(DEMO)/bench --workers 2
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --split val --random 3 --out $(DEMO)/sheets
 	$(BIN)/instrack show --dataset $(DEMO)/instrack --stats --out $(DEMO)/instrack/plots
 	$(BIN)/instrack browse --dataset $(DEMO)/instrack --split val --out $(DEMO)/site \
 	    --predictions $(DEMO)/bench/predictions/copy $(DEMO)/bench/predictions/flow \
-	    $(DEMO)/bench/predictions/lift --workers 2
+	    $(DEMO)/bench/predictions/lift $(DEMO)/bench/predictions/learned --workers 2
 	@echo "dataset: $(DEMO)/instrack (card: $(DEMO)/instrack/README.md); benchmark: $(DEMO)/bench;" \
 	    "contact sheets: $(DEMO)/sheets; browse the validation split: $(DEMO)/site/index.html"
 
@@ -53,7 +56,11 @@ train-demo: setup
 	$(BIN)/instrack run --scannetpp $(TRAIN_DEMO)/scannetpp --out $(TRAIN_DEMO)/instrack \
 	    --seed $(SEED) --workers 2
 	$(BIN)/instrack bench train --dataset $(TRAIN_DEMO)/instrack --split train \
-	    --out $(TRAIN_DEMO)/learned.pt --workers 2
+	    --out $(TRAIN_DEMO)/learned.pt --seed $(SEED) --workers 2
+	@if cmp -s $(TRAIN_DEMO)/learned.pt $(DEMO_CHECKPOINT); then \
+	    echo "$(TRAIN_DEMO)/learned.pt has the bytes of $(DEMO_CHECKPOINT) (what make demo scores)"; \
+	else echo "$(TRAIN_DEMO)/learned.pt differs from $(DEMO_CHECKPOINT) (another CPU, torch" \
+	    "or seed): make demo scores the committed one"; fi
 	$(BIN)/python benchmarks/loader.py --dataset $(TRAIN_DEMO)/instrack
 	$(BIN)/instrack bench run --model copy,flow,lift,learned --checkpoint $(TRAIN_DEMO)/learned.pt \
 	    --dataset $(TRAIN_DEMO)/instrack --split val \

@@ -1,8 +1,11 @@
-"""The learned reference model: the shards in a real training loop."""
+"""The learned reference model: the shards in a real training loop, its honesty rules, and
+its reference step on a hand-made frame."""
 
 import hashlib
 import json
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from instrack.cli import main
@@ -19,7 +22,8 @@ def trained(pipeline_out, tmp_path_factory):
     from instrack.bench.learned import TrainConfig, train
 
     work = tmp_path_factory.mktemp("learned")
-    cfg = TrainConfig(epochs=3, max_steps=15, eval_prompts=10, resolution=64, frames=6)
+    cfg = TrainConfig(epochs=2, max_steps=12, eval_crops=64, val_prompts=8,
+                      objects_per_frame=1, track_frames=4)
     runs = [train(pipeline_out, "train", work / f"ck{k}.pt", cfg, 0, progress=False)
             for k in range(2)]
     return work, runs
@@ -28,23 +32,32 @@ def trained(pipeline_out, tmp_path_factory):
 def test_training_lowers_the_loss(trained):
     work, runs = trained
     r = runs[0]
-    assert r["steps"] == 15 and r["prompts"] == 60
-    assert r["eval_after"] < r["eval_before"]
-    assert 1_000 < r["parameters"] <= 2_000_000
+    assert r["crops"]["ref"] > 50 and r["crops"]["track"] > 20
+    for i in (0, 1):  # both networks, on fixed training crops
+        assert r["eval_after"][i] < r["eval_before"][i]
+    assert 10_000 < r["parameters"] <= 2_000_000
     assert (work / "ck0.loss.png").stat().st_size > 5000
+    v = r["validation"]
+    assert v["split"] == "nvs_sem_val" and v["prompts"] == 8
+    assert len(v["overall_s_miou"]) >= 1 and 0 <= v["overall_s_miou"][-1] <= 100
 
 
 def test_same_seed_same_checkpoint(trained, pipeline_out):
     work, runs = trained
-    assert runs[0] == {**runs[1], "seconds": runs[0]["seconds"]}
-    a = torch.load(work / "ck0.pt", weights_only=False)
-    b = torch.load(work / "ck1.pt", weights_only=False)
+    strip = ("seconds", "data_seconds")
+    assert {k: v for k, v in runs[0].items() if k not in strip} == \
+        {k: v for k, v in runs[1].items() if k not in strip}
+    a = torch.load(work / "ck0.pt", weights_only=True)
+    b = torch.load(work / "ck1.pt", weights_only=True)
     assert a["losses"] == b["losses"]
-    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    for net in ("ref", "track"):
+        assert all(torch.equal(a[net][k], b[net][k]) for k in a[net])
     assert _sha(work / "ck0.pt") == _sha(work / "ck1.pt")
     manifest = pipeline_out / "shards" / "nvs_sem_train.json"
     assert a["manifest_sha256"] == _sha(manifest) and a["seed"] == 0
-    assert a["config"]["resolution"] == 64
+    from instrack.bench.learned import split_scenes
+
+    assert a["scenes"] == split_scenes(pipeline_out, "nvs_sem_train") and len(a["scenes"]) == 2
 
 
 def test_learned_model_is_benchmarked_like_the_others(trained, pipeline_out, tmp_path):
@@ -55,10 +68,45 @@ def test_learned_model_is_benchmarked_like_the_others(trained, pipeline_out, tmp
     r = json.loads((tmp_path / "results.json").read_text())
     assert r["learned"]["overall"]["n"] == r["lift"]["overall"]["n"] > 10
     assert 0 <= r["learned"]["overall"]["s_miou"] <= 100
+    rec = r["learned"]["model_record"]  # the report names the checkpoint and its training
+    assert rec["checkpoint_sha256"] == _sha(work / "ck0.pt")
+    assert rec["trained_on"]["manifest_sha256"] == _sha(
+        pipeline_out / "shards" / "nvs_sem_train.json")
+    md = (tmp_path / "results.md").read_text()
+    assert "ck0.pt" in md and "Reference-frame IoU" in md
+    ref = r["learned"]["reference_iou"]
+    assert ref["mask"]["iou"] == pytest.approx(100.0)  # a mask prompt is its own reference
+    assert r["lift"]["reference_iou"]["mask"]["iou"] == pytest.approx(100.0)
     assert main(["bench", "score", "--dataset", str(pipeline_out), "--split", "val",
                  "--predictions", str(tmp_path / "predictions" / "learned"),
                  "--report", str(tmp_path / "again")]) == 0
     again = json.loads((tmp_path / "again" / "results.json").read_text())["learned"]
-    assert again == r["learned"]
+    for g in ("overall", "point", "box", "mask"):
+        assert again[g] == r["learned"][g]
     assert main(["bench", "run", "--model", "learned", "--dataset", str(pipeline_out),
                  "--split", "val", "--report", str(tmp_path / "x")]) == 2  # no checkpoint
+
+
+def test_a_split_it_trained_on_is_refused(trained, pipeline_out, tmp_path, capsys):
+    work, _ = trained
+    code = main(["bench", "run", "--model", "learned", "--checkpoint", str(work / "ck0.pt"),
+                 "--dataset", str(pipeline_out), "--split", "train", "--report",
+                 str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "trained on 2 scene(s) of split nvs_sem_train" in err and "ck0.pt" in err
+    assert not (tmp_path / "r" / "results.json").exists()
+
+
+def test_an_old_or_foreign_checkpoint_is_refused(tmp_path):
+    from instrack.bench.learned import load
+    from instrack.errors import DataError
+
+    old = tmp_path / "old.pt"
+    torch.save({"state_dict": {}, "config": {}}, old)
+    with pytest.raises(DataError, match="older instrack"):
+        load(old)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="not an instrack checkpoint"):
+        load(junk)

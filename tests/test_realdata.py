@@ -477,8 +477,9 @@ def _bench_outputs(out: Path, work: Path) -> dict:
     assert main(["bench", "score", "--dataset", str(out), "--split", "val", "--predictions",
                  str(work / "rep" / "predictions" / "lift"), "--report", str(work / "score")]) == 0
     assert main(["bench", "train", "--dataset", str(out), "--split", "train", "--out",
-                 str(work / "ck.pt"), "--epochs", "1", "--eval-prompts", "4",
-                 "--resolution", "48"]) == 0
+                 str(work / "ck.pt"), "--epochs", "1", "--eval-crops", "8",
+                 "--val-prompts", "4", "--objects-per-frame", "1", "--track-frames", "2",
+                 "--max-steps", "3"]) == 0
     assert main(["show", "--dataset", str(out), "--split", "val", "--random", "2", "--out",
                  str(work / "sheets")]) == 0
     files = {}
@@ -488,8 +489,9 @@ def _bench_outputs(out: Path, work: Path) -> dict:
             files[str(p.relative_to(work))] = p.read_bytes()
     import torch
 
-    files["weights"] = b"".join(v.numpy().tobytes() for v in torch.load(
-        work / "ck.pt", weights_only=True)["state_dict"].values())
+    doc = torch.load(work / "ck.pt", weights_only=True)
+    files["weights"] = b"".join(v.numpy().tobytes() for net in ("ref", "track")
+                                for v in doc[net].values())
     return files
 
 

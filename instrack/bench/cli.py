@@ -87,9 +87,8 @@ def _add_train(bs, d: str) -> None:
     t.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
     from ..options import add_dataclass_options
 
-    add_dataclass_options(t.add_argument_group("training (TrainConfig)"), "train", TrainConfig,
-                          skip=("max_steps",))
-    t.add_argument("--workers", type=int, default=0, help=f"DataLoader workers {d}")
+    add_dataclass_options(t.add_argument_group("training (TrainConfig)"), "train", TrainConfig)
+    t.add_argument("--workers", type=int, default=0, help=f"processes that make the training crops from the shards {d}")
     t.set_defaults(func=cmd_train)
 
 

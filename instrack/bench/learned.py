@@ -59,8 +59,9 @@ class TrainConfig:
     """passes over the training crops"""
     ref_side: int = 64
     """crop side of the reference step, px"""
-    track_side: int = 64
-    """crop side of the tracking step, px"""
+    track_side: int = 48
+    """crop side of the tracking step, px (every reprojected frame is one crop: the cost of a
+    prompt)"""
     widths: tuple = (16, 32, 48, 64)
     """channels per level of both networks (the first level at half the crop's side)"""
     batch: int = 32
