@@ -110,3 +110,49 @@ def test_an_old_or_foreign_checkpoint_is_refused(tmp_path):
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(DataError, match="not an instrack checkpoint"):
         load(junk)
+
+
+DEMO_CHECKPOINT = __import__("pathlib").Path(__file__).parents[1] / "fixtures" / \
+    "learned-train-demo.pt"
+
+
+def _hand_made_frame():
+    """A frame drawn by hand: a wall with a horizontal gradient 3 m away, a red box and a
+    blue disc standing 1 m in front of it, a green box to the side."""
+    h, w = 144, 192
+    yy, xx = np.mgrid[0:h, 0:w]
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[...] = np.stack([120 + xx // 8, 110 + yy // 8, 100 + 0 * xx], -1).astype(np.uint8)
+    depth = np.full((h, w), 3.0, np.float32) + 0.002 * xx
+    red = (yy >= 40) & (yy < 100) & (xx >= 20) & (xx < 70)
+    blue = (yy - 75) ** 2 + (xx - 120) ** 2 < 22 ** 2
+    green = (yy >= 20) & (yy < 50) & (xx >= 155) & (xx < 185)
+    for m, c, d in ((red, (200, 40, 40), 2.0), (blue, (40, 60, 200), 1.8),
+                    (green, (50, 170, 60), 2.4)):
+        rgb[m] = c
+        depth[m] = d
+    return rgb, depth, {"red": red, "blue": blue, "green": green}
+
+
+def test_a_click_on_a_hand_made_object_gives_that_object():
+    """The committed checkpoint's reference step (``make train-demo`` trains it on synthetic
+    scenes; it never saw this frame): a click on an object, or its box, gives that object."""
+    from instrack.bench.learned import load, reference_masks
+    from instrack.masks import iou, tight_box
+
+    nets, _ = load(DEMO_CHECKPOINT)
+    rgb, depth, objects = _hand_made_frame()
+    sample = SimpleNamespace(rgb=[rgb])
+    clicks = {"red": (45, 70), "blue": (120, 75), "green": (170, 35)}
+    items = [SimpleNamespace(sample=sample, prompt={"type": "point", "points": [list(p)],
+                                                    "ref_frame": 0})
+             for p in clicks.values()]
+    items += [SimpleNamespace(sample=sample, prompt={"type": "box", "ref_frame": 0,
+                                                     "box": tight_box(m)})
+              for m in objects.values()]
+    masks = reference_masks(nets, items, [depth])
+    for (name, m), click, box in zip(objects.items(), masks[:3], masks[3:]):
+        others = [o for n, o in objects.items() if n != name]
+        assert iou(click, m) > 0.7, (name, iou(click, m))
+        assert iou(box, m) > 0.8, (name, iou(box, m))
+        assert all((click & o).sum() < 0.05 * o.sum() for o in others), name

@@ -59,7 +59,7 @@ class TrainConfig:
     """passes over the training crops"""
     ref_side: int = 64
     """crop side of the reference step, px"""
-    track_side: int = 48
+    track_side: int = 32
     """crop side of the tracking step, px (every reprojected frame is one crop: the cost of a
     prompt)"""
     widths: tuple = (16, 32, 48, 64)
@@ -75,9 +75,9 @@ class TrainConfig:
     objects_per_frame: int = 3
     """reference step: (frame, object) pairs drawn per frame (each gives a whole-frame click
     crop, a window click crop and a box crop)"""
-    track_frames: int = 8
+    track_frames: int = 16
     """tracking step: frames drawn per (object, reference frame)"""
-    extra_refs: int = 1
+    extra_refs: int = 2
     """tracking step: reference frames drawn at random per prompted object, beside the
     prompts' own"""
     max_steps: int = 0
@@ -221,7 +221,7 @@ def build_net(widths=(16, 32, 48, 64), prior_channel: int | None = None):
             self.enc = nn.ModuleList([nn.Sequential(conv(8 if i == 0 else w[i - 1], w[i], 2),
                                                     conv(w[i], w[i])) for i in range(len(w))])
             self.dec = nn.ModuleList([conv(w[i + 1] + w[i], w[i]) for i in range(len(w) - 1)])
-            self.out = nn.Sequential(conv(w[0] + 8, 8), nn.Conv2d(8, 1, 1))
+            self.out = nn.Sequential(nn.Conv2d(w[0] + 8, 1, 3, padding=1))
             self.prior_channel = prior_channel
             if prior_channel is not None:
                 self.prior = nn.Parameter(torch.tensor(3.0))
@@ -265,19 +265,24 @@ class Nets:
     """The two networks in eval mode and their crop sides."""
 
     def __init__(self, ref, track, ref_side: int, track_side: int):
-        self.ref, self.track = ref, track
+        import torch
+
+        # channels-last: oneDNN's convolutions run about twice as fast on a CPU in that layout
+        self.ref = ref.to(memory_format=torch.channels_last)
+        self.track = track.to(memory_format=torch.channels_last)
         self.ref_side, self.track_side = ref_side, track_side
 
     def run(self, net, xs: list) -> np.ndarray:
-        """Probabilities (N, side, side) of crops ``xs``, in chunks."""
+        """Probabilities (N, side, side) of crops ``xs``, in chunks of 128, channels-last."""
         import torch
 
         if not xs:
             return np.zeros((0, 1, 1), np.float32)
         out = []
         with torch.no_grad():
-            for i in range(0, len(xs), 64):
-                out.append(torch.sigmoid(net(torch.from_numpy(np.stack(xs[i:i + 64])))).numpy())
+            for i in range(0, len(xs), 128):
+                x = torch.from_numpy(np.stack(xs[i:i + 128])).to(memory_format=torch.channels_last)
+                out.append(torch.sigmoid(net(x)).contiguous().numpy())
         return np.concatenate(out)
 
 
@@ -385,12 +390,23 @@ def track_rles(nets: Nets, sample, ref_masks: list, refs: list, depths: list) ->
 
 
 def predict_sample_rles(nets: Nets, items: list, depths: list) -> list:
-    """The learned model on prompt items of one sample: COCO RLEs per frame per item."""
+    """The learned model on prompt items of one sample: COCO RLEs per frame per item. Prompts
+    with the same reference mask on the same frame (a mask prompt and the text prompts of its
+    object and frame; several expressions of one object) are tracked once."""
     if not items:
         return []
     masks = reference_masks(nets, items, depths)
-    return track_rles(nets, items[0].sample, masks, [it.prompt["ref_frame"] for it in items],
+    refs = [int(it.prompt["ref_frame"]) for it in items]
+    first: dict = {}
+    which = []
+    for i, (m, ref) in enumerate(zip(masks, refs)):
+        key = (ref, m.shape, np.packbits(m).tobytes())
+        which.append(first.setdefault(key, i))
+    todo = sorted(set(which))
+    rles = track_rles(nets, items[0].sample, [masks[i] for i in todo], [refs[i] for i in todo],
                       depths)
+    by = dict(zip(todo, rles))
+    return [by[w] for w in which]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -746,6 +762,10 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
         val = ValCurve(dataset, val_split, cfg.val_prompts, cfg.seed)
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
+    # one thread: with two, oneDNN's convolutions split their sums by the threads' timing and
+    # a loaded machine writes other bytes (seen: the same run twice, once beside a busy core)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(cfg.seed)
     ref = build_net(cfg.widths)
     track = build_net(cfg.widths, prior_channel=5)
@@ -755,10 +775,12 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     curve = []
 
     def validate(epoch):
-        if val is not None:
-            track.eval()
-            curve.append(val.score(Nets(ref, track, cfg.ref_side, cfg.track_side)))
-            track.train()
+        import copy
+
+        if val is not None:  # on copies: the training networks keep their layout
+            nets = Nets(copy.deepcopy(ref).eval(), copy.deepcopy(track).eval(), cfg.ref_side,
+                        cfg.track_side)
+            curve.append(val.score(nets))
             if progress:
                 print(f"  validation ({val.n} prompts of {val_split}): Overall S-mIoU "
                       f"{curve[-1]:.1f} (lift {val.lift:.1f})")
@@ -766,6 +788,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     track_losses, track_epochs = _fit(track, trackc, cfg, gen, "tracking step", progress,
                                       validate)
     seconds = time.perf_counter() - t1
+    torch.set_num_threads(threads)
     after = (_eval_loss(ref, refc, cfg.eval_crops), _eval_loss(track, trackc, cfg.eval_crops))
     params = sum(p.numel() for net in (ref, track) for p in net.parameters())
     doc = {"format": FORMAT, "ref": ref.state_dict(), "track": track.state_dict(),
