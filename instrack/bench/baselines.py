@@ -181,6 +181,38 @@ def track_lift(ref_mask, ref, n, depths, frames, **_):
     return out
 
 
+def lift_frames(ref_mask, ref: int, depths: list, frames: list):
+    """Per frame of the clip, the ``lift`` reprojection of the reference mask as ``(crop,
+    y0, x0)`` (a bool crop of the frame and its top-left), None where nothing reprojects; the
+    reference frame's entry is the reference mask itself. Exactly the masks of
+    :func:`track_lift`, on crops: the crop is the reprojected points' box grown by 2r + 1 (r
+    the splat radius): the closing's dilation reaches r, so every pixel within r of the crop's
+    edge is background both in the crop and in the full frame, and so is its erosion;
+    background touching the crop's edge is connected to the frame's outside either way, so the
+    hole filling agrees too. (:func:`instrack.bench.engine.lift_rles` and the learned model's
+    tracking step both start from it.)"""
+    shape = ref_mask.shape
+    lifted = lift_world(ref_mask, ref, depths, frames)
+    out = []
+    for k in range(len(frames)):
+        if k == ref:
+            out.append((ref_mask, 0, 0))
+            continue
+        if lifted is None:
+            out.append(None)
+            continue
+        iv, iu, r = lift_project(*lifted, frames[k], depths[k])
+        if iv.size == 0:
+            out.append(None)
+            continue
+        g = 2 * r + 1
+        y0, y1 = max(0, int(iv.min()) - g), min(shape[0], int(iv.max()) + g + 1)
+        x0, x1 = max(0, int(iu.min()) - g), min(shape[1], int(iu.max()) + g + 1)
+        m = splat(iv, iu, r, np.zeros((y1 - y0, x1 - x0), np.uint8), (y0, x0))
+        out.append((m, y0, x0) if m.any() else None)
+    return out
+
+
 def _fill_holes(m: np.ndarray) -> np.ndarray:
     import cv2
 

@@ -88,7 +88,8 @@ def _add_train(bs, d: str) -> None:
     from ..options import add_dataclass_options
 
     add_dataclass_options(t.add_argument_group("training (TrainConfig)"), "train", TrainConfig)
-    t.add_argument("--workers", type=int, default=0, help=f"processes that make the training crops from the shards {d}")
+    t.add_argument("--workers", type=int, default=0,
+                   help=f"processes that make the training crops from the shards {d}")
     t.set_defaults(func=cmd_train)
 
 

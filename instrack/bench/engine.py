@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..masks import LabelRuns, encode_rle_crop
-from .baselines import farneback, flow_gray, flow_maps, lift_project, lift_world, splat, warp
+from .baselines import farneback, flow_gray, flow_maps, lift_frames, warp
 
 
 def _crop_box(m: np.ndarray):
@@ -144,32 +144,13 @@ class SampleWork:
 
 
 def lift_rles(ref_mask, ref_rle, ref: int, work: SampleWork) -> list[dict]:
-    """``lift`` as :func:`instrack.bench.baselines.track_lift`, on crops. The crop is the
-    reprojected points' box grown by 2r + 1 (r the splat radius): the closing's dilation
-    reaches r, so every pixel within r of the crop's edge is background both in the crop and in
-    the full frame, and so is its erosion; background touching the crop's edge is connected to
-    the frame's outside either way, so the hole filling agrees too."""
+    """``lift`` as :func:`instrack.bench.baselines.track_lift`, on crops
+    (:func:`instrack.bench.baselines.lift_frames`), each written as an RLE from its crop."""
     shape = ref_mask.shape
-    lifted = lift_world(ref_mask, ref, work.depths, work.frames)
     empty = encode_rle_crop(np.zeros((0, 0), bool), 0, 0, shape)
-    out = []
-    for k in range(work.n):
-        if k == ref:
-            out.append(ref_rle)
-            continue
-        if lifted is None:
-            out.append(empty)
-            continue
-        iv, iu, r = lift_project(*lifted, work.frames[k], work.depths[k])
-        if iv.size == 0:
-            out.append(empty)
-            continue
-        g = 2 * r + 1
-        y0, y1 = max(0, int(iv.min()) - g), min(shape[0], int(iv.max()) + g + 1)
-        x0, x1 = max(0, int(iu.min()) - g), min(shape[1], int(iu.max()) + g + 1)
-        m = splat(iv, iu, r, np.zeros((y1 - y0, x1 - x0), np.uint8), (y0, x0))
-        out.append(encode_rle_crop(m, y0, x0, shape))
-    return out
+    parts = lift_frames(ref_mask, ref, work.depths, work.frames)
+    return [ref_rle if k == ref else empty if part is None else
+            encode_rle_crop(part[0], part[1], part[2], shape) for k, part in enumerate(parts)]
 
 
 def flow_rles(refs: list, work: SampleWork) -> list[list[dict]]:

@@ -43,7 +43,7 @@ import numpy as np
 from ..errors import DataError, require
 from ..units import write_atomic
 from . import crops as C
-from .baselines import lift_project, lift_world, splat
+from .baselines import lift_frames
 
 FORMAT = 2
 """checkpoint format (1: the single U-Net at a fixed small size, refused with a message)"""
@@ -91,36 +91,6 @@ class TrainConfig:
     no curve)"""
     val_prompts: int = 120
     """prompts of val_split scored per epoch"""
-
-
-# ---------------------------------------------------------------------------------------------
-# the geometry shared with the ``lift`` model
-def lift_frames(ref_mask, ref: int, depths: list, frames: list):
-    """Per frame of the clip, the ``lift`` reprojection of the reference mask as ``(crop,
-    y0, x0)`` (a bool crop of the frame and its top-left), None where nothing reprojects; the
-    reference frame's entry is the reference mask itself. Exactly the masks of
-    :func:`instrack.bench.baselines.track_lift` (the crop argument:
-    :func:`instrack.bench.engine.lift_rles`)."""
-    shape = ref_mask.shape
-    lifted = lift_world(ref_mask, ref, depths, frames)
-    out = []
-    for k in range(len(frames)):
-        if k == ref:
-            out.append((ref_mask, 0, 0))
-            continue
-        if lifted is None:
-            out.append(None)
-            continue
-        iv, iu, r = lift_project(*lifted, frames[k], depths[k])
-        if iv.size == 0:
-            out.append(None)
-            continue
-        g = 2 * r + 1
-        y0, y1 = max(0, int(iv.min()) - g), min(shape[0], int(iv.max()) + g + 1)
-        x0, x1 = max(0, int(iu.min()) - g), min(shape[1], int(iu.max()) + g + 1)
-        m = splat(iv, iu, r, np.zeros((y1 - y0, x1 - x0), np.uint8), (y0, x0))
-        out.append((m, y0, x0) if m.any() else None)
-    return out
 
 
 def _full(part, shape) -> np.ndarray:

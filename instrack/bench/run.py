@@ -160,8 +160,9 @@ def _score_directory(d: Path, preds: dict | None, items: list, work, job: Job) -
         if sc is None:
             skipped += 1
             continue
-        rows.append({"ref_iou": reference_iou(r, work, it.prompt), "type": it.prompt["type"], "s_miou": sc.s_miou, "s_sr": sc.s_sr,
-                     "scene": scene, "prompt_id": pid, "sample": work.sample.key,
+        rows.append({"ref_iou": reference_iou(r, work, it.prompt), "type": it.prompt["type"],
+                     "s_miou": sc.s_miou, "s_sr": sc.s_sr, "scene": scene, "prompt_id": pid,
+                     "sample": work.sample.key,
                      "frame_iou": {str(k): v for k, v in sc.frame_iou.items()},
                      "absent": sc.absent, "false_positives": sc.false_positives,
                      "slivers": sc.slivers, "all_miou": sc.all_miou, "all_sr": sc.all_sr,
