@@ -25,7 +25,8 @@ def read_rate(dataset: Path, split: str) -> float:
 
 
 def crop_rate(dataset: Path, split: str, workers: int) -> tuple[float, int]:
-    from instrack.bench.learned import TrainConfig, training_crops
+    from instrack.bench.learned import TrainConfig
+    from instrack.bench.learned_train import training_crops
 
     t = time.perf_counter()
     refc, trackc, scenes = training_crops(dataset, split, TrainConfig(), workers, False)

@@ -19,7 +19,8 @@ def _sha(p):
 
 @pytest.fixture(scope="module")
 def trained(pipeline_out, tmp_path_factory):
-    from instrack.bench.learned import TrainConfig, train
+    from instrack.bench.learned import TrainConfig
+    from instrack.bench.learned_train import train
 
     work = tmp_path_factory.mktemp("learned")
     cfg = TrainConfig(epochs=2, max_steps=12, eval_crops=64, val_prompts=8,

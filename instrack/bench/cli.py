@@ -166,7 +166,8 @@ def _prompt_count(dataset: Path, split: str) -> int | None:
 
 
 def cmd_train(a) -> int:
-    from .learned import TrainConfig, train
+    from .learned import TrainConfig
+    from .learned_train import train
 
     from ..options import dataclass_overrides
 
