@@ -123,7 +123,7 @@ def _prompts():
             dict(base, prompt_id="p_point", type="point", points=[[30.5, 35.5], [40.5, 25.5]])]
 
 
-def _sam2(dtype: str = "bfloat16"):
+def _sam2(dtype: str = "auto"):
     import sam2  # noqa: F401 - the sam2 extra: make setup installs it (a failure, never a skip)
 
     return make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
@@ -200,14 +200,19 @@ def test_sam2_through_bench_run_and_score(sam2_tracker, pipeline_out, tmp_path):
     assert main(["bench", "run", "--model", "sam2", "--sam2-config", "sam2.1_hiera_t"]
                 + common + ["--report", str(report)]) == 2  # no weights, no --random-weights
     assert main(["bench", "run", "--model", "sam2", "--random-weights", "--sam2-image-size",
-                 "128", "--sam2-dtype", "bfloat16", "--device", "cpu", "--report", str(report)]
-                + common) == 0
+                 "128", "--device", "cpu", "--report", str(report)] + common) == 0
     res = json.loads((report / "results.json").read_text())["sam2"]
     assert res["first_samples"] == 1 and res["box"]["n"] == res["overall"]["n"] > 0
     assert res["point"]["n"] == res["text"]["n"] == res["mask"]["n"] == 0
     run = json.loads((report / "predictions" / "sam2" / "run.json").read_text())
     assert run["random_weights"] is True and run["sam2_config"] == "sam2.1_hiera_t"
-    assert run["sam2_dtype"] == "bfloat16"
+    from instrack.bench.sam2 import resolve_dtype
+
+    # the default: the precision that is fast on this CPU, recorded in run.json and the report
+    assert run["sam2_dtype"] == resolve_dtype("auto", "cpu") and \
+        run["sam2_dtype_requested"] == "auto"
+    assert res["model_record"]["sam2_dtype"] == run["sam2_dtype"]
+    assert f"precision {run['sam2_dtype']}" in (report / "results.md").read_text()
     assert main(["bench", "score", "--predictions", str(report / "predictions" / "sam2"),
                  "--report", str(tmp_path / "s")] + common) == 0
     again = json.loads((tmp_path / "s" / "results.json").read_text())["sam2"]
@@ -346,28 +351,34 @@ def test_sam2_memo_answers_only_equal_inputs():
 
 
 def test_sam2_dtype_option(monkeypatch, caplog):
-    """``--sam2-dtype``: bfloat16 by default whatever the CPU (the arithmetic never depends on
-    the host; where the CPU lacks native bfloat16 a warning says it is emulated), recorded in
-    run.json; the bfloat16 model runs the fused memory attention; an unknown name (``auto``
-    among them) is refused."""
+    """``--sam2-dtype``: ``auto`` by default, bfloat16 where the CPU has it natively and
+    float32 where it would be emulated (both ways, monkeypatched), recorded with what was asked;
+    bfloat16 asked for on a CPU without it warns with the expected slowdown; the bfloat16 model
+    runs the fused memory attention; an unknown name is refused."""
+    import logging
+
     import torch
 
-    for bad in ("float16", "auto"):
-        with pytest.raises(DataError, match="--sam2-dtype: one of bfloat16, float32"):
-            make_tracker("sam2", {"random_weights": "true", "sam2_dtype": bad})
+    with pytest.raises(DataError, match="--sam2-dtype: one of auto, bfloat16, float32"):
+        make_tracker("sam2", {"random_weights": "true", "sam2_dtype": "float16"})
     runs = {}
+    caplog.set_level(logging.INFO, logger="instrack.bench.sam2")
     for native in (False, True):
         monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda n=native: n)
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-        caplog.clear()
-        default = make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
-                                        "device": "cpu"})
-        layers = default.predictor.memory_attention.layers
-        runs[native] = (default.run_record()["sam2_dtype"],
-                        type(layers[0].cross_attn_image).__name__,
-                        "emulated" in caplog.text)
-    assert runs == {False: ("bfloat16", "FusedRoPEAttention", True),
-                    True: ("bfloat16", "FusedRoPEAttention", False)}
+        for asked in ("auto", "bfloat16"):
+            caplog.clear()
+            t = make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
+                                      "device": "cpu", "sam2_dtype": asked})
+            layers = t.predictor.memory_attention.layers
+            rec = t.run_record()
+            runs[native, asked] = (rec["sam2_dtype"], rec["sam2_dtype_requested"],
+                                   type(layers[0].cross_attn_image).__name__,
+                                   "about 5x slower" in caplog.text)
+    assert runs == {(False, "auto"): ("float32", "auto", "RoPEAttention", False),
+                    (False, "bfloat16"): ("bfloat16", "bfloat16", "FusedRoPEAttention", True),
+                    (True, "auto"): ("bfloat16", "auto", "FusedRoPEAttention", False),
+                    (True, "bfloat16"): ("bfloat16", "bfloat16", "FusedRoPEAttention", False)}
     assert layers[0].self_attn.memo is not None and layers[1].self_attn.memo is None
     fp32 = _sam2("float32")
     assert fp32.run_record()["sam2_dtype"] == "float32"

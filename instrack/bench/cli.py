@@ -72,9 +72,10 @@ def _add_model_options(r, d: str) -> None:
                    help="sam2 without --checkpoint: random weights (checks the wiring only)")
     r.add_argument("--sam2-image-size", type=int, default=None,
                    help="sam2: the model's input size (default: the config's, 1024)")
-    r.add_argument("--sam2-dtype", default="bfloat16", choices=("bfloat16", "float32"),
-                   help="sam2: its arithmetic, the same on every host (bfloat16 is emulated, "
-                        f"slower, where the CPU lacks it; float32 is SAM 2's own) {d}")
+    r.add_argument("--sam2-dtype", default="auto", choices=("auto", "bfloat16", "float32"),
+                   help="sam2: its arithmetic; auto: bfloat16 where the device has it natively "
+                        "(AVX512_BF16 or AMX, a bf16 GPU), float32 elsewhere (emulated bfloat16 "
+                        f"is about 5x slower); recorded in run.json {d}")
     r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
 
 

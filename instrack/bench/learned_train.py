@@ -188,9 +188,9 @@ def training_crops(dataset: Path, split: str, cfg: TrainConfig, workers: int, pr
 # ---------------------------------------------------------------------------------------------
 # training
 def _fit(net, data: Crops, cfg: TrainConfig, gen, name: str, progress: bool,
-         after_epoch=None) -> tuple[list, list]:
-    """Adam with cosine decay over the crops (augmented by horizontal flips): (loss per step,
-    mean loss per epoch)."""
+         after_epoch=None, dihedral: bool = False) -> tuple[list, list]:
+    """Adam with cosine decay over the crops, augmented by horizontal flips and, with
+    ``dihedral``, quarter turns: (loss per step, mean loss per epoch)."""
     import math
 
     import torch
@@ -213,6 +213,7 @@ def _fit(net, data: Crops, cfg: TrainConfig, gen, name: str, progress: bool,
         net.train()
         order = torch.randperm(n, generator=gen)
         flips = torch.rand(n, generator=gen) < 0.5
+        turns = torch.randint(0, 4, (n,), generator=gen) if dihedral else None
         bar = progress_bar(range(steps_per_epoch), desc=f"{name} epoch {epoch + 1}/{cfg.epochs}",
                            unit="step", disable=not progress)
         ep = []
@@ -222,6 +223,11 @@ def _fit(net, data: Crops, cfg: TrainConfig, gen, name: str, progress: bool,
             f = flips[idx]
             xb[f] = xb[f].flip(-1)
             yb[f] = yb[f].flip(-1)
+            if turns is not None:  # quarter turns: no "down" to learn (the floor under it)
+                for q in (1, 2, 3):
+                    t = turns[idx] == q
+                    xb[t] = torch.rot90(xb[t], q, (-2, -1))
+                    yb[t] = torch.rot90(yb[t], q, (-2, -1))
             loss = loss_fn(net(xb), yb)
             opt.zero_grad()
             loss.backward()
@@ -339,7 +345,8 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
     track = build_net(cfg.widths, prior_channel=5)
     before = (_eval_loss(ref, refc, cfg.eval_crops), _eval_loss(track, trackc, cfg.eval_crops))
     t1 = time.perf_counter()
-    ref_losses, ref_epochs = _fit(ref, refc, cfg, gen, "reference step", progress)
+    ref_losses, ref_epochs = _fit(ref, refc, cfg, gen, "reference step", progress,
+                                  dihedral=True)
     curve = []
 
     def validate(epoch):

@@ -137,6 +137,12 @@ def checkpoint_lines(results: dict) -> list[str]:
     out = []
     for name, r in results.items():
         rec = r.get("model_record") or {}
+        if "sam2_dtype" in rec:
+            out += ["", f"`{name}`: precision {rec['sam2_dtype']} (--sam2-dtype "
+                    f"{rec.get('sam2_dtype_requested', rec['sam2_dtype'])}), config "
+                    f"{rec.get('sam2_config')}, "
+                    + ("random weights" if rec.get("random_weights") else
+                       f"checkpoint sha256 {str(rec.get('checkpoint_sha256'))[:16]}") + "."]
         if "checkpoint" in rec:
             t = rec.get("trained_on") or {}
             scenes = t.get("scenes") or []

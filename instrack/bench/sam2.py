@@ -20,13 +20,17 @@ sample's frames, the prompt added at its reference frame, propagated forward and
 * each distinct input tracked once: prompts that give SAM 2 the same input (a text prompt's
   oracle reference mask is the mask prompt's of that view) share one tracking
   (:func:`input_key`);
-* the arithmetic (``--sam2-dtype``): bfloat16 by default on every device, so the choice never
-  depends on the CPU (where it lacks native bfloat16, :func:`native_bfloat16`, it is emulated:
-  slower, and a warning says so); float32 on request. In
-  bfloat16 the model runs under ``torch.autocast``, as Meta's README runs the video predictor,
-  and on a CPU its memory attention (most of the tracking time) is fused
+* the arithmetic (``--sam2-dtype``): ``auto`` by default, bfloat16 where the device runs it
+  natively (:func:`native_bfloat16`: a CUDA device that supports it, a CPU with AVX512_BF16 or
+  AMX) and float32 elsewhere, the choice logged and recorded in ``run.json`` and the report.
+  On a CPU without native bfloat16 (AVX2: most servers and laptops) bfloat16 is emulated:
+  measured 4.9x slower a prompt than float32 on an AVX2 host (README, "SAM 2"), so ``auto``
+  never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning giving the
+  expected slowdown. In bfloat16 the model runs under ``torch.autocast``, as Meta's README runs
+  the video predictor, and on a CPU its memory attention (most of the tracking time) is fused
   (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is SAM 2's own
-  arithmetic, unchanged.
+  arithmetic, unchanged. The two precisions' masks agree closely but not bit for bit, so a
+  run's masks depend on the precision it records.
 
 Configs are the package's own names (``sam2.1_hiera_t``, ``_s``, ``_b+``, ``_l``; ``sam2_hiera_*``
 for SAM 2.0); ``--checkpoint FILE`` is the matching ``.pt`` Meta publishes. Without a checkpoint
@@ -87,8 +91,19 @@ def input_key(inp) -> tuple:
     return inp.ref_frame, kind, hashlib.sha256(b"|".join(parts)).hexdigest()
 
 
-#: ``--sam2-dtype``: the same on every host (never chosen by the CPU)
-DTYPES = ("bfloat16", "float32")
+#: ``--sam2-dtype``: auto (bfloat16 where the device has it natively, else float32) or either
+DTYPES = ("auto", "bfloat16", "float32")
+
+#: bfloat16 emulated against float32, a prompt (an AVX2 host: README, "SAM 2")
+EMULATED_SLOWDOWN = "about 5x"
+
+
+def resolve_dtype(dtype: str, device: str) -> str:
+    """The precision ``--sam2-dtype`` means on ``device``: ``auto`` is bfloat16 where it is
+    native there, float32 elsewhere."""
+    if dtype != "auto":
+        return dtype
+    return "bfloat16" if native_bfloat16(device) else "float32"
 
 
 def native_bfloat16(device: str) -> bool:
@@ -113,12 +128,20 @@ class SAM2(Tracker):
     max_cached_frames = 32
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
-                 device: str = "auto", image_size: int | None = None, dtype: str = "bfloat16"):
+                 device: str = "auto", image_size: int | None = None, dtype: str = "auto"):
         if dtype not in DTYPES:
             raise DataError(f"--sam2-dtype: one of {', '.join(DTYPES)}, not {dtype!r}")
         self.config, self.checkpoint = config, checkpoint
-        self.device, self.image_size, self.dtype = device, image_size, dtype
+        self.device, self.image_size, self.requested_dtype = device, image_size, dtype
+        self._dtype = None
         self._predictor = None
+
+    @property
+    def dtype(self) -> str:
+        """The precision the model runs in (``auto`` resolved on this device)."""
+        if self._dtype is None:
+            self._dtype = resolve_dtype(self.requested_dtype, self.torch_device)
+        return self._dtype
 
     @classmethod
     def from_options(cls, options: dict) -> "SAM2":
@@ -129,14 +152,15 @@ class SAM2(Tracker):
         size = options.get("sam2_image_size")
         return cls(options.get("sam2_config", "sam2.1_hiera_t"), ck,
                    options.get("device", "auto"), int(size) if size else None,
-                   options.get("sam2_dtype", "bfloat16"))
+                   options.get("sam2_dtype", "auto"))
 
     def run_record(self) -> dict:
         from ..units import sha256_path
 
         return {"checkpoint_sha256": sha256_path(self.checkpoint) if self.checkpoint else None,
                 "sam2_config": self.config, "sam2_image_size": self.image_size,
-                "sam2_dtype": self.dtype, "random_weights": self.checkpoint is None}
+                "sam2_dtype": self.dtype, "sam2_dtype_requested": self.requested_dtype,
+                "random_weights": self.checkpoint is None}
 
     @property
     def torch_device(self) -> str:
@@ -170,8 +194,12 @@ class SAM2(Tracker):
                 config_file(self.config), self.checkpoint, device=device,
                 hydra_overrides_extra=extra)
             if self.dtype == "bfloat16" and not native_bfloat16(device):
-                log.warning("sam2: this %s has no native bfloat16: it is emulated (slower, the "
-                            "same arithmetic); --sam2-dtype float32 may be faster here", device)
+                log.warning("sam2: this %s has no native bfloat16: --sam2-dtype bfloat16 is "
+                            "emulated, expected %s slower a prompt than float32 (the default, "
+                            "auto, takes float32 here)", device, EMULATED_SLOWDOWN)
+            else:
+                log.info("sam2: %s on this %s (--sam2-dtype %s)", self.dtype, device,
+                         self.requested_dtype)
             if device == "cpu":
                 from .sam2_fused import install, keep_freed_memory
 
