@@ -368,8 +368,10 @@ def test_sam2_dtype_option(monkeypatch, caplog):
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
         for asked in ("auto", "bfloat16"):
             caplog.clear()
-            t = make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
-                                      "device": "cpu", "sam2_dtype": asked})
+            from instrack.bench.sam2 import SAM2
+
+            t = SAM2.from_options({"random_weights": "true", "sam2_image_size": "128",
+                                   "device": "cpu", "sam2_dtype": asked})  # made anew
             layers = t.predictor.memory_attention.layers
             rec = t.run_record()
             runs[native, asked] = (rec["sam2_dtype"], rec["sam2_dtype_requested"],

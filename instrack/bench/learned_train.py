@@ -187,7 +187,7 @@ def training_crops(dataset: Path, split: str, cfg: TrainConfig, workers: int, pr
 
 # ---------------------------------------------------------------------------------------------
 # training
-def _fit(net, data: Crops, cfg: TrainConfig, gen, name: str, progress: bool,
+def _fit(net, data: Crops, cfg: TrainConfig, gen, name: str, progress: bool, *,
          after_epoch=None, dihedral: bool = False) -> tuple[list, list]:
     """Adam with cosine decay over the crops, augmented by horizontal flips and, with
     ``dihedral``, quarter turns: (loss per step, mean loss per epoch)."""
@@ -361,7 +361,7 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
                       f"{curve[-1]:.1f} (lift {val.lift:.1f})")
 
     track_losses, track_epochs = _fit(track, trackc, cfg, gen, "tracking step", progress,
-                                      validate)
+                                      after_epoch=validate)
     seconds = time.perf_counter() - t1
     torch.set_num_threads(threads)
     after = (_eval_loss(ref, refc, cfg.eval_crops), _eval_loss(track, trackc, cfg.eval_crops))
