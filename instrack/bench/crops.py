@@ -22,6 +22,25 @@ DEPTH_SCALE = 4.0
 """log-depth ratio multiplier: a depth 25% behind d0 reads about +0.9"""
 
 
+class one_cv2_thread:
+    """OpenCV on one thread inside the block: its parallel area resize splits a row's sums by
+    the threads' partition of the image, so on several threads a loaded machine makes other
+    crops (seen: the same training crops twice, one byte apart). The crops are made in it."""
+
+    def __enter__(self):
+        import cv2
+
+        self.threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        return self
+
+    def __exit__(self, *exc):
+        import cv2
+
+        cv2.setNumThreads(self.threads)
+        return False
+
+
 def window_around(box, grow: float, shape, min_side: int = 12, shift=(0.0, 0.0)):
     """The square window centred on ``box`` (inclusive x0, y0, x1, y1 in pixels) whose side is
     the box's longer side times ``grow`` (at least ``min_side``), moved by ``shift`` (a

@@ -363,6 +363,11 @@ def predict_sample_rles(nets: Nets, items: list, depths: list) -> list:
     object and frame; several expressions of one object) are tracked once."""
     if not items:
         return []
+    with C.one_cv2_thread():
+        return _predict(nets, items, depths)
+
+
+def _predict(nets: Nets, items: list, depths: list) -> list:
     masks = reference_masks(nets, items, depths)
     refs = [int(it.prompt["ref_frame"]) for it in items]
     first: dict = {}

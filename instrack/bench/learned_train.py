@@ -72,8 +72,9 @@ def sample_crops(sample, cfg: TrainConfig) -> tuple[Crops, Crops]:
     from .depth import sample_depths
 
     rng = derive_rng(cfg.seed, sample.key, "train-crops")
-    depths = sample_depths(sample, cfg.seed)
-    return _ref_crops(sample, depths, rng, cfg), _track_crops(sample, depths, rng, cfg)
+    with C.one_cv2_thread():
+        depths = sample_depths(sample, cfg.seed)
+        return _ref_crops(sample, depths, rng, cfg), _track_crops(sample, depths, rng, cfg)
 
 
 def _ref_crops(sample, depths, rng, cfg: TrainConfig) -> Crops:
