@@ -59,8 +59,8 @@ train-demo: setup
 	    --out $(TRAIN_DEMO)/learned.pt --seed $(SEED) --workers 2
 	@if cmp -s $(TRAIN_DEMO)/learned.pt $(DEMO_CHECKPOINT); then \
 	    echo "$(TRAIN_DEMO)/learned.pt has the bytes of $(DEMO_CHECKPOINT) (what make demo scores)"; \
-	else echo "$(TRAIN_DEMO)/learned.pt differs from $(DEMO_CHECKPOINT) (another CPU, torch" \
-	    "or seed): make demo scores the committed one"; fi
+	else echo "$(TRAIN_DEMO)/learned.pt differs from $(DEMO_CHECKPOINT) (float rounding in" \
+	    "full-size training, another CPU, torch or seed: README): make demo scores the committed one"; fi
 	$(BIN)/python benchmarks/loader.py --dataset $(TRAIN_DEMO)/instrack
 	$(BIN)/instrack bench run --model copy,flow,lift,learned --checkpoint $(TRAIN_DEMO)/learned.pt \
 	    --dataset $(TRAIN_DEMO)/instrack --split val \
