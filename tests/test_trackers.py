@@ -376,7 +376,7 @@ def test_sam2_dtype_option(monkeypatch, caplog):
             rec = t.run_record()
             runs[native, asked] = (rec["sam2_dtype"], rec["sam2_dtype_requested"],
                                    type(layers[0].cross_attn_image).__name__,
-                                   "about 5x slower" in caplog.text)
+                                   "5 to 16 times slower" in caplog.text)
     assert runs == {(False, "auto"): ("float32", "auto", "RoPEAttention", False),
                     (False, "bfloat16"): ("bfloat16", "bfloat16", "FusedRoPEAttention", True),
                     (True, "auto"): ("bfloat16", "auto", "FusedRoPEAttention", False),

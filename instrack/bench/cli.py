@@ -75,7 +75,7 @@ def _add_model_options(r, d: str) -> None:
     r.add_argument("--sam2-dtype", default="auto", choices=("auto", "bfloat16", "float32"),
                    help="sam2: its arithmetic; auto: bfloat16 where the device has it natively "
                         "(AVX512_BF16 or AMX, a bf16 GPU), float32 elsewhere (emulated bfloat16 "
-                        f"is about 5x slower); recorded in run.json {d}")
+                        f"is 5-16x slower); recorded in run.json {d}")
     r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
 
 

@@ -24,8 +24,8 @@ sample's frames, the prompt added at its reference frame, propagated forward and
   natively (:func:`native_bfloat16`: a CUDA device that supports it, a CPU with AVX512_BF16 or
   AMX) and float32 elsewhere, the choice logged and recorded in ``run.json`` and the report.
   On a CPU without native bfloat16 (AVX2: most servers and laptops) bfloat16 is emulated:
-  measured 4.9x slower a prompt than float32 on an AVX2 host (README, "SAM 2"), so ``auto``
-  never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning giving the
+  measured 5 to 16 times slower a prompt than float32 on AVX2 hosts (README, "SAM 2"), so
+  ``auto`` never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning giving the
   expected slowdown. In bfloat16 the model runs under ``torch.autocast``, as Meta's README runs
   the video predictor, and on a CPU its memory attention (most of the tracking time) is fused
   (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is SAM 2's own
@@ -95,7 +95,7 @@ def input_key(inp) -> tuple:
 DTYPES = ("auto", "bfloat16", "float32")
 
 #: bfloat16 emulated against float32, a prompt (an AVX2 host: README, "SAM 2")
-EMULATED_SLOWDOWN = "about 5x"
+EMULATED_SLOWDOWN = "5 to 16 times"
 
 
 def resolve_dtype(dtype: str, device: str) -> str:
