@@ -26,8 +26,8 @@ sample's frames, the prompt added at its reference frame, propagated forward and
   On a CPU without native bfloat16 (AVX2: most servers and laptops) bfloat16 is emulated:
   measured 5 to 16 times slower a prompt than float32 on AVX2 hosts (README, "SAM 2"), so
   ``auto`` never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning
-  giving the expected slowdown. In bfloat16 the model runs under ``torch.autocast``, as Meta's README runs
-  the video predictor, and on a CPU its memory attention (most of the tracking time) is fused
+  giving the expected slowdown. In bfloat16 the model runs under ``torch.autocast``, as Meta's
+  README runs the video predictor, and on a CPU its memory attention (most of the tracking time) is fused
   (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is SAM 2's own
   arithmetic, unchanged. The two precisions' masks agree closely but not bit for bit, so a
   run's masks depend on the precision it records.
