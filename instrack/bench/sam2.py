@@ -27,9 +27,10 @@ sample's frames, the prompt added at its reference frame, propagated forward and
   measured 5 to 16 times slower a prompt than float32 on AVX2 hosts (README, "SAM 2"), so
   ``auto`` never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning
   giving the expected slowdown. In bfloat16 the model runs under ``torch.autocast``, as Meta's
-  README runs the video predictor, and on a CPU its memory attention (most of the tracking time) is fused
-  (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is SAM 2's own
-  arithmetic, unchanged. The two precisions' masks agree closely but not bit for bit, so a
+  README runs the video predictor, and on a CPU its memory attention (most of the tracking
+  time) is fused (:mod:`instrack.bench.sam2_fused`; a GPU has flash attention); float32 is
+  SAM 2's own arithmetic, unchanged. The two precisions' masks agree closely but not bit for
+  bit, so a
   run's masks depend on the precision it records.
 
 Configs are the package's own names (``sam2.1_hiera_t``, ``_s``, ``_b+``, ``_l``; ``sam2_hiera_*``
