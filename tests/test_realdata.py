@@ -490,8 +490,10 @@ def _bench_outputs(out: Path, work: Path) -> dict:
     import torch
 
     doc = torch.load(work / "ck.pt", weights_only=True)
-    files["weights"] = b"".join(v.numpy().tobytes() for net in ("ref", "track")
-                                for v in doc[net].values())
+    # what the training read from the shards: its crops' bytes, scenes and manifest (the
+    # weights of two full trainings may differ by float rounding: README, "Reproducibility")
+    files["training"] = json.dumps([doc["crops_sha256"], doc["crops"], doc["scenes"],
+                                    doc["manifest_sha256"]]).encode()
     return files
 
 

@@ -36,6 +36,16 @@ class Crops:
         self.x += other.x
         self.y += other.y
 
+    def sha256(self) -> str:
+        """The crops' bytes (inputs and targets, in order): what a checkpoint was trained on."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for x, y in zip(self.x, self.y):
+            h.update(x.tobytes())
+            h.update(y.tobytes())
+        return h.hexdigest()
+
 
 def _target(gt: np.ndarray, win, side: int) -> np.ndarray:
     return C.crop(gt.astype(np.float32), win, side) > 0.5
@@ -99,7 +109,9 @@ def _ref_crops(sample, depths, rng, cfg: TrainConfig) -> Crops:
                 continue
             vp = visual_prompt(gt, pcfg, rng, valid)
             n_clicks = 1 if rng.random() < 0.8 else int(rng.integers(2, 6))
-            pts = vp["points"][:n_clicks] + ([vp["centre_point"]] if n_clicks > 1 else [])
+            # not the centre point: cv2's precise distance transform gave it one pixel apart
+            # in two runs of one process (the crops must be the same bytes every run)
+            pts = vp["points"][:n_clicks]
             win = C.whole_frame(gt.shape)
             refc.add(ref_inputs(rgb, d, win, s, points=pts), _target(gt, win, s))
             win = C.window_around(vp["box"], rng.uniform(1.15, 2.2), gt.shape, 16,
@@ -374,7 +386,8 @@ def train(dataset: Path, split: str, ckpt: Path, cfg: TrainConfig, workers: int 
            "epoch_losses": {"ref": ref_epochs, "track": track_epochs},
            "validation": {"split": val_split, "prompts": val.n if val else 0,
                           "overall_s_miou": curve, "lift": val.lift if val else None},
-           "crops": {"ref": len(refc.x), "track": len(trackc.x)}, "parameters": params}
+           "crops": {"ref": len(refc.x), "track": len(trackc.x)},
+           "crops_sha256": {"ref": refc.sha256(), "track": trackc.sha256()}, "parameters": params}
     _save(doc, Path(ckpt), cfg)
     return {"steps": len(ref_losses) + len(track_losses), "crops": doc["crops"],
             "scenes": scenes, "seconds": seconds, "data_seconds": t_data,
