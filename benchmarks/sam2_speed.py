@@ -161,11 +161,11 @@ def main() -> None:
 
     cap = torch.backends.cpu.get_cpu_capability() if device == "cpu" else device
     res.update(cpu_capability=cap, native_bfloat16=native_bfloat16(device),
-               default_dtype=resolve_dtype("auto", device), bfloat16_over_float32=t_bf16 / t_fp32)
+               auto_dtype=resolve_dtype("auto", device), bfloat16_over_float32=t_bf16 / t_fp32)
     print(f"SAM 2 (sam2.1_hiera_t, random weights, input {a.image_size or 1024}) on {device}, "
           f"{torch.get_num_threads()} threads: a {a.frames}-frame {a.width}x{a.height} sample")
-    print(f"CPU capability {cap}; native bfloat16: {res['native_bfloat16']}; the default "
-          f"(--sam2-dtype auto) runs {res['default_dtype']} here; bfloat16 / float32 seconds a "
+    print(f"CPU capability {cap}; native bfloat16: {res['native_bfloat16']}; the default is "
+          f"float32 on every host, --sam2-dtype auto would run {res['auto_dtype']} here; bfloat16 / float32 seconds a "
           f"prompt: {t_bf16:.1f} / {t_fp32:.1f} = {t_bf16 / t_fp32:.2f}x")
     print("| adapter | prompts timed | s per prompt | peak RSS after (GB) |\n|---|---|---|---|")
     print(f"| before: every frame encoded per prompt and direction, float32 | {a.before} | "

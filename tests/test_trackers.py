@@ -123,7 +123,7 @@ def _prompts():
             dict(base, prompt_id="p_point", type="point", points=[[30.5, 35.5], [40.5, 25.5]])]
 
 
-def _sam2(dtype: str = "auto"):
+def _sam2(dtype: str = "float32"):
     import sam2  # noqa: F401 - the sam2 extra: make setup installs it (a failure, never a skip)
 
     return make_tracker("sam2", {"random_weights": "true", "sam2_image_size": "128",
@@ -208,9 +208,9 @@ def test_sam2_through_bench_run_and_score(sam2_tracker, pipeline_out, tmp_path):
     assert run["random_weights"] is True and run["sam2_config"] == "sam2.1_hiera_t"
     from instrack.bench.sam2 import resolve_dtype
 
-    # the default: the precision that is fast on this CPU, recorded in run.json and the report
-    assert run["sam2_dtype"] == resolve_dtype("auto", "cpu") and \
-        run["sam2_dtype_requested"] == "auto"
+    # the default: float32 on every CPU, recorded in run.json and the report
+    assert run["sam2_dtype"] == "float32" and run["sam2_dtype_requested"] == "float32"
+    assert resolve_dtype("float32", "cpu") == "float32"
     assert res["model_record"]["sam2_dtype"] == run["sam2_dtype"]
     assert f"precision {run['sam2_dtype']}" in (report / "results.md").read_text()
     assert main(["bench", "score", "--predictions", str(report / "predictions" / "sam2"),
@@ -351,8 +351,9 @@ def test_sam2_memo_answers_only_equal_inputs():
 
 
 def test_sam2_dtype_option(monkeypatch, caplog):
-    """``--sam2-dtype``: ``auto`` by default, bfloat16 where the CPU has it natively and
-    float32 where it would be emulated (both ways, monkeypatched), recorded with what was asked;
+    """``--sam2-dtype``: float32 by default on every CPU (both ways, monkeypatched); ``auto``
+    is bfloat16 where the CPU has it natively and float32 where it would be emulated, recorded
+    with what was asked;
     bfloat16 asked for on a CPU without it warns with the expected slowdown; the bfloat16 model
     runs the fused memory attention; an unknown name is refused."""
     import logging
@@ -366,18 +367,20 @@ def test_sam2_dtype_option(monkeypatch, caplog):
     for native in (False, True):
         monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda n=native: n)
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-        for asked in ("auto", "bfloat16"):
+        for asked in (None, "auto", "bfloat16"):
             caplog.clear()
             from instrack.bench.sam2 import SAM2
 
-            t = SAM2.from_options({"random_weights": "true", "sam2_image_size": "128",
-                                   "device": "cpu", "sam2_dtype": asked})  # made anew
+            opts = {"random_weights": "true", "sam2_image_size": "128", "device": "cpu"}
+            t = SAM2.from_options(dict(opts, sam2_dtype=asked) if asked else opts)  # made anew
             layers = t.predictor.memory_attention.layers
             rec = t.run_record()
             runs[native, asked] = (rec["sam2_dtype"], rec["sam2_dtype_requested"],
                                    type(layers[0].cross_attn_image).__name__,
                                    "5 to 16 times slower" in caplog.text)
-    assert runs == {(False, "auto"): ("float32", "auto", "RoPEAttention", False),
+    assert runs == {(False, None): ("float32", "float32", "RoPEAttention", False),
+                    (True, None): ("float32", "float32", "RoPEAttention", False),
+                    (False, "auto"): ("float32", "auto", "RoPEAttention", False),
                     (False, "bfloat16"): ("bfloat16", "bfloat16", "FusedRoPEAttention", True),
                     (True, "auto"): ("bfloat16", "auto", "FusedRoPEAttention", False),
                     (True, "bfloat16"): ("bfloat16", "bfloat16", "FusedRoPEAttention", False)}

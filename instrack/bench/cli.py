@@ -72,10 +72,11 @@ def _add_model_options(r, d: str) -> None:
                    help="sam2 without --checkpoint: random weights (checks the wiring only)")
     r.add_argument("--sam2-image-size", type=int, default=None,
                    help="sam2: the model's input size (default: the config's, 1024)")
-    r.add_argument("--sam2-dtype", default="auto", choices=("auto", "bfloat16", "float32"),
-                   help="sam2: its arithmetic; auto: bfloat16 where the device has it natively "
-                        "(AVX512_BF16 or AMX, a bf16 GPU), float32 elsewhere (emulated bfloat16 "
-                        f"is 5-16x slower); recorded in run.json {d}")
+    r.add_argument("--sam2-dtype", default="float32", choices=("float32", "bfloat16", "auto"),
+                   help="sam2: its arithmetic; float32 on every host by default (masks that do "
+                        "not depend on the CPU); bfloat16 (emulated, 5-16x slower, where the CPU "
+                        "lacks it); auto: bfloat16 where the device has it natively (AVX512_BF16 "
+                        f"or AMX, a bf16 GPU), else float32; recorded in run.json {d}")
     r.add_argument("--device", default="auto", help=f"sam2: cpu, cuda or auto {d}")
 
 

@@ -20,9 +20,10 @@ sample's frames, the prompt added at its reference frame, propagated forward and
 * each distinct input tracked once: prompts that give SAM 2 the same input (a text prompt's
   oracle reference mask is the mask prompt's of that view) share one tracking
   (:func:`input_key`);
-* the arithmetic (``--sam2-dtype``): ``auto`` by default, bfloat16 where the device runs it
-  natively (:func:`native_bfloat16`: a CUDA device that supports it, a CPU with AVX512_BF16 or
-  AMX) and float32 elsewhere, the choice logged and recorded in ``run.json`` and the report.
+* the arithmetic (``--sam2-dtype``): float32 by default on every host, so a run's masks never
+  depend on the CPU; ``auto`` (opt-in) takes bfloat16 where the device runs it natively
+  (:func:`native_bfloat16`: a CUDA device that supports it, a CPU with AVX512_BF16 or AMX) and
+  float32 elsewhere; the choice is logged and recorded in ``run.json`` and the report.
   On a CPU without native bfloat16 (AVX2: most servers and laptops) bfloat16 is emulated:
   measured 5 to 16 times slower a prompt than float32 on AVX2 hosts (README, "SAM 2"), so
   ``auto`` never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning
@@ -92,7 +93,8 @@ def input_key(inp) -> tuple:
     return inp.ref_frame, kind, hashlib.sha256(b"|".join(parts)).hexdigest()
 
 
-#: ``--sam2-dtype``: auto (bfloat16 where the device has it natively, else float32) or either
+#: ``--sam2-dtype``: float32 (the default, on every host), bfloat16, or auto (bfloat16 where the
+#: device has it natively, else float32: the one choice that depends on the host)
 DTYPES = ("auto", "bfloat16", "float32")
 
 #: bfloat16 emulated against float32, a prompt (an AVX2 host: README, "SAM 2")
@@ -129,7 +131,7 @@ class SAM2(Tracker):
     max_cached_frames = 32
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
-                 device: str = "auto", image_size: int | None = None, dtype: str = "auto"):
+                 device: str = "auto", image_size: int | None = None, dtype: str = "float32"):
         if dtype not in DTYPES:
             raise DataError(f"--sam2-dtype: one of {', '.join(DTYPES)}, not {dtype!r}")
         self.config, self.checkpoint = config, checkpoint
@@ -153,7 +155,7 @@ class SAM2(Tracker):
         size = options.get("sam2_image_size")
         return cls(options.get("sam2_config", "sam2.1_hiera_t"), ck,
                    options.get("device", "auto"), int(size) if size else None,
-                   options.get("sam2_dtype", "auto"))
+                   options.get("sam2_dtype", "float32"))
 
     def run_record(self) -> dict:
         from ..units import sha256_path
@@ -196,8 +198,8 @@ class SAM2(Tracker):
                 hydra_overrides_extra=extra)
             if self.dtype == "bfloat16" and not native_bfloat16(device):
                 log.warning("sam2: this %s has no native bfloat16: --sam2-dtype bfloat16 is "
-                            "emulated, expected %s slower a prompt than float32 (the default, "
-                            "auto, takes float32 here)", device, EMULATED_SLOWDOWN)
+                            "emulated, expected %s slower a prompt than float32 (the default; "
+                            "auto takes float32 here too)", device, EMULATED_SLOWDOWN)
             else:
                 log.info("sam2: %s on this %s (--sam2-dtype %s)", self.dtype, device,
                          self.requested_dtype)
