@@ -166,7 +166,8 @@ def main() -> None:
           f"{torch.get_num_threads()} threads: a {a.frames}-frame {a.width}x{a.height} sample")
     print(f"CPU capability {cap}; native bfloat16: {res['native_bfloat16']}; the default is "
           f"float32 on every host, --sam2-dtype auto would run {res['auto_dtype']} here; "
-          f"bfloat16 / float32 seconds a prompt: {t_bf16:.1f} / {t_fp32:.1f} = {t_bf16 / t_fp32:.2f}x")
+          f"bfloat16 / float32 seconds a prompt: {t_bf16:.1f} / {t_fp32:.1f} = "
+          f"{t_bf16 / t_fp32:.2f}x")
     print("| adapter | prompts timed | s per prompt | peak RSS after (GB) |\n|---|---|---|---|")
     print(f"| before: every frame encoded per prompt and direction, float32 | {a.before} | "
           f"{t_before:.1f} | {peak_rss_gb():.2f} |")
