@@ -153,15 +153,6 @@ def paste(prob: np.ndarray, win, shape, threshold: float = 0.5):
     return up > threshold, cy0, cx0
 
 
-def mask_box(m: np.ndarray):
-    """Inclusive (x0, y0, x1, y1) of a mask's pixels, None when empty."""
-    ys = np.flatnonzero(m.any(axis=1))
-    if ys.size == 0:
-        return None
-    xs = np.flatnonzero(m.any(axis=0))
-    return int(xs[0]), int(ys[0]), int(xs[-1]), int(ys[-1])
-
-
 def colour_model(rgb: np.ndarray, mask: np.ndarray, bins: int = 8) -> np.ndarray:
     """(bins^3,) float32: P(object | colour) from the reference frame, the mask's colours
     against those of a ring around it as wide as a third of its size (Laplace-smoothed, each

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError, require
+from ..masks import tight_box
 from . import crops as C
 from .baselines import lift_frames
 
@@ -106,7 +107,7 @@ def ref_window_click(shape, points, coarse: np.ndarray | None):
     if coarse is None:
         return C.whole_frame(shape)
     pts = np.asarray(points, np.float64)
-    b = C.mask_box(coarse)
+    b = tight_box(coarse) if coarse.any() else None
     x0, y0 = pts.min(0)
     x1, y1 = pts.max(0)
     if b is not None:
@@ -145,7 +146,7 @@ def ref_inputs(rgb, depth, win, side: int, points=None, box=None) -> np.ndarray:
 
 def track_window(part, shape):
     m, y0, x0 = part
-    b = C.mask_box(m)
+    b = tight_box(m)
     return C.window_around((b[0] + x0, b[1] + y0, b[2] + x0, b[3] + y0), 1.5, shape,
                            min_side=16)
 
