@@ -9,7 +9,7 @@ SEED   ?= 0
 # its checkpoint has the committed one's bytes)
 DEMO_CHECKPOINT ?= fixtures/learned-train-demo.pt
 
-.PHONY: setup build demo train-demo test test-fast lint golden bench clean
+.PHONY: setup build demo train-demo test test-fast lint docs golden bench clean
 
 PACKETS := instrack/raster/_packets.so
 
@@ -26,7 +26,7 @@ $(VENV)/.installed: pyproject.toml scripts/install-system-deps.sh
 	bash scripts/install-system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test,ray,viz]'
+	$(BIN)/pip install -q -e '.[test,ray,viz,docs]'
 	# the sam2 extra: a source distribution built against the torch installed above, without
 	# its torchvision (PyPI's is a CUDA build that cannot load beside the CPU torch; the video
 	# predictor does not import it)
@@ -72,6 +72,11 @@ test: setup
 # the edit loop: every test that needs no synthesized scene or pipeline run (under a minute)
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# the documentation site (docs/, mkdocs.yml) into site/: --strict fails on a broken link or
+# anchor and on a page left out of the navigation; CI builds it
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 # the linter (ruff, configured in pyproject.toml: pycodestyle, pyflakes, bugbear); CI runs it
 lint: setup

@@ -17,3 +17,10 @@ Conventions (stated once, used everywhere in the package):
 """
 
 __version__ = "0.1.0"
+
+
+def docs_ref(page: str, anchor: str = "") -> str:
+    """Where the documentation explains a rule: ``docs/<page>.md#<anchor>`` of instrack's source,
+    whose site (``make docs``) has the same pages as ``<page>.html``. The card and messages cite
+    it; ``tests/test_docs.py`` checks that every page and anchor cited exists."""
+    return f"docs/{page}.md" + (f"#{anchor}" if anchor else "")

@@ -98,8 +98,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     from . import __version__
 
-    ap = argparse.ArgumentParser(prog="instrack", description="Regenerate the InsTrack dataset "
-                                 "from scenes in the ScanNet++ layout.")
+    from . import docs_ref
+
+    ap = argparse.ArgumentParser(
+        prog="instrack", description="Regenerate the InsTrack dataset from scenes in the "
+        "ScanNet++ layout.", formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"every command: instrack COMMAND --help\ndocumentation: {docs_ref('index')} in "
+        "instrack's source; `make docs` builds it as a site (site/index.html)")
     ap.add_argument("--version", action="version", version=f"instrack {__version__}")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", required=True)

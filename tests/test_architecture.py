@@ -22,22 +22,21 @@ import instrack
 from instrack.cli import build_parser, configure
 from instrack.pack import FINAL_STEPS
 from instrack.stages import STAGES
+from recipes import recipe
 
 PKG = Path(instrack.__file__).resolve().parent
 REPO = PKG.parent
-README = REPO / "README.md"
+CONTRIBUTING = REPO / "docs" / "contributing.md"
 
 
 def _recipe(name: str) -> str:
-    for block in re.findall(r"```python\n(.*?)```", README.read_text(), re.S):
-        if block.startswith(f"# recipe: {name}\n"):
-            return block
-    raise AssertionError(f"README has no recipe {name}")
+    return recipe(name).code
 
 
 def test_a_new_stage_is_a_module_and_a_pipeline_entry(tiny_root, tmp_path):
-    """The README's worked example, saved as instrack/stages/far.py of a copy of the package
-    and listed in a pipeline file: it runs, has its option, its marker and its provenance."""
+    """docs/architecture.md's worked example, saved as instrack/stages/far.py of a copy of the
+    package and listed in a pipeline file: it runs, has its option, its marker and its
+    provenance."""
     root, summaries = tiny_root
     copy = tmp_path / "src"
     shutil.copytree(PKG, copy / "instrack", ignore=shutil.ignore_patterns("__pycache__"))
@@ -441,10 +440,10 @@ def test_no_upward_import_from_the_stages_or_the_packer():
     assert not {m: t for m, t in bad.items() if t}
 
 
-def test_the_readmes_test_map_is_true():
-    """Every module and test file the README's test map names exists, and every module of
-    the package with a test file of its own name is in the map."""
-    text = (REPO / "README.md").read_text()
+def test_the_test_map_is_true():
+    """Every module and test file the test map (docs/contributing.md) names exists, and every
+    module of the package with a test file of its own name is in the map."""
+    text = CONTRIBUTING.read_text()
     table = text[text.index("| module | tests |"):]
     table = table[:table.index("\n\n")]
     named = set(re.findall(r"`(test_\w+\.py)`", table))

@@ -1,11 +1,10 @@
-"""The README's "Reading the shards" recipes, run as written, on shards whose object ids exceed
-255, against the raster stage's own maps (instance ids, depth, validity, pixel-to-face)."""
+"""The "Reading the shards" recipes of docs/loading.md, run as written, on shards whose object
+ids exceed 255, against the raster stage's own maps (instance ids, depth, validity,
+pixel-to-face)."""
 
 from __future__ import annotations
 
 import json
-import os
-import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,22 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import IDS, TINY
+from recipes import run_python
 from instrack.cli import main
 from instrack.codecs import read_p2f
 from instrack.synth import synthesize
-
-README = Path(__file__).resolve().parent.parent / "README.md"
-
-
-def recipes() -> dict:
-    """recipe name -> code, from the README's ```python blocks starting ``# recipe: NAME``."""
-    out = {}
-    for block in re.findall(r"```python\n(.*?)```", README.read_text(), re.S):
-        m = re.match(r"# recipe: ([\w-]+)", block)
-        if m:
-            out[m.group(1)] = block
-    return out
-
 
 @pytest.fixture(scope="module")
 def big_ids(tmp_path_factory):
@@ -60,14 +47,7 @@ def _truth(out: Path):
 
 
 def _run(name: str, out: Path, cache: Path) -> dict:
-    ns = {"OUT": out, "SPLIT": "nvs_sem_val", "CACHE": cache}
-    env = dict(os.environ)  # a recipe may set its cache's variable
-    try:
-        exec(compile(recipes()[name], f"README recipe {name}", "exec"), ns)
-    finally:
-        os.environ.clear()
-        os.environ.update(env)
-    return ns
+    return run_python(name, {"OUT": out, "SPLIT": "nvs_sem_val", "CACHE": cache})
 
 
 def test_the_maps_have_ids_above_255(big_ids):
@@ -90,7 +70,7 @@ def test_recipe_decodes_exact_maps(big_ids, name):
 
 
 def test_stock_webdataset_decoding_differs(big_ids):
-    """The README's warning stays true: without the handlers the instance map is wrong."""
+    """The documentation's warning stays true: without the handlers the instance map is wrong."""
     out, base = big_ids
     inst = np.asarray(_run("webdataset-stock", out, base / "cache-stock")["inst"])
     t = _truth(out)["inst"]

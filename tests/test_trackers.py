@@ -53,18 +53,15 @@ def test_an_external_tracker_runs_through_the_benchmark(pipeline_out, tmp_path):
     assert json.loads((report / "results.json").read_text()) == res
 
 
-def test_the_readmes_tracker_recipe_runs(pipeline_out, tmp_path, monkeypatch):
-    """The README's worked examples, both forms (a prompt at a time; a sample's prompts at
+def test_the_docs_tracker_recipes_run(pipeline_out, tmp_path, monkeypatch):
+    """docs/benchmark.md's worked examples, both forms (a prompt at a time; a sample's prompts at
     once), saved as mytrackers.py on the path, through bench run: the whole-sample one, the
     reference mask on every frame, scores as ``copy`` does."""
-    import re
     import sys
-    from pathlib import Path
 
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
-    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S)
-              if b.startswith(("# recipe: tracker\n", "# recipe: tracker-sample\n"))]
-    assert len(blocks) == 2
+    from recipes import recipe
+
+    blocks = [recipe("tracker").code, recipe("tracker-sample").code]
     (tmp_path / "mytrackers.py").write_text("\n\n".join(blocks))
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", str(tmp_path) + ":" + ":".join(sys.path))

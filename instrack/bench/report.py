@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import docs_ref
+
 #: the G2TAM paper's Table 1 (S-mIoU / S-SR, %) and depth (Abs Rel %, delta < 1.03 %),
 #: measured on real ScanNet++, for reference beside ours
 PAPER_ROWS = {
@@ -44,7 +46,9 @@ def report_markdown(results: dict, title: str) -> str:
              "(at least the frame's visibility threshold), the reference frame "
              + ("included (--include-reference)" if include else "not scored") +
              "; frames with a sliver of the target are ignored. `empty` and `reference-only` "
-             "are the floors: models that know nothing.", "",
+             "are the floors: models that know nothing. The rules: "
+             f"`{docs_ref('benchmark', 'the-headline-measures-tracking-not-absence')}` in "
+             "instrack's documentation.", "",
              "| model | " + " | ".join(f"{g.capitalize()} S-mIoU / S-SR" for g in groups) +
              " | Abs Rel | delta<1.03 | prompts (T/P/B/M) | scenes |",
              "|---|" + "---|" * (len(groups) + 4)]

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import docs_ref
 from ..stages.text import NOT_IN_RUN, REASONS
 from ..textsources import SOURCES
 from ..units import write_atomic
@@ -205,7 +206,8 @@ def _spread(d: Doc, stats: RunStats) -> None:
         "largest distance between two camera centres; for the policy this run used "
         f"(`[prompts] frames = \"{used}\"`) and for the others, drawn from the same kept "
         "frames (the targets policy only when the run used it: it draws reference masks). "
-        "Histogram: samples per 15-degree bin, 0 to 180.")
+        "Histogram: samples per 15-degree bin, 0 to 180. The policies: "
+        f"`{docs_ref('pipeline', 'which-frames-a-sample-holds')}` in instrack's documentation.")
     d.table(["split", "policy", "samples", "angle p10 / median / p90 (deg)",
              "baseline median (m)", "angle histogram"],
             [[sp, policy + (" (this run)" if policy == used else ""), sm["samples"],
@@ -220,7 +222,8 @@ def _targets(d: Doc, stats: RunStats) -> None:
         "where the target is present (the target's own view spread), and the share of the "
         "(prompt, frame) pairs where the target is absent (no pixel; scored as false positives, "
         "not in the headline) or a sliver (below the visibility threshold: ignored). Histogram: "
-        "prompts per 15-degree bin.")
+        "prompts per 15-degree bin. The benchmark's rule: "
+        f"`{docs_ref('benchmark', 'the-headline-measures-tracking-not-absence')}`.")
     d.table(["split", "prompts", "target spread p10 / median / p90 (deg)", "absent share",
              "sliver frames", "spread histogram"],
             [[f"{sp} ({group})", t["prompts"], _quantiles(t["spread_deg"]),
