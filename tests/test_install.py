@@ -85,3 +85,32 @@ def test_installed_package_runs_the_pipeline_and_the_benchmark(installed):
              "--predictions", "bench/predictions/copy")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["copy"]["visual"]["n"] > 0
+
+
+def test_the_install_recipe_installs_a_working_command(tmp_path):
+    """docs/getting-started.md's install recipe, run as written from the checkout with HOME in a
+    temporary directory. Its venv gets instrack alone (pip's own environment variables: no
+    dependencies, no index, no build isolation); the dependencies are the test environment's,
+    on PYTHONPATH, whose editable-install hook is not run there, so ``import instrack`` finds
+    the package the recipe installed."""
+    from recipes import run_bash
+
+    deps = sysconfig.get_paths()["purelib"]
+    # (PIP_NO_BUILD_ISOLATION takes pip's inverted boolean: "0" turns build isolation off)
+    env = {"HOME": str(tmp_path), "PIP_NO_DEPS": "1", "PIP_NO_INDEX": "1",
+           "PIP_NO_BUILD_ISOLATION": "0", "PYTHONPATH": deps,
+           "PIP_DISABLE_PIP_VERSION_CHECK": "1",
+           "PATH": "/usr/local/bin:/usr/bin:/bin"}
+    p = run_bash("install", REPO, env, timeout=900)
+    assert p.stdout.strip().splitlines()[-1] == f"instrack {instrack_version()}"
+    venv = tmp_path / ".venvs" / "instrack"
+    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import instrack; "
+                            "print(instrack.__file__)"], cwd=tmp_path, capture_output=True,
+                           text=True, check=True, env={**env, "PYTHONPATH": deps}).stdout
+    assert where.startswith(str(venv)), where
+
+
+def instrack_version() -> str:
+    import instrack
+
+    return instrack.__version__
