@@ -45,7 +45,26 @@ def overlay(rgb: np.ndarray, mask: np.ndarray, colour, alpha: float = ALPHA) -> 
 
 
 def put_text(img, s, org, scale=0.4, colour=(255, 255, 255)):
+    """``s`` in ``colour`` at ``org`` (the baseline's left end, as cv2.putText), outlined in
+    black one pixel around its glyphs. The outline is the text's own coverage dilated, not
+    the text drawn thicker: OpenCV advances thick glyphs further, so a thick outline ran past
+    the text's end as a shadow of its last letters."""
     import cv2
 
-    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+    (w, h), base = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x0, y0 = org[0] - 2, org[1] - h - 2
+    x1, y1 = org[0] + w + 3, org[1] + base + 3
+    cx0, cy0 = max(x0, 0), max(y0, 0)
+    cx1, cy1 = min(x1, img.shape[1]), min(y1, img.shape[0])
+    if cx0 >= cx1 or cy0 >= cy1:
+        return
+    cover = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.putText(cover, s, (org[0] - x0, org[1] - y0), cv2.FONT_HERSHEY_SIMPLEX, scale, 255, 1,
+                cv2.LINE_AA)
+    ring = cv2.dilate(cover, np.ones((3, 3), np.uint8))
+    sl = (slice(cy0 - y0, cy1 - y0), slice(cx0 - x0, cx1 - x0))
+    a_text = (cover[sl].astype(np.float32) / 255)[..., None]
+    a_ring = (ring[sl].astype(np.float32) / 255)[..., None]
+    roi = img[cy0:cy1, cx0:cx1].astype(np.float32) * (1 - a_ring)
+    roi = roi * (1 - a_text) + np.asarray(colour, np.float32) * a_text
+    img[cy0:cy1, cx0:cx1] = np.round(roi).astype(np.uint8)

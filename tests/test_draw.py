@@ -35,3 +35,19 @@ def test_colour_depth_black_where_invalid():
     img = colour_depth(d)
     assert not img[0, 0].any() and img[0, 1].any()
     assert img[1, 0].tolist() == img[1, 1].tolist()  # clipped at far_m
+
+
+def test_a_captions_outline_is_as_wide_as_its_text():
+    """The black outline ends where the white text ends (plus its one-pixel ring): no shadow of
+    the last letters past the caption's end, at every size the sheets use."""
+    from instrack.draw import put_text
+
+    for scale in (0.4, 0.45, 0.8):
+        img = np.full((40, 400, 3), 128, np.uint8)
+        put_text(img, "lift scored", (10, 25), scale)
+        white = np.where((img > 200).all(axis=2).any(axis=0))[0]
+        dark = np.where((img < 60).all(axis=2).any(axis=0))[0]
+        assert white.size and dark.size
+        assert dark.max() <= white.max() + 2 and dark.min() >= white.min() - 2, scale
+        # the outline is there: every text column has dark pixels beside it
+        assert len(set(white) - set(dark) - set(dark + 1) - set(dark - 1)) == 0

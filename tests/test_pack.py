@@ -53,6 +53,32 @@ def test_plots_open_no_shard(pipeline_out, tmp_path, monkeypatch):
     assert all(p.stat().st_size > 5000 for p in paths)
 
 
+def test_the_plots_axes_name_what_they_count(pipeline_out, tmp_path, monkeypatch):
+    """The per-scene plots are labelled with the scene ids, every plot names its axes, and the
+    mask-area histogram spans the bins the data fills (a bin either side), not 10^0 to 10^8."""
+    import matplotlib.pyplot as plt
+
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)  # keep them to look at
+    stats = RunStats.read(pipeline_out / "stats.json")
+    dataset_plots(pipeline_out, tmp_path / "plots")
+    per_scene, visibility = figures[0], figures[1]
+    scenes = sorted({s for _, st in stats for s in st.clip_frames})
+    for ax in per_scene.axes:
+        assert [t.get_text() for t in ax.get_xticklabels()] == scenes
+        assert ax.get_xlabel() == "scene" and ax.get_ylabel()
+    for fig in figures:
+        assert all(ax.get_ylabel() for ax in fig.axes), fig.axes
+    area = np.sum([st.mask_area_log10 for _, st in stats], axis=0)
+    used = np.nonzero(area)[0]
+    lo, hi = visibility.axes[1].get_xlim()
+    assert lo == AREA_BINS[max(used[0] - 1, 0)] and hi == AREA_BINS[used[-1] + 2]
+    assert visibility.axes[1].get_xlabel() == "log10 pixels"
+    monkeypatch.undo()
+    for f in figures:
+        plt.close(f)
+
+
 def test_plots_of_a_dataset_without_statistics_are_a_clear_error(tmp_path):
     from instrack.errors import DataError
 

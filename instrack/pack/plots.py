@@ -47,13 +47,15 @@ def stats_plots(stats: RunStats, out: Path) -> list[Path]:
     frames = _sum(st.clip_frames for _, st in stats)
     objects = {s: pr for _, st in stats for s, pr in st.prompted_objects.items()}
     scenes = sorted(frames)
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3), dpi=100)
-    ax[0].bar(range(len(scenes)), [frames[s] for s in scenes], color="tab:blue")
-    ax[0].set_title("frames in clips per scene")
-    ax[0].set_xlabel("scene")
-    ax[1].bar(range(len(scenes)), [objects.get(s, 0) for s in scenes], color="tab:green")
-    ax[1].set_title("prompted objects per scene")
-    ax[1].set_xlabel("scene")
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.6), dpi=100)
+    for a, values, colour, title, unit in (
+            (ax[0], [frames[s] for s in scenes], "tab:blue", "frames in clips per scene", "frames"),
+            (ax[1], [objects.get(s, 0) for s in scenes], "tab:green",
+             "prompted objects per scene", "objects")):
+        a.bar(range(len(scenes)), values, color=colour)
+        a.set_title(title)
+        _scene_axis(a, scenes)
+        a.set_ylabel(unit)
     save(fig, "per_scene.png")
     _visibility(plt, stats, save)
     fig, ax = plt.subplots(1, 2, figsize=(9, 3), dpi=100)
@@ -63,6 +65,7 @@ def stats_plots(stats: RunStats, out: Path) -> list[Path]:
              "prompts by source")):
         a.bar(list(counts), list(counts.values()), color=colour)
         a.set_title(title)
+        a.set_ylabel("prompts")
     save(fig, "prompts.png")
     _spread(plt, stats, save)
     return paths
@@ -79,10 +82,26 @@ def _visibility(plt, stats: RunStats, save) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(9, 3), dpi=100)
     ax[0].bar(range(len(obj)), obj, width=1.0, color="tab:orange")
     ax[0].set_title("frames of a clip an object is visible in")
+    ax[0].set_xlabel("frames (of the clip) it is visible in")
+    ax[0].set_ylabel("(object, clip) pairs")
     width = AREA_BINS[1] - AREA_BINS[0]
     ax[1].bar(np.asarray(AREA_BINS[:-1]) + width / 2, area, width=width, color="tab:purple")
-    ax[1].set_title("mask area (log10 pixels)")
+    ax[1].set_title("mask area")
+    ax[1].set_xlabel("log10 pixels")
+    ax[1].set_ylabel("masks (object, frame)")
+    used = np.nonzero(area)[0]
+    if used.size:  # the bins the data fills, a bin either side: not 10^0 to 10^8 half empty
+        ax[1].set_xlim(AREA_BINS[max(used[0] - 1, 0)], AREA_BINS[min(used[-1] + 2,
+                                                                     len(AREA_BINS) - 1)])
     save(fig, "visibility.png")
+
+
+def _scene_axis(a, scenes: list) -> None:
+    """An x axis of scene ids (every k-th when there are more than 24), not bar positions."""
+    step = max(1, -(-len(scenes) // 24))
+    ticks = list(range(0, len(scenes), step))
+    a.set_xticks(ticks, [scenes[i] for i in ticks], rotation=60, ha="right", fontsize=7)
+    a.set_xlabel("scene")
 
 
 def _spread(plt, stats: RunStats, save) -> None:
@@ -100,5 +119,6 @@ def _spread(plt, stats: RunStats, save) -> None:
                       label=policy)
         a.set_title(f"{sp}: widest angle between two views")
         a.set_xlabel("degrees")
+        a.set_ylabel("samples")
         a.legend(fontsize=8)
     save(fig, "spread.png")
