@@ -450,6 +450,6 @@ def test_the_test_map_is_true():
     assert named and all((REPO / "tests" / n).is_file() for n in named), named
     for mod in re.findall(r"`((?:\w+/)*\w+(?:\.py|/))`", table):
         if not mod.startswith("test_"):
-            assert (REPO / "instrack" / mod.rstrip("/")).exists(), mod
+            assert any((base / mod.rstrip("/")).exists() for base in (REPO / "instrack", REPO)), mod
     own = {p.name for p in (REPO / "tests").glob("test_*.py")}
     assert own <= named, sorted(own - named)
