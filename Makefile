@@ -60,7 +60,7 @@ train-demo: setup
 	@if cmp -s $(TRAIN_DEMO)/learned.pt $(DEMO_CHECKPOINT); then \
 	    echo "$(TRAIN_DEMO)/learned.pt has the bytes of $(DEMO_CHECKPOINT) (what make demo scores)"; \
 	else echo "$(TRAIN_DEMO)/learned.pt differs from $(DEMO_CHECKPOINT) (float rounding in" \
-	    "full-size training, another CPU, torch or seed: README): make demo scores the committed one"; fi
+	    "full-size training, another CPU, torch or seed: docs/learned.md): make demo scores the committed one"; fi
 	$(BIN)/python benchmarks/loader.py --dataset $(TRAIN_DEMO)/instrack
 	$(BIN)/instrack bench run --model copy,flow,lift,learned --checkpoint $(TRAIN_DEMO)/learned.pt \
 	    --dataset $(TRAIN_DEMO)/instrack --split val \

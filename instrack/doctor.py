@@ -26,6 +26,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from . import docs_ref
 from .errors import DataError
 
 log = logging.getLogger(__name__)
@@ -149,8 +150,8 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
                     f"{p.iphone_video.name} has {len(info.gaps)} timestamp gap(s) ({where}"
                     f"{', ...' if len(info.gaps) > 5 else ''}): frame_%06d names a different "
                     "frame by decode index and by time slot; compare the rgb_ncc of "
-                    "--frame-numbering decode and time in frames.json (README, 'Reading "
-                    "ScanNet++ as downloaded')")
+                    "--frame-numbering decode and time in frames.json ("
+                    f"{docs_ref('scannetpp', 'timestamp-gaps-what-to-do')})")
         except DataError as exc:
             r.problem(exc.detail, p.iphone_video)
     elif n_jpg:

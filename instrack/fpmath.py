@@ -7,7 +7,7 @@ may differ in the last bit between an AVX-512 and an AVX2 machine, and a last bi
 frame choice or a rounded figure. The functions here compute element by element with Python's
 ``math`` (the C library, whose x86-64 variants are chosen by FMA, which every AVX2 CPU has)
 and the products in a fixed order, so a pipeline output is the same on every machine the
-project supports (README, "The same bytes on every machine"). They take and return float64
+project supports (docs/reproducibility.md). They take and return float64
 arrays (a scalar for a scalar).
 """
 

@@ -25,7 +25,7 @@ sample's frames, the prompt added at its reference frame, propagated forward and
   (:func:`native_bfloat16`: a CUDA device that supports it, a CPU with AVX512_BF16 or AMX) and
   float32 elsewhere; the choice is logged and recorded in ``run.json`` and the report.
   On a CPU without native bfloat16 (AVX2: most servers and laptops) bfloat16 is emulated:
-  measured 5 to 16 times slower a prompt than float32 on AVX2 hosts (README, "SAM 2"), so
+  measured 5 to 16 times slower a prompt than float32 on AVX2 hosts (docs/benchmark.md, "SAM 2"), so
   ``auto`` never takes it there; ``--sam2-dtype bfloat16`` forces it anyway, with a warning
   giving the expected slowdown. In bfloat16 the model runs under ``torch.autocast``, as Meta's
   README runs the video predictor, and on a CPU its memory attention (most of the tracking
@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import docs_ref
 from ..errors import DataError, require
 from .trackers import Tracker
 
@@ -97,7 +98,7 @@ def input_key(inp) -> tuple:
 #: device has it natively, else float32: the one choice that depends on the host)
 DTYPES = ("auto", "bfloat16", "float32")
 
-#: bfloat16 emulated against float32, a prompt (an AVX2 host: README, "SAM 2")
+#: bfloat16 emulated against float32, a prompt (an AVX2 host: docs/benchmark.md, "SAM 2")
 EMULATED_SLOWDOWN = "5 to 16 times"
 
 
@@ -126,8 +127,8 @@ class SAM2(Tracker):
     name = "sam2"
     version = 2
     #: frames whose image features one sample keeps at once (a paper-sized sample has 24; about
-    #: 0.17 GB a frame at SAM 2's 1024 px input: README, "SAM 2"); longer samples use SAM 2's
-    #: one-frame cache
+    #: 0.17 GB a frame at SAM 2's 1024 px input: docs/benchmark.md, "SAM 2"); longer samples use
+    #: SAM 2's one-frame cache
     max_cached_frames = 32
 
     def __init__(self, config: str = "sam2.1_hiera_t", checkpoint: str | None = None,
@@ -150,8 +151,9 @@ class SAM2(Tracker):
     def from_options(cls, options: dict) -> "SAM2":
         ck = options.get("checkpoint")
         if ck is None and str(options.get("random_weights", "")).lower() not in ("1", "true"):
-            raise DataError("sam2 needs --checkpoint FILE (Meta's released weights: see the "
-                            "README), or --random-weights to check the wiring without them")
+            raise DataError("sam2 needs --checkpoint FILE (Meta's released weights: "
+                            f"{docs_ref('benchmark', 'sam-2')}), or --random-weights to check "
+                            "the wiring without them")
         size = options.get("sam2_image_size")
         return cls(options.get("sam2_config", "sam2.1_hiera_t"), ck,
                    options.get("device", "auto"), int(size) if size else None,

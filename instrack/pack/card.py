@@ -303,7 +303,8 @@ def _configuration(d: Doc, stats: RunStats) -> None:
           "split and per frame member)"])
 
 def _reading(d: Doc, stats: RunStats) -> None:
-    """The card's "Reading the shards" section (the README has the same, with recipes)."""
+    """The card's "Reading the shards" section (docs/formats.md has the same table,
+    docs/loading.md the recipes)."""
     d.h(2, "Reading the shards")
     d.table(["member", "decodes to", "note"], [
         ["`json`", "dict", "frames (camera, cam_to_world, pose_fit), objects, prompts, "
