@@ -33,11 +33,22 @@ def test_parse_all_l3dd_records():
     assert r.frames_used[:2] == (330, 360)
 
 
+#: the scenes the join runs on: every 5th of the file's 50 by record count (10 scenes, 31 to 191
+#: records, a fifth of them); all 50 took 3 minutes of the suite, for the same code paths. The
+#: records of the other 40 are rejected as "scene not in the run", and counted.
+def _scene_sample(spec: list) -> list:
+    from collections import Counter
+
+    n = Counter(r.scene_id for r in read_source("l3dd", L3DD)[0])
+    ranked = sorted(spec, key=lambda s: (n[s["scene_id"]], s["scene_id"]))
+    return ranked[2::5]
+
+
 @pytest.fixture(scope="module")
 def l3dd_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("l3dd_root")
     out = tmp_path_factory.mktemp("l3dd_out")
-    spec = spec_from_l3dd(L3DD)
+    spec = _scene_sample(spec_from_l3dd(L3DD))
     # no iphone/colmap (a quarter of the synthesis time of these 5k-11k-frame walks; the join
     # reads aligned poses), two scenes written at a time
     synthesize(root, spec=spec, cfg=SynthConfig(faces=4000, width=48, height=36, dslr_frames=0,
@@ -83,8 +94,11 @@ def test_every_l3dd_record_joined_or_rejected_for_visibility(l3dd_run):
         n_joined += len(text["prompts"])
         n_rej += len(text["rejects"])
         assert "Llama" in text["licenses"]["l3dd"]
-    assert n_joined + n_rej == 3774
-    assert n_joined > 0.9 * 3774
+    ran = {sd.name for sd in (out / "scenes").iterdir()}
+    records = [r for r in read_source("l3dd", L3DD)[0] if r.scene_id in ran]
+    assert len(ran) == 10 and len(records) > 500
+    assert n_joined + n_rej == len(records)
+    assert n_joined > 0.9 * len(records)
 
 
 def test_l3dd_split_report_counts(l3dd_run):
@@ -92,7 +106,8 @@ def test_l3dd_split_report_counts(l3dd_run):
     docs = {sd.name: json.loads((sd / "text" / "text.json").read_text())
             for sd in (out / "scenes").iterdir()}
     val = (root / "splits" / "nvs_sem_val.txt").read_text().split()
-    rep = split_report(TextConfig(l3dd=(str(L3DD),)), {"nvs_sem_val": val[:45]}, docs)
+    assert len(val) == 10
+    rep = split_report(TextConfig(l3dd=(str(L3DD),)), {"nvs_sem_val": val[:8]}, docs)
     r = rep["nvs_sem_val"]
     outside = rep["(not in the run)"]
     assert r["read"] + outside["read"] == 3774
