@@ -85,6 +85,10 @@ def _add_execution_options(p) -> None:
     p.add_argument("--allow-partial", action="store_true",
                    help="a split whose scenes are not all downloaded is a clean run (exit 0, "
                         "not 3); the card still says how many are missing")
+    p.add_argument("--cost-model", type=Path, default=None, metavar="FILE",
+                   help="an `instrack doctor --json` file: run_report.json then records each "
+                        "unit's estimated seconds beside its measured ones, and the summary "
+                        "prints the ratio per stage")
 
 
 #: the command line's one registry: modules whose ``add_commands(subparsers)`` adds their
@@ -353,6 +357,10 @@ def cmd_run(a, after_unit=None) -> int:
               file=sys.stderr)
         return 2
     validate_run_inputs(run)  # a DataError reaches main(): exit 2, nothing written
+    if getattr(a, "cost_model", None):
+        from .plan import load_model
+
+        load_model(a.cost_model)  # a DataError reaches main(): exit 2, nothing written
     check_out_dir(a.out)  # an EnvironmentProblem reaches main(): exit 2
     with RunLock(a.out):
         return _run_locked(a, run, _Plan(names, finals, sel, pl))
@@ -409,7 +417,14 @@ def _run_locked(a, run, plan: _Plan) -> int:
         ex.close()
     summary.not_downloaded = sel.not_downloaded
     summary.listed = {n: len(ids) for n, ids in sel.listed.items()}
-    write_json_atomic(a.out / "run_report.json", summary.to_json())
+    doc = summary.to_json()
+    if getattr(a, "cost_model", None):
+        from .plan import attach_estimates, ratio_lines
+
+        attach_estimates(doc, a.cost_model, a.scannetpp, run)
+        for line in ratio_lines(doc):
+            print(line, file=sys.stderr)
+    write_json_atomic(a.out / "run_report.json", doc)
     print(summary.table(names))
     if status == 0 and finals:
         from .pack import FINAL_STEPS, run_final

@@ -8,12 +8,12 @@ estimate of what ``instrack run`` will cost. A scene that cannot run says why. P
 scene's split (``splits/*.txt``), the split scenes not downloaded, the downloaded scenes in no
 split, and the timestamp gaps of each ``rgb.mkv``.
 
-The cost model is calibrated on this machine at the start of each doctor run, on the first
-scene that can run: the time to read its mesh and build the caster (per face), the per-frame
-cost of the subsampling visibility pass, the per-pixel cost of a kept frame through the
-raster stage (cast, maps, encoding) and the per-pixel cost of decoding video frames. Each
-scene's estimate is then ``mesh + frames_in * visibility + kept * raster + decoded * decode``,
-with ``kept = target_keep * usable frames``.
+The estimate (``instrack.cost``): each scene's work counted from its files (the frames the run
+will really read and keep, the video frames it decodes, faces, pixels), times seconds per unit
+of work fitted on this machine by running the pipeline on calibration scenes of the root's own
+size class (``--cost-model FILE`` reuses a model an earlier ``--json`` wrote). ``--report OUT``
+puts a finished run's units beside the estimate, per stage; ``--plan`` sizes a whole release
+from its split lists.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import dataclasses
 import json
 import logging
 import sys
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -55,7 +54,12 @@ class SceneReport:
     faces: int | None = None
     width: int | None = None
     height: int | None = None
+    frames_in: int | None = None
+    """posed frames the run will read (a JPEG in rgb/, or a video frame before its end)"""
+    decoded: int | None = None
+    """video frames the raster stage will decode (0 when rgb/ holds every frame it reads)"""
     estimate_s: float | None = None
+    stage_estimate_s: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
     problems: list = field(default_factory=list)
 
@@ -168,6 +172,12 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
                 "COLMAP-only extraction writes the registered subset): " +
                 (f"the other {missing} are decoded from {p.iphone_video.name}" if has_video
                  else f"the other {missing} have no image (dropped)"))
+    if keys:
+        from .cost import count_work
+
+        jpgs = ({q.stem for q in p.iphone_rgb_dir.glob("*.jpg")} if n_jpg else set())
+        w = count_work(keys, jpgs, r.video_frames if has_video else None, 0, 0, 0, 0.0)
+        r.frames_in, r.decoded = w.frames_in, w.decoded
     if r.video_frames is not None and keys:
         last = max((frame_number(k) or 0) for k in keys)
         past = sum(1 for k in keys if (frame_number(k) or 0) >= r.video_frames)
@@ -198,67 +208,16 @@ def _inspect_depth(p, r: SceneReport) -> None:
 
 # ---------------------------------------------------------------------------------------------
 # cost
-@dataclass(frozen=True)
-class CostModel:
-    """Seconds per unit of work on this machine (see the module docstring)."""
+def scene_work(r: SceneReport, target_keep: float):
+    """The scene's :class:`~instrack.cost.Work` for a run keeping ``target_keep`` of the frames
+    it reads; None when the scene cannot run or its counts are unknown."""
+    from .cost import Work
 
-    mesh_per_face: float
-    visibility_per_frame: float
-    raster_per_pixel: float
-    decode_per_pixel: float
-    target_keep: float = field(default_factory=lambda: _default_keep())
-    """the subsample stage's share of frames kept (the pipeline's ``[subsample] target_keep``:
-    :func:`pipeline_keep`)"""
-
-    def estimate(self, r: SceneReport) -> float | None:
-        if not r.ok or not r.faces or not r.json_frames or not r.width:
-            return None
-        n_in = r.json_frames if r.video_frames is None else min(r.json_frames, r.video_frames)
-        kept = max(1, round(self.target_keep * n_in))
-        px = r.width * r.height
-        decoded = n_in if r.rgb == "video" else 0
-        return (self.mesh_per_face * r.faces + self.visibility_per_frame * n_in +
-                self.raster_per_pixel * px * kept + self.decode_per_pixel * px * decoded)
-
-
-def calibrate(root: Path, scene_id: str, n_frames: int = 4) -> CostModel:
-    """Time the pieces of a run on one scene (a few frames each)."""
-    import tempfile
-
-    from .scannetpp import ScannetppScene
-    from .stages.raster import RasterConfig, SceneRasterizer
-    from .stages.subsample import SubsampleConfig, visibility_pass
-
-    scene = ScannetppScene(Path(root), scene_id)
-    t0 = time.perf_counter()
-    mesh, anno = scene.mesh(), scene.annotation()
-    frames = [f for f in scene.frames("iphone") if not f.pose_problem and not f.image_problem]
-    if not frames:
-        raise DataError("no usable frame to calibrate on", scene=scene_id)
-    pick = frames[:: max(1, len(frames) // n_frames)][:n_frames]
-    with tempfile.TemporaryDirectory() as tmp:
-        r = SceneRasterizer(mesh, anno, RasterConfig(), Path(tmp), Path(root))
-        t_mesh = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        visibility_pass(r.caster, pick, SubsampleConfig().visibility_max_side)
-        t_vis = (time.perf_counter() - t1) / len(pick)
-        data = list(scene.frame_data(pick, "iphone"))
-        t2 = time.perf_counter()
-        for fd in data:
-            if fd.rgb is not None:
-                r.process(fd)
-        r.close()
-        t_raster = (time.perf_counter() - t2) / len(data)
-    px = pick[0].camera.width * pick[0].camera.height
-    t_decode = 0.0
-    if pick[0].video is not None:
-        from .streams import iter_video_frames
-
-        t3 = time.perf_counter()
-        n = sum(1 for _ in iter_video_frames(pick[0].video, range(min(30, len(frames))),
-                                             scene_id))
-        t_decode = (time.perf_counter() - t3) / max(1, n)
-    return CostModel(t_mesh / max(1, mesh.n_faces), t_vis, t_raster / px, t_decode / px)
+    if not r.ok or not r.faces or not r.frames_in or not r.width:
+        return None
+    kept = max(1, round(target_keep * r.frames_in))
+    return Work(r.faces, r.json_frames or 0, r.frames_in, kept, r.decoded or 0, r.width,
+                r.height)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,6 +234,27 @@ def add_commands(sub) -> None:
     c.add_argument("--pipeline", type=Path, default=None,
                    help="the pipeline file the run will use (its subsample keep ratio sizes "
                         "the estimate; default: the built-in pipeline)")
+    c.add_argument("--cost-model", type=Path, default=None, metavar="FILE",
+                   help="reuse the cost model of an earlier `doctor --json FILE` (no "
+                        "calibration)")
+    c.add_argument("--calibration-dir", type=Path, default=None, metavar="DIR",
+                   help="write the calibration scenes and runs here and keep them (default: a "
+                        "temporary directory)")
+    c.add_argument("--report", type=Path, default=None, metavar="OUT",
+                   help="put a finished run's units (OUT/run_report.json) beside the estimate, "
+                        "per stage")
+    c.add_argument("--plan", action="store_true",
+                   help="size the whole release of ROOT's split lists (--splits): machine-hours "
+                        "here, the wall time on 1 machine, --plan-workers workers and a Ray "
+                        "cluster of --nodes x --cores, the output's size")
+    c.add_argument("--splits", type=Path, default=None, metavar="DIR",
+                   help="the split lists for --plan (default: ROOT/splits)")
+    c.add_argument("--plan-workers", type=int, default=8,
+                   help="the one-machine pool the plan sizes (default: %(default)s)")
+    c.add_argument("--nodes", type=int, default=4,
+                   help="Ray nodes the plan sizes (default: %(default)s)")
+    c.add_argument("--cores", type=int, default=8,
+                   help="cores per Ray node (default: %(default)s)")
     c.set_defaults(func=cmd_doctor)
 
 
@@ -368,19 +348,59 @@ def _print_machine():
     return caster, isa
 
 
+def _cores() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+def _cost_model(a, reports, keep: float):
+    """The model to estimate with, and where it came from: --cost-model's file, or a
+    calibration at the size class of the root's largest scene (frames, then mesh)."""
+    from .plan import load_model
+
+    if a.cost_model:
+        return dataclasses.replace(load_model(a.cost_model), target_keep=keep), \
+            str(a.cost_model)
+    ok = [r for r in reports if r.ok and r.width and r.faces]
+    big = max(ok, key=lambda r: (r.width * r.height, r.faces))
+    return _calibrated(a, big.width, big.height, big.faces, keep), \
+        f"calibrated here at {big.width}x{big.height}, {big.faces:,} faces"
+
+
+def _calibrated(a, width: int, height: int, faces: int, keep: float):
+    import tempfile
+
+    from .cost import calibrate
+
+    def say(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    if a.calibration_dir:
+        return calibrate(a.calibration_dir, width, height, faces, keep, progress=say)
+    with tempfile.TemporaryDirectory(prefix="instrack-calibration-") as tmp:
+        return calibrate(Path(tmp), width, height, faces, keep, progress=say)
+
+
 def cmd_doctor(a) -> int:
     from .scannetpp import list_scenes
     from .scannetpp.layout import check_root
 
     try:
-        check_root(a.root)
-    except DataError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
         keep = pipeline_keep(a.pipeline)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: pipeline: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if a.plan:
+            return _cmd_plan(a, keep)
+        check_root(a.root)
+        if a.report:
+            from .plan import print_report
+
+            return print_report(a.report, a.root, a.cost_model)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     splits = split_membership(a.root)
     downloaded = list_scenes(a.root)
@@ -392,19 +412,18 @@ def cmd_doctor(a) -> int:
     reports = [inspect_scene(a.root, s) for s in ids]
     for r in reports:
         r.split = owner.get(r.scene_id, "none" if splits else "-")
-    model = None
-    if not a.no_estimate:
-        for r in reports:
-            if r.ok:
-                try:
-                    model = dataclasses.replace(calibrate(a.root, r.scene_id),
-                                                target_keep=keep)
-                    break
-                except DataError as exc:
-                    r.problems.append(str(exc))
+    model, source = None, None
+    if not a.no_estimate and any(r.ok for r in reports):
+        try:
+            model, source = _cost_model(a, reports, keep)
+        except DataError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     for r in reports:
-        est = model.estimate(r) if model else None
-        r.estimate_s = round(est, 2) if est else None
+        w = scene_work(r, keep) if model else None
+        if w is not None:
+            r.stage_estimate_s = {k: round(v, 2) for k, v in model.stage_seconds(w).items()}
+            r.estimate_s = round(model.estimate(w), 2)
     _print_reports(reports)
     for line in split_lines(splits, downloaded):
         print(line)
@@ -412,16 +431,60 @@ def cmd_doctor(a) -> int:
     total = sum(r.estimate_s or 0 for r in reports)
     if model:
         print(f"estimated `instrack run` time on this machine: {total / 3600:.2f} h "
-              f"({total:.0f} s) for {sum(r.ok for r in reports)} scenes")
+              f"({total:.0f} s) for {sum(r.ok for r in reports)} scenes, each alone on "
+              f"{_cores()} cores, the shard step not included (cost model: {source})")
     if a.json:
         have = set(downloaded)
         doc = {"scenes": [dict(asdict(r), ok=r.ok) for r in reports],
                "splits": {n: {"listed": len(sids), "not_downloaded":
                               [s for s in sids if s not in have]} for n, sids in splits.items()},
                "no_split": [s for s in downloaded if splits and s not in owner],
-               "cost_model": asdict(model) if model else None, "estimate_total_s": total,
+               "cost_model": model.to_json() if model else None, "estimate_total_s": total,
                "instruction_sets": isa, "bytes": _determinism(caster)}
         from .units import write_json_atomic
 
         write_json_atomic(a.json, doc)
     return 0 if all(r.ok for r in reports) else 1
+
+
+def _cmd_plan(a, keep: float) -> int:
+    """``doctor --plan``: the release of the split lists sized on this machine."""
+    from .cost import TYPICAL_SIZE
+    from .plan import load_model, make_plan, print_plan, release_works
+    from .scannetpp.layout import read_split
+
+    splits_dir = a.splits or Path(a.root) / "splits"
+    lists = sorted(splits_dir.glob("nvs_sem_*.txt")) if splits_dir.is_dir() else []
+    if not lists:
+        raise DataError("no nvs_sem_*.txt split lists (give --splits DIR)", path=splits_dir)
+    split_ids = {f.stem: read_split(a.root, f.stem, f) for f in lists}
+    works, measured = release_works(a.root, split_ids, keep)
+    if a.cost_model:
+        model = dataclasses.replace(load_model(a.cost_model), target_keep=keep)
+        source = str(a.cost_model)
+    else:
+        big = max(works.values(), key=lambda w: (w.pixels, w.faces))
+        size = (big.width, big.height, big.faces) if measured else tuple(
+            TYPICAL_SIZE[k] for k in ("width", "height", "faces"))
+        model = _calibrated(a, *size, keep)
+        source = f"calibrated here at {size[0]}x{size[1]}, {size[2]:,} faces"
+    cores = _cores()
+    machines = {f"this machine ({cores} cores, --workers {cores})": (1, cores),
+                f"one machine of {a.plan_workers} cores (--workers {a.plan_workers})":
+                    (1, a.plan_workers),
+                f"Ray, {a.nodes} nodes x {a.cores} cores": (a.nodes, a.cores)}
+    p = make_plan(works, measured, model, machines)
+    print_plan(p, split_ids, source)
+    here = p.machines[next(iter(machines))][2]
+    print(f"machine-hours on this machine: {here / 3600:.1f}")
+    if a.json:
+        from .units import write_json_atomic
+
+        write_json_atomic(a.json, {"plan": {
+            "scenes": p.scenes, "measured": p.measured, "kept_frames": p.kept_frames,
+            "chain_seconds": p.chain_seconds, "pack_seconds": p.pack_s,
+            "machines": [{"label": k, "nodes": v[0], "cores": v[1], "wall_s": v[2],
+                          "idle": v[3]} for k, v in p.machines.items()],
+            "units_bytes": p.units_bytes, "shards_bytes": p.shards_bytes},
+            "cost_model": model.to_json()})
+    return 0

@@ -409,19 +409,19 @@ def test_a_new_data_source_implements_the_scene_protocol_and_nothing_else(tmp_pa
 def test_doctor_sizes_the_run_with_the_pipelines_keep_ratio(tmp_path):
     """The keep ratio is the subsample config's: doctor reads it from the pipeline the run
     will use, and its estimate grows with it."""
-    from instrack.doctor import CostModel, SceneReport, pipeline_keep
+    from instrack.cost import TERMS, CostModel
+    from instrack.doctor import SceneReport, pipeline_keep, scene_work
     from instrack.stages.subsample import SubsampleConfig
 
     assert pipeline_keep(None) == SubsampleConfig().target_keep
     p = tmp_path / "half.toml"
     p.write_text('stages = ["subsample"]\n[subsample]\ntarget_keep = 0.5\n')
     assert pipeline_keep(p) == 0.5
-    assert CostModel(1, 1, 1, 1).target_keep == SubsampleConfig().target_keep
     r = SceneReport("s")
-    r.faces, r.json_frames, r.width, r.height, r.rgb = 1000, 100, 192, 144, "extracted"
-    a = CostModel(1e-6, 1e-3, 1e-7, 1e-8, target_keep=0.2).estimate(r)
-    b = CostModel(1e-6, 1e-3, 1e-7, 1e-8, target_keep=0.5).estimate(r)
-    assert b > a
+    r.faces, r.json_frames, r.frames_in, r.width, r.height = 1000, 100, 100, 192, 144
+    model = CostModel({st: {t: 1e-6 for t in terms} for st, terms in TERMS.items()}, 0.2)
+    a, b = (model.estimate(scene_work(r, k)) for k in (0.2, 0.5))
+    assert scene_work(r, 0.5).kept == 50 and b > a
 
 
 #: the layers above the packer (the views and the commands): nothing below them imports them

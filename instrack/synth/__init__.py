@@ -41,9 +41,15 @@ def make_scene_ids(n: int, seed: int) -> list[str]:
     return ids
 
 
+#: a spec entry's integer settings (each a SynthConfig field)
+SPEC_INTS = ("frames", "image_stride", "faces", "n_objects", "width", "height")
+
+
 def load_spec(path: Path) -> list[dict]:
     """A spec: ``{"scenes": [{"scene_id", "split"?, "objects": [{"id", "label"}], "frames"?,
-    "image_stride"?}]}``; object ids and labels are used verbatim."""
+    "image_stride"?, "faces"?, "n_objects"?, "width"?, "height"?, "release_form"?}]}``;
+    object ids and labels are used verbatim; a key given overrides the command's setting for
+    that scene (so one root holds scenes of several sizes and forms)."""
     from ..errors import DataError
 
     try:
@@ -68,10 +74,12 @@ def _spec_problem(sc) -> str | None:
         return "scene_id must be a non-empty string"
     if sc.get("split", "nvs_sem_train") not in ("nvs_sem_train", "nvs_sem_val"):
         return f"split must be nvs_sem_train or nvs_sem_val, not {sc['split']!r}"
-    for key in ("frames", "image_stride", "faces", "n_objects"):
+    for key in SPEC_INTS:
         v = sc.get(key, 1)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             return f"{key} must be a positive integer, not {v!r}"
+    if not isinstance(sc.get("release_form", True), bool):
+        return f"release_form must be true or false, not {sc['release_form']!r}"
     objs = sc.get("objects", [])
     if not isinstance(objs, list) or not all(
             isinstance(o, dict) and isinstance(o.get("id"), int) and o["id"] >= 1 and
@@ -107,9 +115,11 @@ def synthesize(root: Path, n_scenes: int = 4, seed: int = 0, cfg: SynthConfig | 
     jobs = []
     for sc in spec:
         c = cfg
-        for key in ("frames", "image_stride", "faces", "n_objects"):
+        for key in SPEC_INTS:
             if key in sc:
                 c = replace(c, **{key: int(sc[key])})
+        if "release_form" in sc:
+            c = replace(c, release_form=bool(sc["release_form"]))
         objs = None
         if sc.get("objects"):
             objs = [(int(o["id"]), str(o["label"])) for o in sc["objects"]]
