@@ -1,4 +1,4 @@
-"""The release form against the extracted form, and `instrack doctor`'s estimate against a run.
+"""The release form against the extracted form.
 
 One synthetic scene in the release form (rgb.mkv, depth.bin, rgb_mask.mkv) at the real iPhone
 size, and its extracted twin made the way the toolkit extracts (every decoded video frame to
@@ -8,8 +8,9 @@ Then, in this process:
 * the whole pipeline (``instrack run``, default flags) on each form;
 * the decoding the release run does: one pass over the kept frames of rgb.mkv, rgb_mask.mkv
   and depth.bin (what :func:`instrack.scannetpp.iter_frame_data` reads), and its share of the
-  release run's time;
-* ``instrack doctor``'s estimate for the scene against the release run's measured time.
+  release run's time.
+
+(``instrack doctor``'s estimate against runs: ``benchmarks/doctor_estimate.py``.)
 
     python benchmarks/release.py                       # 600 frames, 1920x1440, 500k faces
     python benchmarks/release.py --frames 120 --width 480 --height 360   # a quick look
@@ -28,7 +29,6 @@ from pathlib import Path
 import cv2
 
 from instrack.cli import main
-from instrack.doctor import calibrate, inspect_scene
 from instrack.scannetpp import ScannetppScene, ScenePaths
 from instrack.scannetpp.pixels import iter_frame_data
 from instrack.streams import iter_depth_bin, iter_video_frames
@@ -93,10 +93,6 @@ def main_bench() -> None:
     t = time.perf_counter()
     n = sum(1 for fd in iter_frame_data(scene.paths, kept, "iphone") if fd.rgb is not None)
     t_dec = time.perf_counter() - t
-    rep = json.loads((work / "out-release" / "run_report.json").read_text())
-    t_units = sum(r["seconds"] for r in rep["results"] if r["scene_id"] == sid)
-    model = calibrate(rel, sid)
-    est = model.estimate(inspect_scene(rel, sid))
     print(f"kept frames: {len(kept)} of {a.frames}; decoded: {n}")
     print("| what | seconds | per kept frame (s) |")
     print("|---|---|---|")
@@ -106,8 +102,6 @@ def main_bench() -> None:
         print(f"| {name} | {s:.2f} | {s / max(1, len(kept)):.3f} |")
     print(f"decoding / release run: {100 * t_dec / t_rel:.1f}% (target <= 15%)")
     print(f"release run / extracted run: {t_rel / t_ext:.2f}x")
-    print(f"doctor estimate {est:.1f} s vs measured stage time {t_units:.1f} s "
-          f"(whole command {t_rel:.1f} s): ratio {est / t_units:.2f} (target within 2x)")
     if a.keep is None:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -378,12 +378,27 @@ class _Plan:
     pipeline: object
 
 
+def _write_run_report(a, run, summary) -> None:
+    """run_report.json, with each unit's estimate when the run was given --cost-model."""
+    from .units import write_json_atomic
+
+    doc = summary.to_json()
+    if getattr(a, "cost_model", None):
+        from .doctor import work_counter
+        from .plan import attach_estimates, ratio_lines
+
+        keep = getattr(run.configs.get("subsample"), "target_keep", None) or 0.2
+        attach_estimates(doc, a.cost_model, work_counter(a.scannetpp, keep))
+        for line in ratio_lines(doc):
+            print(line, file=sys.stderr)
+    write_json_atomic(a.out / "run_report.json", doc)
+
+
 def _run_locked(a, run, plan: _Plan) -> int:
     from .runner import StopRun, run_stages
     from .stages import STAGES
 
     names, finals, pl, sel = plan.names, plan.finals, plan.pipeline, plan.selection
-    from .units import write_json_atomic
 
     try:
         ex = make_executor(a.executor, a.workers, **({"address": a.ray_address}
@@ -417,14 +432,7 @@ def _run_locked(a, run, plan: _Plan) -> int:
         ex.close()
     summary.not_downloaded = sel.not_downloaded
     summary.listed = {n: len(ids) for n, ids in sel.listed.items()}
-    doc = summary.to_json()
-    if getattr(a, "cost_model", None):
-        from .plan import attach_estimates, ratio_lines
-
-        attach_estimates(doc, a.cost_model, a.scannetpp, run)
-        for line in ratio_lines(doc):
-            print(line, file=sys.stderr)
-    write_json_atomic(a.out / "run_report.json", doc)
+    _write_run_report(a, run, summary)
     print(summary.table(names))
     if status == 0 and finals:
         from .pack import FINAL_STEPS, run_final

@@ -91,11 +91,10 @@ def features(w: Work) -> dict[str, float]:
 
 
 def count_work(frame_ids: list[str], jpgs: set[str], video_frames: int | None, faces: int,
-               width: int, height: int, target_keep: float, bad: int = 0) -> Work:
+               width: int, height: int, target_keep: float) -> Work:
     """A scene's :class:`Work` from its posed frame ids (pose_intrinsic_imu.json order), the
-    frame ids that have a JPEG in rgb/, the video's decoded frame count (None: no video), and
-    the frames flagged ``is_bad``. Frame numbers are decode indices (``--frame-numbering
-    decode``, the default)."""
+    frame ids that have a JPEG in rgb/ and the video's decoded frame count (None: no video).
+    Frame numbers are decode indices (``--frame-numbering decode``, the default)."""
     from .scannetpp.frames import frame_number
 
     from_video, n_in = [], 0
@@ -107,7 +106,6 @@ def count_work(frame_ids: list[str], jpgs: set[str], video_frames: int | None, f
         if video_frames is not None and n is not None and n < video_frames:
             n_in += 1
             from_video.append(n)
-    n_in = max(0, n_in - bad)
     kept = max(1, round(target_keep * n_in)) if n_in else 0
     # decoding runs to the last kept frame taken from the video: about its last usable frame
     decoded = (max(from_video) + 1) if from_video else 0
@@ -187,13 +185,13 @@ def calibration_spec(width: int, height: int, faces: int) -> list[dict]:
 
 
 def calibrate(work_dir: Path, width: int, height: int, faces: int, target_keep: float,
-              progress=print) -> CostModel:
+              work_of, progress=print) -> CostModel:
     """Write the calibration scenes into ``work_dir``, run each alone with ``instrack run
-    --workers 1 --scenes ID``, and fit the model to the units' seconds."""
+    --workers 1 --scenes ID``, and fit the model to the units' seconds. ``work_of(root,
+    scene_id)``: a scene's :class:`Work` as doctor counts it."""
     import subprocess
     import sys
 
-    from .doctor import inspect_scene, scene_work
     from .synth import SynthConfig, synthesize
 
     work_dir = Path(work_dir)
@@ -221,7 +219,7 @@ def calibrate(work_dir: Path, width: int, height: int, faces: int, target_keep: 
                 if r["scene_id"] == sid and r["status"] == "done"}
         if code != 0 or not secs:
             raise RuntimeError(f"the calibration run of {sid} failed (exit {code})")
-        w = scene_work(inspect_scene(root, sid), target_keep)
+        w = work_of(root, sid)
         samples.append((w, secs))
         pack.append((w, max(0.0, wall - sum(secs.values()))))
         sizes.append((w, _du(out / "scenes"), _du(out / "shards")))

@@ -208,6 +208,11 @@ def _inspect_depth(p, r: SceneReport) -> None:
 
 # ---------------------------------------------------------------------------------------------
 # cost
+def work_counter(root: Path, target_keep: float):
+    """``scene_id -> Work`` (None when it cannot run) for the scenes under ``root``."""
+    return lambda sid: scene_work(inspect_scene(Path(root), sid), target_keep)
+
+
 def scene_work(r: SceneReport, target_keep: float):
     """The scene's :class:`~instrack.cost.Work` for a run keeping ``target_keep`` of the frames
     it reads; None when the scene cannot run or its counts are unknown."""
@@ -376,10 +381,13 @@ def _calibrated(a, width: int, height: int, faces: int, keep: float):
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    def work_of(root, sid):
+        return work_counter(root, keep)(sid)
+
     if a.calibration_dir:
-        return calibrate(a.calibration_dir, width, height, faces, keep, progress=say)
+        return calibrate(a.calibration_dir, width, height, faces, keep, work_of, progress=say)
     with tempfile.TemporaryDirectory(prefix="instrack-calibration-") as tmp:
-        return calibrate(Path(tmp), width, height, faces, keep, progress=say)
+        return calibrate(Path(tmp), width, height, faces, keep, work_of, progress=say)
 
 
 def cmd_doctor(a) -> int:
@@ -398,7 +406,8 @@ def cmd_doctor(a) -> int:
         if a.report:
             from .plan import print_report
 
-            return print_report(a.report, a.root, a.cost_model)
+            return print_report(a.report, a.cost_model,
+                                lambda sid, keep: work_counter(a.root, keep)(sid))
     except DataError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -435,16 +444,23 @@ def cmd_doctor(a) -> int:
               f"{_cores()} cores, the shard step not included (cost model: {source})")
     if a.json:
         have = set(downloaded)
-        doc = {"scenes": [dict(asdict(r), ok=r.ok) for r in reports],
-               "splits": {n: {"listed": len(sids), "not_downloaded":
-                              [s for s in sids if s not in have]} for n, sids in splits.items()},
-               "no_split": [s for s in downloaded if splits and s not in owner],
-               "cost_model": model.to_json() if model else None, "estimate_total_s": total,
-               "instruction_sets": isa, "bytes": _determinism(caster)}
-        from .units import write_json_atomic
-
-        write_json_atomic(a.json, doc)
+        where = {"splits": {n: {"listed": len(sids), "not_downloaded":
+                                [s for s in sids if s not in have]} for n, sids in splits.items()},
+                 "no_split": [s for s in downloaded if splits and s not in owner]}
+        _write_json(a.json, reports, where, model, total, (isa, caster))
     return 0 if all(r.ok for r in reports) else 1
+
+
+def _write_json(path, reports, where: dict, model, total: float, machine: tuple) -> None:
+    """doctor --json: the scenes, ``where`` (the splits' coverage), the cost model, the
+    machine (instruction sets, caster)."""
+    from .units import write_json_atomic
+
+    isa, caster = machine
+    doc = {"scenes": [dict(asdict(r), ok=r.ok) for r in reports], **where,
+           "cost_model": model.to_json() if model else None, "estimate_total_s": total,
+           "instruction_sets": isa, "bytes": _determinism(caster)}
+    write_json_atomic(path, doc)
 
 
 def _cmd_plan(a, keep: float) -> int:
@@ -458,7 +474,7 @@ def _cmd_plan(a, keep: float) -> int:
     if not lists:
         raise DataError("no nvs_sem_*.txt split lists (give --splits DIR)", path=splits_dir)
     split_ids = {f.stem: read_split(a.root, f.stem, f) for f in lists}
-    works, measured = release_works(a.root, split_ids, keep)
+    works, measured = release_works(a.root, split_ids, keep, work_counter(a.root, keep))
     if a.cost_model:
         model = dataclasses.replace(load_model(a.cost_model), target_keep=keep)
         source = str(a.cost_model)

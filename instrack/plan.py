@@ -33,27 +33,22 @@ def load_model(path: Path) -> CostModel:
         raise DataError(f"not a readable cost model ({exc})", path=path)
 
 
-def scene_estimates(model: CostModel, root: Path, scene_ids, target_keep: float) -> dict:
-    """scene id -> {stage: estimated seconds} for the scenes that can run."""
-    from dataclasses import replace
-
-    from .doctor import inspect_scene, scene_work
-
-    model = replace(model, target_keep=target_keep)
+def scene_estimates(model: CostModel, scene_ids, work_of) -> dict:
+    """scene id -> {stage: estimated seconds} for the scenes that can run (``work_of(scene_id)``:
+    its Work, or None)."""
     out = {}
     for sid in scene_ids:
-        w = scene_work(inspect_scene(Path(root), sid), target_keep)
+        w = work_of(sid)
         if w is not None:
             out[sid] = model.stage_seconds(w)
     return out
 
 
-def attach_estimates(doc: dict, model_path: Path, root: Path, run) -> None:
+def attach_estimates(doc: dict, model_path: Path, work_of) -> None:
     """Add ``estimate_s`` to each unit of a run report that ran, from the model of
-    ``model_path`` and the scenes' work under ``root``."""
-    keep = run.configs["subsample"].target_keep if "subsample" in run.configs else 0.2
+    ``model_path`` and each scene's work (``work_of(scene_id)``)."""
     scenes = sorted({r["scene_id"] for r in doc["results"]})
-    est = scene_estimates(load_model(model_path), root, scenes, keep or 0.2)
+    est = scene_estimates(load_model(model_path), scenes, work_of)
     for r in doc["results"]:
         e = est.get(r["scene_id"], {}).get(r["stage"])
         if e is not None and r["status"] == "done":
@@ -84,8 +79,9 @@ def ratio_lines(doc: dict) -> list[str]:
             f"({', '.join(parts)}; over {max(v['units'] for v in rows.values())} scene(s))"]
 
 
-def print_report(out: Path, root: Path, model_path: Path | None) -> int:
-    """``doctor --report OUT``: each stage's estimate beside what the run's units took."""
+def print_report(out: Path, model_path: Path | None, work_of) -> int:
+    """``doctor --report OUT``: each stage's estimate beside what the run's units took
+    (``work_of(scene_id, target_keep)``: a scene's Work)."""
     path = Path(out) / "run_report.json"
     try:
         doc = json.loads(path.read_text())
@@ -94,7 +90,7 @@ def print_report(out: Path, root: Path, model_path: Path | None) -> int:
     if model_path is not None:
         keep = _report_keep(doc)
         scenes = sorted({r["scene_id"] for r in doc["results"]})
-        est = scene_estimates(load_model(model_path), root, scenes, keep)
+        est = scene_estimates(load_model(model_path), scenes, lambda s: work_of(s, keep))
         for r in doc["results"]:
             e = est.get(r["scene_id"], {}).get(r["stage"])
             if e is not None and r["status"] == "done":
@@ -157,16 +153,14 @@ def make_plan(works: dict, measured: set, model: CostModel, machines: dict) -> P
                 b.get("units", 0.0) * kept_px, b.get("shards", 0.0) * kept_px)
 
 
-def release_works(root: Path, split_ids: dict, target_keep: float) -> tuple[dict, set]:
-    """scene id -> Work for every scene of the split lists: measured where the scene is under
-    ``root/data``, else the typical scene; and the set of the measured ones."""
-    from .doctor import inspect_scene, scene_work
-
+def release_works(root: Path, split_ids: dict, target_keep: float, work_of) -> tuple[dict, set]:
+    """scene id -> Work for every scene of the split lists: measured (``work_of(scene_id)``)
+    where the scene is under ``root/data``, else the typical scene; and the measured ones."""
     works, measured = {}, set()
     for sid in sorted({s for ids in split_ids.values() for s in ids}):
         w = None
         if (Path(root) / "data" / sid).is_dir():
-            w = scene_work(inspect_scene(Path(root), sid), target_keep)
+            w = work_of(sid)
         if w is not None:
             measured.add(sid)
         else:
