@@ -131,7 +131,9 @@ def add_commands(sub) -> None:
         add_run_options(sp, stage=name)
         sp.set_defaults(func=cmd_run, only_stage=name)
     v = sub.add_parser("verify", help="check every shard's size and sha256 against the manifest")
-    v.add_argument("--dataset", type=Path, required=True, help="output root of a run")
+    v.add_argument("--dataset", type=dataset_arg, required=True,
+                   help="output root of a run: a directory, or its URL (http(s)://, s3://, any "
+                        "fsspec URL)")
     v.add_argument("--split", action="append", default=None,
                    help="split(s) to check (default: every manifest under shards/)")
     v.add_argument("--deep", action="store_true",
@@ -173,11 +175,20 @@ def deep_check(dataset: Path, split: str) -> list[str]:
     return []
 
 
+def dataset_arg(value: str):
+    """A ``--dataset`` value: a URL as given, else a Path."""
+    from .remote import is_url
+
+    return value if is_url(value) else Path(value)
+
+
 def cmd_verify(a) -> int:
     from .errors import DataError
     from .shards import verify_split
 
-    splits = a.split or sorted(p.stem for p in (a.dataset / "shards").glob("*.json"))
+    from .pack.publish import dataset_splits
+
+    splits = a.split or dataset_splits(a.dataset)
     bad = 0
     for sp in splits:
         try:

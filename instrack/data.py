@@ -212,10 +212,16 @@ class InsTrack:
 
     def __init__(self, root, split: str, *, shuffle: bool = False, seed: int = 0,
                  rank: int = 0, world_size: int = 1, types: tuple | None = None,
-                 handler=None):
-        self.root = Path(root)
-        self.split = split = resolve_split(self.root, split)  # val / train: the ScanNet++ names
-        self.shards = shard_paths(self.root, split)
+                 handler=None, verify: bool = False, retries: int = 3, timeout: float = 60.0,
+                 cache_dir=None, cache_bytes: int | None = None, storage_options=None):
+        from .remote import Location
+
+        self.location = Location(root, retries=retries, timeout=timeout, cache_dir=cache_dir,
+                                 cache_bytes=cache_bytes, storage_options=storage_options)
+        self.root = self.location.root  # a Path, or the URL
+        self.verify_shards = verify
+        self.split = split = resolve_split(self.location, split)  # val / train: ScanNet++'s
+        self.shards = shard_paths(self.location, split)
         self.shuffle, self.seed = shuffle, seed
         self.rank, self.world_size = rank, world_size
         self.types = types
@@ -243,7 +249,7 @@ class InsTrack:
 
     def verify(self) -> None:
         """Raise DataError if any shard's size or sha256 differs from the manifest."""
-        problems = verify_split(self.root, self.split)
+        problems = verify_split(self.location, self.split)
         if problems:
             raise DataError("; ".join(problems))
 
@@ -267,7 +273,7 @@ class InsTrack:
         for path in paths:
             batch, n_read = [], 0
             try:
-                for key, members in iter_tar_samples(path):
+                for key, members in self._read_shard(path):
                     n_read += 1
                     s = self._sample(key, members, path, stride, index)
                     if s is not None:
@@ -281,6 +287,18 @@ class InsTrack:
             if self.shuffle:
                 rng.shuffle(batch)
             yield from batch
+
+    def _read_shard(self, path):
+        """The shard's samples: the file read in place, or a URL streamed (with ``verify``, read
+        whole and checked against the manifest's sha256 first)."""
+        entry = dict(self.shards)[path]
+        if not self.location.url and not self.verify_shards:
+            yield from iter_tar_samples(path)
+            return
+        rel = f"shards/{entry['url']}"
+        with self.location.open_shard(rel, entry["filesize"],
+                                      entry["sha256"] if self.verify_shards else None) as f:
+            yield from iter_tar_samples(path, stream=f)
 
     def _sample(self, key, members, path, stride, index) -> Sample | None:
         """This consumer's sample of the tar's next one (None: another consumer's, or bad
@@ -304,12 +322,19 @@ class InsTrack:
             self._handle(exc)
             return None
 
-    def prompts(self, epoch: int = 0, rank: int | None = None, world: int | None = None):
-        """Yield one :class:`PromptItem` per prompt of this consumer's samples."""
+    def prompts(self, epoch: int = 0, rank: int | None = None, world: int | None = None,
+                skip: int = 0):
+        """Yield one :class:`PromptItem` per prompt of this consumer's samples. ``skip``: the
+        number of this consumer's prompts of this epoch already consumed (a resumed epoch:
+        the order is a function of the seed, the epoch and the consumer, so the rest follows);
+        the samples they came from are read but not decoded."""
+        k = 0
         for s in self.samples(epoch, rank, world):
             for p in s.meta["prompts"]:
                 if self.types is None or p["type"] in self.types:
-                    yield PromptItem(s, p)
+                    k += 1
+                    if k > skip:
+                        yield PromptItem(s, p)
 
 
 def _torch_dataset_base():
@@ -323,12 +348,18 @@ def _torch_dataset_base():
 
 
 def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank: int | None = None,
-                 world_size: int | None = None, transform=None, types=None, handler=None):
+                 world_size: int | None = None, transform=None, types=None, handler=None,
+                 resume: dict | None = None, **location):
     """A torch ``IterableDataset`` of prompt items (``transform(item)`` -> what to yield;
     default: a dict of numpy arrays). Ranks come from torch.distributed when initialised
     unless given; DataLoader workers are detected inside ``__iter__``. Call
     ``set_epoch(e)`` between epochs to reshuffle. ``handler``: the per-sample error policy
-    of :class:`InsTrack`."""
+    of :class:`InsTrack`; ``location``: its ``verify``, ``retries``, ``timeout``,
+    ``cache_dir``, ``cache_bytes``, ``storage_options`` (a URL ``root``).
+
+    Resuming an interrupted epoch: a dict item carries ``consumer`` (rank x workers + worker)
+    and ``position`` (how many of that consumer's prompts it completes); give ``resume`` the
+    last ``{consumer: position}`` seen and the epoch goes on from there, each prompt once."""
     base = _torch_dataset_base()
 
     class _torch_prompts(base):
@@ -352,10 +383,16 @@ def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank
             info = get_worker_info()
             wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
             ds = InsTrack(root, split, shuffle=shuffle, seed=seed, types=types,
-                          handler=handler)
+                          handler=handler, **location)
             fn = transform or default_transform
-            for item in ds.prompts(self.epoch, rank=r * nw + wid, world=w * nw):
-                yield fn(item)
+            me = r * nw + wid
+            done = (resume or {}).get(me, 0)
+            for k, item in enumerate(ds.prompts(self.epoch, rank=me, world=w * nw, skip=done),
+                                     start=done + 1):
+                out = fn(item)
+                if isinstance(out, dict):
+                    out["consumer"], out["position"] = me, k
+                yield out
 
     return _torch_prompts()
 
@@ -380,15 +417,24 @@ def default_transform(item: PromptItem) -> dict:
 SPLIT_ALIASES = {"val": "nvs_sem_val", "train": "nvs_sem_train"}
 
 
-def resolve_split(root: Path, split: str) -> str:
+def resolve_split(root, split: str) -> str:
     """``val`` / ``train`` also name the ScanNet++ split files' manifests; an unknown split is
-    a DataError naming the splits there are."""
-    shards = Path(root) / "shards"
-    if (shards / f"{split}.json").is_file():
-        return split
-    alias = SPLIT_ALIASES.get(split)
-    if alias and (shards / f"{alias}.json").is_file():
-        return alias
+    a DataError naming the splits there are (a URL's are not listed: it names the ones
+    tried)."""
+    from .remote import as_location
+
+    loc = as_location(root)
+    tried = [split] + ([SPLIT_ALIASES[split]] if split in SPLIT_ALIASES else [])
+    for name in tried:
+        if loc.url:
+            if loc.exists(f"shards/{name}.json"):
+                return name
+        elif (loc.root / "shards" / f"{name}.json").is_file():
+            return name
+    shards = loc.join("shards")
+    if loc.url:
+        raise DataError(f"no split {split!r} in the dataset (no manifest "
+                        f"{' or '.join(f'{n}.json' for n in tried)})", path=shards)
     there = sorted(p.stem for p in shards.glob("*.json")) if shards.is_dir() else []
     raise DataError(f"no split {split!r} in the dataset (there: {', '.join(there) or 'none'})",
                     path=shards)
@@ -396,6 +442,8 @@ def resolve_split(root: Path, split: str) -> str:
 
 def manifest_sha(dataset: Path, split: str) -> str:
     """sha256 of a split's manifest: which shards a checkpoint or a score was made from."""
-    from .units import sha256_path
+    import hashlib
 
-    return sha256_path(Path(dataset) / "shards" / f"{split}.json")
+    from .remote import as_location
+
+    return hashlib.sha256(as_location(dataset).read_bytes(f"shards/{split}.json")).hexdigest()

@@ -125,28 +125,47 @@ def write_split(out_root: Path, split: str, samples, cfg) -> dict:
 
 # ---------------------------------------------------------------------------------------------
 # reading
-def read_manifest(out_root: Path, split: str) -> dict:
-    p = Path(out_root) / "shards" / f"{split}.json"
-    if not p.is_file():
-        raise DataError(f"no manifest for split {split!r} (the split is not complete)", path=p)
+def read_manifest(out_root, split: str) -> dict:
+    """The split's wids manifest, from a directory or a URL (:mod:`instrack.remote`)."""
+    from .remote import as_location
+
+    loc = as_location(out_root)
+    rel = f"shards/{split}.json"
     try:
-        m = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"manifest is not valid JSON ({exc})", path=p)
+        raw = loc.read_bytes(rel)
+    except DataError as exc:
+        if "not found" in str(exc):
+            raise DataError(f"no manifest for split {split!r} (the split is not complete)",
+                            path=loc.join(rel))
+        raise
+    try:
+        m = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"manifest is not valid JSON ({exc})", path=loc.join(rel))
     if m.get("__kind__") != MANIFEST_KIND or not isinstance(m.get("shardlist"), list):
-        raise DataError("not a wids shard-list manifest", path=p)
+        raise DataError("not a wids shard-list manifest", path=loc.join(rel))
     return m
 
 
-def shard_paths(out_root: Path, split: str) -> list[tuple[Path, dict]]:
-    base = Path(out_root) / "shards"
-    return [(base / s["url"], s) for s in read_manifest(out_root, split)["shardlist"]]
+def shard_paths(out_root, split: str) -> list[tuple]:
+    """(path, manifest entry) per shard: a Path for a directory, a URL string for a URL."""
+    from .remote import as_location
+
+    loc = as_location(out_root)
+    return [(loc.join(f"shards/{s['url']}"), s)
+            for s in read_manifest(loc, split)["shardlist"]]
 
 
-def verify_split(out_root: Path, split: str) -> list[str]:
-    """sha256 and size of every shard against the manifest; returns problems (empty = ok)."""
+def verify_split(out_root, split: str) -> list[str]:
+    """sha256 and size of every shard against the manifest; returns problems (empty = ok).
+    A URL's shards are streamed once each, hashed as they come."""
+    from .remote import as_location
+
+    loc = as_location(out_root)
+    if loc.url:
+        return _verify_remote(loc, split)
     problems = []
-    for path, s in shard_paths(out_root, split):
+    for path, s in shard_paths(loc, split):
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue
@@ -157,21 +176,49 @@ def verify_split(out_root: Path, split: str) -> list[str]:
     return problems
 
 
+def _verify_remote(loc, split: str) -> list[str]:
+    import hashlib
+
+    problems = []
+    for s in read_manifest(loc, split)["shardlist"]:
+        rel = f"shards/{s['url']}"
+        h, n = hashlib.sha256(), 0
+        try:
+            with loc.open_shard(rel, s["filesize"]) as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+                    n += len(chunk)
+        except DataError as exc:
+            problems.append(str(exc))
+            continue
+        if n != s["filesize"]:
+            problems.append(f"{loc.join(rel)}: {n} bytes, manifest says {s['filesize']}")
+        elif h.hexdigest() != s["sha256"]:
+            problems.append(f"{loc.join(rel)}: sha256 differs from the manifest")
+    return problems
+
+
 def _check_name(name: str, shard: Path) -> None:
     if (not name or name.startswith("/") or "/" in name or "\\" in name or ".." in name.split(".")
             or name.startswith("..")):
         raise DataError(f"unsafe member name {name!r}", path=shard)
 
 
-def iter_tar_samples(shard: Path):
+def iter_tar_samples(shard, stream=None):
     """Yield ``(key, {suffix: bytes})`` from one shard, never trusting the tar.
 
-    Member names with ``/``, ``..`` or an absolute path, non-regular members and truncated
-    data raise :class:`DataError` naming the shard. Nothing is unpickled here or downstream.
+    ``stream``: the shard's bytes as a binary stream (a URL's, read front to back); else the
+    file ``shard`` is opened. Member names with ``/``, ``..`` or an absolute path, non-regular
+    members and truncated data raise :class:`DataError` naming the shard. Nothing is unpickled
+    here or downstream. A sample is yielded only once all its members are read.
     """
-    shard = Path(shard)
+    if stream is None:
+        shard = Path(shard)
     try:
-        tf = tarfile.open(shard, mode="r:")
+        tf = (tarfile.open(shard, mode="r:") if stream is None else
+              tarfile.open(fileobj=stream, mode="r|"))
+    except DataError:
+        raise
     except (tarfile.TarError, OSError) as exc:
         raise DataError(f"cannot open shard ({exc})", path=shard)
     key, members = None, {}

@@ -252,18 +252,21 @@ def check_publication(out_root: Path) -> list[str]:
     against the manifests: [] = both name every shard with the manifest's checksum (the
     shards against their manifest are :func:`instrack.shards.verify_split`'s; no tar is
     hashed twice), the manifests' own checksums against their files."""
-    from ..shards import read_manifest
-    from ..units import sha256_path
+    import hashlib
 
-    out = Path(out_root)
-    splits = sorted(p.stem for p in (out / "shards").glob("*.json"))
-    manifests = {sp: read_manifest(out, sp) for sp in splits}
+    from ..remote import as_location
+    from ..shards import read_manifest
+
+    loc = as_location(out_root)
+    splits = dataset_splits(loc)
+    manifests = {sp: read_manifest(loc, sp) for sp in splits}
     expect = {sp: {f"shards/{s['url']}": s["sha256"] for s in m["shardlist"]}
               for sp, m in manifests.items()}
     listed = {sp: list(e) for sp, e in expect.items()}
     problems = []
-    card = out / "README.md"
-    header = _header_files(card.read_text()) if card.is_file() else None
+    card = loc.join("README.md")
+    header = (_header_files(loc.read_bytes("README.md").decode())
+              if loc.exists("README.md") else None)
     if header is None:
         problems.append(f"{card}: no dataset-repository header (configs / data_files; a "
                         "dataset packed before instrack wrote one: `instrack run` again packs it)")
@@ -271,16 +274,17 @@ def check_publication(out_root: Path) -> list[str]:
         for sp in splits:
             if sorted(header.get(sp, [])) != sorted(listed[sp]):
                 problems.append(f"{card}: the header's {sp} files are not the manifest's shards")
-    cpath = out / "croissant.json"
-    if not cpath.is_file():
+    cpath = loc.join("croissant.json")
+    if not loc.exists("croissant.json"):
         return problems + [f"{cpath}: missing (`instrack run` again writes it with the shards)"]
     try:
-        doc = json.loads(cpath.read_text())
+        doc = json.loads(loc.read_bytes("croissant.json"))
     except (OSError, ValueError) as exc:
         return problems + [f"{cpath}: unreadable ({exc})"]
     objs = {d["contentUrl"]: d for d in doc.get("distribution", []) if "contentUrl" in d}
     for sp in splits:
-        want = {**expect[sp], f"shards/{sp}.json": sha256_path(out / "shards" / f"{sp}.json")}
+        want = {**expect[sp], f"shards/{sp}.json": hashlib.sha256(
+            loc.read_bytes(f"shards/{sp}.json")).hexdigest()}
         for url, sha in want.items():
             d = objs.get(url)
             if d is None:
@@ -288,6 +292,20 @@ def check_publication(out_root: Path) -> list[str]:
             elif sha != d.get("sha256"):
                 problems.append(f"{cpath}: {url}: sha256 differs from croissant.json")
     return problems
+
+
+def dataset_splits(root) -> list[str]:
+    """The splits a dataset directory or URL has manifests for (a URL cannot be listed: the
+    release's split names are tried, then any the card's header names)."""
+    from ..remote import as_location
+
+    loc = as_location(root)
+    if not loc.url:
+        return sorted(p.stem for p in (loc.root / "shards").glob("*.json"))
+    names = {"nvs_sem_train", "nvs_sem_val"}
+    if loc.exists("README.md"):
+        names |= set(_header_files(loc.read_bytes("README.md").decode()) or {})
+    return sorted(n for n in names if loc.exists(f"shards/{n}.json"))
 
 
 def _header_files(text: str) -> dict | None:
