@@ -208,16 +208,25 @@ class InsTrack:
     stream); a callable ``handler(exc) -> bool`` is told and goes on when it returns True.
     With a handler every sample is decoded as it is read, so a bad member skips its sample
     instead of surfacing later in the caller's code.
+
+    root: a directory, or its URL (``http(s)://``, ``s3://``, any fsspec URL: see
+    :mod:`instrack.remote`). ``verify``: read each shard whole and check its sha256 against
+    the manifest before any of its samples (else shards stream). ``retries``, ``timeout``
+    (seconds per socket operation), ``backoff`` (seconds, doubled per retry): a network's
+    faults; ``cache_dir`` / ``cache_bytes``: keep whole checked shards on disk (``verify``),
+    evicting the least recently used; ``storage_options``: fsspec's, for other schemes.
     """
 
     def __init__(self, root, split: str, *, shuffle: bool = False, seed: int = 0,
                  rank: int = 0, world_size: int = 1, types: tuple | None = None,
                  handler=None, verify: bool = False, retries: int = 3, timeout: float = 60.0,
-                 cache_dir=None, cache_bytes: int | None = None, storage_options=None):
+                 backoff: float = 0.5, cache_dir=None, cache_bytes: int | None = None,
+                 storage_options=None):
         from .remote import Location
 
-        self.location = Location(root, retries=retries, timeout=timeout, cache_dir=cache_dir,
-                                 cache_bytes=cache_bytes, storage_options=storage_options)
+        self.location = Location(root, retries=retries, timeout=timeout, backoff=backoff,
+                                 cache_dir=cache_dir, cache_bytes=cache_bytes,
+                                 storage_options=storage_options)
         self.root = self.location.root  # a Path, or the URL
         self.verify_shards = verify
         self.split = split = resolve_split(self.location, split)  # val / train: ScanNet++'s

@@ -9,6 +9,12 @@ from pathlib import Path
 from ..units import write_atomic, write_json_atomic
 
 
+def _dataset_arg(value):
+    from ..cli import dataset_arg as arg
+
+    return arg(value)
+
+
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="the PIST benchmark: reference models and scoring")
     bs = b.add_subparsers(dest="bench_command", required=True)
@@ -21,7 +27,8 @@ def add_commands(sub) -> None:
     r.add_argument("--no-floors", action="store_true",
                    help="do not add the two floors (empty, reference-only: models that know "
                         "nothing, run first by default; they cost nothing)")
-    r.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
+    r.add_argument("--dataset", type=_dataset_arg, required=True,
+                   help="output root of instrack run, or its URL (http(s)://, s3://, ...)")
     r.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     r.add_argument("--report", type=Path, required=True, help="report directory")
     r.add_argument("--shuffle", action="store_true",
@@ -42,7 +49,8 @@ def add_commands(sub) -> None:
     r.set_defaults(func=cmd_run)
     _add_train(bs, d)
     s = bs.add_parser("score", help="score a predictions directory")
-    s.add_argument("--dataset", type=Path, required=True)
+    s.add_argument("--dataset", type=_dataset_arg, required=True,
+                   help="output root of instrack run, or its URL (http(s)://, s3://, ...)")
     s.add_argument("--split", default="val")
     s.add_argument("--predictions", type=Path, required=True)
     s.add_argument("--name", default=None, help="row name (default: the directory's name)")
@@ -158,12 +166,22 @@ def _prompt_count(dataset: Path, split: str) -> int | None:
     from ..errors import DataError
     from ..pack.stats import RunStats
 
-    path = Path(dataset) / "stats.json"
-    if not path.is_file():
-        return None
+    from ..remote import as_location
+
+    loc = as_location(dataset)
+    if not loc.url:
+        path = Path(dataset) / "stats.json"
+        if not path.is_file():
+            return None
+        try:
+            return RunStats.read(path).splits[split].prompts
+        except (DataError, KeyError):
+            return None
     try:
-        return RunStats.read(path).splits[split].prompts
-    except (DataError, KeyError):
+        import json
+
+        return RunStats.from_json(json.loads(loc.read_bytes("stats.json"))).splits[split].prompts
+    except (DataError, KeyError, ValueError, TypeError):
         return None
 
 
