@@ -138,6 +138,12 @@ def write_sheet(path: Path, sheet: np.ndarray) -> None:
     cv2.imwrite(str(path), sheet[:, :, ::-1])
 
 
+def _dataset_arg(value):
+    from .cli import dataset_arg
+
+    return dataset_arg(value)
+
+
 def select_items(dataset: Path, split: str, sample: str | None = None,
                  prompt: str | None = None, random_n: int | None = None, seed: int = 0):
     from .data import InsTrack
@@ -159,7 +165,8 @@ def select_items(dataset: Path, split: str, sample: str | None = None,
 def add_commands(sub) -> None:
     d = "(default: %(default)s)"
     s = sub.add_parser("show", help="contact sheets of samples/prompts, or statistics plots")
-    s.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
+    s.add_argument("--dataset", type=_dataset_arg, required=True,
+                   help="output root of instrack run, or its URL (http(s)://, s3://, ...)")
     s.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--sample", default=None, help="one sample key: a sheet per prompt of it")
@@ -194,8 +201,9 @@ def cmd_show(a) -> int:
         from .pack.plots import dataset_plots
 
         plots = dataset_plots(a.dataset, a.out)  # from stats.json: no shard read
-        card = a.dataset / "README.md"
-        if card.is_file() and a.out.resolve().is_relative_to(a.dataset.resolve()):
+        card = Path(a.dataset) / "README.md"
+        if not isinstance(a.dataset, str) and card.is_file() and \
+                a.out.resolve().is_relative_to(a.dataset.resolve()):
             link_plots_in_card(card, [p.resolve() for p in plots])
         for p in plots:
             print(p)

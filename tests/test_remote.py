@@ -227,3 +227,20 @@ def test_bench_score_over_http_writes_the_local_results(many, plain, tmp_path):
                      pred, "--report", str(tmp_path / where)]) == 0
     assert (tmp_path / "http" / "results.md").read_text() == \
         (tmp_path / "local" / "results.md").read_text()
+
+
+def test_show_and_browse_read_a_url_as_the_directory(many, plain, tmp_path):
+    import filecmp
+
+    for where, ds in (("local", str(many)), ("http", plain.url)):
+        assert main(["show", "--dataset", ds, "--split", "val", "--random", "2", "--out",
+                     str(tmp_path / f"sheets-{where}")]) == 0
+        assert main(["browse", "--dataset", ds, "--split", "val", "--out",
+                     str(tmp_path / f"site-{where}")]) == 0
+    a, b = tmp_path / "sheets-local", tmp_path / "sheets-http"
+    names = sorted(p.name for p in a.iterdir())
+    assert names and names == sorted(p.name for p in b.iterdir())
+    assert all(filecmp.cmp(a / n, b / n, shallow=False) for n in names)
+    sa, sb = tmp_path / "site-local" / "data" / "s", tmp_path / "site-http" / "data" / "s"
+    pages = sorted(p.name for p in sa.iterdir())
+    assert pages and all(filecmp.cmp(sa / n, sb / n, shallow=False) for n in pages)

@@ -232,11 +232,19 @@ def _write_js(path: Path, var: str, doc) -> int:
     return len(data)
 
 
+def _dataset_arg(value):
+    from ..cli import dataset_arg
+
+    return dataset_arg(value)
+
+
 def build_site(dataset: Path, split: str, out: Path, pred_dirs: list[Path] = (),
                cfg: SiteConfig = SiteConfig(), progress=None) -> dict:
     """Write the site; returns {samples, prompts, bytes, models}. The site is built in a
     sibling temporary directory and moved into place, so ``out`` is never half-written."""
-    dataset, out = Path(dataset), Path(out)
+    from ..remote import is_url
+
+    dataset, out = (dataset if is_url(dataset) else Path(dataset)), Path(out)
     split = resolve_split(dataset, split)
     names_dirs = model_names(pred_dirs)
     scores = score_predictions(dataset, split, names_dirs, cfg.workers)
@@ -284,7 +292,8 @@ def _write_site(tmp: Path, dataset: Path, split: str, names_dirs: dict, scores: 
 def add_commands(sub) -> None:
     d = "(default: %(default)s)"
     s = sub.add_parser("browse", help="a static site to page through a split (open index.html)")
-    s.add_argument("--dataset", type=Path, required=True, help="output root of instrack run")
+    s.add_argument("--dataset", type=_dataset_arg, required=True,
+                   help="output root of instrack run, or its URL (http(s)://, s3://, ...)")
     s.add_argument("--split", default="val", help=f"split (val = nvs_sem_val) {d}")
     s.add_argument("--out", type=Path, required=True, help="the site's directory")
     s.add_argument("--predictions", type=Path, nargs="*", default=[], metavar="DIR",

@@ -14,7 +14,7 @@ def write_stats_page(dataset: Path, site: Path) -> Path:
     from ..pack.plots import stats_plots
     from ..pack.stats import RunStats
 
-    stats = RunStats.read(Path(dataset) / "stats.json")  # read once; no shard opened
+    stats = RunStats.of_dataset(dataset)  # read once; no shard opened
     body = card_doc(stats).html()  # the card's blocks as HTML (its Markdown is not read)
     plots = stats_plots(stats, site / "stats")
     figs = "".join(f"<figure><img src='stats/{p.name}' alt='{p.stem}'>"

@@ -17,7 +17,7 @@ STATS_PLOTS = ("per_scene.png", "visibility.png", "prompts.png", "spread.png")
 
 def dataset_plots(dataset: Path, out: Path) -> list[Path]:
     """:func:`stats_plots` of an output root's ``stats.json`` (a DataError when unreadable)."""
-    return stats_plots(RunStats.read(Path(dataset) / "stats.json"), out)
+    return stats_plots(RunStats.of_dataset(dataset), out)
 
 
 def _sum(dicts) -> dict:

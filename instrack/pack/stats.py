@@ -228,3 +228,17 @@ class RunStats:
             return cls.from_json(json.loads(Path(path).read_text()))
         except (OSError, ValueError, TypeError) as exc:
             raise DataError(f"run statistics unreadable ({exc})", path=path)
+
+    @classmethod
+    def of_dataset(cls, dataset) -> "RunStats":
+        """The ``stats.json`` of a dataset directory or URL (:mod:`instrack.remote`)."""
+        from ..errors import DataError
+        from ..remote import as_location
+
+        loc = as_location(dataset)
+        if not loc.url:
+            return cls.read(Path(dataset) / "stats.json")
+        try:
+            return cls.from_json(json.loads(loc.read_bytes("stats.json")))
+        except (ValueError, TypeError) as exc:
+            raise DataError(f"run statistics unreadable ({exc})", path=loc.join("stats.json"))
