@@ -244,3 +244,13 @@ def test_show_and_browse_read_a_url_as_the_directory(many, plain, tmp_path):
     sa, sb = tmp_path / "site-local" / "data" / "s", tmp_path / "site-http" / "data" / "s"
     pages = sorted(p.name for p in sa.iterdir())
     assert pages and all(filecmp.cmp(sa / n, sb / n, shallow=False) for n in pages)
+
+
+def test_the_docs_streaming_recipe(many, plain, tmp_path):
+    from recipes import run_python
+
+    ns = run_python("stream", {"URL": plain.url, "CACHE": tmp_path / "cache"})
+    local = next(iter(InsTrack(many, "val").prompts()))
+    assert ns["first"].prompt == local.prompt and ns["first"].rgb[0].tobytes() == \
+        local.rgb[0].tobytes()
+    assert len(list(ns["loader"])) == sum(1 for _ in InsTrack(many, "train").prompts())
