@@ -285,7 +285,9 @@ class InsTrack:
                 for key, members in self._read_shard(path):
                     n_read += 1
                     s = self._sample(key, members, path, stride, index)
-                    if s is not None:
+                    if s is not None and not self.shuffle:
+                        yield s  # in shard order: as it is read (a stream's sample at once)
+                    elif s is not None:
                         batch.append(s)
                 if n_read != expected[path]:  # e.g. a shard cut exactly at a sample boundary
                     raise DataError(f"shard holds {n_read} samples, the manifest says "

@@ -254,3 +254,40 @@ def test_the_docs_streaming_recipe(many, plain, tmp_path):
     assert ns["first"].prompt == local.prompt and ns["first"].rgb[0].tobytes() == \
         local.rgb[0].tobytes()
     assert len(list(ns["loader"])) == sum(1 for _ in InsTrack(many, "train").prompts())
+
+
+def test_python_m_http_server_killed_after_three_prompts(many):
+    """Issue #48's check as a user runs it: ``python -m http.server`` serving the directory;
+    the same prompts, frames and masks as the directory; killed after three prompts, the
+    iteration raises instrack's DataError naming a shard within 120 s."""
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind",
+                             "127.0.0.1", "-d", str(many)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        url = f"http://127.0.0.1:{port}/"
+        for _ in range(100):
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        assert _prompts(url) == _prompts(many)
+        InsTrack(url, SPLIT).verify()
+        t0 = time.time()
+        with pytest.raises(DataError) as err:
+            for k, _ in enumerate(InsTrack(url, "nvs_sem_train").prompts()):
+                if k == 2:
+                    proc.kill()
+                    proc.wait()
+        assert time.time() - t0 < 120
+        assert "/shards/nvs_sem_train/instrack-nvs_sem_train-" in str(err.value)
+    finally:
+        proc.kill()
+        proc.wait()
