@@ -39,7 +39,7 @@ import numpy as np
 #: per stage, the work terms its seconds are a sum of (see :func:`features`)
 TERMS = {
     "subsample": ("scene", "faces", "frames_in", "frames_posed"),
-    "raster": ("scene", "kept", "kept_pixels", "decoded_pixels"),
+    "raster": ("scene", "faces", "kept", "kept_pixels", "decoded_pixels"),
     "prompts": ("scene", "kept", "kept_pixels"),
     "text": ("scene", "kept"),
 }
@@ -166,12 +166,17 @@ def fit(samples: list[tuple[Work, dict]], target_keep: float) -> dict:
 
 # ---------------------------------------------------------------------------------------------
 # calibration
-def calibration_spec(width: int, height: int, faces: int) -> list[dict]:
+def calibration_spec(width: int, height: int, faces: int, release_form: bool = True
+                     ) -> list[dict]:
     """The calibration scenes: four small ones at 192x144 and 20k faces (extracted, the video
     form, a subset extraction, fewer frames) and two of the class being planned (``width`` x
-    ``height``, ``faces``): the video form with its mesh, and extracted with a small mesh. The
-    two large ones hold 30 frames: a synthetic 1920x1440 frame takes about 2.7 s to render and
-    encode here, so they are most of a calibration's 3 to 4 minutes at ScanNet++'s size."""
+    ``height``, ``faces``, in the form of the root's largest scene: the release form, or
+    extracted), with 60 and 180 frames, so the raster stage's cost per kept frame at that size
+    (a video frame decoded and encoded as JPEG, or a JPEG read), in the steady state its
+    threads reach after a few frames, is told from its cost per scene (the mesh's faces mapped
+    to objects). Their colour is rendered at a quarter of the size and resized up, and their
+    video encoded with x264's assembly (``SynthConfig.render_scale``, ``fast_video``): a full
+    1920x1440 synthetic frame takes 2.5 s to make here, these a tenth of that."""
     small = {"width": 192, "height": 144, "faces": 20000}
     big = {"width": width, "height": height}
     return [
@@ -179,16 +184,17 @@ def calibration_spec(width: int, height: int, faces: int) -> list[dict]:
         dict(small, scene_id="ca11b0000b", frames=240, release_form=True),
         dict(small, scene_id="ca11b0000c", frames=1200, image_stride=10, release_form=False),
         dict(small, scene_id="ca11b0000d", frames=80, release_form=False),
-        dict(big, scene_id="ca11b0000e", frames=30, faces=faces, release_form=True),
-        dict(big, scene_id="ca11b0000f", frames=30, faces=20000, release_form=False),
+        dict(big, scene_id="ca11b0000e", frames=60, faces=faces, release_form=release_form),
+        dict(big, scene_id="ca11b0000f", frames=180, faces=faces, release_form=release_form),
     ]
 
 
-def calibrate(work_dir: Path, width: int, height: int, faces: int, target_keep: float,
-              work_of, progress=print) -> CostModel:
+def calibrate(work_dir: Path, size: tuple, target_keep: float, work_of,
+              progress=print) -> CostModel:
     """Write the calibration scenes into ``work_dir``, run each alone with ``instrack run
     --workers 1 --scenes ID``, and fit the model to the units' seconds. ``work_of(root,
-    scene_id)``: a scene's :class:`Work` as doctor counts it."""
+    scene_id)``: a scene's :class:`Work` as doctor counts it. ``size``: (width, height, faces,
+    release_form) of the class being planned."""
     import subprocess
     import sys
 
@@ -196,12 +202,14 @@ def calibrate(work_dir: Path, width: int, height: int, faces: int, target_keep: 
 
     work_dir = Path(work_dir)
     root = work_dir / "scannetpp"
+    width, height, faces, release_form = size
     spec = [dict(s, split="nvs_sem_train", n_objects=8) for s in calibration_spec(
-        width, height, faces)]
+        width, height, faces, release_form)]
     t0 = time.perf_counter()
     progress(f"calibrating on this machine: writing {len(spec)} synthetic scenes (two of "
              f"{width}x{height}, {faces:,} faces) ...")
-    synthesize(root, spec=spec, cfg=SynthConfig(dslr_frames=0), seed=11, workers=1)
+    synthesize(root, spec=spec, cfg=SynthConfig(dslr_frames=0, render_scale=4, fast_video=True),
+               seed=11, workers=1)
     samples, pack, sizes = [], [], []
     for s in spec:
         sid = s["scene_id"]

@@ -369,11 +369,13 @@ def _cost_model(a, reports, keep: float):
             str(a.cost_model)
     ok = [r for r in reports if r.ok and r.width and r.faces]
     big = max(ok, key=lambda r: (r.width * r.height, r.faces))
-    return _calibrated(a, big.width, big.height, big.faces, keep), \
-        f"calibrated here at {big.width}x{big.height}, {big.faces:,} faces"
+    video = bool(big.decoded)
+    return _calibrated(a, (big.width, big.height, big.faces, video), keep), \
+        f"calibrated here at {big.width}x{big.height}, {big.faces:,} faces, " \
+        f"{'the release form' if video else 'extracted'}"
 
 
-def _calibrated(a, width: int, height: int, faces: int, keep: float):
+def _calibrated(a, size: tuple, keep: float):
     import tempfile
 
     from .cost import calibrate
@@ -385,9 +387,9 @@ def _calibrated(a, width: int, height: int, faces: int, keep: float):
         return work_counter(root, keep)(sid)
 
     if a.calibration_dir:
-        return calibrate(a.calibration_dir, width, height, faces, keep, work_of, progress=say)
+        return calibrate(a.calibration_dir, size, keep, work_of, progress=say)
     with tempfile.TemporaryDirectory(prefix="instrack-calibration-") as tmp:
-        return calibrate(Path(tmp), width, height, faces, keep, work_of, progress=say)
+        return calibrate(Path(tmp), size, keep, work_of, progress=say)
 
 
 def cmd_doctor(a) -> int:
@@ -480,9 +482,9 @@ def _cmd_plan(a, keep: float) -> int:
         source = str(a.cost_model)
     else:
         big = max(works.values(), key=lambda w: (w.pixels, w.faces))
-        size = (big.width, big.height, big.faces) if measured else tuple(
-            TYPICAL_SIZE[k] for k in ("width", "height", "faces"))
-        model = _calibrated(a, *size, keep)
+        size = (big.width, big.height, big.faces, bool(big.decoded)) if measured else tuple(
+            TYPICAL_SIZE[k] for k in ("width", "height", "faces")) + (True,)
+        model = _calibrated(a, size, keep)
         source = f"calibrated here at {size[0]}x{size[1]}, {size[2]:,} faces"
     cores = _cores()
     machines = {f"this machine ({cores} cores, --workers {cores})": (1, cores),

@@ -421,8 +421,9 @@ class VideoWriter:
     """Encode BGR (or gray) uint8 frames one at a time as H.264 (``crf``; yuv420p, or gray for
     masks) with PyAV: the release's ``rgb.mkv`` / ``rgb_mask.mkv`` form, for synthetic scenes."""
 
-    def __init__(self, path: Path, fps: int = 60, gray: bool = False, crf: int = 17):
-        self.path, self.fps, self.gray, self.crf = Path(path), fps, gray, crf
+    def __init__(self, path: Path, fps: int = 60, gray: bool = False, crf: int = 17,
+                 fast: bool = False):
+        self.path, self.fps, self.gray, self.crf, self.fast = Path(path), fps, gray, crf, fast
         self._c = self._st = None
         self._slot = -1
 
@@ -447,6 +448,9 @@ class VideoWriter:
             st.options = {"crf": str(self.crf), "preset": "veryfast", "threads": "1",
                           "x264-params": "asm=0"}
             st.codec_context.thread_count = 1
+            if self.fast:  # not byte-identical: calibration scenes only (SynthConfig.fast_video)
+                st.options = {"crf": str(self.crf), "preset": "veryfast"}
+                st.codec_context.thread_count = 0
         fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img),
                                         format="gray" if self.gray else "bgr24")
         self._slot = self._slot + 1 if slot is None else int(slot)

@@ -68,3 +68,10 @@ class SynthConfig:
     object_id_offset: int = 0
     """each segGroup's id is its objectId + this (real files may have id != objectId; maps,
     prompts and text name the objectId)"""
+    render_scale: int = 1
+    """iPhone colour images rendered at 1/k of their size and resized up: a scene that costs a
+    fraction to write, for measuring what the stages cost (doctor's calibration), whose cost
+    does not depend on what the pixels show; 1 for scenes to look at"""
+    fast_video: bool = False
+    """rgb.mkv and rgb_mask.mkv encoded with x264's assembly and threads: faster, but the
+    bytes then differ between runs and CPUs (calibration scenes only, never fixtures)"""

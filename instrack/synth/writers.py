@@ -137,8 +137,9 @@ def _write_iphone(paths, cfg, model: SceneModel, poses, rng, noise_rng, points_r
     d.mkdir(parents=True, exist_ok=True)
     unaligned = np.eye(4)
     unaligned[:3, 3] = rng.normal(0, 1, 3)
-    rgb_video = VideoWriter(paths.iphone_dir / "rgb.mkv") if cfg.release_form else None
-    mask_video = (VideoWriter(paths.iphone_dir / "rgb_mask.mkv", gray=True)
+    rgb_video = (VideoWriter(paths.iphone_dir / "rgb.mkv", fast=cfg.fast_video)
+                 if cfg.release_form else None)
+    mask_video = (VideoWriter(paths.iphone_dir / "rgb_mask.mkv", gray=True, fast=cfg.fast_video)
                   if cfg.release_form and cfg.anonymize_every else None)
     meta, depth_frames = {}, []
     gap_at, gap_k = (tuple(cfg.video_gap) + (0, 0))[:2]
@@ -148,7 +149,7 @@ def _write_iphone(paths, cfg, model: SceneModel, poses, rng, noise_rng, points_r
         meta[fid] = _pose_record(i, T, len(poses), unaligned, cam, cfg)
         if not cfg.release_form and i % cfg.image_stride:
             continue  # extracted form: only every k-th frame was extracted
-        bgr = model.colour_image(cam, T)[:, :, ::-1]
+        bgr = _colour(model, cam, T, cfg.render_scale)[:, :, ::-1]
         if cfg.stamp_frames:
             bgr = stamp_number(bgr, i)
         mask = anon_mask(cam.width, cam.height, i, cfg.anonymize_every)
@@ -216,3 +217,14 @@ def _write_colmap(directory: Path, model: str, cam: Camera, params: tuple, image
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
         "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
         f"# Number of images: {len(images)}, mean observations per image: 6\n" + "".join(lines))
+
+
+def _colour(model, cam, T, scale: int):
+    """The frame's colour image; rendered at 1/scale and resized up when scale > 1."""
+    if scale <= 1:
+        return model.colour_image(cam, T)
+    import cv2
+
+    small = cam.scaled(max(1, cam.width // scale), max(1, cam.height // scale))
+    return cv2.resize(model.colour_image(small, T), (cam.width, cam.height),
+                      interpolation=cv2.INTER_LINEAR)
