@@ -20,7 +20,7 @@ measured where they are used, not extrapolated from a small scene. Each calibrat
 run alone (``--workers 1``), as a scene is timed alone.
 
 **What it leaves out**: the shard step and the card (the split's, after the units; measured
-apart in the calibration: :attr:`CostModel.pack_per_kept`), the text sources' size, a machine
+apart in the calibration: :attr:`CostModel.pack_per_kept_pixel`), the text sources' size, a machine
 busy with other work, and frames the run drops for reasons only their contents show (NaN poses,
 unreadable JPEGs, ``--min-fit``).
 """
@@ -119,8 +119,10 @@ class CostModel:
     coef: dict
     """stage -> {term: seconds per unit}"""
     target_keep: float
-    pack_per_kept: float = 0.0
-    """seconds the shard step spends per kept frame, at the calibration's largest frames"""
+    pack_per_kept_pixel: float = 0.0
+    """seconds the shard step (in the driver, after the units) spends per kept frame's pixel"""
+    pack_fixed: float = 0.0
+    """seconds a run spends outside its units once (process start, imports, the card)"""
     bytes_per_kept_pixel: dict = field(default_factory=dict)
     """{"units": ..., "shards": ...}: output bytes per kept frame's pixel"""
     calibration: list = field(default_factory=list)
@@ -171,7 +173,7 @@ def calibration_spec(width: int, height: int, faces: int, release_form: bool = T
     """The calibration scenes: four small ones at 192x144 and 20k faces (extracted, the video
     form, a subset extraction, fewer frames) and two of the class being planned (``width`` x
     ``height``, ``faces``, in the form of the root's largest scene: the release form, or
-    extracted), with 60 and 180 frames, so the raster stage's cost per kept frame at that size
+    extracted), with 60 and 240 frames, so the raster stage's cost per kept frame at that size
     (a video frame decoded and encoded as JPEG, or a JPEG read), in the steady state its
     threads reach after a few frames, is told from its cost per scene (the mesh's faces mapped
     to objects). Their colour is rendered at a quarter of the size and resized up, and their
@@ -185,19 +187,18 @@ def calibration_spec(width: int, height: int, faces: int, release_form: bool = T
         dict(small, scene_id="ca11b0000c", frames=1200, image_stride=10, release_form=False),
         dict(small, scene_id="ca11b0000d", frames=80, release_form=False),
         dict(big, scene_id="ca11b0000e", frames=60, faces=faces, release_form=release_form),
-        dict(big, scene_id="ca11b0000f", frames=180, faces=faces, release_form=release_form),
+        dict(big, scene_id="ca11b0000f", frames=240, faces=faces, release_form=release_form),
     ]
 
 
 def calibrate(work_dir: Path, size: tuple, target_keep: float, work_of,
-              progress=print) -> CostModel:
+              progress=print, repeats: int = 3) -> CostModel:
     """Write the calibration scenes into ``work_dir``, run each alone with ``instrack run
     --workers 1 --scenes ID``, and fit the model to the units' seconds. ``work_of(root,
     scene_id)``: a scene's :class:`Work` as doctor counts it. ``size``: (width, height, faces,
-    release_form) of the class being planned."""
-    import subprocess
-    import sys
-
+    release_form) of the class being planned; ``repeats``: runs of each scene, each stage's
+    median kept (a 2-core VM's speed wanders by a third, and one run of a few seconds is at
+    its mercy)."""
     from .synth import SynthConfig, synthesize
 
     work_dir = Path(work_dir)
@@ -213,35 +214,53 @@ def calibrate(work_dir: Path, size: tuple, target_keep: float, work_of,
     samples, pack, sizes = [], [], []
     for s in spec:
         sid = s["scene_id"]
-        out = work_dir / f"out-{sid}"
         progress(f"calibrating: instrack run --scenes {sid} ({s['width']}x{s['height']}, "
-                 f"{s['frames']} frames, {s['faces']:,} faces) ...")
-        t = time.perf_counter()
-        code = subprocess.run([sys.executable, "-m", "instrack.cli", "run", "--scannetpp",
-                               str(root), "--out", str(out), "--scenes", sid, "--workers", "1",
-                               "--quiet", "--allow-partial"], capture_output=True,
-                              text=True).returncode  # a fresh process: a scene run alone
-        wall = time.perf_counter() - t
-        rep = json.loads((out / "run_report.json").read_text())
-        secs = {r["stage"]: r["seconds"] for r in rep["results"]
-                if r["scene_id"] == sid and r["status"] == "done"}
-        if code != 0 or not secs:
-            raise RuntimeError(f"the calibration run of {sid} failed (exit {code})")
+                 f"{s['frames']} frames, {s['faces']:,} faces), {repeats} time(s) ...")
+        runs = [_timed_run(root, work_dir / f"out-{sid}-{k}", sid) for k in range(repeats)]
+        secs = {st: float(np.median([r[0][st] for r in runs])) for st in runs[0][0]}
         w = work_of(root, sid)
         samples.append((w, secs))
-        pack.append((w, max(0.0, wall - sum(secs.values()))))
+        pack.append((w, float(np.median([r[1] for r in runs]))))
+        out = work_dir / f"out-{sid}-0"
         sizes.append((w, _du(out / "scenes"), _du(out / "shards")))
+    from scipy.optimize import nnls
+
     coef = fit(samples, target_keep)
-    big = max(pack, key=lambda p: p[0].pixels * p[0].kept)
+    # the run's time outside its units: once a run, and per kept pixel (the shard step)
+    A = np.array([[1.0, w.kept * w.pixels] for w, _ in pack])
+    y = np.array([s for _, s in pack])
+    scale = A.max(axis=0)
+    (p0, p1), _ = nnls(A / scale / y[:, None], np.ones(len(y)))
     kp = sum(w.kept * w.pixels for w, _, _ in sizes[-2:])
     model = CostModel(
-        coef, target_keep, pack_per_kept=big[1] / max(1, big[0].kept),
+        coef, target_keep, pack_per_kept_pixel=float(p1 / scale[1]),
+        pack_fixed=float(p0 / scale[0]),
         bytes_per_kept_pixel={"units": sum(u for _, u, _ in sizes[-2:]) / kp,
                               "shards": sum(s for _, _, s in sizes[-2:]) / kp},
         calibration=[{"work": dataclasses.asdict(w), "seconds": s} for w, s in samples],
         machine=_machine())
     progress(f"calibrated in {time.perf_counter() - t0:.0f} s")
     return model
+
+
+def _timed_run(root: Path, out: Path, sid: str) -> tuple[dict, float]:
+    """({stage: seconds}, the run's seconds outside its units) of ``instrack run --scenes
+    sid --workers 1`` in a fresh process (a scene run alone)."""
+    import subprocess
+    import sys
+
+    t = time.perf_counter()
+    code = subprocess.run([sys.executable, "-m", "instrack.cli", "run", "--scannetpp",
+                           str(root), "--out", str(out), "--scenes", sid, "--workers", "1",
+                           "--quiet", "--allow-partial"], capture_output=True,
+                          text=True).returncode
+    wall = time.perf_counter() - t
+    rep = json.loads((out / "run_report.json").read_text()) if code == 0 else {"results": []}
+    secs = {r["stage"]: r["seconds"] for r in rep["results"]
+            if r["scene_id"] == sid and r["status"] == "done"}
+    if code != 0 or not secs:
+        raise RuntimeError(f"the calibration run of {sid} failed (exit {code})")
+    return secs, max(0.0, wall - sum(secs.values()))
 
 
 def _du(path: Path) -> int:

@@ -245,6 +245,9 @@ def add_commands(sub) -> None:
     c.add_argument("--calibration-dir", type=Path, default=None, metavar="DIR",
                    help="write the calibration scenes and runs here and keep them (default: a "
                         "temporary directory)")
+    c.add_argument("--calibration-repeats", type=int, default=3, metavar="N",
+                   help="runs of each calibration scene, the median kept (default: "
+                        "%(default)s)")
     c.add_argument("--report", type=Path, default=None, metavar="OUT",
                    help="put a finished run's units (OUT/run_report.json) beside the estimate, "
                         "per stage")
@@ -387,9 +390,11 @@ def _calibrated(a, size: tuple, keep: float):
         return work_counter(root, keep)(sid)
 
     if a.calibration_dir:
-        return calibrate(a.calibration_dir, size, keep, work_of, progress=say)
+        return calibrate(a.calibration_dir, size, keep, work_of, progress=say,
+                         repeats=a.calibration_repeats)
     with tempfile.TemporaryDirectory(prefix="instrack-calibration-") as tmp:
-        return calibrate(Path(tmp), size, keep, work_of, progress=say)
+        return calibrate(Path(tmp), size, keep, work_of, progress=say,
+                         repeats=a.calibration_repeats)
 
 
 def cmd_doctor(a) -> int:

@@ -143,7 +143,7 @@ def make_plan(works: dict, measured: set, model: CostModel, machines: dict) -> P
     alone = [model.estimate(w) for w in works.values()]
     kept = sum(w.kept for w in works.values())
     kept_px = sum(w.kept * w.pixels for w in works.values())
-    pack = model.pack_per_kept * kept
+    pack = model.pack_fixed + model.pack_per_kept_pixel * kept_px
     sized = {}
     for label, (nodes, cores) in machines.items():
         wall, idle = schedule_chains(alone, nodes, cores)

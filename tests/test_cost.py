@@ -118,13 +118,13 @@ def test_a_plan_on_a_hand_made_size_table():
     """Two scenes of known cost: the arithmetic by hand."""
     coef = {st: {t: 0.0 for t in terms} for st, terms in TERMS.items()}
     coef["raster"]["kept"] = 1.0  # a second per kept frame, nothing else
-    model = CostModel(coef, 0.2, pack_per_kept=0.5,
+    model = CostModel(coef, 0.2, pack_per_kept_pixel=0.004, pack_fixed=3.0,
                       bytes_per_kept_pixel={"units": 2.0, "shards": 1.0})
     works = {"a": Work(1000, 100, 100, 20, 0, 10, 10), "b": Work(1000, 50, 50, 10, 0, 10, 10)}
     assert [model.estimate(w) for w in works.values()] == [20.0, 10.0]
     p = make_plan(works, {"a"}, model, {"big": (1, 64), "two cores": (1, 2), "one": (1, 1)})
     assert (p.scenes, p.measured, p.kept_frames, p.chain_seconds) == (2, 1, 30, 30.0)
-    assert p.pack_s == 15.0  # 30 kept frames x 0.5 s
+    assert p.pack_s == pytest.approx(3.0 + 30 * 100 * 0.004)  # once, then per kept pixel
     assert p.machines["big"][2] == pytest.approx(20.0 + 15.0)
     # two chains on two cores at 0.6: b's 10 s take 16.7 s, a has done 10 of its 20 by then
     # and does the other 10 alone at full speed
@@ -138,7 +138,7 @@ def _model_file(tmp_path) -> Path:
             for st, terms in TERMS.items()}
     coef["raster"]["kept_pixels"] = 1e-6
     f = tmp_path / "model.json"
-    f.write_text(json.dumps({"cost_model": CostModel(coef, 0.2, pack_per_kept=0.01,
+    f.write_text(json.dumps({"cost_model": CostModel(coef, 0.2, pack_per_kept_pixel=1e-9,
                                                      bytes_per_kept_pixel={"units": 3.0,
                                                                            "shards": 1.0})
                              .to_json()}))
