@@ -238,7 +238,7 @@ def calibrate(work_dir: Path, size: tuple, target_keep: float, work_of,
         bytes_per_kept_pixel={"units": sum(u for _, u, _ in sizes[-2:]) / kp,
                               "shards": sum(s for _, _, s in sizes[-2:]) / kp},
         calibration=[{"work": dataclasses.asdict(w), "seconds": s} for w, s in samples],
-        machine=_machine())
+        machine=machine_name())
     progress(f"calibrated in {time.perf_counter() - t0:.0f} s")
     return model
 
@@ -267,7 +267,7 @@ def _du(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
-def _machine() -> str:
+def machine_name() -> str:
     import os
     import platform
 

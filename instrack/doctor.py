@@ -248,6 +248,9 @@ def add_commands(sub) -> None:
     c.add_argument("--calibration-repeats", type=int, default=3, metavar="N",
                    help="runs of each calibration scene, the median kept (default: "
                         "%(default)s)")
+    c.add_argument("--recalibrate", action="store_true",
+                   help="calibrate again even when this machine's model for the size class "
+                        "is cached (~/.cache/instrack)")
     c.add_argument("--report", type=Path, default=None, metavar="OUT",
                    help="put a finished run's units (OUT/run_report.json) beside the estimate, "
                         "per stage")
@@ -378,7 +381,47 @@ def _cost_model(a, reports, keep: float):
         f"{'the release form' if video else 'extracted'}"
 
 
+def model_cache_path(size: tuple):
+    """Where this machine's model for a size class is kept: ``$XDG_CACHE_HOME/instrack`` (or
+    ``~/.cache/instrack``), named by the package version, the CPU, the core count and the
+    class."""
+    import hashlib
+    import os
+    import platform
+
+    from . import __version__
+    from .cost import machine_name
+
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "instrack"
+    key = json.dumps([__version__, platform.processor(), machine_name(), list(size)])
+    return base / f"cost-model-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+
+
 def _calibrated(a, size: tuple, keep: float):
+    """The model of ``size``'s class on this machine: the cached one unless --recalibrate,
+    else a calibration (then cached)."""
+    from .cost import CostModel
+    from .units import write_json_atomic
+
+    cache = model_cache_path(size)
+    if cache.is_file() and not a.recalibrate and not a.calibration_dir:
+        try:
+            model = CostModel.from_json(json.loads(cache.read_text()))
+            print(f"cost model: this machine's, calibrated earlier ({cache}; --recalibrate "
+                  "measures again)", file=sys.stderr)
+            return dataclasses.replace(model, target_keep=keep)
+        except (OSError, ValueError, TypeError):
+            pass  # unreadable: calibrate again
+    model = _calibrate(a, size, keep)
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(cache, model.to_json())
+    except OSError:
+        pass  # a read-only home: no cache, the estimate stands
+    return model
+
+
+def _calibrate(a, size: tuple, keep: float):
     import tempfile
 
     from .cost import calibrate

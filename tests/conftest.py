@@ -86,6 +86,10 @@ SLOW_MODULES = {"test_install", "test_ray", "test_text", "test_fuzz", "test_lear
 
 
 def pytest_configure(config):
+    # doctor's cost models are cached under XDG_CACHE_HOME: the tests' own, never the user's
+    import tempfile
+
+    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="instrack-test-cache-")
     config.addinivalue_line("markers", "slow: synthesizes scenes or runs the pipeline (not in "
                             "make test-fast)")
 

@@ -229,13 +229,25 @@ def test_the_loading_recipe(pipeline_out):
 def test_the_download_recipe(tiny_root, pipeline_out, tmp_path):
     """The data engineer's three commands on a root, as written: doctor, run, verify. OUT is a
     copy of the session's run of the same root, so the run finds its units done."""
+    from instrack.cost import TERMS, CostModel
+    from instrack.doctor import model_cache_path, inspect_scene
+
     root, _ = tiny_root
     out = tmp_path / "out"
     shutil.copytree(pipeline_out, out)
+    # this machine's model for the root's size class, as a user who ran doctor before has it
+    # (tests/test_doctor.py calibrates; here the recipe's commands are what is tested)
+    r = max((inspect_scene(root, p.name) for p in (root / "data").iterdir()),
+            key=lambda r: (r.width * r.height, r.faces))
+    cache = model_cache_path((r.width, r.height, r.faces, bool(r.decoded)))
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(CostModel({st: {t: 0.1 for t in terms} for st, terms
+                                           in TERMS.items()}, 0.2).to_json()))
     bin_dir = Path(sys.executable).parent
     p = run_bash("download", tmp_path, {"ROOT": str(root), "OUT": str(out),
                                          "PATH": f"{bin_dir}:/usr/bin:/bin"})
     doctor = json.loads((tmp_path / "doctor.json").read_text())
+    assert "calibrated earlier" in p.stderr and all(s["estimate_s"] for s in doctor["scenes"])
     assert doctor and "nvs_sem_val: ok" in p.stdout and "dataset repository: ok" in p.stdout
 
 

@@ -47,7 +47,8 @@ def test_doctor_reports_each_broken_scene(tiny_root, tmp_path):
 def test_doctor_estimates_the_cost(tiny_root, tmp_path, capsys):
     root, summaries = tiny_root
     report = tmp_path / "doctor.json"
-    assert main(["doctor", str(root), "--json", str(report), "--calibration-repeats", "1"]) == 0
+    assert main(["doctor", str(root), "--json", str(report), "--calibration-repeats", "1",
+                 "--recalibrate"]) == 0
     doc = json.loads(report.read_text())
     assert all(s["estimate_s"] > 0 for s in doc["scenes"])
     assert doc["estimate_total_s"] == pytest.approx(sum(s["estimate_s"] for s in doc["scenes"]))
