@@ -25,7 +25,6 @@ the hours of the earlier scheduling, one chain per two cores, are printed beside
 from __future__ import annotations
 
 import argparse
-import heapq
 import json
 import sys
 import time
@@ -36,6 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from instrack.cost import longest_first, schedule_chains  # noqa: E402
 from instrack.l3ddspec import spec_from_l3dd  # noqa: E402
 
 L3DD = Path(__file__).resolve().parents[1] / "fixtures" / "l3dd_val_scannetpp.json"
@@ -118,59 +118,6 @@ def du(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
-def schedule(costs: np.ndarray, slots: int) -> tuple[float, float]:
-    """(makespan, idle share) of longest-first list scheduling of ``costs`` on ``slots``."""
-    heap = [0.0] * min(slots, len(costs))
-    heapq.heapify(heap)
-    for c in sorted(costs, reverse=True):
-        heapq.heappush(heap, heapq.heappop(heap) + c)
-    makespan = max(heap)
-    return makespan, max(0.0, 1.0 - costs.sum() / (slots * makespan))
-
-
-def schedule_shared(alone: np.ndarray, nodes: int, cores: int, shared_rate: float
-                    ) -> tuple[float, float]:
-    """(makespan, idle share) of longest-first scheduling with a chain per core: ``alone``
-    the scenes' seconds each running alone on two cores; a node's k chains each get
-    c = min(2, cores / k) cores and progress at ``shared_rate`` (measured: the work one chain
-    does a second when two share two cores) + (1 - shared_rate) * (c - 1) of their alone
-    speed, so the last chains of a node speed up as their neighbours finish (their second
-    caster thread gets a core). The idle share counts core-seconds no caster thread uses."""
-    order = sorted(alone, reverse=True)
-    node_of: list[int] = []
-    rem: list[float] = []
-    k = np.zeros(nodes, np.int64)
-    q = 0
-
-    def fill():
-        nonlocal q
-        while q < len(order):
-            n = int(np.argmin(k))
-            if k[n] >= cores:
-                return
-            node_of.append(n)
-            rem.append(order[q])
-            k[n] += 1
-            q += 1
-
-    fill()
-    t = busy = 0.0
-    while rem:
-        nod, r = np.asarray(node_of), np.asarray(rem)
-        c = np.minimum(2.0, cores / np.maximum(k, 1))
-        rate = (shared_rate + (1.0 - shared_rate) * (c - 1.0))[nod]
-        dt = float(np.min(r / rate))
-        busy += float(np.minimum(cores, 2 * k).sum()) * dt
-        t += dt
-        r = r - rate * dt
-        left = r > 1e-9 * max(1.0, float(np.max(r + rate * dt)))
-        for n in nod[~left]:
-            k[n] -= 1
-        node_of, rem = nod[left].tolist(), r[left].tolist()
-        fill()
-    return t, max(0.0, 1.0 - busy / (nodes * cores * t))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--keep", type=Path, default=None, help="a pipeline.py --keep directory")
@@ -214,8 +161,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for nodes, cores in ((1, 2), (1, 8), (1, 32), (4, 8), (4, 32), (16, 32), (64, 32)):
         slots = nodes * cores
-        span, idle = schedule_shared(costs, nodes, cores, alone / paired)
-        before, _ = schedule(costs, nodes * max(1, cores // 2))
+        span, idle = schedule_chains(list(costs), nodes, cores, alone / paired)
+        before = longest_first(list(costs), nodes * max(1, cores // 2))
         print(f"| {nodes} x {cores} | {slots} | {span / 3600:.1f} | {100 * idle:.1f}% | "
               f"{cores * peak / 1024:.1f} GB | {before / 3600:.1f} |")
 

@@ -231,6 +231,7 @@ class InsTrack:
         self.verify_shards = verify
         self.split = split = resolve_split(self.location, split)  # val / train: ScanNet++'s
         self.shards = shard_paths(self.location, split)
+        self._entries = dict(self.shards)  # shard path -> its manifest entry
         self.shuffle, self.seed = shuffle, seed
         self.rank, self.world_size = rank, world_size
         self.types = types
@@ -302,7 +303,7 @@ class InsTrack:
     def _read_shard(self, path):
         """The shard's samples: the file read in place, or a URL streamed (with ``verify``, read
         whole and checked against the manifest's sha256 first)."""
-        entry = dict(self.shards)[path]
+        entry = self._entries[path]
         if not self.location.url and not self.verify_shards:
             yield from iter_tar_samples(path)
             return

@@ -137,7 +137,8 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
     from .scannetpp.frames import first_image_size, frame_number
 
     has_video = p.iphone_video.is_file()
-    n_jpg = len(list(p.iphone_rgb_dir.glob("*.jpg"))) if p.iphone_rgb_dir.is_dir() else 0
+    jpgs = {q.stem for q in p.iphone_rgb_dir.glob("*.jpg")} if p.iphone_rgb_dir.is_dir() else set()
+    n_jpg = len(jpgs)
     r.rgb = {(True, True): "both", (True, False): "video", (False, True): "extracted",
              (False, False): "none"}[(has_video, n_jpg > 0)]
     r.release = ("v1 (rgb.mp4)" if p.iphone_video.suffix == ".mp4" and has_video else
@@ -165,7 +166,7 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
     else:
         r.problem("no iPhone RGB: neither rgb.mkv / rgb.mp4 nor rgb/*.jpg", p.iphone_dir)
     if n_jpg and keys:
-        missing = sum(1 for k in keys if not p.iphone_rgb(k).is_file())
+        missing = sum(1 for k in keys if k not in jpgs)
         if missing:
             r.notes.append(
                 f"rgb/ holds {len(keys) - missing} of {len(keys)} posed frames (the toolkit's "
@@ -175,7 +176,6 @@ def _inspect_rgb(p, r: SceneReport, keys: list) -> None:
     if keys:
         from .cost import count_work
 
-        jpgs = ({q.stem for q in p.iphone_rgb_dir.glob("*.jpg")} if n_jpg else set())
         w = count_work(keys, jpgs, r.video_frames if has_video else None, 0, 0, 0, 0.0)
         r.frames_in, r.decoded = w.frames_in, w.decoded
     if r.video_frames is not None and keys:

@@ -89,12 +89,7 @@ def print_report(out: Path, model_path: Path | None, work_of) -> int:
         raise DataError(f"not a readable run report ({exc})", path=path)
     if model_path is not None:
         keep = _report_keep(doc)
-        scenes = sorted({r["scene_id"] for r in doc["results"]})
-        est = scene_estimates(load_model(model_path), scenes, lambda s: work_of(s, keep))
-        for r in doc["results"]:
-            e = est.get(r["scene_id"], {}).get(r["stage"])
-            if e is not None and r["status"] == "done":
-                r["estimate_s"] = e
+        attach_estimates(doc, model_path, lambda s: work_of(s, keep))
     rows = stage_ratios(doc)
     if not rows:
         print(f"{path}: no unit with an estimate (run with --cost-model FILE, or give doctor "

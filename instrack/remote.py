@@ -64,6 +64,7 @@ class Location:
         self.http = self.url and self.root.split("://", 1)[0] in ("http", "https")
         self._fs = None
         self._storage = storage_options or {}
+        self._small: dict[str, bytes] = {}
 
     def __str__(self) -> str:
         return str(self.root)
@@ -73,13 +74,17 @@ class Location:
 
     # -- whole small files ------------------------------------------------------------------
     def read_bytes(self, rel: str) -> bytes:
+        """A small file whole (a URL's once: the manifests, the card and stats.json are read
+        by several steps, and ``exists`` reads what it finds)."""
         if not self.url:
             p = self.root / rel
             if not p.is_file():
                 raise DataError("not found", path=p)
             return p.read_bytes()
-        with self.open_shard(rel) as f:
-            return f.read()
+        if rel not in self._small:
+            with self.open_shard(rel) as f:
+                self._small[rel] = f.read()
+        return self._small[rel]
 
     def exists(self, rel: str) -> bool:
         if not self.url:
@@ -202,11 +207,7 @@ class _Stream(io.RawIOBase):
         return True
 
     def _reopen(self) -> None:
-        if self.f is not None:
-            try:
-                self.f.close()
-            except TRANSIENT:
-                pass
+        _close_quietly(self.f)
         self.f, self.ranges = self.loc._open_at(self.rel, self.pos, self.ranges)
         if self.size is None and self.loc.http and not self.pos:
             n = self.f.headers.get("Content-Length")
@@ -227,8 +228,6 @@ class _Stream(io.RawIOBase):
         for attempt in range(self.loc.retries + 1):
             try:
                 return fn()
-            except DataError:
-                raise
             except TRANSIENT as exc:
                 if attempt == self.loc.retries:
                     raise DataError(f"network read failed after {self.loc.retries + 1} attempts "
@@ -238,15 +237,18 @@ class _Stream(io.RawIOBase):
                 if reopen:
                     try:
                         self._reopen()
-                    except DataError:
-                        raise
                     except TRANSIENT:
-                        continue
+                        continue  # counted as the next attempt's failure
 
     def close(self) -> None:
-        if self.f is not None:
-            try:
-                self.f.close()
-            except TRANSIENT:
-                pass
+        _close_quietly(self.f)
         super().close()
+
+
+def _close_quietly(f) -> None:
+    """Close a response whose connection may already be gone."""
+    if f is not None:
+        try:
+            f.close()
+        except TRANSIENT:
+            pass
