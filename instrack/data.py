@@ -24,10 +24,9 @@ import numpy as np
 # decode_p2f is public here too: ``fNNN.p2f.zrle`` -> (H, W) int32
 from .codecs import decode_p2f, depth_to_m  # noqa: F401
 from .errors import DataError
-from .masks import decode_rle
 from .codecs import decode_png_map
-from .shards import (decode_jpg, iter_tar_samples, shard_paths,
-                     verify_split)
+from .shards import iter_tar_samples, shard_paths, verify_split
+from .views import ClipItem, PromptItem, check_fields, choose_frames, group_prompts
 
 
 
@@ -101,7 +100,7 @@ class Sample:
     def n_frames(self) -> int:
         return len(self.meta["frames"])
 
-    def _decode(self, i: int, suffix: str, fn):
+    def decode_member(self, i: int, suffix: str, fn):
         """Decode member ``fNNN.<suffix>``; a missing or undecodable member is a DataError
         naming the shard, the sample and the member."""
         name = f"f{i:03d}.{suffix}"
@@ -113,24 +112,49 @@ class Sample:
             raise DataError(f"sample {self.key}: member {name} does not decode ({exc})",
                             path=self.shard)
 
+    _decode = decode_member
+
+    @cached_property
+    def frame_cache(self):
+        """The sample's decoded members per kind and size (:class:`instrack.views.FrameCache`):
+        each decoded once, whatever asks."""
+        from .views import FrameCache
+
+        return FrameCache(self)
+
+    def _frames(self, kind: str) -> list:
+        return [self.frame_cache.frame(kind, i) for i in range(self.n_frames)]
+
+    @property
+    def has_pix2face(self) -> bool:
+        return "f000.p2f.zrle" in self.members
+
     @cached_property
     def rgb(self) -> list:
-        return [self._decode(i, "jpg", decode_jpg) for i in range(self.n_frames)]
+        return self._frames("rgb")
 
     @cached_property
     def depth_mm(self) -> list:
         """(H, W) uint16 millimetres per frame, as stored (0 = invalid)."""
-        return [self._decode(i, "depth.png", decode_png16) for i in range(self.n_frames)]
+        return self._frames("depth")
 
     @cached_property
     def depth_m(self) -> list:
         return [depth_to_m(d) for d in self.depth_mm]
 
+    def lidar_mm_frame(self, i: int):
+        """Frame ``i``'s sensor depth, (h, w) uint16 mm at the sensor's resolution, or None."""
+        if not self.meta["frames"][i].get("lidar"):
+            return None
+        cache = self.__dict__.setdefault("_lidar", {})
+        if i not in cache:
+            cache[i] = self.decode_member(i, "lidar.png", decode_png16)
+        return cache[i]
+
     @cached_property
     def lidar_mm(self) -> list:
         """Per frame the sensor depth, (h, w) uint16 mm at the sensor's resolution, or None."""
-        return [self._decode(i, "lidar.png", decode_png16) if fr.get("lidar") else None
-                for i, fr in enumerate(self.meta["frames"])]
+        return [self.lidar_mm_frame(i) for i in range(self.n_frames)]
 
     @cached_property
     def lidar_m(self) -> list:
@@ -138,28 +162,43 @@ class Sample:
 
     @cached_property
     def instance(self) -> list:
-        return [self._decode(i, "inst.png", decode_png16) for i in range(self.n_frames)]
+        return self._frames("inst")
 
     @cached_property
     def valid(self) -> list:
-        return [self._decode(i, "valid.png", decode_png8) >= 128 for i in range(self.n_frames)]
+        return self._frames("valid")
 
     @cached_property
     def pix2face(self):
-        if "f000.p2f.zrle" in self.members:
-            return [self._decode(i, "p2f.zrle", decode_p2f) for i in range(self.n_frames)]
-        return None
+        return self._frames("p2f") if self.has_pix2face else None
 
-    def decode_all(self) -> None:
-        """Decode every member once (``instrack verify --deep``); DataError on the first bad."""
-        for attr in ("rgb", "depth_m", "instance", "valid", "pix2face", "lidar_mm"):
-            getattr(self, attr)
+    def decode_all(self, fields=None, size: int | None = None) -> None:
+        """Decode every member once (``instrack verify --deep``), or only what ``fields``
+        need at ``size``; DataError on the first bad."""
+        from .views import needed_kinds
+
+        kinds = needed_kinds(fields)
+        if size is not None:
+            for kind in sorted(kinds):
+                if kind != "p2f" or self.has_pix2face:
+                    for i in range(self.n_frames):
+                        self.frame_cache.frame(kind, i, size)
+            if fields is None or "sensor_depth" in fields:
+                self.lidar_mm  # noqa: B018 - decoded
+            return
+        attrs = {"rgb": "rgb", "depth": "depth_mm", "inst": "instance", "valid": "valid",
+                 "p2f": "pix2face"}
+        for kind in sorted(kinds):
+            getattr(self, attrs[kind])
+        if fields is None or "sensor_depth" in fields:
+            self.lidar_mm  # noqa: B018 - decoded
         for k, fr in enumerate(self.meta["frames"]):
             want = (fr["camera"]["height"], fr["camera"]["width"])
-            for name, arr in (("jpg", self.rgb[k]), ("depth.png", self.depth_m[k]),
-                              ("inst.png", self.instance[k]), ("valid.png", self.valid[k])):
-                if arr.shape[:2] != want:
-                    raise DataError(f"sample {self.key}: member f{k:03d}.{name} is "
+            for kind, suffix in (("rgb", "jpg"), ("depth", "depth.png"), ("inst", "inst.png"),
+                                 ("valid", "valid.png")):
+                arr = getattr(self, attrs[kind])[k] if kind in kinds else None
+                if arr is not None and arr.shape[:2] != want:
+                    raise DataError(f"sample {self.key}: member f{k:03d}.{suffix} is "
                                     f"{arr.shape[1]}x{arr.shape[0]}, the frame is "
                                     f"{want[1]}x{want[0]}", path=self.shard)
 
@@ -167,30 +206,6 @@ class Sample:
         """Per frame, the (H, W) bool union of ``inst == id`` over ``object_ids``."""
         ids = np.asarray(list(object_ids), dtype=np.uint16)
         return [np.isin(m, ids) for m in self.instance]
-
-
-@dataclass
-class PromptItem:
-    """One training item: a prompt of a clip and its ground truth in every frame."""
-
-    sample: Sample
-    prompt: dict
-
-    @property
-    def rgb(self) -> list:
-        return self.sample.rgb
-
-    @property
-    def depth_m(self) -> list:
-        return self.sample.depth_m
-
-    @cached_property
-    def gt_masks(self) -> list:
-        return self.sample.gt_masks(self.prompt["object_ids"])
-
-    def mask_prompt(self) -> np.ndarray | None:
-        m = self.prompt.get("mask")
-        return None if m is None else decode_rle(m)
 
 
 class InsTrack:
@@ -215,20 +230,34 @@ class InsTrack:
     (seconds per socket operation), ``backoff`` (seconds, doubled per retry): a network's
     faults; ``cache_dir`` / ``cache_bytes``: keep whole checked shards on disk (``verify``),
     evicting the least recently used; ``storage_options``: fsspec's, for other schemes.
+
+    Training shapes (:mod:`instrack.views`): ``frames=K`` gives each item K of its sample's
+    frames, the reference among them, drawn by (seed, epoch, prompt id); ``size=S`` resizes
+    the long side to S (JPEG decoded at a reduced scale, maps by nearest neighbour, points and
+    boxes scaled); ``fields`` (of "rgb", "masks", "instance", "valid", "depth", "depth_mm",
+    "sensor_depth", "pix2face") decodes only those; ``prompts_per_item=M`` yields one
+    :class:`ClipItem` of up to M prompts of distinct objects per clip instead of one
+    :class:`PromptItem` per prompt. A sample's members are decoded once for all its items.
     """
 
     def __init__(self, root, split: str, *, shuffle: bool = False, seed: int = 0,
                  rank: int = 0, world_size: int = 1, types: tuple | None = None,
-                 handler=None, verify: bool = False, retries: int = 3, timeout: float = 60.0,
-                 backoff: float = 0.5, cache_dir=None, cache_bytes: int | None = None,
-                 storage_options=None):
+                 handler=None, frames: int | None = None, size: int | None = None,
+                 fields=None, prompts_per_item: int | None = None, verify: bool = False,
+                 retries: int = 3, timeout: float = 60.0, backoff: float = 0.5,
+                 cache_dir=None, cache_bytes: int | None = None, storage_options=None):
         from .remote import Location
 
+        self.verify_shards = verify
         self.location = Location(root, retries=retries, timeout=timeout, backoff=backoff,
                                  cache_dir=cache_dir, cache_bytes=cache_bytes,
                                  storage_options=storage_options)
         self.root = self.location.root  # a Path, or the URL
-        self.verify_shards = verify
+        self.check_shapes(frames, size, fields, prompts_per_item)
+        #: makes each sample's allocator of shared arrays (None: numpy's)
+        self.allocator = None
+        self.n_frames, self.size = frames, size
+        self.fields, self.prompts_per_item = check_fields(fields), prompts_per_item
         self.split = split = resolve_split(self.location, split)  # val / train: ScanNet++'s
         self.shards = shard_paths(self.location, split)
         self._entries = dict(self.shards)  # shard path -> its manifest entry
@@ -240,6 +269,17 @@ class InsTrack:
         self.handler = handler
         self.skipped = 0
         self.errors: list = []
+
+    @staticmethod
+    def check_shapes(frames=None, size=None, fields=None, prompts_per_item=None) -> None:
+        """ValueError for training shapes that cannot be: not positive integers, unknown
+        fields."""
+        for name, v in (("frames", frames), ("size", size),
+                        ("prompts_per_item", prompts_per_item)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
+                                  or v < 1):
+                raise ValueError(f"{name} must be a positive integer or None, not {v!r}")
+        check_fields(fields)
 
     def _handle(self, exc: DataError) -> None:
         """Apply the error policy to one bad sample: raise, or count it and go on."""
@@ -298,7 +338,9 @@ class InsTrack:
                 self._handle(exc)
             if self.shuffle:
                 rng.shuffle(batch)
-            yield from batch
+            batch.reverse()
+            while batch:  # let go of each sample (and what it decoded) once it is yielded
+                yield batch.pop()
 
     def _read_shard(self, path):
         """The shard's samples: the file read in place, or a URL streamed (with ``verify``, read
@@ -327,8 +369,12 @@ class InsTrack:
             except json.JSONDecodeError as exc:
                 raise DataError(f"sample {key}: json member is not valid ({exc})", path=path)
             s = Sample(key, meta, members, path)
+            if self.allocator is not None:
+                from .views import FrameCache
+
+                s.frame_cache = FrameCache(s, self.allocator())
             if self.handler is not None:
-                s.decode_all()
+                s.decode_all(self.fields, self.size)
             return s
         except DataError as exc:
             self._handle(exc)
@@ -336,17 +382,32 @@ class InsTrack:
 
     def prompts(self, epoch: int = 0, rank: int | None = None, world: int | None = None,
                 skip: int = 0):
-        """Yield one :class:`PromptItem` per prompt of this consumer's samples. ``skip``: the
-        number of this consumer's prompts of this epoch already consumed (a resumed epoch:
-        the order is a function of the seed, the epoch and the consumer, so the rest follows);
-        the samples they came from are read but not decoded."""
+        """Yield one :class:`PromptItem` per prompt of this consumer's samples (with
+        ``prompts_per_item``, one :class:`ClipItem` per group of them). ``skip``: the number
+        of this consumer's items of this epoch already consumed (a resumed epoch: the order,
+        and each item's frames, are a function of the seed, the epoch and the consumer, so
+        the rest follows); the samples they came from are read but not decoded."""
         k = 0
         for s in self.samples(epoch, rank, world):
-            for p in s.meta["prompts"]:
-                if self.types is None or p["type"] in self.types:
-                    k += 1
-                    if k > skip:
-                        yield PromptItem(s, p)
+            ps = [p for p in s.meta["prompts"] if self.types is None or p["type"] in self.types]
+            if self.prompts_per_item is not None:
+                groups = group_prompts(ps, self.prompts_per_item, self.n_frames, self.seed,
+                                       epoch, s.key)
+            else:
+                groups = [[p] for p in ps]
+            for g in groups:
+                k += 1
+                if k > skip:
+                    yield self.item(s, g, epoch)
+
+    def item(self, sample: Sample, prompts: list, epoch: int = 0):
+        """The item of ``prompts`` (one, or a clip's group) at this dataset's frames, size and
+        fields."""
+        frames = choose_frames(sample.n_frames, [p["ref_frame"] for p in prompts],
+                               self.n_frames, self.seed, epoch, prompts[0]["prompt_id"])
+        if self.prompts_per_item is None:
+            return PromptItem(sample, prompts[0], frames, self.size, self.fields)
+        return ClipItem(sample, prompts, frames, self.size, self.fields)
 
 
 def _torch_dataset_base():
@@ -361,18 +422,24 @@ def _torch_dataset_base():
 
 def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, transform=None, types=None, handler=None,
-                 resume: dict | None = None, **location):
+                 resume: dict | None = None, frames: int | None = None, size: int | None = None,
+                 fields=None, prompts_per_item: int | None = None, **location):
     """A torch ``IterableDataset`` of prompt items (``transform(item)`` -> what to yield;
-    default: a dict of numpy arrays). Ranks come from torch.distributed when initialised
-    unless given; DataLoader workers are detected inside ``__iter__``. Call
-    ``set_epoch(e)`` between epochs to reshuffle. ``handler``: the per-sample error policy
-    of :class:`InsTrack`; ``location``: its ``verify``, ``retries``, ``timeout``,
-    ``cache_dir``, ``cache_bytes``, ``storage_options`` (a URL ``root``).
+    default: :func:`default_transform`, a dict of numpy arrays). Ranks come from
+    torch.distributed when initialised unless given; DataLoader workers are detected inside
+    ``__iter__``. Call ``set_epoch(e)`` between epochs to reshuffle (and redraw each item's
+    frames). ``frames``, ``size``, ``fields``, ``prompts_per_item``: the training shapes of
+    :class:`InsTrack`; ``handler``: its per-sample error policy; ``location``: its ``verify``,
+    ``retries``, ``timeout``, ``cache_dir``, ``cache_bytes``, ``storage_options`` (a URL
+    ``root``). From a DataLoader worker, the arrays a sample's items share go to the trainer
+    through shared memory once per sample, not once per item.
 
     Resuming an interrupted epoch: a dict item carries ``consumer`` (rank x workers + worker)
-    and ``position`` (how many of that consumer's prompts it completes); give ``resume`` the
+    and ``position`` (how many of that consumer's items it completes); give ``resume`` the
     last ``{consumer: position}`` seen and the epoch goes on from there, each prompt once."""
     base = _torch_dataset_base()
+    shapes = dict(frames=frames, size=size, fields=fields, prompts_per_item=prompts_per_item)
+    InsTrack.check_shapes(**shapes)
 
     class _torch_prompts(base):
         def __init__(self):
@@ -394,8 +461,12 @@ def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank
                     r, w = 0, 1
             info = get_worker_info()
             wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+            # (OpenCV's thread count is left alone: setting it in a forked worker after the
+            # parent's pool ran deadlocks)
             ds = InsTrack(root, split, shuffle=shuffle, seed=seed, types=types,
-                          handler=handler, **location)
+                          handler=handler, **shapes, **location)
+            if info is not None:
+                ds.allocator = SharedAlloc
             fn = transform or default_transform
             me = r * nw + wid
             done = (resume or {}).get(me, 0)
@@ -404,24 +475,82 @@ def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank
                 out = fn(item)
                 if isinstance(out, dict):
                     out["consumer"], out["position"] = me, k
+                    if info is not None:
+                        item.sample.frame_cache.alloc.as_tensors(out)
                 yield out
 
     return _torch_prompts()
 
 
-def default_transform(item: PromptItem) -> dict:
-    """numpy arrays: rgb (N, H, W, 3) uint8, depth (N, H, W) float32 m, masks (N, H, W) bool,
-    plus the prompt's id, type and fields."""
-    p = item.prompt
-    out = {"key": item.sample.key, "prompt_id": p["prompt_id"], "type": p["type"],
-           "rgb": np.stack(item.rgb), "depth_m": np.stack(item.depth_m),
-           "gt_masks": np.stack(item.gt_masks), "ref_frame": p["ref_frame"]}
+class SharedAlloc:
+    """A DataLoader worker's allocator for one sample's shared arrays: each made in shared
+    memory as a torch tensor, so that sending the items that share it sends its handle, not
+    its bytes (torch copies any other array into shared memory as it sends it)."""
+
+    def __init__(self):
+        self.tensors: dict = {}  # id(array) -> (array, its tensor)
+
+    def __call__(self, shape, dtype) -> np.ndarray:
+        import torch
+
+        t = torch.from_numpy(np.empty(0, dtype))  # the torch dtype of a numpy one
+        st = torch.UntypedStorage._new_shared(int(np.prod(shape)) * np.dtype(dtype).itemsize)
+        t = torch.empty(0, dtype=t.dtype).set_(st, 0, tuple(shape))
+        a = t.numpy()
+        self.tensors[id(a)] = (a, t)
+        return a
+
+    def as_tensors(self, out: dict) -> None:
+        """``out``'s arrays made here replaced by their tensors (in place)."""
+        for name, v in out.items():
+            hit = self.tensors.get(id(v)) if isinstance(v, np.ndarray) else None
+            if hit is not None and hit[0] is v:
+                out[name] = hit[1]
+
+
+#: default_transform's key for each field
+OUT_KEYS = {"rgb": "rgb", "depth": "depth_m", "masks": "gt_masks", "instance": "instance",
+            "valid": "valid", "depth_mm": "depth_mm", "sensor_depth": "lidar_mm",
+            "pix2face": "pix2face"}
+
+
+def _prompt_fields(p: dict, ref_index: int, item) -> dict:
+    out = {"prompt_id": p["prompt_id"], "type": p["type"], "ref_frame": ref_index}
     if "points" in p:
         out["points"] = np.asarray(p["points"], np.float32)
     if "box" in p:
         out["box"] = np.asarray(p["box"], np.int64)
     if "text" in p:
         out["text"] = p["text"]
+    if p.get("mask") is not None:
+        out["mask"] = item._mask_of(p)
+    return out
+
+
+def default_transform(item) -> dict:
+    """numpy arrays of the item's ``fields`` (default rgb, depth, masks) over its K frames:
+    rgb (K, H, W, 3) uint8, depth_m (K, H, W) float32 m, gt_masks (K, H, W) bool (a
+    :class:`ClipItem`'s (M, K, H, W)), instance (K, H, W) uint16 ids, valid (K, H, W) bool,
+    depth_mm (K, H, W) uint16, lidar_mm (K, h, w) uint16 at the sensor's resolution with
+    lidar_present (K,) bool, pix2face (K, H, W) int32; frames (K,) the sample's frame indices;
+    the prompt's id, type, ref_frame (its reference's position among the K), points (float32,
+    pixel-centre coordinates), box (inclusive int64), text, mask ((H, W) bool, a mask prompt)
+    at the item's size: for a ClipItem, a list ``prompts`` of those per prompt."""
+    from .views import DEFAULT_FIELDS
+
+    out = {"key": item.sample.key, "frames": np.asarray(item.frames, np.int64)}
+    for f in item.fields or DEFAULT_FIELDS:
+        v = item.stack(f)
+        if v is not None:
+            out[OUT_KEYS[f]] = v
+        if f == "sensor_depth":
+            out["lidar_present"] = np.array([bool(item.sample.meta["frames"][i].get("lidar"))
+                                             for i in item.frames])
+    if isinstance(item, ClipItem):
+        out["prompts"] = [_prompt_fields(p, r, item)
+                          for p, r in zip(item.prompts, item.ref_index)]
+    else:
+        out.update(_prompt_fields(item.prompt, item.ref_index, item))
     return out
 
 

@@ -226,6 +226,17 @@ def test_the_loading_recipe(pipeline_out):
     assert ns["ds"].split == "nvs_sem_train" and ns["item"].sample.key
 
 
+def test_the_train_shapes_recipe(pipeline_out):
+    """8 frames at 512 px (the tiny fixture's frames are smaller: 512 enlarges them; its
+    clips have at least 8 frames) through 2 DataLoader workers, two epochs trained."""
+    ns = run_python("train-shapes", {"OUT": pipeline_out, "SPLIT": "train"})
+    batch = ns["batch"]
+    k, h, w, _ = batch["rgb"].shape
+    assert max(h, w) == 512 and k <= 8 and batch["gt_masks"].shape == (k, h, w)
+    assert batch["gt_masks"].dtype == ns["torch"].bool and "depth_m" not in batch
+    assert ns["loss"].item() > 0 and ns["epoch"] == 1
+
+
 def test_the_download_recipe(tiny_root, pipeline_out, tmp_path):
     """The data engineer's three commands on a root, as written: doctor, run, verify. OUT is a
     copy of the session's run of the same root, so the run finds its units done."""
