@@ -322,8 +322,11 @@ class InsTrack:
         index = [0]
         for path in paths:
             batch, n_read = [], 0
+            take = None
+            if stride is not None:  # another consumer's samples are passed over unread
+                take = (lambda i, start=index[0]: (start + i) % stride[1] == stride[0])
             try:
-                for key, members in self._read_shard(path):
+                for key, members in self._read_shard(path, take):
                     n_read += 1
                     s = self._sample(key, members, path, stride, index)
                     if s is not None and not self.shuffle:
@@ -342,24 +345,25 @@ class InsTrack:
             while batch:  # let go of each sample (and what it decoded) once it is yielded
                 yield batch.pop()
 
-    def _read_shard(self, path):
+    def _read_shard(self, path, take=None):
         """The shard's samples: the file read in place, or a URL streamed (with ``verify``, read
-        whole and checked against the manifest's sha256 first)."""
+        whole and checked against the manifest's sha256 first); ``take``: as
+        :func:`instrack.shards.iter_tar_samples`'."""
         entry = self._entries[path]
         if not self.location.url and not self.verify_shards:
-            yield from iter_tar_samples(path)
+            yield from iter_tar_samples(path, take=take)
             return
         rel = f"shards/{entry['url']}"
         with self.location.open_shard(rel, entry["filesize"],
                                       entry["sha256"] if self.verify_shards else None) as f:
-            yield from iter_tar_samples(path, stream=f)
+            yield from iter_tar_samples(path, stream=f, take=take)
 
     def _sample(self, key, members, path, stride, index) -> Sample | None:
         """This consumer's sample of the tar's next one (None: another consumer's, or bad
         under the error policy)."""
         take = stride is None or index[0] % stride[1] == stride[0]
         index[0] += 1
-        if not take:
+        if not take or members is None:
             return None
         try:
             if "json" not in members:

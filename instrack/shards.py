@@ -204,13 +204,15 @@ def _check_name(name: str, shard: Path) -> None:
         raise DataError(f"unsafe member name {name!r}", path=shard)
 
 
-def iter_tar_samples(shard, stream=None):
+def iter_tar_samples(shard, stream=None, take=None):
     """Yield ``(key, {suffix: bytes})`` from one shard, never trusting the tar.
 
     ``stream``: the shard's bytes as a binary stream (a URL's, read front to back); else the
     file ``shard`` is opened. Member names with ``/``, ``..`` or an absolute path, non-regular
     members and truncated data raise :class:`DataError` naming the shard. Nothing is unpickled
-    here or downstream. A sample is yielded only once all its members are read.
+    here or downstream. A sample is yielded only once all its members are read. ``take(i)``:
+    whether the shard's i-th sample is wanted; one that is not is yielded as ``(key, None)``,
+    its members' data not read (another consumer's, which checks them).
     """
     if stream is None:
         shard = Path(shard)
@@ -221,7 +223,7 @@ def iter_tar_samples(shard, stream=None):
         raise
     except (tarfile.TarError, OSError) as exc:
         raise DataError(f"cannot open shard ({exc})", path=shard)
-    key, members = None, {}
+    key, members, index, wanted = None, {}, -1, True
     with tf:
         try:
             for ti in tf:
@@ -231,23 +233,27 @@ def iter_tar_samples(shard, stream=None):
                 k, _, suffix = ti.name.partition(".")
                 if not suffix:
                     raise DataError(f"member {ti.name!r} has no extension", path=shard)
+                if k != key:
+                    if key is not None:
+                        yield key, members if wanted else None
+                    key, members, index = k, {}, index + 1
+                    wanted = take is None or take(index)
+                if suffix in members:
+                    raise DataError(f"member {ti.name!r} appears twice", path=shard)
+                if not wanted:
+                    members[suffix] = None
+                    continue
                 f = tf.extractfile(ti)
                 data = f.read() if f is not None else b""
                 if len(data) != ti.size:
                     raise DataError(f"member {ti.name!r} is truncated ({len(data)} of "
                                     f"{ti.size} bytes)", path=shard)
-                if k != key:
-                    if key is not None:
-                        yield key, members
-                    key, members = k, {}
-                if suffix in members:
-                    raise DataError(f"member {ti.name!r} appears twice", path=shard)
                 members[suffix] = data
         except (tarfile.TarError, EOFError, OSError) as exc:
             raise DataError(f"shard is truncated or corrupt ({type(exc).__name__}: {exc})",
                             path=shard)
     if key is not None:
-        yield key, members
+        yield key, members if wanted else None
 
 
 def decode_png(data: bytes) -> np.ndarray:
