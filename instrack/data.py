@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
 
 import numpy as np
@@ -322,9 +322,7 @@ class InsTrack:
         index = [0]
         for path in paths:
             batch, n_read = [], 0
-            take = None
-            if stride is not None:  # another consumer's samples are passed over unread
-                take = (lambda i, start=index[0]: (start + i) % stride[1] == stride[0])
+            take = None if stride is None else partial(_is_mine, index[0], stride)
             try:
                 for key, members in self._read_shard(path, take):
                     n_read += 1
@@ -412,6 +410,12 @@ class InsTrack:
         if self.prompts_per_item is None:
             return PromptItem(sample, prompts[0], frames, self.size, self.fields)
         return ClipItem(sample, prompts, frames, self.size, self.fields)
+
+
+def _is_mine(start: int, stride: tuple, i: int) -> bool:
+    """Whether a shard's i-th sample (the split's ``start + i``-th) is this consumer's when
+    samples are dealt ``stride`` = (rank, world): another's is passed over unread."""
+    return (start + i) % stride[1] == stride[0]
 
 
 def _torch_dataset_base():
