@@ -26,7 +26,8 @@ from .codecs import decode_p2f, depth_to_m  # noqa: F401
 from .errors import DataError
 from .codecs import decode_png_map
 from .shards import iter_tar_samples, shard_paths, verify_split
-from .views import ClipItem, PromptItem, check_fields, choose_frames, group_prompts
+from .views import (ClipItem, PromptItem, SharedAlloc, check_fields, choose_frames,
+                    group_prompts)
 
 
 
@@ -488,32 +489,6 @@ def torch_prompts(root, split: str, *, shuffle: bool = True, seed: int = 0, rank
                 yield out
 
     return _torch_prompts()
-
-
-class SharedAlloc:
-    """A DataLoader worker's allocator for one sample's shared arrays: each made in shared
-    memory as a torch tensor, so that sending the items that share it sends its handle, not
-    its bytes (torch copies any other array into shared memory as it sends it)."""
-
-    def __init__(self):
-        self.tensors: dict = {}  # id(array) -> (array, its tensor)
-
-    def __call__(self, shape, dtype) -> np.ndarray:
-        import torch
-
-        t = torch.from_numpy(np.empty(0, dtype))  # the torch dtype of a numpy one
-        st = torch.UntypedStorage._new_shared(int(np.prod(shape)) * np.dtype(dtype).itemsize)
-        t = torch.empty(0, dtype=t.dtype).set_(st, 0, tuple(shape))
-        a = t.numpy()
-        self.tensors[id(a)] = (a, t)
-        return a
-
-    def as_tensors(self, out: dict) -> None:
-        """``out``'s arrays made here replaced by their tensors (in place)."""
-        for name, v in out.items():
-            hit = self.tensors.get(id(v)) if isinstance(v, np.ndarray) else None
-            if hit is not None and hit[0] is v:
-                out[name] = hit[1]
 
 
 #: default_transform's key for each field

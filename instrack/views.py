@@ -208,6 +208,32 @@ class BufferPool:
 POOL = BufferPool()
 
 
+class SharedAlloc:
+    """A DataLoader worker's allocator for one sample's shared arrays: each made in shared
+    memory as a torch tensor, so that sending the items that share it sends its handle, not
+    its bytes (torch copies any other array into shared memory as it sends it)."""
+
+    def __init__(self):
+        self.tensors: dict = {}  # id(array) -> (array, its tensor)
+
+    def __call__(self, shape, dtype) -> np.ndarray:
+        import torch
+
+        t = torch.from_numpy(np.empty(0, dtype))  # the torch dtype of a numpy one
+        st = torch.UntypedStorage._new_shared(int(np.prod(shape)) * np.dtype(dtype).itemsize)
+        t = torch.empty(0, dtype=t.dtype).set_(st, 0, tuple(shape))
+        a = t.numpy()
+        self.tensors[id(a)] = (a, t)
+        return a
+
+    def as_tensors(self, out: dict) -> None:
+        """``out``'s arrays made here replaced by their tensors (in place)."""
+        for name, v in out.items():
+            hit = self.tensors.get(id(v)) if isinstance(v, np.ndarray) else None
+            if hit is not None and hit[0] is v:
+                out[name] = hit[1]
+
+
 class FrameCache:
     """One sample's decoded members per (kind, size), each frame decoded on first use, once;
     the (K, ...) arrays its items ask for made once per frame selection (and, for masks, per
