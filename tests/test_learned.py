@@ -157,3 +157,36 @@ def test_a_click_on_a_hand_made_object_gives_that_object():
         assert iou(click, m) > 0.7, (name, iou(click, m))
         assert iou(box, m) > 0.8, (name, iou(box, m))
         assert all((click & o).sum() < 0.05 * o.sum() for o in others), name
+
+
+def test_colour_model_on_the_masks_box_is_the_whole_frames():
+    """colour_model works on the mask's box grown by its ring: the same bytes as dilating and
+    counting over the whole frame (masks touching the border, several blobs, none)."""
+    import cv2
+
+    from instrack.bench.crops import colour_model
+
+    def whole_frame(rgb, mask, bins=8):
+        q = rgb.astype(np.int32) * bins // 256
+        idx = (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
+        r = max(2, int(np.sqrt(max(1, np.count_nonzero(mask))) / 3))
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        ring = cv2.dilate(mask.astype(np.uint8), k).astype(bool) & ~mask
+        n = bins ** 3
+        fg = np.bincount(idx[mask], minlength=n).astype(np.float64)
+        bg = np.bincount(idx[ring], minlength=n).astype(np.float64)
+        fg = (fg + 0.5) / (fg.sum() + 0.5 * n)
+        bg = (bg + 0.5) / (bg.sum() + 0.5 * n)
+        return (fg / (fg + bg)).astype(np.float32)
+
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        h, w = (int(v) for v in rng.integers(20, 300, 2))
+        rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        m = np.zeros((h, w), bool)
+        yy, xx = np.ogrid[:h, :w]
+        for _ in range(int(rng.integers(0, 4))):
+            cy, cx, ry, rx = rng.integers(0, h), rng.integers(0, w), rng.integers(1, h), \
+                rng.integers(1, w)
+            m |= ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 < 1
+        assert colour_model(rgb, m).tobytes() == whole_frame(rgb, m).tobytes()

@@ -159,9 +159,17 @@ def colour_model(rgb: np.ndarray, mask: np.ndarray, bins: int = 8) -> np.ndarray
     side normalised by its pixel count)."""
     import cv2
 
+    r = max(2, int(np.sqrt(max(1, np.count_nonzero(mask))) / 3))
+    # only the mask's box grown by the ring's width: nothing beyond it is in the mask or the
+    # ring, so the counts are the whole frame's (the dilation's cost grows with the kernel
+    # times the pixels: a whole 1920x1440 frame took 1.4 s a mask)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows):
+        y0, y1 = max(0, rows[0] - r), min(mask.shape[0], rows[-1] + r + 1)
+        x0, x1 = max(0, cols[0] - r), min(mask.shape[1], cols[-1] + r + 1)
+        rgb, mask = rgb[y0:y1, x0:x1], mask[y0:y1, x0:x1]
     q = (rgb.astype(np.int32) * bins // 256)
     idx = (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
-    r = max(2, int(np.sqrt(max(1, np.count_nonzero(mask))) / 3))
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     ring = cv2.dilate(mask.astype(np.uint8), k).astype(bool) & ~mask
     n = bins ** 3
