@@ -111,8 +111,10 @@ def sensor_depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     return np.where(ok, x, 0).astype(np.uint16)
 
 
-def depth_to_m(depth_mm: np.ndarray) -> np.ndarray:
-    """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
+def depth_to_m(depth_mm: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """uint16 millimetres -> float32 metres (0 stays 0 = invalid), into ``out`` when given."""
+    if out is not None:
+        return np.divide(depth_mm, np.float32(1000.0), out=out, dtype=np.float32)
     d = np.asarray(depth_mm).astype(np.float32)
     d /= np.float32(1000.0)
     return d

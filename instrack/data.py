@@ -113,8 +113,6 @@ class Sample:
             raise DataError(f"sample {self.key}: member {name} does not decode ({exc})",
                             path=self.shard)
 
-    _decode = decode_member
-
     @cached_property
     def frame_cache(self):
         """The sample's decoded members per kind and size (:class:`instrack.views.FrameCache`):

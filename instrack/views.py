@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from .codecs import decode_p2f, decode_png_map
+from .codecs import decode_image_reduced, decode_p2f, decode_png_map, depth_to_m
 from .errors import DataError
 from .masks import decode_rle
 
@@ -87,16 +87,14 @@ def decode_rgb_at(data: bytes, h: int, w: int, shape: tuple[int, int],
     enlarged). ValueError when it does not decode or is not (h, w)."""
     import cv2
 
-    reduce = next((f for f in (8, 4, 2) if h / f >= shape[0] and w / f >= shape[1]), 1)
-    flag = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            2: cv2.IMREAD_REDUCED_COLOR_2, 1: cv2.IMREAD_COLOR}[reduce]
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    resized = tuple(shape) != (h, w)  # as stored: decode_all names a wrong shape
+    img = (decode_image_reduced(data, shape) if resized else
+           cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
     if img is None:
         raise ValueError("not a JPEG")
-    resized = reduce > 1 or tuple(shape) != (h, w)  # as stored: decode_all names a wrong shape
-    if resized and img.shape[:2] != (math.ceil(h / reduce), math.ceil(w / reduce)):
-        raise ValueError(f"it is not {w}x{h} (decoded at 1/{reduce}: "
-                         f"{img.shape[1]}x{img.shape[0]})")
+    if resized and not any(img.shape[:2] == (math.ceil(h / f), math.ceil(w / f))
+                           for f in (1, 2, 4, 8)):
+        raise ValueError(f"it is not {w}x{h} (decoded: {img.shape[1]}x{img.shape[0]})")
     if img.shape[:2] != tuple(shape):
         shrink = img.shape[0] >= shape[0] and img.shape[1] >= shape[1]
         img = cv2.resize(img, (shape[1], shape[0]),
@@ -344,8 +342,7 @@ class FrameCache:
     def depth_m(self, frames: list, size=None) -> np.ndarray:
         """(K, h, w) float32 metres (``depth_to_m`` of the stored millimetres)."""
         def fill(out):
-            np.divide(self.stack("depth", frames, size, POOL), np.float32(1000.0), out=out,
-                      dtype=np.float32)
+            depth_to_m(self.stack("depth", frames, size, POOL), out=out)
 
         return self._made(("depth_m", tuple(frames), size), list(frames), np.float32, (),
                           fill)
@@ -409,7 +406,7 @@ class _View:
     def _list(self, field: str):
         """Per frame: the decoded frames themselves (no stack made), else the stack's rows."""
         kind = _MEMBER_OF.get(field)
-        if kind is not None and field not in self._cache:
+        if kind is not None:  # (once a stack is made, its frames are views of it)
             self._allowed(field)
             if kind == "p2f" and not self.sample.has_pix2face:
                 return None
@@ -417,29 +414,13 @@ class _View:
         v = self.stack(field)
         return None if v is None else list(v)
 
-    @property
-    def rgb(self) -> list:
-        return self._list("rgb")
-
-    @property
-    def instance(self) -> list:
-        return self._list("instance")
-
-    @property
-    def valid(self) -> list:
-        return self._list("valid")
-
-    @property
-    def depth_m(self) -> list:
-        return self._list("depth")
-
-    @property
-    def depth_mm(self) -> list:
-        return self._list("depth_mm")
-
-    @property
-    def pix2face(self):
-        return self._list("pix2face")
+    rgb = property(lambda self: self._list("rgb"), doc="per frame (h, w, 3) uint8")
+    instance = property(lambda self: self._list("instance"), doc="per frame uint16 ids")
+    valid = property(lambda self: self._list("valid"), doc="per frame bool")
+    depth_m = property(lambda self: self._list("depth"), doc="per frame float32 metres")
+    depth_mm = property(lambda self: self._list("depth_mm"), doc="per frame uint16 mm")
+    pix2face = property(lambda self: self._list("pix2face"),
+                        doc="per frame int32 face ids, None without p2f members")
 
     @property
     def lidar_mm(self) -> list:
